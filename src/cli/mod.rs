@@ -1,0 +1,49 @@
+//! The `sight` command line: one subcommand per job, each in its own file.
+
+mod hand;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+/// Anticipates how a hand and the object it holds will move, from one image and a short task.
+#[derive(Parser, Debug)]
+#[command(name = "sight", version, about, long_about = None)]
+pub struct Cli {
+    /// What to do.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// The subcommands.
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Pose a hand model (built-in or MANO) and write its mesh and joints, to check a MANO setup.
+    Hand(hand::HandArgs),
+    /// Replay the demo recording through the pipeline with the embedded default model.
+    Demo,
+}
+
+/// Runs the command line and maps errors to exit code 1 with a one-paragraph message.
+pub fn main() -> ExitCode {
+    init_logging();
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Hand(a) => hand::run(&a),
+        Command::Demo => Err(anyhow::anyhow!(
+            "`sight demo` is not yet available: it needs the ROS 2 node and the embedded model, which have not landed yet"
+        )),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Logs to stderr, filtered by RUST_LOG (default: info).
+fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).try_init();
+}

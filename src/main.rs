@@ -1,0 +1,5 @@
+//! The `sight` command-line tool.
+
+fn main() -> std::process::ExitCode {
+    sight::cli::main()
+}

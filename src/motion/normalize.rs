@@ -1,0 +1,271 @@
+//! Normalisation of the paper's Sec. 3.1/3.2 and per-feature statistics.
+//!
+//! The *normalised wrist frame* is the motion's frame translated so that the reference wrist (the right
+//! hand's, or the only hand's) is at the origin in the first frame; axes are unchanged. In it, every
+//! object part pose is stored relative to the reference wrist of the same frame
+//! (`T_rel = T_wrist^-1 * T_part`, with `T_wrist` = global wrist rotation and wrist joint position),
+//! as the paper encodes the object relative to the right wrist. [`denormalize`] undoes both steps.
+
+use super::pack::{Packed, SLOT};
+use super::{Motion, Side};
+use candle_core::{Device, Tensor};
+use nalgebra::{Isometry3, Translation3, Vector3};
+use std::collections::HashMap;
+
+/// A motion in the normalised wrist frame, with what is needed to map it back.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Normalized {
+    /// Hands in the normalised wrist frame; object part poses relative to the reference wrist.
+    pub motion: Motion,
+    /// The reference wrist's first-frame position in the original frame (what was subtracted).
+    pub origin: Vector3<f64>,
+    /// The hand the object is encoded relative to (None: no hands, object poses only translated).
+    pub reference: Option<Side>,
+}
+
+fn reference_side(m: &Motion) -> Option<Side> {
+    m.hand(Side::Right).or(m.hands.first()).map(|h| h.side)
+}
+
+/// Moves `m` into the normalised wrist frame (see the module doc).
+pub fn normalize(m: &Motion) -> Normalized {
+    let reference = reference_side(m);
+    let origin = match reference.and_then(|s| m.hand(s)) {
+        Some(h) if !h.wrist.is_empty() => h.wrist[0],
+        _ => m.object.as_ref().and_then(|o| o.parts.first()).and_then(|p| p.first()).map_or(Vector3::zeros(), |p| p.translation.vector),
+    };
+    let shift = Translation3::from(-origin);
+    let mut out = m.clone();
+    for h in &mut out.hands {
+        h.wrist.iter_mut().for_each(|w| *w -= origin);
+    }
+    let ref_hand = reference.and_then(|s| out.hand(s).cloned());
+    if let Some(o) = &mut out.object {
+        for part in &mut o.parts {
+            for (f, pose) in part.iter_mut().enumerate() {
+                let shifted = shift * *pose;
+                *pose = match &ref_hand {
+                    Some(h) => h.wrist_pose(f).inverse() * shifted,
+                    None => shifted,
+                };
+            }
+        }
+    }
+    Normalized { motion: out, origin, reference }
+}
+
+/// Maps a normalised motion back to the frame it came from (or, for a generated one, to the frame
+/// whose reference-wrist first-frame position is `n.origin`).
+pub fn denormalize(n: &Normalized) -> Motion {
+    let mut out = n.motion.clone();
+    let ref_hand = n.reference.and_then(|s| n.motion.hand(s).cloned());
+    let unshift = Translation3::from(n.origin);
+    if let Some(o) = &mut out.object {
+        for part in &mut o.parts {
+            for (f, pose) in part.iter_mut().enumerate() {
+                let in_norm: Isometry3<f64> = match &ref_hand {
+                    Some(h) => h.wrist_pose(f) * *pose,
+                    None => *pose,
+                };
+                *pose = unshift * in_norm;
+            }
+        }
+    }
+    for h in &mut out.hands {
+        h.wrist.iter_mut().for_each(|w| *w += n.origin);
+    }
+    out
+}
+
+/// Standard deviations below this are replaced by 1 (constant features such as finger-slot translations).
+const MIN_STD: f64 = 1e-6;
+
+/// Per-feature mean and standard deviation of packed motions, stored with a model.
+#[derive(Clone, Debug, PartialEq)]
+pub struct NormStats {
+    /// Mean of each of the J * 9 features.
+    pub mean: Vec<f32>,
+    /// Standard deviation of each feature (>= 1e-6; constant features get 1).
+    pub std: Vec<f32>,
+}
+
+impl NormStats {
+    /// Statistics over every frame of every packed motion; a slot contributes only where present.
+    /// All motions must share a layout.
+    pub fn compute<'a>(items: impl IntoIterator<Item = &'a Packed>) -> Result<NormStats, String> {
+        let mut sum: Vec<f64> = Vec::new();
+        let mut sq: Vec<f64> = Vec::new();
+        let mut count: Vec<f64> = Vec::new();
+        let mut layout = None;
+        for p in items {
+            let n = p.layout.features();
+            match &layout {
+                None => {
+                    layout = Some(p.layout.clone());
+                    sum = vec![0.0; n];
+                    sq = vec![0.0; n];
+                    count = vec![0.0; n];
+                }
+                Some(l) if *l != p.layout => return Err(format!("mixed layouts {l:?} and {:?}", p.layout)),
+                _ => {}
+            }
+            for f in 0..p.frames {
+                for (i, &v) in p.data[f * n..(f + 1) * n].iter().enumerate() {
+                    if p.present[i / SLOT] {
+                        sum[i] += v as f64;
+                        sq[i] += (v as f64) * (v as f64);
+                        count[i] += 1.0;
+                    }
+                }
+            }
+        }
+        if layout.is_none() {
+            return Err("no motions to compute statistics from".into());
+        }
+        let mut mean = Vec::with_capacity(sum.len());
+        let mut std = Vec::with_capacity(sum.len());
+        for i in 0..sum.len() {
+            if count[i] == 0.0 {
+                mean.push(0.0);
+                std.push(1.0);
+                continue;
+            }
+            let m = sum[i] / count[i];
+            let var = (sq[i] / count[i] - m * m).max(0.0);
+            mean.push(m as f32);
+            std.push(if var.sqrt() < MIN_STD { 1.0 } else { var.sqrt() as f32 });
+        }
+        Ok(NormStats { mean, std })
+    }
+
+    /// Number of features.
+    pub fn features(&self) -> usize {
+        self.mean.len()
+    }
+
+    /// `(x - mean) / std` in place over rows of `features()` values.
+    pub fn apply(&self, data: &mut [f32]) {
+        let n = self.features();
+        for (i, v) in data.iter_mut().enumerate() {
+            *v = (*v - self.mean[i % n]) / self.std[i % n];
+        }
+    }
+
+    /// `x * std + mean` in place, the inverse of [`NormStats::apply`].
+    pub fn invert(&self, data: &mut [f32]) {
+        let n = self.features();
+        for (i, v) in data.iter_mut().enumerate() {
+            *v = *v * self.std[i % n] + self.mean[i % n];
+        }
+    }
+
+    /// `(x - mean) / std` on a tensor whose last dim is `features()` (differentiable).
+    pub fn apply_tensor(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (m, s) = self.tensors(x.device(), x.dtype())?;
+        x.broadcast_sub(&m)?.broadcast_div(&s)
+    }
+
+    /// `x * std + mean` on a tensor whose last dim is `features()` (differentiable).
+    pub fn invert_tensor(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (m, s) = self.tensors(x.device(), x.dtype())?;
+        x.broadcast_mul(&s)?.broadcast_add(&m)
+    }
+
+    fn tensors(&self, dev: &Device, dtype: candle_core::DType) -> candle_core::Result<(Tensor, Tensor)> {
+        Ok((Tensor::new(self.mean.as_slice(), dev)?.to_dtype(dtype)?, Tensor::new(self.std.as_slice(), dev)?.to_dtype(dtype)?))
+    }
+
+    /// The statistics as named tensors (`norm.mean`, `norm.std`) for a safetensors checkpoint.
+    pub fn to_named_tensors(&self) -> candle_core::Result<HashMap<String, Tensor>> {
+        let (m, s) = self.tensors(&Device::Cpu, candle_core::DType::F32)?;
+        Ok(HashMap::from([("norm.mean".to_string(), m), ("norm.std".to_string(), s)]))
+    }
+
+    /// Reads statistics written by [`NormStats::to_named_tensors`], validating them.
+    pub fn from_named_tensors(t: &HashMap<String, Tensor>) -> Result<NormStats, String> {
+        let get = |k: &str| -> Result<Vec<f32>, String> {
+            let v = t.get(k).ok_or_else(|| format!("missing tensor '{k}'"))?;
+            v.to_dtype(candle_core::DType::F32).and_then(|v| v.flatten_all()?.to_vec1()).map_err(|e| format!("tensor '{k}': {e}"))
+        };
+        let mean = get("norm.mean")?;
+        let std = get("norm.std")?;
+        if mean.len() != std.len() {
+            return Err(format!("norm.mean has {} values but norm.std {}", mean.len(), std.len()));
+        }
+        if let Some(i) = std.iter().position(|s| !(s.is_finite() && *s > 0.0)) {
+            return Err(format!("norm.std[{i}] = {} is not a positive number", std[i]));
+        }
+        if let Some(i) = mean.iter().position(|m| !m.is_finite()) {
+            return Err(format!("norm.mean[{i}] is not finite"));
+        }
+        Ok(NormStats { mean, std })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::motion::pack::tests::{assert_motion_close, test_motion};
+    use crate::motion::pack::{Layout, pack};
+
+    #[test]
+    fn normalize_roundtrip_every_case() {
+        for (sides, parts) in [
+            (vec![Side::Right], 1),
+            (vec![Side::Right], 2),
+            (vec![Side::Right, Side::Left], 2),
+            (vec![Side::Left], 1),
+            (vec![], 1),
+        ] {
+            let m = test_motion(&sides, parts, 9);
+            let n = normalize(&m);
+            if let Some(s) = n.reference {
+                assert!(n.motion.hand(s).unwrap().wrist[0].norm() < 1e-12, "reference wrist at origin in frame 0");
+            }
+            assert_motion_close(&denormalize(&n), &m, 1e-9);
+        }
+    }
+
+    #[test]
+    fn object_is_relative_to_right_wrist() {
+        let m = test_motion(&[Side::Left, Side::Right], 1, 4);
+        let n = normalize(&m);
+        assert_eq!(n.reference, Some(Side::Right));
+        let r = m.hand(Side::Right).unwrap();
+        for f in 0..4 {
+            // The relative pose composed with the wrist pose gives the original pose.
+            let rel = n.motion.object.as_ref().unwrap().parts[0][f];
+            let world = r.wrist_pose(f) * rel;
+            let orig = m.object.as_ref().unwrap().parts[0][f];
+            assert!((world.to_homogeneous() - orig.to_homogeneous()).abs().max() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn stats_roundtrip_and_constant_features() {
+        let layout = Layout::full();
+        let a = pack(&test_motion(&[Side::Right], 2, 5), &layout).unwrap();
+        let b = pack(&test_motion(&[Side::Right], 1, 5), &layout).unwrap();
+        let stats = NormStats::compute([&a, &b]).unwrap();
+        assert_eq!(stats.features(), layout.features());
+        // Finger-slot translations are constant zero: std 1, mean 0.
+        assert_eq!(stats.std[SLOT + 6], 1.0);
+        assert_eq!(stats.mean[SLOT + 6], 0.0);
+        let mut d = a.data.clone();
+        stats.apply(&mut d);
+        stats.invert(&mut d);
+        for (x, y) in d.iter().zip(&a.data) {
+            assert!((x - y).abs() < 1e-6);
+        }
+        let t = a.to_tensor(&Device::Cpu).unwrap().reshape((5, layout.features())).unwrap();
+        let back = stats.invert_tensor(&stats.apply_tensor(&t).unwrap()).unwrap();
+        let diff = (back - t).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(diff < 1e-6);
+        let named = stats.to_named_tensors().unwrap();
+        assert_eq!(NormStats::from_named_tensors(&named).unwrap(), stats);
+        let mut broken = named.clone();
+        broken.insert("norm.std".into(), Tensor::zeros(stats.features(), candle_core::DType::F32, &Device::Cpu).unwrap());
+        assert!(NormStats::from_named_tensors(&broken).unwrap_err().contains("norm.std[0]"));
+        assert!(NormStats::compute([&a, &pack(&test_motion(&[Side::Right], 1, 5), &Layout::of(&test_motion(&[Side::Right], 1, 5))).unwrap()]).is_err());
+    }
+}
