@@ -241,7 +241,7 @@ fn right_hand() -> Builder {
     let thumb = Finger {
         joints: [13, 14, 15],
         mcp: V3::new(0.018, 0.009, 0.021),
-        dir: V3::new(0.62, 0.22, 0.75).normalize(),
+        dir: V3::new(0.76, 0.25, 0.60).normalize(),
         lengths: [0.040, 0.032, 0.022],
         radii: [0.0120, 0.0108, 0.0098, 0.0090],
     };

@@ -89,6 +89,9 @@ pub fn decode(bytes: &[u8]) -> Result<Py, String> {
     if !ops.iter().any(|o| matches!(o, PickleOp::STOP)) {
         return Err("the pickle stream ends before its STOP opcode (truncated or corrupted file)".into());
     }
+    // FRAME (protocol 4+) only groups opcodes for buffered reading; repugnant-pickle would push it
+    // onto the stack, so drop it.
+    let ops: Vec<PickleOp> = ops.into_iter().filter(|o| !matches!(o, PickleOp::FRAME(_))).collect();
     let (stack, _memo) = repugnant_pickle::evaluate(&ops, true).map_err(|e| format!("malformed pickle: {e}"))?;
     let top = stack.into_iter().last().ok_or("empty pickle stream")?;
     convert(&top, 0)

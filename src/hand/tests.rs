@@ -14,7 +14,9 @@ fn tmp(name: &str) -> PathBuf {
 }
 
 fn fake_mano(side: Side) -> HandModel {
-    let p = tmp(&format!("MANO_{}.pkl", side.to_string().to_uppercase()));
+    static N: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let p = tmp(&format!("MANO_{}_{n}.pkl", side.to_string().to_uppercase()));
     write_fake_mano_pickle(&p, 7).unwrap();
     mano::load(&p, side, true).unwrap()
 }
@@ -199,7 +201,7 @@ fn left_hand_is_the_mirror_of_the_right() {
     assert!(signed_volume(&vec_of(&l.v_template), &l.faces) > 0.0, "left faces still point outward");
     // MANO: the tips differ by side, and a side that contradicts the file name is refused.
     assert_eq!(fake_mano(Side::Left).tips, MANO_TIPS_LEFT);
-    let right_file = tmp("MANO_RIGHT.pkl");
+    let right_file = tmp("MANO_RIGHT_sidecheck.pkl");
     write_fake_mano_pickle(&right_file, 7).unwrap();
     let err = mano::load(&right_file, Side::Left, true).unwrap_err().to_string();
     assert!(err.contains("file name says right"), "{err}");
@@ -207,7 +209,7 @@ fn left_hand_is_the_mirror_of_the_right() {
 
 #[test]
 fn flat_hand_mean_false_adds_hands_mean() {
-    let p = tmp("MANO_RIGHT.pkl");
+    let p = tmp("MANO_RIGHT_mean.pkl");
     write_fake_mano_pickle(&p, 3).unwrap();
     let curled = mano::load(&p, Side::Right, false).unwrap();
     let flat = mano::load(&p, Side::Right, true).unwrap();
