@@ -4,6 +4,7 @@
 //! [`hand`] (MANO and the built-in hand); the command-line front end is [`cli`].
 
 pub mod cli;
+pub mod geometry;
 pub mod hand;
 pub mod motion;
 pub mod util;

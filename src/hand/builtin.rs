@@ -13,6 +13,8 @@
 //! Joints are regressed exactly: each joint's regressor row averages the ring of vertices around it.
 
 use super::{HandModel, HandSource};
+use crate::geometry::mesh::Mesh;
+use crate::geometry::tube::{Station, TubeSpec, tube};
 use crate::motion::{BETAS, HAND_JOINTS, Side};
 use candle_core::{Device, Tensor};
 use nalgebra::Vector3;
@@ -22,41 +24,25 @@ type V3 = Vector3<f64>;
 /// Half-width of the blend between two bones' skinning weights along a tube, metres.
 const BLEND: f64 = 0.006;
 
-/// One cross-section of a tube.
-struct Station {
-    /// Centre of the cross-section.
-    c: V3,
-    /// Half-extent along the side axis (across the finger / palm width), metres.
-    a: f64,
-    /// Half-extent along the palmar axis (finger / palm thickness), metres.
-    b: f64,
-}
-
-/// A tube: a polyline of stations, rounded caps, and the bones that skin it.
-struct TubeSpec {
-    stations: Vec<Station>,
-    /// Vertices per ring (a multiple of 4 keeps rings symmetric, so ring centroids are exact).
-    ring: usize,
-    /// Superellipse exponent of the cross-section (2 = ellipse, larger = squarer).
-    exponent: f64,
-    /// Length of the rounded end caps (back, front), metres.
-    caps: (f64, f64),
+/// A part of the hand: a tube and the bones that skin it.
+struct Part {
+    tube: TubeSpec,
     /// `(arc length where the bone starts, joint)`, increasing; vertices before the first use its joint.
     bones: Vec<(f64, usize)>,
     /// `(station index, joint)`: the ring at this station regresses this joint.
     joint_rings: Vec<(usize, usize)>,
-    /// Offset per unit of beta 3 (palm width) for the whole tube; None: scale the palm's own z.
+    /// Offset per unit of beta 3 (palm width) for the whole part; None: scale the palm's own z.
     width_shift: Option<V3>,
+    /// Whether the end pole is a fingertip.
+    tip: bool,
 }
 
-/// Mesh data accumulated over tubes.
+/// Mesh data accumulated over parts.
 #[derive(Default)]
 struct Builder {
-    verts: Vec<V3>,
+    mesh: Mesh,
     weights: Vec<[f64; HAND_JOINTS]>,
     shape: Vec<[V3; 4]>,
-    faces: Vec<[u32; 3]>,
-    components: Vec<std::ops::Range<usize>>,
     regress: Vec<(usize, Vec<usize>)>,
     tips: Vec<usize>,
 }
@@ -76,107 +62,26 @@ fn skin(bones: &[(f64, usize)], s: f64) -> [f64; HAND_JOINTS] {
 }
 
 impl Builder {
-    fn tube(&mut self, spec: &TubeSpec, is_palm: bool, tip_vertex: bool) {
-        let face_start = self.faces.len();
-        let base = self.verts.len();
-        let st = &spec.stations;
-        // Arc length of each station along the polyline.
-        let mut arc = vec![0.0];
-        for i in 1..st.len() {
-            arc.push(arc[i - 1] + (st[i].c - st[i - 1].c).norm());
-        }
-        let tangent = |i: usize| -> V3 {
-            let (a, b) = if i == 0 { (0, 1) } else if i == st.len() - 1 { (i - 1, i) } else { (i - 1, i + 1) };
-            (st[b].c - st[a].c).normalize()
-        };
-        let frame = |t: V3| -> (V3, V3) {
-            let n = (V3::y() - t * t.dot(&V3::y())).normalize();
-            (n.cross(&t), n) // e1 x e2 = t
-        };
-        let e = 2.0 / spec.exponent;
-        let section = |th: f64| -> (f64, f64) {
-            let (c, s) = (th.cos(), th.sin());
-            (c.signum() * c.abs().powf(e), s.signum() * s.abs().powf(e))
-        };
-        // Rings: back cap rings, station rings, front cap rings; poles at both ends.
-        struct Ring {
-            c: V3,
-            e1: V3,
-            e2: V3,
-            a: f64,
-            b: f64,
-            s: f64,
-            axis: V3,
-        }
-        let mut rings: Vec<Ring> = Vec::new();
-        let cap_angles = [std::f64::consts::FRAC_PI_3, std::f64::consts::FRAC_PI_6];
-        let t0 = tangent(0);
-        let (e1, e2) = frame(t0);
-        for &phi in &cap_angles {
-            let k = phi.cos();
-            let c = st[0].c - t0 * spec.caps.0 * phi.sin();
-            rings.push(Ring { c, e1, e2, a: st[0].a * k, b: st[0].b * k, s: -spec.caps.0 * phi.sin(), axis: st[0].c });
-        }
-        let mut station_ring = Vec::new();
-        for (i, s) in st.iter().enumerate() {
-            let (e1, e2) = frame(tangent(i));
-            station_ring.push(rings.len());
-            rings.push(Ring { c: s.c, e1, e2, a: s.a, b: s.b, s: arc[i], axis: s.c });
-        }
-        let last = st.len() - 1;
-        let tl = tangent(last);
-        let (e1, e2) = frame(tl);
-        for &phi in cap_angles.iter().rev() {
-            let k = phi.cos();
-            let c = st[last].c + tl * spec.caps.1 * phi.sin();
-            rings.push(Ring { c, e1, e2, a: st[last].a * k, b: st[last].b * k, s: arc[last] + spec.caps.1 * phi.sin(), axis: st[last].c });
-        }
-        let n = spec.ring;
-        let s_first_bone = spec.bones.get(1).map_or(0.0, |b| b.0);
-        let push = |b: &mut Builder, p: V3, s: f64, axis: V3| {
-            b.verts.push(p);
-            b.weights.push(skin(&spec.bones, s));
-            let length_dir = if is_palm { V3::zeros() } else { tl * (s - s_first_bone).max(0.0) * 0.06 };
+    fn add(&mut self, part: &Part) {
+        let t = tube(&part.tube);
+        let base = self.mesh.vertices.len();
+        let is_palm = part.width_shift.is_none();
+        let s_first_bone = part.bones.get(1).map_or(0.0, |b| b.0);
+        for (i, p) in t.mesh.vertices.iter().enumerate() {
+            let (s, axis) = (t.arc[i], t.axis[i]);
+            self.weights.push(skin(&part.bones, s));
+            let length = if is_palm { V3::zeros() } else { t.end_tangent * (s - s_first_bone).max(0.0) * 0.06 };
             let radial = if is_palm { V3::new(0.0, p.y - axis.y, 0.0) } else { (p - axis) * 0.08 };
-            let width = match spec.width_shift {
-                Some(w) => w,
-                None => V3::new(0.0, 0.0, p.z * 0.06),
-            };
-            b.shape.push([p * 0.03, length_dir, radial, width]);
-        };
-        for r in &rings {
-            for k in 0..n {
-                let th = std::f64::consts::TAU * k as f64 / n as f64;
-                let (u, v) = section(th);
-                push(self, r.c + r.e1 * (r.a * u) + r.e2 * (r.b * v), r.s, r.axis);
-            }
+            let width = part.width_shift.unwrap_or(V3::new(0.0, 0.0, p.z * 0.06));
+            self.shape.push([p * 0.03, length, radial, width]);
         }
-        let back_pole = self.verts.len();
-        push(self, st[0].c - t0 * spec.caps.0, -spec.caps.0, st[0].c);
-        let front_pole = self.verts.len();
-        push(self, st[last].c + tl * spec.caps.1, arc[last] + spec.caps.1, st[last].c);
-        if tip_vertex {
-            self.tips.push(front_pole);
+        for &(si, joint) in &part.joint_rings {
+            self.regress.push((joint, t.station_rings[si].clone().map(|k| base + k).collect()));
         }
-        let idx = |ri: usize, k: usize| (base + ri * n + k % n) as u32;
-        for ri in 0..rings.len() - 1 {
-            for k in 0..n {
-                // (i,k) -> (i,k+1) runs along the ring, (i,k) -> (i+1,k) along the tube: their cross
-                // product points outward (see the frame construction: e1 x e2 = tangent).
-                self.faces.push([idx(ri, k), idx(ri, k + 1), idx(ri + 1, k)]);
-                self.faces.push([idx(ri, k + 1), idx(ri + 1, k + 1), idx(ri + 1, k)]);
-            }
+        if part.tip {
+            self.tips.push(base + t.end_pole);
         }
-        let lr = rings.len() - 1;
-        for k in 0..n {
-            self.faces.push([idx(0, k), back_pole as u32, idx(0, k + 1)]);
-            self.faces.push([idx(lr, k), idx(lr, k + 1), front_pole as u32]);
-        }
-        for &(si, joint) in &spec.joint_rings {
-            let r = station_ring[si];
-            self.regress.push((joint, (0..n).map(|k| base + r * n + k).collect()));
-        }
-        self.components.push(face_start..self.faces.len());
+        self.mesh.append(&t.mesh);
     }
 }
 
@@ -190,7 +95,7 @@ struct Finger {
     radii: [f64; 4],
 }
 
-fn finger_tube(f: &Finger) -> TubeSpec {
+fn finger_part(f: &Finger) -> Part {
     let back = f.mcp - f.dir * 0.014;
     let pip = f.mcp + f.dir * f.lengths[0];
     let dip = pip + f.dir * f.lengths[1];
@@ -209,14 +114,12 @@ fn finger_tube(f: &Finger) -> TubeSpec {
         st(end, r[3]),
     ];
     let l0 = 0.014;
-    TubeSpec {
-        stations,
-        ring: 12,
-        exponent: 2.0,
-        caps: (r[0] * 0.6, r[3] * 0.95),
+    Part {
+        tube: TubeSpec { stations, ring: 12, exponent: 2.0, caps: (r[0] * 0.6, r[3] * 0.95), up: V3::y() },
         bones: vec![(0.0, 0), (l0, f.joints[0]), (l0 + f.lengths[0], f.joints[1]), (l0 + f.lengths[0] + f.lengths[1], f.joints[2])],
         joint_rings: vec![(1, f.joints[0]), (3, f.joints[1]), (5, f.joints[2])],
         width_shift: Some(V3::new(0.0, 0.0, f.mcp.z * 0.06)),
+        tip: true,
     }
 }
 
@@ -226,16 +129,20 @@ fn right_hand() -> Builder {
     let xs = [-0.012, 0.0, 0.02, 0.04, 0.06, 0.075, 0.086];
     let half_w = [0.029, 0.030, 0.035, 0.039, 0.041, 0.041, 0.039];
     let half_h = [0.0115, 0.012, 0.013, 0.0135, 0.013, 0.012, 0.011];
-    let palm = TubeSpec {
-        stations: (0..xs.len()).map(|i| Station { c: V3::new(xs[i], 0.0, 0.0), a: half_w[i], b: half_h[i] }).collect(),
-        ring: 20,
-        exponent: 3.0,
-        caps: (0.008, 0.008),
+    let palm = Part {
+        tube: TubeSpec {
+            stations: (0..xs.len()).map(|i| Station { c: V3::new(xs[i], 0.0, 0.0), a: half_w[i], b: half_h[i] }).collect(),
+            ring: 20,
+            exponent: 3.0,
+            caps: (0.008, 0.008),
+            up: V3::y(),
+        },
         bones: vec![(0.0, 0)],
         joint_rings: vec![(1, 0)],
         width_shift: None,
+        tip: false,
     };
-    b.tube(&palm, true, false);
+    b.add(&palm);
     let splay = |deg: f64| V3::new(deg.to_radians().cos(), 0.0, deg.to_radians().sin());
     // Thumb first so the tips list is in MANO's thumb, index, middle, ring, pinky order.
     let thumb = Finger {
@@ -251,9 +158,9 @@ fn right_hand() -> Builder {
         Finger { joints: [10, 11, 12], mcp: V3::new(0.089, 0.0, -0.011), dir: splay(-4.0), lengths: [0.041, 0.027, 0.018], radii: [0.0094, 0.0087, 0.0080, 0.0072] },
         Finger { joints: [7, 8, 9], mcp: V3::new(0.081, 0.0, -0.029), dir: splay(-10.0), lengths: [0.032, 0.020, 0.016], radii: [0.0085, 0.0078, 0.0072, 0.0066] },
     ];
-    b.tube(&finger_tube(&thumb), false, true);
+    b.add(&finger_part(&thumb));
     for f in &fingers {
-        b.tube(&finger_tube(f), false, true);
+        b.add(&finger_part(f));
     }
     b
 }
@@ -261,10 +168,10 @@ fn right_hand() -> Builder {
 /// The built-in hand model of the given side, in f64 on the CPU.
 pub fn builtin(side: Side) -> HandModel {
     let b = right_hand();
-    let v = b.verts.len();
+    let v = b.mesh.vertices.len();
     let mirror = if side == Side::Left { -1.0 } else { 1.0 };
     let flat3 = |p: &V3| [p.x, p.y, p.z * mirror];
-    let template: Vec<f64> = b.verts.iter().flat_map(flat3).collect();
+    let template: Vec<f64> = b.mesh.vertices.iter().flat_map(flat3).collect();
     let mut shapedirs = vec![0.0; BETAS * v * 3];
     for (i, dirs) in b.shape.iter().enumerate() {
         for (k, d) in dirs.iter().enumerate() {
@@ -278,7 +185,7 @@ pub fn builtin(side: Side) -> HandModel {
         }
     }
     let weights: Vec<f64> = b.weights.iter().flatten().copied().collect();
-    let faces = b.faces.iter().map(|f| if side == Side::Left { [f[0], f[2], f[1]] } else { *f }).collect();
+    let faces = b.mesh.faces.iter().map(|f| if side == Side::Left { [f[0], f[2], f[1]] } else { *f }).collect();
     let dev = Device::Cpu;
     let t = |d: Vec<f64>, shape: (usize, usize)| Tensor::from_vec(d, shape, &dev).expect("built-in hand tensor shapes are consistent");
     let mut tips = [0; 5];
@@ -292,7 +199,7 @@ pub fn builtin(side: Side) -> HandModel {
         j_regressor: t(regressor, (HAND_JOINTS, v)),
         weights: t(weights, (v, HAND_JOINTS)),
         faces,
-        components: b.components,
+        components: b.mesh.components,
         tips,
         hands_mean: vec![0.0; 45],
         flat_hand_mean: true,
