@@ -4,7 +4,9 @@
 //! [`hand`] (MANO and the built-in hand); the command-line front end is [`cli`].
 
 pub mod cli;
+pub mod data;
 pub mod geometry;
 pub mod hand;
 pub mod motion;
+pub mod render;
 pub mod util;

@@ -56,3 +56,48 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
+
+/// A safetensors file's tensors and its string metadata.
+pub type TensorFile = (std::collections::HashMap<String, candle_core::Tensor>, std::collections::BTreeMap<String, String>);
+
+/// The one safetensors metadata key sight writes: a JSON object of sorted key-value pairs.
+/// (A single key keeps the header byte-for-byte deterministic; safetensors orders a map's keys
+/// by hash.)
+const META_KEY: &str = "sight";
+
+/// Writes named tensors and metadata as a safetensors file, atomically. `metadata` must hold
+/// `format`; output bytes depend only on the inputs.
+pub fn save_tensors(path: &Path, tensors: &std::collections::HashMap<String, candle_core::Tensor>, metadata: std::collections::BTreeMap<String, String>) -> anyhow::Result<()> {
+    let mut sorted: Vec<(&String, &candle_core::Tensor)> = tensors.iter().collect();
+    sorted.sort_by(|a, b| a.0.cmp(b.0));
+    let meta = std::collections::HashMap::from([(META_KEY.to_string(), serde_json::to_string(&metadata)?)]);
+    let bytes = safetensors::serialize(sorted, Some(meta)).map_err(|e| anyhow::anyhow!("{}: cannot serialise tensors: {e}", path.display()))?;
+    write_atomic(path, &bytes).map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))
+}
+
+/// Reads a safetensors file written by [`save_tensors`], requiring metadata `format` = `format`.
+/// Errors name the file: unreadable, truncated or corrupted, or of another format.
+pub fn load_tensors(path: &Path, format: &str) -> anyhow::Result<TensorFile> {
+    use candle_core::safetensors::Load;
+    let bytes = std::fs::read(path).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| anyhow::anyhow!("{}: not a valid safetensors file (truncated or corrupted?): {e}", path.display()))?;
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let raw = header.metadata().as_ref().and_then(|m| m.get(META_KEY).cloned());
+    let meta: std::collections::BTreeMap<String, String> = match raw {
+        Some(j) => serde_json::from_str(&j).map_err(|e| anyhow::anyhow!("{}: malformed '{META_KEY}' metadata: {e}", path.display()))?,
+        None => anyhow::bail!("{}: no sight metadata, expected a '{format}' file", path.display()),
+    };
+    match meta.get("format") {
+        Some(f) if f == format => {}
+        Some(f) => anyhow::bail!("{}: a '{f}' file, expected '{format}'", path.display()),
+        None => anyhow::bail!("{}: no 'format' metadata, expected a '{format}' file", path.display()),
+    }
+    let mut out = std::collections::HashMap::new();
+    for name in st.names() {
+        let view = st.tensor(name).map_err(|e| anyhow::anyhow!("{}: tensor '{name}': {e}", path.display()))?;
+        let t = view.load(&candle_core::Device::Cpu).map_err(|e| anyhow::anyhow!("{}: tensor '{name}': {e}", path.display()))?;
+        out.insert(name.to_string(), t);
+    }
+    Ok((out, meta))
+}

@@ -1,6 +1,7 @@
 //! The `sight` command line: one subcommand per job, each in its own file.
 
 mod hand;
+mod synth;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -19,6 +20,8 @@ pub struct Cli {
 pub enum Command {
     /// Pose a hand model (built-in or MANO) and write its mesh and joints, to check a MANO setup.
     Hand(hand::HandArgs),
+    /// Generate a synthetic hand-object dataset (objects, task motions, images) in the dataset format.
+    Synth(synth::SynthArgs),
     /// Replay the demo recording through the pipeline with the embedded default model.
     Demo,
 }
@@ -29,6 +32,7 @@ pub fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Hand(a) => hand::run(&a),
+        Command::Synth(a) => synth::run(&a),
         Command::Demo => Err(anyhow::anyhow!(
             "`sight demo` is not yet available: it needs the ROS 2 node and the embedded model, which have not landed yet"
         )),

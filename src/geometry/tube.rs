@@ -152,9 +152,11 @@ pub fn tube(spec: &TubeSpec) -> Tube {
     Tube { mesh, arc, axis, station_rings, end_pole, end_tangent: tl }
 }
 
-/// A solid of revolution about +z: `profile` is `(radius, z)` from bottom to top, rounded ends.
+/// A solid of revolution about +z: `profile` is `(radius, z)` from bottom to top, with rounded
+/// ends. The profile is lifted by the bottom cap's length so the lowest point is at the first z
+/// (an object modelled from z = 0 rests on the table); the top cap adds its length above.
 pub fn lathe(profile: &[(f64, f64)], ring: usize, caps: (f64, f64)) -> Mesh {
-    let stations = profile.iter().map(|&(r, z)| Station { c: V3::new(0.0, 0.0, z), a: r, b: r }).collect();
+    let stations = profile.iter().map(|&(r, z)| Station { c: V3::new(0.0, 0.0, z + caps.0), a: r, b: r }).collect();
     tube(&TubeSpec { stations, ring, exponent: 2.0, caps, up: V3::y() }).mesh
 }
 

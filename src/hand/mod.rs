@@ -180,8 +180,9 @@ impl HandModel {
                 g_rot.push(g_rot[p].matmul(&r)?);
             }
         }
-        let g_rot = Tensor::stack(&g_rot, 1)?; // (B, 16, 3, 3)
-        let g_pos = Tensor::stack(&g_pos, 1)?; // (B, 16, 3)
+        // stack along dim 1 yields a strided layout that matmul refuses for B > 1.
+        let g_rot = Tensor::stack(&g_rot, 1)?.contiguous()?; // (B, 16, 3, 3)
+        let g_pos = Tensor::stack(&g_pos, 1)?.contiguous()?; // (B, 16, 3)
         // Skinning transform of joint j: x -> G_rot x + (G_pos - G_rot J_rest).
         let moved_rest = g_rot.matmul(&joints.unsqueeze(3)?)?.squeeze(3)?;
         let a_t = (&g_pos - moved_rest)?;

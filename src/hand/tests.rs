@@ -280,3 +280,22 @@ fn bad_mano_files_give_clear_errors() {
     w.extend_from_slice(b"u.");
     check("missing.pkl", &w, "missing field 'shapedirs'");
 }
+
+#[test]
+fn a_batch_gives_the_same_result_as_one_at_a_time() {
+    for m in [builtin(Side::Right), fake_mano(Side::Right)] {
+        let d = Device::Cpu;
+        let poses: Vec<Vec<f64>> = (0..3).map(|b| (0..48).map(|i| ((i + 7 * b) as f64 * 0.61).sin() * 0.5).collect()).collect();
+        let flat: Vec<f64> = poses.iter().flatten().copied().collect();
+        let betas = Tensor::from_vec((0..30).map(|i| (i as f64 * 0.3).cos() * 0.5).collect::<Vec<_>>(), (3, 10), &d).unwrap();
+        let trans = Tensor::from_vec((0..9).map(|i| i as f64 * 0.01).collect::<Vec<_>>(), (3, 3), &d).unwrap();
+        let all = m.forward_axis_angle(&Tensor::from_vec(flat, (3, 48), &d).unwrap(), &betas, &trans).unwrap();
+        for b in 0..3 {
+            let one = m
+                .forward_axis_angle(&Tensor::from_slice(&poses[b], (1, 48), &d).unwrap(), &betas.narrow(0, b, 1).unwrap(), &trans.narrow(0, b, 1).unwrap())
+                .unwrap();
+            assert!(max_diff(&all.vertices.narrow(0, b, 1).unwrap(), &one.vertices) < 1e-12);
+            assert!(max_diff(&all.joints.narrow(0, b, 1).unwrap(), &one.joints) < 1e-12);
+        }
+    }
+}

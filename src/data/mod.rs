@@ -1,0 +1,4 @@
+//! Datasets: the on-disk format ([`format`]) and its sources, the synthetic world ([`synth`]).
+
+pub mod format;
+pub mod synth;
