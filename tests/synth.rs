@@ -192,3 +192,19 @@ fn the_reader_rejects_corrupted_files_with_clear_errors() {
     let e = format!("{:#}", ds.load_motion(&seq).unwrap_err());
     assert!(e.contains("shape") && e.contains("100"), "{e}");
 }
+
+#[test]
+fn synth_uses_a_mano_file_when_given() {
+    let dir = scratch("synth-mano");
+    let mano = dir.join("MANO_RIGHT.pkl");
+    sight::hand::fake_mano::write_fake_mano_pickle(&mano, 4).unwrap();
+    let out_dir = dir.join("data");
+    let out = sight(&["synth", "--out", out_dir.to_str().unwrap(), "--sequences", "4", "--instances", "4", "--mano", mano.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let ds = Dataset::open(&out_dir).unwrap();
+    ds.check_all().unwrap();
+    // Without a left MANO file, no two-hand sequences are made.
+    assert!(ds.index.sequences.iter().all(|s| s.hands == vec![Side::Right]));
+    let m = ds.load_motion(&ds.index.sequences[0]).unwrap();
+    assert!(m.hands[0].betas[9] != 0.0, "MANO sequences sample all ten betas");
+}

@@ -1,5 +1,6 @@
 //! The `sight` command line: one subcommand per job, each in its own file.
 
+mod data;
 mod hand;
 mod synth;
 
@@ -20,6 +21,9 @@ pub struct Cli {
 pub enum Command {
     /// Pose a hand model (built-in or MANO) and write its mesh and joints, to check a MANO setup.
     Hand(hand::HandArgs),
+    /// Inspect a dataset: check every file, preview a sequence.
+    #[command(subcommand)]
+    Data(data::DataCommand),
     /// Generate a synthetic hand-object dataset (objects, task motions, images) in the dataset format.
     Synth(synth::SynthArgs),
     /// Replay the demo recording through the pipeline with the embedded default model.
@@ -33,6 +37,7 @@ pub fn main() -> ExitCode {
     let result = match cli.command {
         Command::Hand(a) => hand::run(&a),
         Command::Synth(a) => synth::run(&a),
+        Command::Data(c) => data::run(&c),
         Command::Demo => Err(anyhow::anyhow!(
             "`sight demo` is not yet available: it needs the ROS 2 node and the embedded model, which have not landed yet"
         )),
