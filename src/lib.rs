@@ -1,12 +1,19 @@
 //! sight: anticipating 3D hand-object interaction trajectories from one image and a task (SIGHT-Fusion).
 //!
-//! Modules in the order data flows: [`motion`] (representation, rotations, normalisation) and
-//! [`hand`] (MANO and the built-in hand); the command-line front end is [`cli`].
+//! Modules in the order data flows: [`motion`] (representation, rotations, normalisation),
+//! [`hand`] (MANO and the built-in hand), [`geometry`] (meshes, inside tests), [`data`] (dataset
+//! format, synthetic world), [`render`] (rasteriser, previews), [`vision`] (wrist crop), [`encode`]
+//! (text and image encoders), [`denoiser`], [`diffusion`] (schedule, loss, samplers); the
+//! command-line front end is [`cli`].
 
 pub mod cli;
 pub mod data;
+pub mod denoiser;
+pub mod diffusion;
+pub mod encode;
 pub mod geometry;
 pub mod hand;
 pub mod motion;
 pub mod render;
 pub mod util;
+pub mod vision;

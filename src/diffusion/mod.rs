@@ -1,0 +1,147 @@
+//! Gaussian diffusion as the paper uses it: DDPM (Ho et al. 2020) with T = 1000 linear betas, the
+//! model predicting x0, the loss L_rec + lambda_vel * L_vel, and the samplers ([`sampler`]).
+
+pub mod sampler;
+
+use candle_core::{Result, Tensor};
+use serde::{Deserialize, Serialize};
+
+/// Posterior variance choice of the reverse process.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Variance {
+    /// beta_tilde (MDM's "fixed small").
+    Small,
+    /// beta (ReMoDiffuse's "fixed large").
+    Large,
+}
+
+/// Diffusion settings stored with a model.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DiffusionConfig {
+    /// Number of diffusion steps T.
+    pub steps: usize,
+    /// First beta at T = 1000 (scaled by 1000 / T).
+    pub beta_start: f64,
+    /// Last beta at T = 1000 (scaled by 1000 / T).
+    pub beta_end: f64,
+    /// Reverse-process variance.
+    pub variance: Variance,
+    /// Weight of the velocity loss.
+    pub lambda_vel: f64,
+}
+
+impl Default for DiffusionConfig {
+    fn default() -> Self {
+        DiffusionConfig { steps: 1000, beta_start: 1e-4, beta_end: 0.02, variance: Variance::Small, lambda_vel: 1.0 }
+    }
+}
+
+/// The precomputed schedule (f64, indexed by timestep 0..T).
+#[derive(Clone, Debug)]
+pub struct Schedule {
+    /// Betas.
+    pub betas: Vec<f64>,
+    /// Cumulative products of (1 - beta).
+    pub alphas_cumprod: Vec<f64>,
+    /// Settings it was made from.
+    pub cfg: DiffusionConfig,
+}
+
+impl Schedule {
+    /// Linear betas `beta_start .. beta_end` scaled by 1000 / T.
+    pub fn new(cfg: &DiffusionConfig) -> Schedule {
+        let t = cfg.steps.max(1);
+        let s = 1000.0 / t as f64;
+        let (b0, b1) = (cfg.beta_start * s, cfg.beta_end * s);
+        let betas: Vec<f64> = (0..t).map(|i| if t == 1 { b0 } else { b0 + (b1 - b0) * i as f64 / (t - 1) as f64 }).collect();
+        let mut ac = Vec::with_capacity(t);
+        let mut p = 1.0;
+        for b in &betas {
+            p *= 1.0 - b;
+            ac.push(p);
+        }
+        Schedule { betas, alphas_cumprod: ac, cfg: cfg.clone() }
+    }
+
+    /// T.
+    pub fn steps(&self) -> usize {
+        self.betas.len()
+    }
+
+    /// alpha_bar at step t, with alpha_bar(-1) = 1.
+    pub fn ab(&self, t: isize) -> f64 {
+        if t < 0 { 1.0 } else { self.alphas_cumprod[t as usize] }
+    }
+
+    /// `x_t = sqrt(ab_t) x0 + sqrt(1 - ab_t) noise`, per batch element timesteps `t`.
+    pub fn q_sample(&self, x0: &Tensor, t: &[usize], noise: &Tensor) -> Result<Tensor> {
+        let b = x0.dim(0)?;
+        let a: Vec<f32> = t.iter().map(|&i| self.alphas_cumprod[i].sqrt() as f32).collect();
+        let s: Vec<f32> = t.iter().map(|&i| (1.0 - self.alphas_cumprod[i]).sqrt() as f32).collect();
+        let shape = [b, 1, 1];
+        let a = Tensor::from_vec(a, &shape[..x0.rank()], x0.device())?;
+        let s = Tensor::from_vec(s, &shape[..x0.rank()], x0.device())?;
+        x0.broadcast_mul(&a)? + noise.broadcast_mul(&s)?
+    }
+}
+
+/// The paper's loss on predicted `x0_hat` vs `x0` `(B, F, feats)` with an element mask of the same
+/// shape (1 = counted: a real frame and a feature of a present hand or part):
+/// `L_rec` = masked mean of `(x0_hat - x0)^2`; `L_vel` = masked mean of the squared difference of
+/// frame-to-frame changes, over pairs of frames both counted. Returns `(total, L_rec, L_vel)`.
+pub fn loss(x0_hat: &Tensor, x0: &Tensor, mask: &Tensor, lambda_vel: f64) -> Result<(Tensor, Tensor, Tensor)> {
+    let f = x0.dim(1)?;
+    let masked_mean = |d: &Tensor, m: &Tensor| -> Result<Tensor> {
+        let n = m.sum_all()?.clamp(1.0, f64::MAX)?;
+        (d.sqr()? * m)?.sum_all()?.broadcast_div(&n)
+    };
+    let rec = masked_mean(&(x0_hat - x0)?, mask)?;
+    let vel = if f > 1 {
+        let dv = |x: &Tensor| -> Result<Tensor> { x.narrow(1, 1, f - 1)? - x.narrow(1, 0, f - 1)? };
+        let m = (mask.narrow(1, 1, f - 1)? * mask.narrow(1, 0, f - 1)?)?;
+        masked_mean(&(dv(x0_hat)? - dv(x0)?)?, &m)?
+    } else {
+        rec.zeros_like()?
+    };
+    let total = (&rec + (&vel * lambda_vel)?)?;
+    Ok((total, rec, vel))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn schedule_matches_the_linear_definition() {
+        let s = Schedule::new(&DiffusionConfig::default());
+        assert_eq!(s.steps(), 1000);
+        assert!((s.betas[0] - 1e-4).abs() < 1e-12 && (s.betas[999] - 0.02).abs() < 1e-12);
+        assert!((s.ab(0) - (1.0 - 1e-4)).abs() < 1e-12);
+        assert!(s.ab(999) < 1e-4, "nearly pure noise at T");
+        let s100 = Schedule::new(&DiffusionConfig { steps: 100, ..Default::default() });
+        assert!((s100.betas[99] - 0.2).abs() < 1e-12, "betas scale with 1000 / T");
+    }
+
+    #[test]
+    fn loss_on_a_hand_computed_case() {
+        let d = Device::Cpu;
+        // One sequence, 3 frames, 2 features.
+        let x0 = Tensor::new(&[[[0f32, 0.0], [1.0, 0.0], [2.0, 0.0]]], &d).unwrap();
+        let xh = Tensor::new(&[[[1f32, 0.0], [1.0, 0.0], [1.0, 0.0]]], &d).unwrap();
+        let ones = x0.ones_like().unwrap();
+        let (total, rec, vel) = loss(&xh, &x0, &ones, 1.0).unwrap();
+        // rec: errors (1, 0, -1, 0, 0, 0)^2 / 6 = 2/6. vel: dxh = (0, 0), dx0 = (1, 1) on feature 0
+        // -> (1 + 1 + 0 + 0) / 4 = 0.5.
+        assert!((rec.to_scalar::<f32>().unwrap() - 2.0 / 6.0).abs() < 1e-6);
+        assert!((vel.to_scalar::<f32>().unwrap() - 0.5).abs() < 1e-6);
+        assert!((total.to_scalar::<f32>().unwrap() - (2.0 / 6.0 + 0.5)).abs() < 1e-6);
+        // Masking frame 2 out: rec over frames 0-1 = 1/4; vel over the pair (0, 1) only = 1/2.
+        let m = Tensor::new(&[[[1f32, 1.0], [1.0, 1.0], [0.0, 0.0]]], &d).unwrap();
+        let (_, rec, vel) = loss(&xh, &x0, &m, 1.0).unwrap();
+        assert!((rec.to_scalar::<f32>().unwrap() - 0.25).abs() < 1e-6);
+        assert!((vel.to_scalar::<f32>().unwrap() - 0.5).abs() < 1e-6);
+    }
+}
