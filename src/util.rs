@@ -57,6 +57,15 @@ mod tests {
     }
 }
 
+/// Prints a line above a progress bar, or to stderr when the bar is hidden (not a terminal).
+pub fn say(pb: &indicatif::ProgressBar, msg: &str) {
+    if pb.is_hidden() {
+        eprintln!("{msg}");
+    } else {
+        pb.println(msg);
+    }
+}
+
 /// A safetensors file's tensors and its string metadata.
 pub type TensorFile = (std::collections::HashMap<String, candle_core::Tensor>, std::collections::BTreeMap<String, String>);
 

@@ -1,8 +1,11 @@
 //! The `sight` command line: one subcommand per job, each in its own file.
 
 mod data;
+mod eval;
 mod hand;
+mod sample;
 mod synth;
+mod train;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -26,6 +29,13 @@ pub enum Command {
     Data(data::DataCommand),
     /// Generate a synthetic hand-object dataset (objects, task motions, images) in the dataset format.
     Synth(synth::SynthArgs),
+    /// Train a model on a dataset.
+    Train(train::TrainArgs),
+    /// Generate hand-object trajectories for one image and task.
+    Sample(sample::SampleArgs),
+    /// Evaluate a checkpoint on a dataset.
+    #[command(subcommand)]
+    Eval(eval::EvalCommand),
     /// Replay the demo recording through the pipeline with the embedded default model.
     Demo,
 }
@@ -38,6 +48,9 @@ pub fn main() -> ExitCode {
         Command::Hand(a) => hand::run(&a),
         Command::Synth(a) => synth::run(&a),
         Command::Data(c) => data::run(&c),
+        Command::Train(a) => train::run(&a),
+        Command::Sample(a) => sample::run(&a),
+        Command::Eval(c) => eval::run(&c),
         Command::Demo => Err(anyhow::anyhow!(
             "`sight demo` is not yet available: it needs the ROS 2 node and the embedded model, which have not landed yet"
         )),

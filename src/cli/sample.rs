@@ -1,0 +1,138 @@
+//! `sight sample`: generate trajectories for one image and task.
+
+use crate::diffusion::sampler::{GuidanceTarget, SampleSettings, SamplerKind};
+use crate::hand::load_hand;
+use crate::model::infer::Request;
+use crate::model::{PretrainedPaths, SightModel};
+use crate::motion::Side;
+use anyhow::{Context, Result, anyhow, bail};
+use nalgebra::{Isometry3, Translation3};
+use std::path::PathBuf;
+
+/// Frame of the written trajectories.
+pub const WRIST_FRAME: &str = "wrist frame: axes of the input camera's optical frame (+x right, +y down, +z forward), origin at the right wrist's position in the first frame";
+
+/// Arguments of `sight sample`.
+#[derive(clap::Args, Debug)]
+pub struct SampleArgs {
+    /// Checkpoint directory (or its model.safetensors).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Input image (PNG or JPEG).
+    #[arg(long)]
+    pub image: PathBuf,
+    /// Task text, e.g. "pour kettle".
+    #[arg(long)]
+    pub task: String,
+    /// Wrist pixel "X,Y" the crop is centred on (default: the image centre).
+    #[arg(long)]
+    pub wrist: Option<String>,
+    /// Number of samples K.
+    #[arg(long, default_value_t = 1)]
+    pub samples: usize,
+    /// Sampler: ddpm (all 1000 steps, as the paper) or ddim.
+    #[arg(long, default_value = "ddim")]
+    pub sampler: String,
+    /// DDIM steps.
+    #[arg(long, default_value_t = 50)]
+    pub steps: usize,
+    /// DDIM eta (0 = deterministic).
+    #[arg(long, default_value_t = 0.0)]
+    pub eta: f64,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Classifier-free guidance scale (default: the model's).
+    #[arg(long)]
+    pub cfg_scale: Option<f64>,
+    /// Generate both hands.
+    #[arg(long)]
+    pub two_hands: bool,
+    /// MANO right-hand file for the output joints (default: the built-in hand).
+    #[arg(long)]
+    pub mano: Option<PathBuf>,
+    /// Write the trajectories JSON here (default: stdout).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Write a PNG strip of frames of the first sample.
+    #[arg(long)]
+    pub preview: Option<PathBuf>,
+}
+
+/// Parses "X,Y".
+pub fn parse_pair(s: &str) -> Result<(f64, f64)> {
+    let v: Vec<&str> = s.split(',').collect();
+    let p = |x: &str| x.trim().parse::<f64>().map_err(|_| anyhow!("'{s}' is not X,Y"));
+    match v.as_slice() {
+        [a, b] => {
+            let (a, b) = (p(a)?, p(b)?);
+            if !(a.is_finite() && b.is_finite()) {
+                bail!("'{s}' is not finite");
+            }
+            Ok((a, b))
+        }
+        _ => bail!("'{s}' is not X,Y"),
+    }
+}
+
+/// Sampler settings from command-line words.
+pub fn settings(sampler: &str, steps: usize, eta: f64, seed: u64) -> Result<SampleSettings> {
+    let kind = match sampler {
+        "ddpm" => SamplerKind::Ddpm,
+        "ddim" => SamplerKind::Ddim { steps, eta },
+        other => bail!("unknown sampler '{other}' (ddpm or ddim)"),
+    };
+    Ok(SampleSettings { kind, seed, target: GuidanceTarget::PosteriorMean })
+}
+
+/// Runs `sight sample`.
+pub fn run(a: &SampleArgs) -> Result<()> {
+    let model = SightModel::load(&a.checkpoint, &PretrainedPaths::default())?;
+    let img = image::open(&a.image).with_context(|| format!("cannot decode image {}", a.image.display()))?.to_rgb8();
+    let wrist = a.wrist.as_deref().map(parse_pair).transpose()?;
+    let mut req = Request::new(&model, &img, wrist, &a.task);
+    req.samples = a.samples;
+    req.settings = settings(&a.sampler, a.steps, a.eta, a.seed)?;
+    if let Some(s) = a.cfg_scale {
+        req.cfg_scale = s;
+    }
+    req.two_hands = a.two_hands;
+    let total = match req.settings.kind {
+        SamplerKind::Ddpm => model.schedule.steps(),
+        SamplerKind::Ddim { steps, .. } => steps.min(model.schedule.steps()),
+    };
+    let pb = crate::util::progress(total as u64, "denoise");
+    let start = std::time::Instant::now();
+    let motions = model.generate(&req, None, &mut |_, _| pb.inc(1))?;
+    pb.finish_and_clear();
+    let secs = start.elapsed().as_secs_f64();
+    let right = load_hand(a.mano.as_deref(), Side::Right)?;
+    let left = crate::hand::builtin::builtin(Side::Left);
+    let sampler = serde_json::json!({"kind": a.sampler, "steps": total, "eta": a.eta, "seed": a.seed, "cfg_scale": req.cfg_scale, "seconds": secs});
+    let json = crate::model::output::to_json(&motions, &a.task, WRIST_FRAME, sampler, &right, &left)?;
+    let text = serde_json::to_string(&json)?;
+    match &a.out {
+        Some(p) => crate::util::write_atomic(p, text.as_bytes()).with_context(|| format!("cannot write {}", p.display()))?,
+        None => println!("{text}"),
+    }
+    if let Some(p) = &a.preview {
+        // The wrist frame has no depth: place the first-frame wrist 0.45 m in front of the camera.
+        let mut shown = motions[0].clone();
+        let shift = Isometry3::from_parts(Translation3::new(0.0, 0.0, 0.45), nalgebra::UnitQuaternion::identity());
+        for h in &mut shown.hands {
+            h.wrist.iter_mut().for_each(|w| w.z += 0.45);
+        }
+        if let Some(o) = &mut shown.object {
+            o.parts.iter_mut().for_each(|part| part.iter_mut().for_each(|q| *q = shift * *q));
+        }
+        let cube = crate::geometry::tube::slab(nalgebra::Vector3::new(-0.03, 0.0, 0.0), nalgebra::Vector3::new(0.03, 0.0, 0.0), 0.03, 0.03, nalgebra::Vector3::z(), 2);
+        let parts = vec![cube.clone(); shown.object.as_ref().map_or(0, |o| o.parts.len())];
+        let k = crate::render::Intrinsics::from_fov(img.width(), img.height(), 1.05);
+        let strip = crate::render::preview::strip(&shown, &parts, k, 6, &right, &left)?;
+        let mut bytes = Vec::new();
+        strip.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)?;
+        crate::util::write_atomic(p, &bytes).with_context(|| format!("cannot write {}", p.display()))?;
+    }
+    eprintln!("{} sample(s) of '{}' in {:.2} s ({} steps)", motions.len(), a.task, secs, total);
+    Ok(())
+}

@@ -1,0 +1,3 @@
+//! Evaluation: task statistics of generated motions against ground truth ([`tasks`]).
+
+pub mod tasks;

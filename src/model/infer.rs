@@ -1,0 +1,135 @@
+//! Inference: image + wrist pixel + task -> K motions, with classifier-free guidance and an
+//! optional guidance hook, in the normalised wrist frame (see the module doc of [`crate::model`]).
+
+use super::SightModel;
+use crate::diffusion::sampler::{Guidance, GuidanceTarget, SampleSettings, SamplerKind, sample};
+use crate::motion::normalize::{Normalized, denormalize};
+use crate::motion::pack::{SLOT, UnpackInfo, unpack};
+use crate::motion::{Motion, Side};
+use crate::vision::crop;
+use anyhow::{Result, anyhow};
+use candle_core::{DType, Tensor};
+use nalgebra::Vector3;
+
+/// One request.
+#[derive(Clone, Debug)]
+pub struct Request<'a> {
+    /// The camera image.
+    pub image: &'a image::RgbImage,
+    /// The wrist pixel the crop is centred on (None: the image centre).
+    pub wrist: Option<(f64, f64)>,
+    /// The task text.
+    pub task: &'a str,
+    /// Number of samples K.
+    pub samples: usize,
+    /// Sampler settings.
+    pub settings: SampleSettings,
+    /// Classifier-free guidance scale (1 = conditional only).
+    pub cfg_scale: f64,
+    /// Generate both hands (else the right hand only).
+    pub two_hands: bool,
+    /// Whether the object has a moving part (None: as the training data had it for this task).
+    pub articulated: Option<bool>,
+}
+
+impl<'a> Request<'a> {
+    /// A request with DDIM-50, one sample, seed 0 and the model's guidance scale.
+    pub fn new(model: &SightModel, image: &'a image::RgbImage, wrist: Option<(f64, f64)>, task: &'a str) -> Request<'a> {
+        Request {
+            image,
+            wrist,
+            task,
+            samples: 1,
+            settings: SampleSettings { kind: SamplerKind::Ddim { steps: 50, eta: 0.0 }, seed: 0, target: GuidanceTarget::PosteriorMean },
+            cfg_scale: model.cfg.cfg_scale,
+            two_hands: false,
+            articulated: None,
+        }
+    }
+}
+
+impl SightModel {
+    /// Whether the object of `task` is articulated, as recorded from the training data (a task
+    /// never seen is taken as rigid, with a warning).
+    pub fn task_articulated(&self, task: &str) -> bool {
+        match self.cfg.tasks.get(task) {
+            Some(t) => t.articulated,
+            None => {
+                tracing::warn!("task '{task}' was not in the training data; assuming a rigid object");
+                false
+            }
+        }
+    }
+
+    /// Samples K motions for a request; `on_step(i, total)` reports progress. Returns motions in
+    /// the normalised wrist frame (origin at the right wrist's first-frame position).
+    pub fn generate(&self, req: &Request, guidance: Option<&dyn Guidance>, on_step: &mut dyn FnMut(usize, usize)) -> Result<Vec<Motion>> {
+        if req.task.trim().is_empty() {
+            return Err(anyhow!("the task text is empty"));
+        }
+        let k = req.samples.max(1);
+        let (u, v) = req.wrist.unwrap_or((req.image.width() as f64 / 2.0, req.image.height() as f64 / 2.0));
+        let c = crop(req.image, u, v, &self.cfg.crop).map_err(|e| anyhow!("crop: {e}"))?;
+        let crop_t = crate::vision::to_tensor(&c, &self.device)?.unsqueeze(0)?.repeat((k, 1, 1, 1))?;
+        let texts: Vec<&str> = vec![req.task; k];
+        let cond = self.conditions(&texts, &crop_t)?;
+        let guided = (req.cfg_scale - 1.0).abs() > 1e-9;
+        // Conditional and unconditional halves share one batched forward pass per step.
+        let enc = if guided {
+            let both = crate::denoiser::Conditions {
+                text: Tensor::cat(&[&cond.text, &cond.text], 0)?,
+                text_mask: Tensor::cat(&[&cond.text_mask, &cond.text_mask.zeros_like()?], 0)?,
+                image: Tensor::cat(&[&cond.image, &cond.image], 0)?,
+                image_mask: Tensor::cat(&[&cond.image_mask, &cond.image_mask.zeros_like()?], 0)?,
+            };
+            self.denoiser.encode_conditions(&both)?
+        } else {
+            self.denoiser.encode_conditions(&cond)?
+        };
+        let (f, feats) = (self.cfg.frames, self.cfg.features());
+        let rows = if guided { 2 * k } else { k };
+        let frame_mask = Tensor::ones((rows, f), DType::F32, &self.device)?;
+        let scale = req.cfg_scale;
+        let mut model = |x: &Tensor, t: usize| -> candle_core::Result<Tensor> {
+            let tt = Tensor::full(t as f32, rows, x.device())?;
+            let xin = if guided { Tensor::cat(&[x, x], 0)? } else { x.clone() };
+            let out = self.denoiser.forward_encoded(&xin, &tt, &enc, &frame_mask)?;
+            if guided {
+                let (c, u) = (out.narrow(0, 0, k)?, out.narrow(0, k, k)?);
+                &u + ((c - &u)? * scale)?
+            } else {
+                Ok(out)
+            }
+        };
+        let x = sample(&self.schedule, &[k, f, feats], &self.device, &req.settings, &mut model, guidance, on_step)?;
+        self.decode(&x, req.two_hands, req.articulated.unwrap_or_else(|| self.task_articulated(req.task)))
+    }
+
+    /// Standardised model output `(K, F, feats)` -> motions (normalised wrist frame).
+    pub fn decode(&self, x: &Tensor, two_hands: bool, articulated: bool) -> Result<Vec<Motion>> {
+        let (k, f, _) = x.dims3()?;
+        let x = self.stats.invert_tensor(x)?;
+        let data: Vec<f32> = x.flatten_all()?.to_vec1()?;
+        let layout = &self.cfg.layout;
+        let j = layout.joints();
+        let mut present = vec![false; j];
+        for (hi, side) in layout.hands.iter().enumerate() {
+            if *side == Side::Right || two_hands {
+                present[hi * 16..(hi + 1) * 16].iter_mut().for_each(|p| *p = true);
+            }
+        }
+        for p in 0..layout.object_parts.min(if articulated { 2 } else { 1 }) {
+            present[layout.part_slot(p).expect("p < parts")] = true;
+        }
+        let betas = vec![self.cfg.betas; layout.hands.len()];
+        let info = UnpackInfo { present: &present, betas: &betas, fps: self.cfg.fps };
+        let n = f * j * SLOT;
+        (0..k)
+            .map(|i| {
+                let m = unpack(&data[i * n..(i + 1) * n], f, layout, &info).map_err(|e| anyhow!(e))?;
+                // Decode object poses from wrist-relative back to the wrist frame.
+                Ok(denormalize(&Normalized { motion: m, origin: Vector3::zeros(), reference: Some(Side::Right) }))
+            })
+            .collect()
+    }
+}

@@ -1,0 +1,293 @@
+//! Training (`sight train`): AdamW on L_rec + lambda_vel * L_vel with condition dropout, periodic
+//! validation on the held-out split, atomic checkpoints every epoch, resume, and a CSV log.
+
+pub mod adamw;
+pub mod data;
+
+use crate::data::format::{Dataset, Split};
+use crate::denoiser::{Conditions, DenoiserConfig};
+use crate::diffusion::DiffusionConfig;
+use crate::encode::{EncoderSpec, ImageSpec, TextSpec};
+use crate::encode::builtin::vocabulary;
+use crate::model::{DataFingerprint, MODEL_FORMAT, MODEL_VERSION, ModelConfig, PretrainedPaths, SightModel, TaskInfo, fnv_hex};
+use crate::motion::normalize::NormStats;
+use crate::motion::pack::Layout;
+use crate::vision::CropConfig;
+use adamw::AdamW;
+use anyhow::{Context, Result, anyhow, bail};
+use candle_core::{DType, Tensor};
+use data::{Example, batch, prepare};
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::Path;
+
+/// Training settings (`--config FILE` JSON; every field optional).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Size preset of the denoiser: "small" (CPU) or "paper".
+    pub preset: String,
+    /// Overrides of the preset's sizes.
+    pub denoiser: Option<DenoiserConfig>,
+    /// Epochs (the paper: 250).
+    pub epochs: usize,
+    /// Batch size (the paper: 128).
+    pub batch: usize,
+    /// Learning rate (the paper: 2e-4).
+    pub lr: f64,
+    /// AdamW weight decay.
+    pub weight_decay: f64,
+    /// Cosine decay of the learning rate to 0 over the run.
+    pub cosine: bool,
+    /// Linear learning-rate warm-up over this many steps (0: none).
+    pub warmup: usize,
+    /// Clip the global gradient norm to this value (None: no clipping).
+    pub grad_clip: Option<f64>,
+    /// Built-in text embedding width and tokens per task.
+    pub text_dim: usize,
+    /// Tokens per task text.
+    pub text_tokens: usize,
+    /// Built-in image feature width.
+    pub image_dim: usize,
+    /// Wrist crop.
+    pub crop: CropConfig,
+    /// Validate every N epochs (0: never).
+    pub val_every: usize,
+    /// Held-out sequences used for validation (at most).
+    pub val_sequences: usize,
+    /// Seed of batching, timesteps, noise and dropout.
+    pub seed: u64,
+    /// Stop after this many minutes (checkpointing first); None: run all epochs.
+    pub max_minutes: Option<f64>,
+    /// Default classifier-free guidance scale stored with the model.
+    pub cfg_scale: f64,
+    /// Diffusion settings.
+    pub diffusion: DiffusionConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            preset: "small".into(),
+            denoiser: None,
+            epochs: 250,
+            batch: 128,
+            lr: 2e-4,
+            weight_decay: 0.0,
+            cosine: false,
+            warmup: 100,
+            grad_clip: Some(1.0),
+            text_dim: 64,
+            text_tokens: 4,
+            image_dim: 64,
+            crop: CropConfig::default(),
+            val_every: 1,
+            val_sequences: 128,
+            seed: 0,
+            max_minutes: None,
+            cfg_scale: 1.0,
+            diffusion: DiffusionConfig::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// The denoiser sizes: overrides, else the preset.
+    pub fn denoiser_config(&self, frames: usize) -> Result<DenoiserConfig> {
+        let mut d = match (&self.denoiser, self.preset.as_str()) {
+            (Some(d), _) => d.clone(),
+            (None, "small") => DenoiserConfig::small(),
+            (None, "paper") => DenoiserConfig::paper(),
+            (None, p) => bail!("unknown preset '{p}' (small or paper)"),
+        };
+        d.max_frames = d.max_frames.max(frames);
+        Ok(d)
+    }
+}
+
+/// Per-epoch figures, as logged.
+#[derive(Clone, Debug, Default)]
+pub struct EpochLog {
+    /// Epoch (1-based).
+    pub epoch: usize,
+    /// Optimiser steps so far.
+    pub step: usize,
+    /// Mean training loss (total, rec, vel).
+    pub train: (f64, f64, f64),
+    /// Validation loss (total, rec, vel), if computed.
+    pub val: Option<(f64, f64, f64)>,
+    /// Seconds since the start of this run.
+    pub seconds: f64,
+}
+
+fn randn(rng: &mut impl Rng, shape: (usize, usize, usize)) -> Result<Tensor> {
+    let n = shape.0 * shape.1 * shape.2;
+    let v: Vec<f32> = (0..n).map(|_| StandardNormal.sample(rng)).collect();
+    Ok(Tensor::from_vec(v, shape, &candle_core::Device::Cpu)?)
+}
+
+/// Loss of one batch at timesteps `ts` with noise drawn from `rng`, with condition dropout `drop`.
+fn batch_loss(model: &SightModel, ex: &[&Example], ts: &[usize], rng: &mut impl Rng, drop: f64) -> Result<(Tensor, Tensor, Tensor)> {
+    let (x0, mask, crops, texts) = batch(ex, &model.stats, model.cfg.encoders.crop_size(), &model.device)?;
+    let (b, f, feats) = x0.dims3()?;
+    let noise = randn(rng, (b, f, feats))?;
+    let xt = model.schedule.q_sample(&x0, ts, &noise)?;
+    let refs: Vec<&str> = texts.iter().map(String::as_str).collect();
+    let mut c: Conditions = model.conditions(&refs, &crops)?;
+    if drop > 0.0 {
+        let keep_t: Vec<f32> = (0..b).map(|_| if rng.random_bool(drop) { 0.0 } else { 1.0 }).collect();
+        let keep_i: Vec<f32> = (0..b).map(|_| if rng.random_bool(drop) { 0.0 } else { 1.0 }).collect();
+        c.text_mask = c.text_mask.broadcast_mul(&Tensor::from_vec(keep_t, (b, 1), &model.device)?)?;
+        c.image_mask = (c.image_mask * Tensor::from_vec(keep_i, b, &model.device)?)?;
+    }
+    let t = Tensor::from_vec(ts.iter().map(|&t| t as f32).collect::<Vec<_>>(), b, &model.device)?;
+    let frame_mask = Tensor::ones((b, f), DType::F32, &model.device)?;
+    let x0_hat = model.denoiser.forward(&xt, &t, &c, &frame_mask)?;
+    Ok(crate::diffusion::loss(&x0_hat, &x0, &mask, model.cfg.diffusion.lambda_vel)?)
+}
+
+/// Validation loss over `val` at fixed timesteps and noise (no dropout), so epochs compare.
+pub fn validation_loss(model: &SightModel, val: &[Example], batch_size: usize) -> Result<(f64, f64, f64)> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12345);
+    let steps = model.schedule.steps();
+    let (mut tot, mut rec, mut vel, mut n) = (0.0, 0.0, 0.0, 0.0);
+    for chunk in val.chunks(batch_size.max(1)) {
+        let ex: Vec<&Example> = chunk.iter().collect();
+        let ts: Vec<usize> = (0..ex.len()).map(|i| (i * 7919 + 17) % steps).collect();
+        let (a, b, c) = batch_loss(model, &ex, &ts, &mut rng, 0.0)?;
+        let w = ex.len() as f64;
+        tot += a.to_scalar::<f32>()? as f64 * w;
+        rec += b.to_scalar::<f32>()? as f64 * w;
+        vel += c.to_scalar::<f32>()? as f64 * w;
+        n += w;
+    }
+    Ok((tot / n, rec / n, vel / n))
+}
+
+/// Trains on `data_dir` into `out`; resumes when `out` holds a checkpoint and `resume` is set.
+pub fn train(data_dir: &Path, out: &Path, tc: &TrainConfig, resume: bool, pretrained: &PretrainedPaths) -> Result<Vec<EpochLog>> {
+    let ds = Dataset::open(data_dir)?;
+    let frames = ds.index.sequences.first().map(|s| s.frames).ok_or_else(|| anyhow!("{}: no sequences", data_dir.display()))?;
+    let layout = Layout::full();
+    let train_ex = prepare(&ds, Some(Split::Train), &layout, &tc.crop, frames, None)?;
+    if train_ex.is_empty() {
+        bail!("{}: no training sequences", data_dir.display());
+    }
+    let val_ex = prepare(&ds, Some(Split::Test), &layout, &tc.crop, frames, Some(tc.val_sequences))?;
+    let ckpt = out.join(crate::model::checkpoint::WEIGHTS);
+    let (model, mut opt) = if resume && ckpt.is_file() {
+        let model = SightModel::load(out, pretrained)?;
+        let mut opt = AdamW::new(model.varmap.data().lock().expect("no poisoned lock").iter().map(|(k, v)| (k.clone(), v.clone())).collect(), tc.lr, tc.weight_decay)?;
+        opt.load(&out.join("optimizer.safetensors")).context("resuming needs the optimiser state next to the checkpoint")?;
+        tracing::info!("resuming from epoch {} (step {})", model.cfg.epoch, model.cfg.step);
+        (model, opt)
+    } else {
+        let stats = NormStats::compute(train_ex.iter().map(|e| &e.packed)).map_err(|e| anyhow!(e))?;
+        let mut tasks: BTreeMap<String, TaskInfo> = BTreeMap::new();
+        for e in &train_ex {
+            let t = tasks.entry(e.info.task.clone()).or_insert(TaskInfo { articulated: e.info.articulated, two_hands: 0.0, count: 0 });
+            t.count += 1;
+            t.two_hands += (e.info.hands.len() == 2) as usize as f64;
+        }
+        tasks.values_mut().for_each(|t| t.two_hands /= t.count as f64);
+        let mut betas = [0.0; crate::motion::BETAS];
+        for e in &train_ex {
+            let m = ds.load_motion(&e.info)?;
+            for (b, x) in betas.iter_mut().zip(m.hands[0].betas) {
+                *b += x / train_ex.len() as f64;
+            }
+        }
+        let index_bytes = std::fs::read(data_dir.join("index.json"))?;
+        let cfg = ModelConfig {
+            format: MODEL_FORMAT.into(),
+            version: MODEL_VERSION,
+            arch: "sight".into(),
+            denoiser: tc.denoiser_config(frames)?,
+            diffusion: tc.diffusion.clone(),
+            layout: layout.clone(),
+            frames,
+            fps: ds.index.sequences[0].fps,
+            encoders: EncoderSpec {
+                text: TextSpec::Builtin { vocab: vocabulary(ds.index.sequences.iter().map(|s| s.task.as_str())), dim: tc.text_dim, max_tokens: tc.text_tokens },
+                image: ImageSpec::Builtin { size: tc.crop.size, dim: tc.image_dim },
+            },
+            crop: tc.crop,
+            cfg_scale: tc.cfg_scale,
+            betas,
+            tasks,
+            data: DataFingerprint { dir: data_dir.display().to_string(), sequences: train_ex.len(), index_hash: fnv_hex(&index_bytes) },
+            epoch: 0,
+            step: 0,
+        };
+        let model = SightModel::new(cfg, stats, pretrained)?;
+        let opt = AdamW::new(model.varmap.data().lock().expect("no poisoned lock").iter().map(|(k, v)| (k.clone(), v.clone())).collect(), tc.lr, tc.weight_decay)?;
+        (model, opt)
+    };
+    let mut model = model;
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    crate::util::write_atomic(&out.join("train.json"), serde_json::to_string_pretty(tc)?.as_bytes())?;
+    tracing::info!("model: {} parameters; {} training and {} validation sequences", model.parameters(), train_ex.len(), val_ex.len());
+    let log_path = out.join("train_log.csv");
+    let new_log = !(resume && log_path.is_file());
+    let mut log = std::fs::OpenOptions::new().create(true).append(!new_log).write(true).truncate(new_log).open(&log_path)?;
+    if new_log {
+        writeln!(log, "epoch,step,lr,train_loss,train_rec,train_vel,val_loss,val_rec,val_vel,seconds")?;
+    }
+    let per_epoch = train_ex.len().div_ceil(tc.batch);
+    let total_steps = per_epoch * tc.epochs;
+    let start_epoch = model.cfg.epoch;
+    let pb = crate::util::progress(((tc.epochs.saturating_sub(start_epoch)) * per_epoch) as u64, "train");
+    let start = std::time::Instant::now();
+    let mut logs = Vec::new();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(tc.seed ^ (start_epoch as u64).wrapping_mul(0x9E37_79B9));
+    for epoch in start_epoch..tc.epochs {
+        let mut order: Vec<usize> = (0..train_ex.len()).collect();
+        for i in (1..order.len()).rev() {
+            order.swap(i, rng.random_range(0..=i));
+        }
+        let (mut sum, mut n) = ((0.0, 0.0, 0.0), 0.0);
+        for chunk in order.chunks(tc.batch) {
+            let decay = if tc.cosine { 0.5 * (1.0 + (std::f64::consts::PI * opt.step as f64 / total_steps.max(1) as f64).cos()) } else { 1.0 };
+            let warm = if tc.warmup > 0 { ((opt.step + 1) as f64 / tc.warmup as f64).min(1.0) } else { 1.0 };
+            opt.lr = tc.lr * decay * warm;
+            let ex: Vec<&Example> = chunk.iter().map(|&i| &train_ex[i]).collect();
+            let ts: Vec<usize> = (0..ex.len()).map(|_| rng.random_range(0..model.schedule.steps())).collect();
+            let (loss, rec, vel) = batch_loss(&model, &ex, &ts, &mut rng, model.cfg.denoiser.cond_drop)?;
+            let grads = loss.backward()?;
+            let gnorm = opt.step_clipped(&grads, tc.grad_clip)?;
+            let l = loss.to_scalar::<f32>()? as f64;
+            if !l.is_finite() {
+                bail!("training diverged at epoch {} step {} (loss {l}); try a lower learning rate", epoch + 1, opt.step);
+            }
+            tracing::debug!(step = opt.step, loss = l, grad_norm = gnorm, "train step");
+            sum = (sum.0 + l, sum.1 + rec.to_scalar::<f32>()? as f64, sum.2 + vel.to_scalar::<f32>()? as f64);
+            n += 1.0;
+            pb.set_message(format!("loss {l:.4}"));
+            pb.inc(1);
+        }
+        model.cfg.epoch = epoch + 1;
+        model.cfg.step = opt.step;
+        let val = if tc.val_every > 0 && !val_ex.is_empty() && ((epoch + 1) % tc.val_every == 0 || epoch + 1 == tc.epochs) {
+            Some(validation_loss(&model, &val_ex, tc.batch)?)
+        } else {
+            None
+        };
+        let entry = EpochLog { epoch: epoch + 1, step: opt.step, train: (sum.0 / n, sum.1 / n, sum.2 / n), val, seconds: start.elapsed().as_secs_f64() };
+        let v = entry.val.map_or(",,".to_string(), |v| format!("{:.6},{:.6},{:.6}", v.0, v.1, v.2));
+        writeln!(log, "{},{},{:.3e},{:.6},{:.6},{:.6},{v},{:.1}", entry.epoch, entry.step, opt.lr, entry.train.0, entry.train.1, entry.train.2, entry.seconds)?;
+        log.flush()?;
+        model.save(out)?;
+        opt.save(&out.join("optimizer.safetensors"))?;
+        crate::util::say(&pb, &format!("epoch {:>4}: train {:.4} (rec {:.4}, vel {:.4}){}", entry.epoch, entry.train.0, entry.train.1, entry.train.2, entry.val.map_or(String::new(), |v| format!(", val {:.4}", v.0))));
+        logs.push(entry);
+        if tc.max_minutes.is_some_and(|m| start.elapsed().as_secs_f64() > m * 60.0) {
+            crate::util::say(&pb, &format!("stopping after {:.1} minutes (max_minutes); resume with --resume", start.elapsed().as_secs_f64() / 60.0));
+            break;
+        }
+    }
+    pb.finish_and_clear();
+    Ok(logs)
+}

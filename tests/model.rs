@@ -1,0 +1,241 @@
+//! The model end to end on tiny configurations: CLIP and SigLIP loading from files in the real
+//! layout, checkpoint round trip and refusal of corrupted files or other encoders, and a short
+//! training run with resume.
+
+mod common;
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use common::*;
+use sight::encode::pretrained::{ClipText, SiglipImage, resolve};
+use sight::encode::{ImageEncoder, TextEncoder};
+use sight::model::{PretrainedPaths, SightModel};
+use std::collections::HashMap;
+use std::path::Path;
+
+const VOCAB: [&str; 8] = ["<|startoftext|>", "<|endoftext|>", "pour", "kettle", "open", "laptop", "mug", "fill"];
+
+/// A tiny CLIP text checkpoint: HF config.json, model.safetensors with the real tensor names
+/// (`text_model.…`, written from candle-transformers' own module tree), a word-level tokenizer.json.
+fn write_tiny_clip(dir: &Path, seed: u64) {
+    std::fs::create_dir_all(dir).unwrap();
+    let cfg = serde_json::json!({"architectures": ["CLIPModel"], "text_config": {
+        "vocab_size": VOCAB.len(), "hidden_size": 16, "intermediate_size": 32, "num_hidden_layers": 2,
+        "num_attention_heads": 2, "max_position_embeddings": 8, "hidden_act": "quick_gelu", "projection_dim": 16}});
+    std::fs::write(dir.join("config.json"), cfg.to_string()).unwrap();
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+    let c = candle_transformers::models::clip::text_model::ClipTextConfig {
+        vocab_size: VOCAB.len(),
+        embed_dim: 16,
+        activation: candle_transformers::models::clip::text_model::Activation::QuickGelu,
+        intermediate_size: 32,
+        max_position_embeddings: 8,
+        pad_with: None,
+        num_hidden_layers: 2,
+        num_attention_heads: 2,
+        projection_dim: 16,
+    };
+    candle_transformers::models::clip::text_model::ClipTextTransformer::new(vb.pp("text_model"), &c).unwrap();
+    // Distinct weights per seed, so fingerprints differ.
+    for (i, v) in vm.all_vars().iter().enumerate() {
+        v.set(&(v.as_tensor() + (seed as f64 * 0.01 + i as f64 * 1e-4)).unwrap()).unwrap();
+    }
+    vm.save(dir.join("model.safetensors")).unwrap();
+    let vocab: HashMap<String, u32> = VOCAB.iter().enumerate().map(|(i, w)| (w.to_string(), i as u32)).collect();
+    let model = tokenizers::models::wordlevel::WordLevel::builder().vocab(vocab.into_iter().collect()).unk_token("<|endoftext|>".into()).build().unwrap();
+    let mut tok = tokenizers::Tokenizer::new(model);
+    tok.with_pre_tokenizer(Some(tokenizers::pre_tokenizers::whitespace::Whitespace {}));
+    tok.save(dir.join("tokenizer.json"), false).unwrap();
+}
+
+/// A tiny SigLIP checkpoint with `vision_model.…` tensor names.
+fn write_tiny_siglip(dir: &Path) {
+    std::fs::create_dir_all(dir).unwrap();
+    let vision = serde_json::json!({"hidden_size": 16, "intermediate_size": 32, "num_hidden_layers": 2, "num_attention_heads": 2,
+        "num_channels": 3, "image_size": 32, "patch_size": 8, "hidden_act": "gelu_pytorch_tanh", "layer_norm_eps": 1e-6});
+    std::fs::write(dir.join("config.json"), serde_json::json!({"vision_config": vision, "text_config": {}}).to_string()).unwrap();
+    let vc: candle_transformers::models::siglip::VisionConfig = serde_json::from_value(vision).unwrap();
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+    candle_transformers::models::siglip::VisionModel::new(&vc, true, vb.pp("vision_model")).unwrap();
+    vm.save(dir.join("model.safetensors")).unwrap();
+}
+
+#[test]
+fn clip_and_siglip_load_from_files_in_the_real_layout() {
+    let d = scratch("pretrained");
+    let clip = d.join("clip");
+    write_tiny_clip(&clip, 0);
+    let (enc, spec) = ClipText::load(clip.to_str().unwrap(), &Device::Cpu).unwrap();
+    let f = enc.encode(&["pour kettle", "open laptop now"]).unwrap();
+    assert_eq!(f.tokens.dims(), &[2, 8, 16]);
+    assert_eq!(f.mask.to_vec2::<f32>().unwrap()[0][..3], [1.0, 1.0, 0.0]);
+    assert!(matches!(spec, sight::encode::TextSpec::Clip { dim: 16, .. }));
+    let sig = d.join("siglip");
+    write_tiny_siglip(&sig);
+    let (img, spec) = SiglipImage::load(sig.to_str().unwrap(), &Device::Cpu).unwrap();
+    assert_eq!(img.input_size(), 32);
+    let x = Tensor::rand(0f32, 1f32, (3, 3, 32, 32), &Device::Cpu).unwrap();
+    assert_eq!(img.encode(&x).unwrap().dims(), &[3, 16]);
+    assert!(matches!(spec, sight::encode::ImageSpec::Siglip { size: 32, .. }));
+    // The Hugging Face cache layout: models--ORG--NAME/snapshots/<rev>, rev from refs/main.
+    let cache = d.join("hub");
+    let repo = cache.join("models--openai--clip-vit-base-patch32");
+    std::fs::create_dir_all(repo.join("refs")).unwrap();
+    std::fs::write(repo.join("refs/main"), "abc123").unwrap();
+    std::fs::create_dir_all(repo.join("snapshots")).unwrap();
+    std::fs::rename(&clip, repo.join("snapshots/abc123")).unwrap();
+    // SAFETY: only this test reads HF_HUB_CACHE.
+    unsafe { std::env::set_var("HF_HUB_CACHE", &cache) };
+    assert_eq!(resolve("openai/clip-vit-base-patch32").unwrap(), repo.join("snapshots/abc123"));
+    assert!(ClipText::load("openai/clip-vit-base-patch32", &Device::Cpu).is_ok());
+    let e = format!("{:#}", resolve("google/not-here").err().unwrap());
+    assert!(e.contains("cannot be downloaded"), "{e}");
+    // A truncated weights file is a clear error, not a panic.
+    let bad = d.join("bad");
+    write_tiny_siglip(&bad);
+    let w = std::fs::read(bad.join("model.safetensors")).unwrap();
+    std::fs::write(bad.join("model.safetensors"), &w[..w.len() / 3]).unwrap();
+    let e = format!("{:#}", SiglipImage::load(bad.to_str().unwrap(), &Device::Cpu).err().unwrap());
+    assert!(e.contains("model.safetensors"), "{e}");
+}
+
+fn tiny_dataset(name: &str) -> std::path::PathBuf {
+    let d = scratch(name);
+    let data = d.join("data");
+    let out = sight(&["synth", "--out", data.to_str().unwrap(), "--sequences", "24", "--instances", "4", "--frames", "16", "--image-size", "64"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    data
+}
+
+fn tiny_config(dir: &Path, epochs: usize) -> std::path::PathBuf {
+    let p = dir.join("train.json");
+    let cfg = serde_json::json!({"denoiser": {"latent": 32, "layers": 2, "heads": 2, "ff": 64, "time_embed": 32, "text_latent": 16, "text_layers": 1, "max_frames": 16, "cond_drop": 0.1},
+        "epochs": epochs, "batch": 8, "text_dim": 8, "image_dim": 8, "crop": {"scale": 0.6, "size": 16}, "val_every": 1, "warmup": 0});
+    std::fs::write(&p, cfg.to_string()).unwrap();
+    p
+}
+
+#[test]
+fn training_writes_a_checkpoint_log_and_resumes() {
+    let data = tiny_dataset("train");
+    let dir = data.parent().unwrap().to_path_buf();
+    let ck = dir.join("ck");
+    let out = sight(&["train", "--data", data.to_str().unwrap(), "--out", ck.to_str().unwrap(), "--config", tiny_config(&dir, 2).to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let log = std::fs::read_to_string(ck.join("train_log.csv")).unwrap();
+    assert_eq!(log.lines().count(), 3, "header + 2 epochs:\n{log}");
+    let m = SightModel::load(&ck, &PretrainedPaths::default()).unwrap();
+    assert_eq!(m.cfg.epoch, 2);
+    // Resume to 3 epochs: continues from 2, appends one line.
+    let out = sight(&["train", "--data", data.to_str().unwrap(), "--out", ck.to_str().unwrap(), "--config", tiny_config(&dir, 3).to_str().unwrap(), "--resume"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let log = std::fs::read_to_string(ck.join("train_log.csv")).unwrap();
+    assert_eq!(log.lines().count(), 4, "{log}");
+    assert!(log.lines().last().unwrap().starts_with("3,"), "{log}");
+    let m = SightModel::load(&ck, &PretrainedPaths::default()).unwrap();
+    assert_eq!(m.cfg.epoch, 3);
+    // Sampling from the checkpoint writes the documented JSON and a preview; seeds reproduce.
+    let img = data.join("images/syn_00000.png");
+    let run = |seed: &str, out: &Path| {
+        let o = sight(&["sample", "--checkpoint", ck.to_str().unwrap(), "--image", img.to_str().unwrap(), "--task", "pour kettle", "--wrist", "32,32", "--samples", "2", "--steps", "5", "--seed", seed, "--out", out.to_str().unwrap(), "--preview", dir.join("p.png").to_str().unwrap()]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        std::fs::read_to_string(out).unwrap()
+    };
+    let a = run("1", &dir.join("a.json"));
+    let b = run("1", &dir.join("b.json"));
+    let c = run("2", &dir.join("c.json"));
+    let strip = |s: &str| s.split("\"sampler\"").next().unwrap().to_string() + s.split("\"samples\"").nth(1).unwrap();
+    assert_eq!(strip(&a), strip(&b), "same seed, same trajectories");
+    assert_ne!(strip(&a), strip(&c));
+    let v: serde_json::Value = serde_json::from_str(&a).unwrap();
+    assert_eq!(v["samples"].as_array().unwrap().len(), 2);
+    let f0 = &v["samples"][0]["hands"][0]["frames"][0];
+    assert_eq!(f0["joints"].as_array().unwrap().len(), 21);
+    assert_eq!(f0["joint_rotations"].as_array().unwrap().len(), 15);
+    assert_eq!(v["samples"][0]["hands"][0]["frames"].as_array().unwrap().len(), 16);
+    assert!(dir.join("p.png").is_file());
+    // Bad input to sample fails clearly.
+    let o = sight(&["sample", "--checkpoint", ck.to_str().unwrap(), "--image", img.to_str().unwrap(), "--task", " "]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("task text is empty"));
+    let o = sight(&["sample", "--checkpoint", ck.to_str().unwrap(), "--image", data.join("index.json").to_str().unwrap(), "--task", "pour kettle"]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("cannot decode image"));
+}
+
+#[test]
+fn checkpoints_roundtrip_and_refuse_corruption_and_other_encoders() {
+    let data = tiny_dataset("ckpt");
+    let dir = data.parent().unwrap().to_path_buf();
+    let ck = dir.join("ck");
+    let out = sight(&["train", "--data", data.to_str().unwrap(), "--out", ck.to_str().unwrap(), "--config", tiny_config(&dir, 1).to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let a = SightModel::load(&ck, &PretrainedPaths::default()).unwrap();
+    // Save to another place and load again: same config, same outputs.
+    let ck2 = dir.join("ck2");
+    a.save(&ck2).unwrap();
+    let b = SightModel::load(&ck2, &PretrainedPaths::default()).unwrap();
+    assert_eq!(a.cfg, b.cfg);
+    let feats = a.cfg.features();
+    let x = Tensor::rand(-1f32, 1f32, (1, 16, feats), &Device::Cpu).unwrap();
+    let crops = Tensor::rand(0f32, 1f32, (1, 3, 16, 16), &Device::Cpu).unwrap();
+    let t = Tensor::new(&[500f32], &Device::Cpu).unwrap();
+    let fm = Tensor::ones((1, 16), DType::F32, &Device::Cpu).unwrap();
+    let ya = a.denoiser.forward(&x, &t, &a.conditions(&["pour kettle"], &crops).unwrap(), &fm).unwrap();
+    let yb = b.denoiser.forward(&x, &t, &b.conditions(&["pour kettle"], &crops).unwrap(), &fm).unwrap();
+    assert_eq!(ya.dims(), &[1, 16, feats]);
+    assert_eq!(ya.flatten_all().unwrap().to_vec1::<f32>().unwrap(), yb.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+    // Truncated weights.
+    let w = ck2.join("model.safetensors");
+    let bytes = std::fs::read(&w).unwrap();
+    std::fs::write(&w, &bytes[..bytes.len() / 2]).unwrap();
+    let e = format!("{:#}", SightModel::load(&ck2, &PretrainedPaths::default()).err().unwrap());
+    assert!(e.contains("model.safetensors") && e.contains("truncated"), "{e}");
+    // Some other safetensors file.
+    let other = dir.join("other.safetensors");
+    candle_core::safetensors::save(&HashMap::from([("x".to_string(), Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap())]), &other).unwrap();
+    let e = format!("{:#}", SightModel::load(&other, &PretrainedPaths::default()).err().unwrap());
+    assert!(e.contains("sight-model"), "{e}");
+    // A checkpoint made with one CLIP refuses another CLIP.
+    let (c1, c2, sig) = (dir.join("clip1"), dir.join("clip2"), dir.join("sig"));
+    write_tiny_clip(&c1, 1);
+    write_tiny_clip(&c2, 2);
+    write_tiny_siglip(&sig);
+    let mut cfg = a.cfg.clone();
+    let (_, tspec) = ClipText::load(c1.to_str().unwrap(), &Device::Cpu).unwrap();
+    let (_, ispec) = SiglipImage::load(sig.to_str().unwrap(), &Device::Cpu).unwrap();
+    cfg.encoders = sight::encode::EncoderSpec { text: tspec, image: ispec };
+    cfg.crop.size = 32;
+    let paths = PretrainedPaths { clip: Some(c1.to_str().unwrap().into()), siglip: Some(sig.to_str().unwrap().into()) };
+    let m = SightModel::new(cfg, a.stats.clone(), &paths).unwrap();
+    let ck3 = dir.join("ck3");
+    m.save(&ck3).unwrap();
+    assert!(SightModel::load(&ck3, &paths).is_ok());
+    let wrong = PretrainedPaths { clip: Some(c2.to_str().unwrap().into()), ..paths.clone() };
+    let e = format!("{:#}", SightModel::load(&ck3, &wrong).err().unwrap());
+    assert!(e.contains("was trained with"), "{e}");
+    let _ = VarMap::new();
+}
+
+#[test]
+fn a_fresh_denoiser_predicts_zero_and_has_the_documented_shapes() {
+    use sight::denoiser::{Conditions, Denoiser, DenoiserConfig};
+    let vm = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+    let cfg = DenoiserConfig { latent: 32, layers: 2, heads: 4, ff: 64, time_embed: 64, text_latent: 16, text_layers: 1, max_frames: 20, cond_drop: 0.1 };
+    let d = Denoiser::new(&cfg, 27, 8, 12, vb).unwrap();
+    let dev = Device::Cpu;
+    let c = Conditions {
+        text: Tensor::rand(0f32, 1f32, (3, 4, 8), &dev).unwrap(),
+        text_mask: Tensor::new(&[[1f32, 1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]], &dev).unwrap(),
+        image: Tensor::rand(0f32, 1f32, (3, 12), &dev).unwrap(),
+        image_mask: Tensor::new(&[1f32, 0.0, 1.0], &dev).unwrap(),
+    };
+    let x = Tensor::rand(-1f32, 1f32, (3, 20, 27), &dev).unwrap();
+    let t = Tensor::new(&[0f32, 10.0, 999.0], &dev).unwrap();
+    let y = d.forward(&x, &t, &c, &Tensor::ones((3, 20), DType::F32, &dev).unwrap()).unwrap();
+    assert_eq!(y.dims(), &[3, 20, 27]);
+    assert_eq!(y.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap(), 0.0, "zero-initialised output layer");
+    assert!(d.macs(27, 20, 5) > 0);
+    let too_long = Tensor::rand(-1f32, 1f32, (3, 21, 27), &dev).unwrap();
+    assert!(d.forward(&too_long, &t, &c, &Tensor::ones((3, 21), DType::F32, &dev).unwrap()).is_err());
+}
