@@ -7,7 +7,7 @@ use sight::data::format::{Dataset, Split};
 use sight::geometry::inside::Solid;
 use sight::geometry::mesh::Mesh;
 use sight::hand::builtin::builtin;
-use sight::motion::{BETAS, HAND_JOINTS, Side};
+use sight::motion::Side;
 use std::collections::{HashMap, HashSet};
 use std::path::Path;
 
@@ -48,31 +48,12 @@ fn same_seed_same_dataset_other_seed_other_dataset() {
 
 /// Posed hand vertices of every `step`-th frame of a sequence, in the camera frame.
 fn hand_vertices(ds: &Dataset, seq: &sight::data::format::SequenceInfo, step: usize) -> Vec<(usize, Vec<nalgebra::Vector3<f64>>)> {
-    use candle_core::{Device, Tensor};
     let m = ds.load_motion(seq).unwrap();
     let mut out = Vec::new();
     for h in &m.hands {
         let model = builtin(h.side);
         let frames: Vec<usize> = (0..m.frames()).step_by(step).collect();
-        let mut rot = Vec::new();
-        let mut trans = Vec::new();
-        let betas = Tensor::from_slice(&h.betas, (1, BETAS), &Device::Cpu).unwrap();
-        let j0: Vec<f64> = model.rest_joints(&betas).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-        for &f in &frames {
-            for r in &h.rotations[f] {
-                rot.extend(r.matrix().transpose().iter().copied());
-            }
-            trans.extend((0..3).map(|k| h.wrist[f][k] - j0[k]));
-        }
-        let b = frames.len();
-        let o = model
-            .forward(
-                &Tensor::from_vec(rot, (b, HAND_JOINTS, 3, 3), &Device::Cpu).unwrap(),
-                &betas.repeat((b, 1)).unwrap(),
-                &Tensor::from_vec(trans, (b, 3), &Device::Cpu).unwrap(),
-            )
-            .unwrap();
-        let v: Vec<f64> = o.vertices.flatten_all().unwrap().to_vec1().unwrap();
+        let v: Vec<f64> = model.forward_track(h, Some(&frames)).unwrap().vertices.flatten_all().unwrap().to_vec1().unwrap();
         let nv = model.num_vertices();
         for (i, &f) in frames.iter().enumerate() {
             out.push((f, (0..nv).map(|k| nalgebra::Vector3::new(v[(i * nv + k) * 3], v[(i * nv + k) * 3 + 1], v[(i * nv + k) * 3 + 2])).collect()));

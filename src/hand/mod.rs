@@ -247,6 +247,28 @@ impl HandModel {
     }
 }
 
+impl HandModel {
+    /// Poses the hand along a [`crate::motion::HandTrack`] (rotations, wrist positions, betas) at
+    /// the given frames (all when None), in f64; the output is in the track's frame.
+    pub fn forward_track(&self, h: &crate::motion::HandTrack, frames: Option<&[usize]>) -> Result<HandOutput> {
+        let all: Vec<usize> = (0..h.wrist.len()).collect();
+        let frames = frames.unwrap_or(&all);
+        let m = self.to(DType::F64, &Device::Cpu)?;
+        let b = frames.len();
+        let betas = Tensor::from_slice(&h.betas, (1, BETAS), &Device::Cpu)?;
+        let j0: Vec<f64> = m.rest_joints(&betas)?.flatten_all()?.to_vec1()?;
+        let mut rot = Vec::with_capacity(b * HAND_JOINTS * 9);
+        let mut trans = Vec::with_capacity(b * 3);
+        for &f in frames {
+            for r in &h.rotations[f] {
+                rot.extend(r.matrix().transpose().iter().copied()); // row-major
+            }
+            trans.extend((0..3).map(|k| h.wrist[f][k] - j0[k]));
+        }
+        m.forward(&Tensor::from_vec(rot, (b, HAND_JOINTS, 3, 3), &Device::Cpu)?, &betas.repeat((b, 1))?, &Tensor::from_vec(trans, (b, 3), &Device::Cpu)?)
+    }
+}
+
 /// Loads the hand model a user configured: MANO from `mano` when given, else the built-in hand.
 pub fn load_hand(mano: Option<&std::path::Path>, side: Side) -> anyhow::Result<HandModel> {
     match mano {

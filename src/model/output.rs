@@ -13,9 +13,8 @@
 
 use crate::hand::HandModel;
 use crate::motion::rotation::quat_xyzw;
-use crate::motion::{BETAS, HAND_JOINTS, Motion, Side};
+use crate::motion::{BETAS, Motion, Side};
 use anyhow::Result;
-use candle_core::{DType, Device, Tensor};
 use nalgebra::{Isometry3, UnitQuaternion};
 use serde::Serialize;
 
@@ -99,16 +98,9 @@ pub struct TrajectoriesJson {
 pub fn hand_joints(m: &Motion, right: &HandModel, left: &HandModel) -> Result<Vec<Vec<Vec<[f64; 3]>>>> {
     let mut out = Vec::new();
     for h in &m.hands {
-        let model = if h.side == Side::Right { right } else { left }.to(DType::F64, &Device::Cpu)?;
-        let f = h.wrist.len();
-        let betas = Tensor::from_slice(&h.betas, (1, BETAS), &Device::Cpu)?;
-        let j0: Vec<f64> = model.rest_joints(&betas)?.flatten_all()?.to_vec1()?;
-        let rot: Vec<f64> = h.rotations.iter().flat_map(|rs| rs.iter().flat_map(|r| r.matrix().transpose().iter().copied().collect::<Vec<_>>())).collect();
-        let j0 = &j0;
-        let trans: Vec<f64> = h.wrist.iter().flat_map(|w| (0..3).map(move |k| w[k] - j0[k])).collect();
-        let o = model.forward(&Tensor::from_vec(rot, (f, HAND_JOINTS, 3, 3), &Device::Cpu)?, &betas.repeat((f, 1))?, &Tensor::from_vec(trans, (f, 3), &Device::Cpu)?)?;
-        let v: Vec<f64> = o.joints.flatten_all()?.to_vec1()?;
-        out.push((0..f).map(|fr| (0..21).map(|j| [v[(fr * 21 + j) * 3], v[(fr * 21 + j) * 3 + 1], v[(fr * 21 + j) * 3 + 2]]).collect()).collect());
+        let model = if h.side == Side::Right { right } else { left };
+        let v: Vec<f64> = model.forward_track(h, None)?.joints.flatten_all()?.to_vec1()?;
+        out.push(v.chunks_exact(21 * 3).map(|fr| fr.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()).collect());
     }
     Ok(out)
 }

@@ -4,24 +4,17 @@
 use super::{Camera, Drawable, Intrinsics, Look, render};
 use crate::geometry::mesh::Mesh;
 use crate::hand::HandModel;
-use crate::motion::{BETAS, HAND_JOINTS, Motion, Side};
+use crate::motion::{Motion, Side};
 use anyhow::Result;
-use candle_core::{DType, Device, Tensor};
 use image::RgbImage;
 use nalgebra::{Isometry3, Vector3};
 
-/// Posed vertices of every hand in `motion` at frame `f`, with the motion's own frame.
+/// Posed meshes of every hand in `motion` at frame `f`, in the motion's own frame.
 pub fn hand_meshes(motion: &Motion, f: usize, right: &HandModel, left: &HandModel) -> Result<Vec<(Side, Mesh)>> {
     let mut out = Vec::new();
     for h in &motion.hands {
         let model = if h.side == Side::Right { right } else { left };
-        let m = model.to(DType::F64, &Device::Cpu)?;
-        let betas = Tensor::from_slice(&h.betas, (1, BETAS), &Device::Cpu)?;
-        let j0: Vec<f64> = m.rest_joints(&betas)?.flatten_all()?.to_vec1()?;
-        let rot: Vec<f64> = h.rotations[f].iter().flat_map(|r| r.matrix().transpose().iter().copied().collect::<Vec<_>>()).collect();
-        let trans: Vec<f64> = (0..3).map(|k| h.wrist[f][k] - j0[k]).collect();
-        let o = m.forward(&Tensor::from_vec(rot, (1, HAND_JOINTS, 3, 3), &Device::Cpu)?, &betas, &Tensor::from_vec(trans, (1, 3), &Device::Cpu)?)?;
-        let v: Vec<f64> = o.vertices.flatten_all()?.to_vec1()?;
+        let v: Vec<f64> = model.forward_track(h, Some(&[f]))?.vertices.flatten_all()?.to_vec1()?;
         let vertices = v.chunks_exact(3).map(|c| Vector3::new(c[0], c[1], c[2])).collect();
         out.push((h.side, Mesh { vertices, faces: model.faces.clone(), components: model.components.clone() }));
     }

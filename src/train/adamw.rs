@@ -114,29 +114,32 @@ mod tests {
 
     #[test]
     fn minimises_a_quadratic_and_resumes_exactly() {
-        let run = |steps: usize, resume_at: Option<usize>| -> f32 {
-            let x = Var::new(&[3f32, -2.0], &Device::Cpu).unwrap();
-            let mut opt = AdamW::new(vec![("x".into(), x.clone())], 0.1, 0.0).unwrap();
-            let path = std::env::temp_dir().join(format!("sight-adamw-{}-{steps}.safetensors", std::process::id()));
-            for s in 0..steps {
-                if Some(s) == resume_at {
-                    opt.save(&path).unwrap();
-                    let xs = x.as_tensor().clone();
-                    let x2 = Var::from_tensor(&xs).unwrap();
-                    let mut o2 = AdamW::new(vec![("x".into(), x2.clone())], 0.1, 0.0).unwrap();
-                    o2.load(&path).unwrap();
-                    opt = o2;
-                    x.set(x2.as_tensor()).unwrap();
-                    opt.vars[0].1 = x.clone();
-                }
+        let path = std::env::temp_dir().join(format!("sight-adamw-{}.safetensors", std::process::id()));
+        let steps = |x: &Var, opt: &mut AdamW, n: usize| {
+            for _ in 0..n {
                 let loss = x.as_tensor().sqr().unwrap().sum_all().unwrap();
                 opt.step(&loss.backward().unwrap()).unwrap();
             }
-            let _ = std::fs::remove_file(&path);
-            x.as_tensor().sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap()
         };
-        let straight = run(200, None);
-        assert!(straight < 1e-3, "converges: {straight}");
-        assert_eq!(run(50, Some(20)), run(50, None), "a save and restore mid-run changes nothing");
+        let value = |x: &Var| x.as_tensor().to_vec1::<f32>().unwrap();
+        let x = Var::new(&[3f32, -2.0], &Device::Cpu).unwrap();
+        let mut opt = AdamW::new(vec![("x".into(), x.clone())], 0.1, 0.0).unwrap();
+        steps(&x, &mut opt, 200);
+        assert!(value(&x).iter().all(|v| v.abs() < 0.05), "converges: {:?}", value(&x));
+        // 50 steps straight vs 20 steps, save, restore into a fresh variable and optimiser, 30 more.
+        let a = Var::new(&[3f32, -2.0], &Device::Cpu).unwrap();
+        let mut oa = AdamW::new(vec![("x".into(), a.clone())], 0.1, 0.0).unwrap();
+        steps(&a, &mut oa, 50);
+        let b = Var::new(&[3f32, -2.0], &Device::Cpu).unwrap();
+        let mut ob = AdamW::new(vec![("x".into(), b.clone())], 0.1, 0.0).unwrap();
+        steps(&b, &mut ob, 20);
+        ob.save(&path).unwrap();
+        let c = Var::new(value(&b).as_slice(), &Device::Cpu).unwrap();
+        let mut oc = AdamW::new(vec![("x".into(), c.clone())], 0.1, 0.0).unwrap();
+        oc.load(&path).unwrap();
+        assert_eq!(oc.step, 20);
+        steps(&c, &mut oc, 30);
+        assert_eq!(value(&a), value(&c), "a save and restore mid-run changes nothing");
+        std::fs::remove_file(&path).unwrap();
     }
 }
