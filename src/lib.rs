@@ -13,6 +13,7 @@ pub mod diffusion;
 pub mod encode;
 pub mod eval;
 pub mod geometry;
+pub mod guidance;
 pub mod hand;
 pub mod model;
 pub mod motion;

@@ -1,3 +1,4 @@
 //! Evaluation: task statistics of generated motions against ground truth ([`tasks`]).
 
+pub mod geometry;
 pub mod tasks;

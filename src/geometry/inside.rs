@@ -65,7 +65,22 @@ impl Solid {
     /// Distance from `p` to the nearest surface point of any part, metres (0 inside a part).
     pub fn distance(&self, p: &Vector3<f64>) -> f64 {
         let q = v(p);
-        self.parts.iter().map(|m| m.distance_to_local_point(q, true) as f64).fold(f64::INFINITY, f64::min)
+        let mut best = f64::INFINITY;
+        for m in &self.parts {
+            // parry's solid flag does not zero the distance inside a TriMesh: test inside first.
+            let pr = m.project_local_point(q, false);
+            if pr.is_inside {
+                return 0.0;
+            }
+            best = best.min((pr.point - q).length() as f64);
+        }
+        best
+    }
+
+    /// Signed distance: negative [`Solid::depth`] inside, [`Solid::distance`] outside.
+    pub fn signed_distance(&self, p: &Vector3<f64>) -> f64 {
+        let d = self.depth(p);
+        if d > 0.0 { -d } else { self.distance(p) }
     }
 }
 
@@ -85,5 +100,7 @@ mod tests {
         assert!((d - 0.01).abs() < 2e-3, "depth {d}");
         assert_eq!(s.depth(&Vector3::new(0.0, 0.0, 0.2)), 0.0);
         assert!((s.distance(&Vector3::new(0.0, 0.0, 0.1)) - 0.05).abs() < 2e-3);
+        assert_eq!(s.distance(&Vector3::new(0.0, 0.0, 0.04)), 0.0, "inside is distance 0");
+        assert!((s.signed_distance(&Vector3::new(0.0, 0.0, 0.04)) + 0.01).abs() < 2e-3);
     }
 }

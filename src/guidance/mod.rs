@@ -1,0 +1,3 @@
+//! Penetration guidance: the signed-distance grid fast path ([`sdf`]).
+
+pub mod sdf;
