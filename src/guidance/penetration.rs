@@ -1,0 +1,192 @@
+//! The paper's penetration loss and the guidance that lowers it while sampling:
+//!
+//! `L_pen = sum_frames sum_{v in hand vertices inside the object} min_{p in object vertices} |v - p|^2`
+//!
+//! The gradient flows from the hand vertices through the hand model (built-in or MANO) and the
+//! decoding of the sample (6D rotations, the object pose relative to the wrist) back to the
+//! model's prediction x0_hat. Inside tests and nearest vertices come from each part's
+//! [`SdfGrid`](super::sdf::SdfGrid) and are constants of the step (as the paper's min is).
+
+use super::sdf::SdfGrid;
+use crate::diffusion::sampler::Guidance;
+use crate::hand::HandModel;
+use crate::motion::normalize::NormStats;
+use crate::motion::pack::{Layout, SLOT};
+use crate::motion::rotation::rot6d_to_matrix;
+use crate::motion::{BETAS, HAND_JOINTS, Side};
+use candle_core::{DType, Result, Tensor, Var};
+use nalgebra::Vector3;
+
+/// `L_pen` of points `(N, 3)` given in a part's frame, and the inside mask and nearest vertices it
+/// used: points whose grid distance is negative contribute their squared distance to the nearest
+/// mesh vertex. Differentiable in `points`.
+pub fn penetration_loss(points: &Tensor, grid: &SdfGrid) -> Result<(Tensor, usize)> {
+    let n = points.dim(0)?;
+    let p: Vec<f32> = points.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+    let mut mask = vec![0f32; n];
+    let mut near = vec![0f32; n * 3];
+    let mut inside = 0;
+    for i in 0..n {
+        let v = Vector3::new(p[i * 3] as f64, p[i * 3 + 1] as f64, p[i * 3 + 2] as f64);
+        if grid.signed_distance(&v) < 0.0 {
+            if let Some(q) = grid.nearest_vertex(&v) {
+                mask[i] = 1.0;
+                near[i * 3..i * 3 + 3].copy_from_slice(&[q.x as f32, q.y as f32, q.z as f32]);
+                inside += 1;
+            }
+        }
+    }
+    let dev = points.device();
+    let mask = Tensor::from_vec(mask, (n, 1), dev)?.to_dtype(points.dtype())?;
+    let near = Tensor::from_vec(near, (n, 3), dev)?.to_dtype(points.dtype())?;
+    Ok(((points - near)?.sqr()?.broadcast_mul(&mask)?.sum_all()?, inside))
+}
+
+/// Penetration guidance for samples of a model with the given layout and statistics.
+pub struct PenetrationGuidance {
+    /// Standardisation of the motion features.
+    pub stats: NormStats,
+    /// Slot layout.
+    pub layout: Layout,
+    /// The right hand's model (f32).
+    pub hand: HandModel,
+    /// Shape coefficients of the generated hand.
+    pub betas: [f64; BETAS],
+    /// One grid per object part (base, moving part), in part frames.
+    pub grids: Vec<SdfGrid>,
+    /// Guidance scale (the paper: 7).
+    pub scale: f64,
+    /// Fraction of the denoising steps before guidance starts (the paper: 100 of 1000).
+    pub start: f64,
+}
+
+impl PenetrationGuidance {
+    /// `L_pen` summed over samples and frames of standardised motions `x` `(K, F, feats)`, with the
+    /// number of penetrating hand vertices. Differentiable in `x`.
+    pub fn loss(&self, x: &Tensor) -> Result<(Tensor, usize)> {
+        let (k, f, _) = x.dims3()?;
+        let kf = k * f;
+        let j = self.layout.joints();
+        let raw = self.stats.invert_tensor(x)?.reshape((kf, j, SLOT))?;
+        let hs = self.layout.hand_slot(Side::Right).ok_or_else(|| candle_core::Error::Msg("layout has no right hand".into()))?;
+        let hand = raw.narrow(1, hs, HAND_JOINTS)?;
+        let rot = rot6d_to_matrix(&hand.narrow(2, 0, 6)?.contiguous()?)?; // (KF, 16, 3, 3)
+        let wrist = raw.narrow(1, hs, 1)?.narrow(2, 6, 3)?.squeeze(1)?; // (KF, 3)
+        let dev = x.device();
+        let betas = Tensor::from_vec(self.betas.map(|b| b as f32).to_vec(), (1, BETAS), dev)?;
+        let j0 = self.hand.rest_joints(&betas)?.narrow(1, 0, 1)?.squeeze(1)?; // (1, 3)
+        let out = self.hand.forward(&rot, &betas.repeat((kf, 1))?, &wrist.broadcast_sub(&j0)?)?;
+        let verts = out.vertices; // (KF, V, 3)
+        let r_w = rot.narrow(1, 0, 1)?.squeeze(1)?; // global wrist rotation (KF, 3, 3)
+        let mut total = Tensor::zeros((), x.dtype(), dev)?;
+        let mut inside = 0;
+        for (p, grid) in self.grids.iter().enumerate() {
+            let Some(s) = self.layout.part_slot(p) else { break };
+            let slot = raw.narrow(1, s, 1)?.squeeze(1)?; // (KF, 9)
+            let r_rel = rot6d_to_matrix(&slot.narrow(1, 0, 6)?.contiguous()?)?;
+            let t_rel = slot.narrow(1, 6, 3)?;
+            // The part's pose in the wrist frame: R = R_w R_rel, t = R_w t_rel + wrist.
+            let r_o = r_w.matmul(&r_rel)?;
+            let t_o = (r_w.matmul(&t_rel.unsqueeze(2)?)?.squeeze(2)? + &wrist)?;
+            // Hand vertices in the part's frame: (v - t) R (row vectors).
+            let local = verts.broadcast_sub(&t_o.unsqueeze(1)?)?.matmul(&r_o)?;
+            let nv = local.dim(1)?;
+            let (l, n) = penetration_loss(&local.reshape((kf * nv, 3))?, grid)?;
+            total = (total + l)?;
+            inside += n;
+        }
+        Ok((total, inside))
+    }
+}
+
+impl Guidance for PenetrationGuidance {
+    fn gradient(&self, x0_hat: &Tensor, step: usize, total: usize, _t: usize) -> Result<Option<Tensor>> {
+        if (step as f64) < self.start * total as f64 || self.grids.is_empty() {
+            return Ok(None);
+        }
+        let v = Var::from_tensor(&x0_hat.detach())?;
+        let (loss, inside) = self.loss(v.as_tensor())?;
+        if inside == 0 {
+            return Ok(None);
+        }
+        let g = loss.backward()?;
+        match g.get(v.as_tensor()) {
+            Some(grad) => Ok(Some((grad * self.scale)?)),
+            None => Ok(None),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::tube::slab;
+    use crate::motion::pack::Layout;
+    use candle_core::Device;
+
+    fn cube() -> crate::geometry::mesh::Mesh {
+        // 10 cm cube centred at the origin (its ends along x are rounded caps).
+        slab(Vector3::new(-0.05, 0.0, 0.0), Vector3::new(0.05, 0.0, 0.0), 0.05, 0.05, Vector3::z(), 4)
+    }
+
+    #[test]
+    fn loss_and_gradient_of_a_point_inside_a_cube() {
+        let mesh = cube();
+        let grid = SdfGrid::build(&mesh, 0.002, 0.01).unwrap();
+        // A grid point 1 cm below the top face, and one outside.
+        let p_in = grid.origin + Vector3::new(30.0, 30.0, 35.0) * grid.cell;
+        assert!(grid.signed_distance(&p_in) < 0.0);
+        let p_out = Vector3::new(0.0, 0.0, 0.2);
+        let pts = Var::from_tensor(&Tensor::new(&[[p_in.x as f32, p_in.y as f32, p_in.z as f32], [p_out.x as f32, p_out.y as f32, p_out.z as f32]], &Device::Cpu).unwrap()).unwrap();
+        let (l, inside) = penetration_loss(pts.as_tensor(), &grid).unwrap();
+        assert_eq!(inside, 1);
+        let q = grid.nearest_vertex(&p_in).unwrap();
+        let expect = (p_in - q).norm_squared();
+        assert!((l.to_scalar::<f32>().unwrap() as f64 - expect).abs() < 1e-7, "L = |v - nearest vertex|^2");
+        let best = mesh.vertices.iter().map(|v| (v - p_in).norm()).fold(f64::INFINITY, f64::min);
+        assert!((p_in - q).norm() <= best + 1e-12, "the grid point's nearest vertex is the true nearest");
+        let g: Vec<Vec<f32>> = l.backward().unwrap().get(pts.as_tensor()).unwrap().to_vec2().unwrap();
+        for k in 0..3 {
+            assert!((g[0][k] as f64 - 2.0 * (p_in[k] - q[k])).abs() < 1e-5, "dL/dv = 2 (v - p)");
+            assert_eq!(g[1][k], 0.0, "outside points do not pull");
+        }
+    }
+
+    #[test]
+    fn guidance_steps_push_a_penetrating_hand_out() {
+        let layout = Layout::full();
+        let feats = layout.features();
+        let stats = NormStats { mean: vec![0.0; feats], std: vec![1.0; feats] };
+        let hand = crate::hand::builtin::builtin(Side::Right).to(DType::F32, &Device::Cpu).unwrap();
+        let g = PenetrationGuidance { stats, layout: layout.clone(), hand, betas: [0.0; BETAS], grids: vec![SdfGrid::build(&cube(), 0.004, 0.02).unwrap()], scale: 1.0, start: 0.0 };
+        // Two frames: every rotation the identity, wrist at the origin; the cube 6 cm along the
+        // palm direction (+y) and 5 cm toward the fingers, so the palm sinks about 1.5 cm into it.
+        let mut x = vec![0f32; 2 * feats];
+        for f in 0..2 {
+            for s in 0..layout.joints() {
+                let o = f * feats + s * SLOT;
+                x[o] = 1.0;
+                x[o + 4] = 1.0;
+            }
+            let o = f * feats + layout.part_slot(0).unwrap() * SLOT;
+            x[o + 6] = 0.05;
+            x[o + 7] = 0.063;
+        }
+        let mut x = Tensor::from_vec(x, (1, 2, feats), &Device::Cpu).unwrap();
+        let (l0, n0) = g.loss(&x).unwrap();
+        assert!(n0 > 20, "the hand starts inside the cube ({n0} vertices)");
+        for _ in 0..150 {
+            if let Some(grad) = g.gradient(&x, 1, 1, 0).unwrap() {
+                x = (x - (grad * 0.002).unwrap()).unwrap();
+            }
+        }
+        let (l1, n1) = g.loss(&x).unwrap();
+        let (a, b) = (l0.to_scalar::<f32>().unwrap(), l1.to_scalar::<f32>().unwrap());
+        eprintln!("L_pen {a} -> {b}, inside {n0} -> {n1}");
+        assert!(n1 * 5 < n0, "{n0} -> {n1} vertices inside");
+        assert!(b < a * 0.1, "L_pen {a} -> {b}");
+        // Before the start fraction, no gradient.
+        let late = PenetrationGuidance { start: 0.5, ..g };
+        assert!(late.gradient(&x, 0, 10, 0).unwrap().is_none());
+    }
+}
