@@ -18,6 +18,7 @@ pub mod hand;
 pub mod model;
 pub mod motion;
 pub mod render;
+pub mod retrieval;
 pub mod train;
 pub mod util;
 pub mod vision;

@@ -36,11 +36,68 @@ pub enum EvalCommand {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// ID / IV / CR with no guidance and with guidance on the retrieved, a random and the true mesh.
+    Guidance(GuidanceArgs),
+}
+
+/// Arguments of `sight eval guidance`.
+#[derive(clap::Args, Debug)]
+pub struct GuidanceArgs {
+    /// Checkpoint directory.
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Dataset directory (its test split is evaluated).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Retrieval database.
+    #[arg(long)]
+    pub db: PathBuf,
+    /// Sequences per task.
+    #[arg(long, default_value_t = 4)]
+    pub per_task: usize,
+    /// DDIM steps (0: DDPM over all steps).
+    #[arg(long, default_value_t = 50)]
+    pub steps: usize,
+    /// Guidance scale.
+    #[arg(long, default_value_t = 7.0)]
+    pub scale: f64,
+    /// Fraction of the denoising steps before guidance starts.
+    #[arg(long, default_value_t = 0.1)]
+    pub start: f64,
+    /// Apply the gradient to the predicted x0 instead of the posterior mean.
+    #[arg(long)]
+    pub on_x0: bool,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Also write the table to this Markdown file.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+fn run_guidance(a: &GuidanceArgs) -> Result<()> {
+    let model = SightModel::load(&a.checkpoint, &PretrainedPaths::default())?;
+    let ds = Dataset::open(&a.data)?;
+    let db = crate::retrieval::Database::open(&a.db)?;
+    db.require_model(&model)?;
+    let mut settings = if a.steps == 0 { super::sample::settings("ddpm", 0, 0.0, a.seed)? } else { super::sample::settings("ddim", a.steps, 0.0, a.seed)? };
+    if a.on_x0 {
+        settings.target = crate::diffusion::sampler::GuidanceTarget::PredictedX0;
+    }
+    let cfg = crate::eval::guidance::AblationConfig { per_task: a.per_task, settings, scale: a.scale, start: a.start, voxel: 0.005 };
+    let res = crate::eval::guidance::run(&model, &ds, &db, &cfg)?;
+    let text = crate::eval::guidance::markdown(&res);
+    print!("{text}");
+    if let Some(p) = &a.out {
+        crate::util::write_atomic(p, text.as_bytes())?;
+    }
+    Ok(())
 }
 
 /// Runs `sight eval`.
 pub fn run(c: &EvalCommand) -> Result<()> {
     match c {
+        EvalCommand::Guidance(a) => run_guidance(a),
         EvalCommand::Tasks { checkpoint, data, split, per_task, sampler, steps, seed, out } => {
             let split = match split.as_str() {
                 "test" => Split::Test,

@@ -1,6 +1,7 @@
 //! The `sight` command line: one subcommand per job, each in its own file.
 
 mod data;
+mod db;
 mod eval;
 mod hand;
 mod sample;
@@ -33,6 +34,9 @@ pub enum Command {
     Train(train::TrainArgs),
     /// Generate hand-object trajectories for one image and task.
     Sample(sample::SampleArgs),
+    /// Build or query the mesh retrieval database.
+    #[command(subcommand)]
+    Db(db::DbCommand),
     /// Evaluate a checkpoint on a dataset.
     #[command(subcommand)]
     Eval(eval::EvalCommand),
@@ -51,6 +55,7 @@ pub fn main() -> ExitCode {
         Command::Train(a) => train::run(&a),
         Command::Sample(a) => sample::run(&a),
         Command::Eval(c) => eval::run(&c),
+        Command::Db(c) => db::run(&c),
         Command::Demo => Err(anyhow::anyhow!(
             "`sight demo` is not yet available: it needs the ROS 2 node and the embedded model, which have not landed yet"
         )),

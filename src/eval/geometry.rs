@@ -101,14 +101,17 @@ pub fn sequence(hands: &[Vec<Mesh>], poses: &[Vec<Isometry3<f64>>], obj: &Object
     r.contact = if hands.is_empty() { 0.0 } else { contact_sum / hands.len() as f64 };
     if r.max_depth > 0.0 {
         let f = r.max_frame;
-        let solids: Vec<Solid> = hands[f].iter().map(|h| Solid::new(h).map_err(|e| anyhow!("hand mesh: {e}"))).collect::<Result<_>>()?;
+        // Posed hands fold at flexed joints, which breaks pseudo-normal inside tests; the winding
+        // number stays right for such self-intersecting surfaces.
+        let bounds: Vec<(V3, V3)> = hands[f].iter().map(|h| h.bounds()).collect();
         let mut count = 0usize;
         for (p, part) in obj.parts.iter().enumerate() {
             for v in &part.voxels {
                 let w = poses[p][f].transform_point(&Point3::from(*v)).coords;
-                if solids.iter().any(|s| s.contains(&w)) {
-                    count += 1;
-                }
+                let inside = hands[f].iter().zip(&bounds).any(|(h, (lo, hi))| {
+                    (0..3).all(|k| w[k] >= lo[k] && w[k] <= hi[k]) && crate::geometry::inside::winding_number(h, &w) > 0.5
+                });
+                count += inside as usize;
             }
         }
         r.volume = count as f64 * voxel.powi(3);

@@ -84,6 +84,23 @@ impl Solid {
     }
 }
 
+/// The generalised winding number of a closed mesh around `p` (Jacobson et al. 2013): about 1
+/// inside, 0 outside, robust to folds and overlapping parts (it sums over all faces).
+pub fn winding_number(mesh: &Mesh, p: &Vector3<f64>) -> f64 {
+    let mut total = 0.0;
+    for f in &mesh.faces {
+        let a = mesh.vertices[f[0] as usize] - p;
+        let b = mesh.vertices[f[1] as usize] - p;
+        let c = mesh.vertices[f[2] as usize] - p;
+        let (la, lb, lc) = (a.norm(), b.norm(), c.norm());
+        // Van Oosterom and Strackee's solid angle of a triangle.
+        let num = a.dot(&b.cross(&c));
+        let den = la * lb * lc + a.dot(&b) * lc + b.dot(&c) * la + c.dot(&a) * lb;
+        total += 2.0 * num.atan2(den);
+    }
+    total / (4.0 * std::f64::consts::PI)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -102,5 +119,7 @@ mod tests {
         assert!((s.distance(&Vector3::new(0.0, 0.0, 0.1)) - 0.05).abs() < 2e-3);
         assert_eq!(s.distance(&Vector3::new(0.0, 0.0, 0.04)), 0.0, "inside is distance 0");
         assert!((s.signed_distance(&Vector3::new(0.0, 0.0, 0.04)) + 0.01).abs() < 2e-3);
+        assert!((winding_number(&m, &Vector3::zeros()) - 1.0).abs() < 1e-9);
+        assert!(winding_number(&m, &Vector3::new(0.0, 0.2, 0.0)).abs() < 1e-9);
     }
 }

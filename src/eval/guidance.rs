@@ -1,0 +1,207 @@
+//! The guidance ablation (the paper's Table 4): ID / IV / CR of samples generated with no guidance
+//! and with penetration guidance on the retrieved mesh, a random mesh of the same category, and the
+//! ground-truth mesh. The metrics always use the ground-truth mesh, posed by the generated object
+//! trajectory, with exact geometry.
+
+use super::geometry::{GeometryMetrics, ObjectGeometry, SequenceGeometry, aggregate, sequence};
+use crate::data::format::{Dataset, SequenceInfo, Split};
+use crate::diffusion::sampler::{Guidance, SampleSettings};
+use crate::geometry::mesh::Mesh;
+use crate::guidance::penetration::PenetrationGuidance;
+use crate::guidance::sdf::SdfGrid;
+use crate::hand::HandModel;
+use crate::model::SightModel;
+use crate::model::infer::Request;
+use crate::motion::{Motion, Side};
+use crate::retrieval::Database;
+use crate::train::data::crop_centre;
+use anyhow::Result;
+use candle_core::{DType, Device};
+use rand::{Rng, SeedableRng};
+use std::collections::{BTreeMap, HashMap};
+
+/// Which mesh guides the sampler.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum MeshSource {
+    /// No guidance.
+    None,
+    /// The mesh the database retrieves for the image and task.
+    Retrieved,
+    /// A random database mesh of the ground truth's category.
+    Random,
+    /// The ground-truth mesh.
+    Truth,
+}
+
+impl MeshSource {
+    /// All four, in table order.
+    pub const ALL: [MeshSource; 4] = [MeshSource::None, MeshSource::Random, MeshSource::Retrieved, MeshSource::Truth];
+
+    /// Row label.
+    pub fn label(self) -> &'static str {
+        match self {
+            MeshSource::None => "no guidance",
+            MeshSource::Retrieved => "retrieved mesh",
+            MeshSource::Random => "random mesh of the category",
+            MeshSource::Truth => "ground-truth mesh",
+        }
+    }
+}
+
+/// Settings of the ablation.
+#[derive(Clone, Debug)]
+pub struct AblationConfig {
+    /// Sequences per task.
+    pub per_task: usize,
+    /// Sampler.
+    pub settings: SampleSettings,
+    /// Guidance scale.
+    pub scale: f64,
+    /// Fraction of steps before guidance starts.
+    pub start: f64,
+    /// IV voxel and CR distance, metres.
+    pub voxel: f64,
+}
+
+/// Results: per source the metrics, plus ground truth and retrieval accuracy.
+#[derive(Clone, Debug, Default)]
+pub struct Ablation {
+    /// Metrics per mesh source.
+    pub rows: BTreeMap<MeshSource, GeometryMetrics>,
+    /// Metrics of the ground-truth motions.
+    pub truth: GeometryMetrics,
+    /// Share of queries that retrieved the right category, and the right instance.
+    pub retrieval: (f64, f64),
+    /// Mean seconds per denoising step, unguided and guided.
+    pub step_seconds: (f64, f64),
+}
+
+/// Posed hand meshes of every frame of a motion.
+pub fn hand_meshes(m: &Motion, right: &HandModel, left: &HandModel) -> Result<Vec<Vec<Mesh>>> {
+    let f = m.frames();
+    let mut out = vec![Vec::new(); f];
+    for h in &m.hands {
+        let model = if h.side == Side::Right { right } else { left };
+        let v: Vec<f64> = model.forward_track(h, None)?.vertices.flatten_all()?.to_vec1()?;
+        let nv = model.num_vertices();
+        for (fr, frame) in out.iter_mut().enumerate() {
+            let vertices = (0..nv).map(|k| nalgebra::Vector3::new(v[(fr * nv + k) * 3], v[(fr * nv + k) * 3 + 1], v[(fr * nv + k) * 3 + 2])).collect();
+            frame.push(Mesh { vertices, faces: model.faces.clone(), components: model.components.clone() });
+        }
+    }
+    Ok(out)
+}
+
+fn metrics_of(m: &Motion, geom: &ObjectGeometry, right: &HandModel, left: &HandModel, voxel: f64) -> Result<SequenceGeometry> {
+    let hands = hand_meshes(m, right, left)?;
+    let poses = m.object.as_ref().map(|o| o.parts.clone()).unwrap_or_default();
+    sequence(&hands, &poses, geom, voxel, 0.005)
+}
+
+/// Runs the ablation on the test split.
+pub fn run(model: &SightModel, ds: &Dataset, db: &Database, cfg: &AblationConfig) -> Result<Ablation> {
+    let right = crate::hand::builtin::builtin(Side::Right);
+    let left = crate::hand::builtin::builtin(Side::Left);
+    let hand32 = right.to(DType::F32, &Device::Cpu)?;
+    let mut chosen: BTreeMap<String, Vec<&SequenceInfo>> = BTreeMap::new();
+    for s in ds.sequences(Some(Split::Test)) {
+        let v = chosen.entry(s.task.clone()).or_default();
+        if v.len() < cfg.per_task {
+            v.push(s);
+        }
+    }
+    let seqs: Vec<&SequenceInfo> = chosen.values().flatten().copied().collect();
+    let mut by_cat: HashMap<&str, Vec<&str>> = HashMap::new();
+    for (k, m) in &db.index.meshes {
+        by_cat.entry(m.category.as_str()).or_default().push(k.as_str());
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let pb = crate::util::progress((seqs.len() * MeshSource::ALL.len()) as u64, "ablation");
+    let mut per: BTreeMap<MeshSource, Vec<SequenceGeometry>> = BTreeMap::new();
+    let mut truth = Vec::new();
+    let (mut cat_ok, mut inst_ok) = (0usize, 0usize);
+    let (mut t_plain, mut n_plain, mut t_guided, mut n_guided) = (0.0, 0usize, 0.0, 0usize);
+    let mut gt_grids: HashMap<String, Vec<SdfGrid>> = HashMap::new();
+    for (i, s) in seqs.iter().enumerate() {
+        let gt_mesh = ds.load_mesh(&s.mesh)?;
+        let geom = ObjectGeometry::new(&gt_mesh.parts, cfg.voxel)?;
+        truth.push(metrics_of(&ds.load_motion(s)?, &geom, &right, &left, cfg.voxel)?);
+        let img = ds.load_image(s)?;
+        let wrist = crop_centre(s);
+        let hit = db.query_image(model, &img, wrist, &s.task)?;
+        cat_ok += (hit.entry.category == s.category) as usize;
+        inst_ok += (hit.entry.instance == s.instance) as usize;
+        for src in MeshSource::ALL {
+            let grids = match src {
+                MeshSource::None => None,
+                MeshSource::Retrieved => Some(db.grids(&hit.entry.instance)?),
+                MeshSource::Random => {
+                    let pool = by_cat.get(s.category.as_str()).cloned().unwrap_or_default();
+                    match pool.is_empty() {
+                        true => None,
+                        false => Some(db.grids(pool[rng.random_range(0..pool.len())])?),
+                    }
+                }
+                MeshSource::Truth => {
+                    if !gt_grids.contains_key(&s.mesh) {
+                        let g = gt_mesh.parts.iter().map(|p| SdfGrid::build(p, db.index.grid_cell, 0.02)).collect::<Result<Vec<_>>>()?;
+                        gt_grids.insert(s.mesh.clone(), g);
+                    }
+                    Some(gt_grids[&s.mesh].clone())
+                }
+            };
+            let guidance = grids.map(|grids| PenetrationGuidance {
+                stats: model.stats.clone(),
+                layout: model.cfg.layout.clone(),
+                hand: hand32.clone(),
+                betas: model.cfg.betas,
+                grids,
+                scale: cfg.scale,
+                start: cfg.start,
+            });
+            let mut req = Request::new(model, &img, Some(wrist), &s.task);
+            req.settings = SampleSettings { seed: cfg.settings.seed + i as u64, ..cfg.settings.clone() };
+            req.articulated = Some(s.articulated);
+            let start = std::time::Instant::now();
+            let mut steps = 0usize;
+            let m = model.generate(&req, guidance.as_ref().map(|g| g as &dyn Guidance), &mut |_, _| steps += 1)?;
+            let secs = start.elapsed().as_secs_f64();
+            if guidance.is_some() {
+                t_guided += secs;
+                n_guided += steps;
+            } else {
+                t_plain += secs;
+                n_plain += steps;
+            }
+            per.entry(src).or_default().push(metrics_of(&m[0], &geom, &right, &left, cfg.voxel)?);
+            pb.inc(1);
+        }
+    }
+    pb.finish_and_clear();
+    let n = seqs.len().max(1) as f64;
+    Ok(Ablation {
+        rows: per.iter().map(|(k, v)| (*k, aggregate(v))).collect(),
+        truth: aggregate(&truth),
+        retrieval: (cat_ok as f64 / n, inst_ok as f64 / n),
+        step_seconds: (t_plain / n_plain.max(1) as f64, t_guided / n_guided.max(1) as f64),
+    })
+}
+
+/// The ablation as a Markdown table.
+pub fn markdown(a: &Ablation) -> String {
+    let mut s = String::from("| guidance mesh | ID (cm) | IV (cm^3) | CR |\n|---|---|---|---|\n");
+    s += &format!("| ground-truth motion | {:.3} | {:.3} | {:.3} |\n", a.truth.id_cm, a.truth.iv_cm3, a.truth.cr);
+    for (k, m) in &a.rows {
+        s += &format!("| {} | {:.3} | {:.3} | {:.3} |\n", k.label(), m.id_cm, m.iv_cm3, m.cr);
+    }
+    s += &format!(
+        "\nretrieval: right category {:.0}%, right instance {:.0}% of {} queries; denoising step {:.1} ms unguided, {:.1} ms guided ({:.2}x)\n",
+        a.retrieval.0 * 100.0,
+        a.retrieval.1 * 100.0,
+        a.truth.n,
+        a.step_seconds.0 * 1e3,
+        a.step_seconds.1 * 1e3,
+        a.step_seconds.1 / a.step_seconds.0.max(1e-12)
+    );
+    s
+}
