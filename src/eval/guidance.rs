@@ -103,13 +103,7 @@ pub fn run(model: &SightModel, ds: &Dataset, db: &Database, cfg: &AblationConfig
     let right = crate::hand::builtin::builtin(Side::Right);
     let left = crate::hand::builtin::builtin(Side::Left);
     let hand32 = right.to(DType::F32, &Device::Cpu)?;
-    let mut chosen: BTreeMap<String, Vec<&SequenceInfo>> = BTreeMap::new();
-    for s in ds.sequences(Some(Split::Test)) {
-        let v = chosen.entry(s.task.clone()).or_default();
-        if v.len() < cfg.per_task {
-            v.push(s);
-        }
-    }
+    let chosen = super::pick_per_task(ds, Split::Test, cfg.per_task);
     let seqs: Vec<&SequenceInfo> = chosen.values().flatten().copied().collect();
     let mut by_cat: HashMap<&str, Vec<&str>> = HashMap::new();
     for (k, m) in &db.index.meshes {

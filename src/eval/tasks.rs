@@ -58,13 +58,7 @@ fn add(a: &mut TaskStats, b: &TaskStats, w: f64) {
 /// For up to `per_task` sequences of each task in `split`, samples one motion from the sequence's
 /// image and task and compares statistics with the ground truth. Reports progress per sequence.
 pub fn evaluate(model: &SightModel, ds: &Dataset, split: Split, per_task: usize, settings: &SampleSettings) -> Result<BTreeMap<String, TaskRow>> {
-    let mut chosen: BTreeMap<String, Vec<&crate::data::format::SequenceInfo>> = BTreeMap::new();
-    for s in ds.sequences(Some(split)) {
-        let v = chosen.entry(s.task.clone()).or_default();
-        if v.len() < per_task {
-            v.push(s);
-        }
-    }
+    let chosen = super::pick_per_task(ds, split, per_task);
     let total: usize = chosen.values().map(Vec::len).sum();
     let pb = crate::util::progress(total as u64, "eval tasks");
     let mut rows = BTreeMap::new();
