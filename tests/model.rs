@@ -239,3 +239,36 @@ fn a_fresh_denoiser_predicts_zero_and_has_the_documented_shapes() {
     let too_long = Tensor::rand(-1f32, 1f32, (3, 21, 27), &dev).unwrap();
     assert!(d.forward(&too_long, &t, &c, &Tensor::ones((3, 21), DType::F32, &dev).unwrap()).is_err());
 }
+
+#[test]
+fn training_with_frozen_clip_and_siglip_caches_their_features() {
+    let data = tiny_dataset("frozen");
+    let dir = data.parent().unwrap().to_path_buf();
+    let (clip, sig) = (dir.join("clip"), dir.join("siglip"));
+    write_tiny_clip(&clip, 0);
+    write_tiny_siglip(&sig);
+    let cfg = dir.join("frozen.json");
+    let write_cfg = |epochs: usize| {
+        let c = serde_json::json!({"denoiser": {"latent": 32, "layers": 1, "heads": 2, "ff": 64, "time_embed": 32, "text_latent": 16, "text_layers": 1, "max_frames": 16, "cond_drop": 0.1},
+            "epochs": epochs, "batch": 8, "crop": {"scale": 0.6, "size": 32}, "val_every": 1, "warmup": 0,
+            "clip": clip.to_str().unwrap(), "siglip": sig.to_str().unwrap()});
+        std::fs::write(&cfg, c.to_string()).unwrap();
+    };
+    write_cfg(1);
+    let ck = dir.join("ck");
+    let out = sight(&["train", "--data", data.to_str().unwrap(), "--out", ck.to_str().unwrap(), "--config", cfg.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let caches: Vec<_> = std::fs::read_dir(data.join("cache")).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(caches.len(), 1, "one feature cache for this encoder pair");
+    let before = std::fs::read(&caches[0]).unwrap();
+    write_cfg(2);
+    let out = sight(&["train", "--data", data.to_str().unwrap(), "--out", ck.to_str().unwrap(), "--config", cfg.to_str().unwrap(), "--resume"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(std::fs::read(&caches[0]).unwrap(), before, "the second run reads the cache and encodes nothing new");
+    let paths = PretrainedPaths { clip: Some(clip.to_str().unwrap().into()), siglip: Some(sig.to_str().unwrap().into()) };
+    let m = SightModel::load(&ck, &paths).unwrap();
+    assert_eq!(m.cfg.epoch, 2);
+    assert!(matches!(m.cfg.encoders.image, sight::encode::ImageSpec::Siglip { .. }));
+    // Without the encoders it was trained with, the checkpoint does not load.
+    assert!(SightModel::load(&ck, &PretrainedPaths::default()).is_err());
+}

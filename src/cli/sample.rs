@@ -15,8 +15,8 @@ pub const WRIST_FRAME: &str = "wrist frame: axes of the input camera's optical f
 /// Arguments of `sight sample`.
 #[derive(clap::Args, Debug)]
 pub struct SampleArgs {
-    /// Checkpoint directory (or its model.safetensors).
-    #[arg(long)]
+    /// Checkpoint directory (or its model.safetensors); default: the embedded model.
+    #[arg(long, default_value = "models/default")]
     pub checkpoint: PathBuf,
     /// Input image (PNG or JPEG).
     #[arg(long)]
@@ -48,6 +48,12 @@ pub struct SampleArgs {
     /// Generate both hands.
     #[arg(long)]
     pub two_hands: bool,
+    /// CLIP text model (directory or hub name) for a checkpoint trained with it.
+    #[arg(long)]
+    pub clip: Option<String>,
+    /// SigLIP vision model (directory or hub name) for a checkpoint trained with it.
+    #[arg(long)]
+    pub siglip: Option<String>,
     /// MANO right-hand file for the output joints (default: the built-in hand).
     #[arg(long)]
     pub mano: Option<PathBuf>,
@@ -87,7 +93,7 @@ pub fn settings(sampler: &str, steps: usize, eta: f64, seed: u64) -> Result<Samp
 
 /// Runs `sight sample`.
 pub fn run(a: &SampleArgs) -> Result<()> {
-    let model = SightModel::load(&a.checkpoint, &PretrainedPaths::default())?;
+    let model = SightModel::load(&a.checkpoint, &PretrainedPaths { clip: a.clip.clone(), siglip: a.siglip.clone() })?;
     let img = image::open(&a.image).with_context(|| format!("cannot decode image {}", a.image.display()))?.to_rgb8();
     let wrist = a.wrist.as_deref().map(parse_pair).transpose()?;
     let mut req = Request::new(&model, &img, wrist, &a.task);

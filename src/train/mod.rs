@@ -9,6 +9,7 @@ use crate::denoiser::{Conditions, DenoiserConfig};
 use crate::diffusion::DiffusionConfig;
 use crate::encode::{EncoderSpec, ImageSpec, TextSpec};
 use crate::encode::builtin::vocabulary;
+use crate::encode::cache::FeatureCache;
 use crate::model::{DataFingerprint, MODEL_FORMAT, MODEL_VERSION, ModelConfig, PretrainedPaths, SightModel, TaskInfo, fnv_hex};
 use crate::motion::normalize::NormStats;
 use crate::motion::pack::Layout;
@@ -20,7 +21,7 @@ use data::{Example, batch, prepare};
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::io::Write;
 use std::path::Path;
 
@@ -66,6 +67,10 @@ pub struct TrainConfig {
     pub cfg_scale: f64,
     /// Diffusion settings.
     pub diffusion: DiffusionConfig,
+    /// The paper's frozen CLIP text encoder: a directory or hub name (None: built-in).
+    pub clip: Option<String>,
+    /// The paper's frozen SigLIP image encoder: a directory or hub name (None: built-in).
+    pub siglip: Option<String>,
 }
 
 impl Default for TrainConfig {
@@ -90,7 +95,81 @@ impl Default for TrainConfig {
             max_minutes: None,
             cfg_scale: 1.0,
             diffusion: DiffusionConfig::default(),
+            clip: None,
+            siglip: None,
         }
+    }
+}
+
+/// Features of frozen (pretrained) encoders, computed once per sequence and task and cached on
+/// disk, so training does not re-encode every crop every epoch.
+pub struct FrozenFeatures {
+    image: Option<HashMap<String, Tensor>>,
+    text: Option<HashMap<String, (Tensor, Tensor)>>,
+}
+
+impl FrozenFeatures {
+    /// Encodes (or loads from `cache_dir`) the features of every example for the model's frozen
+    /// encoders; the built-in ones are trained and left to the model.
+    pub fn prepare(model: &SightModel, sets: &[&[Example]], cache_dir: &Path) -> Result<FrozenFeatures> {
+        let frozen_image = matches!(model.cfg.encoders.image, ImageSpec::Siglip { .. });
+        let frozen_text = matches!(model.cfg.encoders.text, TextSpec::Clip { .. });
+        if !frozen_image && !frozen_text {
+            return Ok(FrozenFeatures { image: None, text: None });
+        }
+        let key = serde_json::to_string(&(&model.cfg.encoders, &model.cfg.crop))?;
+        let path = cache_dir.join(format!("features-{}.safetensors", fnv_hex(key.as_bytes())));
+        let mut cache = FeatureCache::open(&path, &key);
+        let s = model.cfg.crop.size as usize;
+        let mut image = HashMap::new();
+        let mut text = HashMap::new();
+        let all: Vec<&Example> = sets.iter().flat_map(|x| x.iter()).collect();
+        let pb = crate::util::progress(all.len() as u64, "features");
+        for e in &all {
+            if frozen_image {
+                let k = format!("image:{}", e.info.id);
+                if cache.get(&k).is_none() {
+                    let c = Tensor::from_vec(e.crop.clone(), (1, 3, s, s), &model.device)?;
+                    cache.insert(k.clone(), model.image.encode(&c)?.squeeze(0)?);
+                }
+                image.insert(e.info.id.clone(), cache.get(&k).expect("inserted").clone());
+            }
+            if frozen_text && !text.contains_key(&e.info.task) {
+                let (kt, km) = (format!("text:{}", e.info.task), format!("mask:{}", e.info.task));
+                if cache.get(&kt).is_none() || cache.get(&km).is_none() {
+                    let f = model.text.encode(&[e.info.task.as_str()])?;
+                    cache.insert(kt.clone(), f.tokens.squeeze(0)?);
+                    cache.insert(km.clone(), f.mask.squeeze(0)?);
+                }
+                text.insert(e.info.task.clone(), (cache.get(&kt).expect("inserted").clone(), cache.get(&km).expect("inserted").clone()));
+            }
+            pb.inc(1);
+        }
+        pb.finish_and_clear();
+        std::fs::create_dir_all(cache_dir)?;
+        cache.save()?;
+        tracing::info!("frozen encoder features: {} cached in {}", cache.len(), path.display());
+        Ok(FrozenFeatures { image: frozen_image.then_some(image), text: frozen_text.then_some(text) })
+    }
+
+    /// Conditions of a batch: cached features for frozen encoders, the model's own otherwise.
+    fn conditions(&self, model: &SightModel, ex: &[&Example], crops: &Tensor, texts: &[&str]) -> Result<Conditions> {
+        let b = ex.len();
+        let (tokens, mask) = match &self.text {
+            Some(t) => {
+                let rows: Vec<&(Tensor, Tensor)> = texts.iter().map(|x| &t[*x]).collect();
+                (Tensor::stack(&rows.iter().map(|r| &r.0).collect::<Vec<_>>(), 0)?, Tensor::stack(&rows.iter().map(|r| &r.1).collect::<Vec<_>>(), 0)?)
+            }
+            None => {
+                let f = model.text.encode(texts)?;
+                (f.tokens, f.mask)
+            }
+        };
+        let image = match &self.image {
+            Some(i) => Tensor::stack(&ex.iter().map(|e| &i[&e.info.id]).collect::<Vec<_>>(), 0)?,
+            None => model.image.encode(crops)?,
+        };
+        Ok(Conditions { text: tokens, text_mask: mask, image, image_mask: Tensor::ones(b, DType::F32, &model.device)? })
     }
 }
 
@@ -130,13 +209,13 @@ fn randn(rng: &mut impl Rng, shape: (usize, usize, usize)) -> Result<Tensor> {
 }
 
 /// Loss of one batch at timesteps `ts` with noise drawn from `rng`, with condition dropout `drop`.
-fn batch_loss(model: &SightModel, ex: &[&Example], ts: &[usize], rng: &mut impl Rng, drop: f64) -> Result<(Tensor, Tensor, Tensor)> {
+fn batch_loss(model: &SightModel, feats_src: &FrozenFeatures, ex: &[&Example], ts: &[usize], rng: &mut impl Rng, drop: f64) -> Result<(Tensor, Tensor, Tensor)> {
     let (x0, mask, crops, texts) = batch(ex, &model.stats, model.cfg.encoders.crop_size(), &model.device)?;
     let (b, f, feats) = x0.dims3()?;
     let noise = randn(rng, (b, f, feats))?;
     let xt = model.schedule.q_sample(&x0, ts, &noise)?;
     let refs: Vec<&str> = texts.iter().map(String::as_str).collect();
-    let mut c: Conditions = model.conditions(&refs, &crops)?;
+    let mut c: Conditions = feats_src.conditions(model, ex, &crops, &refs)?;
     if drop > 0.0 {
         let keep_t: Vec<f32> = (0..b).map(|_| if rng.random_bool(drop) { 0.0 } else { 1.0 }).collect();
         let keep_i: Vec<f32> = (0..b).map(|_| if rng.random_bool(drop) { 0.0 } else { 1.0 }).collect();
@@ -151,13 +230,18 @@ fn batch_loss(model: &SightModel, ex: &[&Example], ts: &[usize], rng: &mut impl 
 
 /// Validation loss over `val` at fixed timesteps and noise (no dropout), so epochs compare.
 pub fn validation_loss(model: &SightModel, val: &[Example], batch_size: usize) -> Result<(f64, f64, f64)> {
+    validation_loss_with(model, &FrozenFeatures { image: None, text: None }, val, batch_size)
+}
+
+/// [`validation_loss`] with precomputed frozen-encoder features.
+pub fn validation_loss_with(model: &SightModel, frozen: &FrozenFeatures, val: &[Example], batch_size: usize) -> Result<(f64, f64, f64)> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12345);
     let steps = model.schedule.steps();
     let (mut tot, mut rec, mut vel, mut n) = (0.0, 0.0, 0.0, 0.0);
     for chunk in val.chunks(batch_size.max(1)) {
         let ex: Vec<&Example> = chunk.iter().collect();
         let ts: Vec<usize> = (0..ex.len()).map(|i| (i * 7919 + 17) % steps).collect();
-        let (a, b, c) = batch_loss(model, &ex, &ts, &mut rng, 0.0)?;
+        let (a, b, c) = batch_loss(model, frozen, &ex, &ts, &mut rng, 0.0)?;
         let w = ex.len() as f64;
         tot += a.to_scalar::<f32>()? as f64 * w;
         rec += b.to_scalar::<f32>()? as f64 * w;
@@ -179,7 +263,8 @@ pub fn train(data_dir: &Path, out: &Path, tc: &TrainConfig, resume: bool, pretra
     let val_ex = prepare(&ds, Some(Split::Test), &layout, &tc.crop, frames, Some(tc.val_sequences))?;
     let ckpt = out.join(crate::model::checkpoint::WEIGHTS);
     let (model, mut opt) = if resume && ckpt.is_file() {
-        let model = SightModel::load(out, pretrained)?;
+        let paths = PretrainedPaths { clip: tc.clip.clone().or(pretrained.clip.clone()), siglip: tc.siglip.clone().or(pretrained.siglip.clone()) };
+        let model = SightModel::load(out, &paths)?;
         let mut opt = AdamW::new(model.varmap.data().lock().expect("no poisoned lock").iter().map(|(k, v)| (k.clone(), v.clone())).collect(), tc.lr, tc.weight_decay)?;
         opt.load(&out.join("optimizer.safetensors")).context("resuming needs the optimiser state next to the checkpoint")?;
         tracing::info!("resuming from epoch {} (step {})", model.cfg.epoch, model.cfg.step);
@@ -201,6 +286,20 @@ pub fn train(data_dir: &Path, out: &Path, tc: &TrainConfig, resume: bool, pretra
             }
         }
         let index_bytes = std::fs::read(data_dir.join("index.json"))?;
+        let text_spec = match &tc.clip {
+            Some(c) => crate::encode::pretrained::ClipText::load(c, &candle_core::Device::Cpu)?.1,
+            None => TextSpec::Builtin { vocab: vocabulary(ds.index.sequences.iter().map(|s| s.task.as_str())), dim: tc.text_dim, max_tokens: tc.text_tokens },
+        };
+        let image_spec = match &tc.siglip {
+            Some(c) => crate::encode::pretrained::SiglipImage::load(c, &candle_core::Device::Cpu)?.1,
+            None => ImageSpec::Builtin { size: tc.crop.size, dim: tc.image_dim },
+        };
+        if let ImageSpec::Siglip { size, .. } = &image_spec {
+            if *size != tc.crop.size {
+                bail!("the SigLIP model takes {size} x {size} crops; set crop.size to {size} in the training config");
+            }
+        }
+        let crop = tc.crop;
         let cfg = ModelConfig {
             format: MODEL_FORMAT.into(),
             version: MODEL_VERSION,
@@ -210,11 +309,8 @@ pub fn train(data_dir: &Path, out: &Path, tc: &TrainConfig, resume: bool, pretra
             layout: layout.clone(),
             frames,
             fps: ds.index.sequences[0].fps,
-            encoders: EncoderSpec {
-                text: TextSpec::Builtin { vocab: vocabulary(ds.index.sequences.iter().map(|s| s.task.as_str())), dim: tc.text_dim, max_tokens: tc.text_tokens },
-                image: ImageSpec::Builtin { size: tc.crop.size, dim: tc.image_dim },
-            },
-            crop: tc.crop,
+            encoders: EncoderSpec { text: text_spec, image: image_spec },
+            crop,
             cfg_scale: tc.cfg_scale,
             betas,
             tasks,
@@ -222,11 +318,13 @@ pub fn train(data_dir: &Path, out: &Path, tc: &TrainConfig, resume: bool, pretra
             epoch: 0,
             step: 0,
         };
-        let model = SightModel::new(cfg, stats, pretrained)?;
+        let paths = PretrainedPaths { clip: tc.clip.clone().or(pretrained.clip.clone()), siglip: tc.siglip.clone().or(pretrained.siglip.clone()) };
+        let model = SightModel::new(cfg, stats, &paths)?;
         let opt = AdamW::new(model.varmap.data().lock().expect("no poisoned lock").iter().map(|(k, v)| (k.clone(), v.clone())).collect(), tc.lr, tc.weight_decay)?;
         (model, opt)
     };
     let mut model = model;
+    let frozen = FrozenFeatures::prepare(&model, &[&train_ex, &val_ex], &data_dir.join("cache"))?;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     crate::util::write_atomic(&out.join("train.json"), serde_json::to_string_pretty(tc)?.as_bytes())?;
     tracing::info!("model: {} parameters; {} training and {} validation sequences", model.parameters(), train_ex.len(), val_ex.len());
@@ -255,7 +353,7 @@ pub fn train(data_dir: &Path, out: &Path, tc: &TrainConfig, resume: bool, pretra
             opt.lr = tc.lr * decay * warm;
             let ex: Vec<&Example> = chunk.iter().map(|&i| &train_ex[i]).collect();
             let ts: Vec<usize> = (0..ex.len()).map(|_| rng.random_range(0..model.schedule.steps())).collect();
-            let (loss, rec, vel) = batch_loss(&model, &ex, &ts, &mut rng, model.cfg.denoiser.cond_drop)?;
+            let (loss, rec, vel) = batch_loss(&model, &frozen, &ex, &ts, &mut rng, model.cfg.denoiser.cond_drop)?;
             let grads = loss.backward()?;
             let gnorm = opt.step_clipped(&grads, tc.grad_clip)?;
             let l = loss.to_scalar::<f32>()? as f64;
@@ -271,7 +369,7 @@ pub fn train(data_dir: &Path, out: &Path, tc: &TrainConfig, resume: bool, pretra
         model.cfg.epoch = epoch + 1;
         model.cfg.step = opt.step;
         let val = if tc.val_every > 0 && !val_ex.is_empty() && ((epoch + 1) % tc.val_every == 0 || epoch + 1 == tc.epochs) {
-            Some(validation_loss(&model, &val_ex, tc.batch)?)
+            Some(validation_loss_with(&model, &frozen, &val_ex, tc.batch)?)
         } else {
             None
         };
