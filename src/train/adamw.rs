@@ -66,12 +66,15 @@ impl AdamW {
         let (bc1, bc2) = (1.0 - self.beta1.powi(t), 1.0 - self.beta2.powi(t));
         for (i, (_, var)) in self.vars.iter().enumerate() {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
-            let g = &(g * scale)?;
-            let m = ((&self.m[i] * self.beta1)? + (g * (1.0 - self.beta1))?)?;
-            let v = ((&self.v[i] * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?;
+            // Detach everything kept across steps: a tensor remembers the ops that made it, so
+            // moments built from gradients would otherwise hold every step's graph (the first
+            // default training run grew to 23 GB and was killed at epoch 29).
+            let g = &(g.detach() * scale)?;
+            let m = ((&self.m[i] * self.beta1)? + (g * (1.0 - self.beta1))?)?.detach();
+            let v = ((&self.v[i] * self.beta2)? + (g.sqr()? * (1.0 - self.beta2))?)?.detach();
             let update = ((&m / bc1)? / ((&v / bc2)?.sqrt()? + self.eps)?)?;
             let decayed = (var.as_tensor() * (1.0 - self.lr * self.weight_decay))?;
-            var.set(&(decayed - (update * self.lr)?)?)?;
+            var.set(&(decayed - (update * self.lr)?)?.detach())?;
             self.m[i] = m;
             self.v[i] = v;
         }
