@@ -93,6 +93,9 @@ pub fn settings(sampler: &str, steps: usize, eta: f64, seed: u64) -> Result<Samp
 
 /// Runs `sight sample`.
 pub fn run(a: &SampleArgs) -> Result<()> {
+    if !a.checkpoint.exists() {
+        bail!("no checkpoint at {}: pass --checkpoint, or train the default model as models/README.md says", a.checkpoint.display());
+    }
     let model = SightModel::load(&a.checkpoint, &PretrainedPaths { clip: a.clip.clone(), siglip: a.siglip.clone() })?;
     let img = image::open(&a.image).with_context(|| format!("cannot decode image {}", a.image.display()))?.to_rgb8();
     let wrist = a.wrist.as_deref().map(parse_pair).transpose()?;
