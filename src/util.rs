@@ -57,6 +57,22 @@ mod tests {
     }
 }
 
+/// Encodes `img` as PNG and writes it atomically; the error names the file.
+pub fn write_png(path: &Path, img: &image::RgbImage) -> anyhow::Result<()> {
+    let mut bytes = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
+        .map_err(|e| anyhow::anyhow!("cannot encode {} as PNG: {e}", path.display()))?;
+    write_atomic(path, &bytes).map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))
+}
+
+/// 64-bit FNV-1a of `bytes`, continuing from `state` (start with [`FNV_OFFSET`]).
+pub fn fnv1a(state: u64, bytes: &[u8]) -> u64 {
+    bytes.iter().fold(state, |h, b| (h ^ *b as u64).wrapping_mul(0x100_0000_01b3))
+}
+
+/// The FNV-1a offset basis, the starting state of [`fnv1a`].
+pub const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+
 /// Prints a line above a progress bar, or to stderr when the bar is hidden (not a terminal).
 pub fn say(pb: &indicatif::ProgressBar, msg: &str) {
     if pb.is_hidden() {

@@ -3,7 +3,7 @@
 use crate::data::format::Dataset;
 use crate::hand::builtin::builtin;
 use crate::motion::Side;
-use anyhow::{Context, Result, anyhow};
+use anyhow::{Result, anyhow};
 use std::path::PathBuf;
 
 /// Subcommands of `sight data`.
@@ -55,9 +55,7 @@ pub fn run(c: &DataCommand) -> Result<()> {
             let motion = ds.load_motion(seq)?;
             let mesh = ds.load_mesh(&seq.mesh)?;
             let img = crate::render::preview::strip(&motion, &mesh.parts, seq.intrinsics, *frames, &builtin(Side::Right), &builtin(Side::Left))?;
-            let mut bytes = Vec::new();
-            img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)?;
-            crate::util::write_atomic(out, &bytes).with_context(|| format!("cannot write {}", out.display()))?;
+            crate::util::write_png(out, &img)?;
             println!("{}: '{}', {} frames -> {}", seq.id, seq.task, motion.frames(), out.display());
             Ok(())
         }

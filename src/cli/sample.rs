@@ -138,9 +138,7 @@ pub fn run(a: &SampleArgs) -> Result<()> {
         let parts = vec![cube.clone(); shown.object.as_ref().map_or(0, |o| o.parts.len())];
         let k = crate::render::Intrinsics::from_fov(img.width(), img.height(), 1.05);
         let strip = crate::render::preview::strip(&shown, &parts, k, 6, &right, &left)?;
-        let mut bytes = Vec::new();
-        strip.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)?;
-        crate::util::write_atomic(p, &bytes).with_context(|| format!("cannot write {}", p.display()))?;
+        crate::util::write_png(p, &strip)?;
     }
     eprintln!("{} sample(s) of '{}' in {:.2} s ({} steps)", motions.len(), a.task, secs, total);
     Ok(())

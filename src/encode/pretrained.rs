@@ -56,14 +56,12 @@ pub fn fingerprint(path: &Path) -> Result<String> {
     use std::io::{Read, Seek, SeekFrom};
     let mut f = std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
     let len = f.metadata()?.len();
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut h = crate::util::FNV_OFFSET;
     let mut buf = vec![0u8; 1 << 20];
     for start in [0, len.saturating_sub(1 << 20)] {
         f.seek(SeekFrom::Start(start))?;
         let n = f.read(&mut buf)?;
-        for b in &buf[..n] {
-            h = (h ^ *b as u64).wrapping_mul(0x100_0000_01b3);
-        }
+        h = crate::util::fnv1a(h, &buf[..n]);
     }
     Ok(format!("{len}:{h:016x}"))
 }

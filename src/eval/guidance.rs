@@ -6,7 +6,6 @@
 use super::geometry::{GeometryMetrics, ObjectGeometry, SequenceGeometry, aggregate, sequence};
 use crate::data::format::{Dataset, SequenceInfo, Split};
 use crate::diffusion::sampler::{Guidance, SampleSettings};
-use crate::geometry::mesh::Mesh;
 use crate::guidance::penetration::PenetrationGuidance;
 use crate::guidance::sdf::SdfGrid;
 use crate::hand::HandModel;
@@ -76,24 +75,8 @@ pub struct Ablation {
     pub step_seconds: (f64, f64),
 }
 
-/// Posed hand meshes of every frame of a motion.
-pub fn hand_meshes(m: &Motion, right: &HandModel, left: &HandModel) -> Result<Vec<Vec<Mesh>>> {
-    let f = m.frames();
-    let mut out = vec![Vec::new(); f];
-    for h in &m.hands {
-        let model = if h.side == Side::Right { right } else { left };
-        let v: Vec<f64> = model.forward_track(h, None)?.vertices.flatten_all()?.to_vec1()?;
-        let nv = model.num_vertices();
-        for (fr, frame) in out.iter_mut().enumerate() {
-            let vertices = (0..nv).map(|k| nalgebra::Vector3::new(v[(fr * nv + k) * 3], v[(fr * nv + k) * 3 + 1], v[(fr * nv + k) * 3 + 2])).collect();
-            frame.push(Mesh { vertices, faces: model.faces.clone(), components: model.components.clone() });
-        }
-    }
-    Ok(out)
-}
-
 fn metrics_of(m: &Motion, geom: &ObjectGeometry, right: &HandModel, left: &HandModel, voxel: f64) -> Result<SequenceGeometry> {
-    let hands = hand_meshes(m, right, left)?;
+    let hands = crate::render::preview::hand_meshes(m, None, right, left)?;
     let poses = m.object.as_ref().map(|o| o.parts.clone()).unwrap_or_default();
     sequence(&hands, &poses, geom, voxel, 0.005)
 }

@@ -173,9 +173,5 @@ impl SightModel {
 
 /// FNV-1a of bytes, as hex.
 pub fn fnv_hex(bytes: &[u8]) -> String {
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in bytes {
-        h = (h ^ *b as u64).wrapping_mul(0x100_0000_01b3);
-    }
-    format!("{h:016x}")
+    format!("{:016x}", crate::util::fnv1a(crate::util::FNV_OFFSET, bytes))
 }

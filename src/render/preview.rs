@@ -9,14 +9,19 @@ use anyhow::Result;
 use image::RgbImage;
 use nalgebra::{Isometry3, Vector3};
 
-/// Posed meshes of every hand in `motion` at frame `f`, in the motion's own frame.
-pub fn hand_meshes(motion: &Motion, f: usize, right: &HandModel, left: &HandModel) -> Result<Vec<(Side, Mesh)>> {
-    let mut out = Vec::new();
+/// Posed meshes of every hand of `motion` at the given frames (all when None), in the motion's own
+/// frame: `out[i]` holds the hands of the i-th requested frame.
+pub fn hand_meshes(motion: &Motion, frames: Option<&[usize]>, right: &HandModel, left: &HandModel) -> Result<Vec<Vec<Mesh>>> {
+    let all: Vec<usize> = (0..motion.frames()).collect();
+    let frames = frames.unwrap_or(&all);
+    let mut out = vec![Vec::new(); frames.len()];
     for h in &motion.hands {
         let model = if h.side == Side::Right { right } else { left };
-        let v: Vec<f64> = model.forward_track(h, Some(&[f]))?.vertices.flatten_all()?.to_vec1()?;
-        let vertices = v.chunks_exact(3).map(|c| Vector3::new(c[0], c[1], c[2])).collect();
-        out.push((h.side, Mesh { vertices, faces: model.faces.clone(), components: model.components.clone() }));
+        let v: Vec<f64> = model.forward_track(h, Some(frames))?.vertices.flatten_all()?.to_vec1()?;
+        for (frame, chunk) in out.iter_mut().zip(v.chunks_exact(model.num_vertices() * 3)) {
+            let vertices = chunk.chunks_exact(3).map(|c| Vector3::new(c[0], c[1], c[2])).collect();
+            frame.push(Mesh { vertices, faces: model.faces.clone(), components: model.components.clone() });
+        }
     }
     Ok(out)
 }
@@ -38,7 +43,7 @@ pub fn strip(motion: &Motion, object_parts: &[Mesh], intrinsics: Intrinsics, cou
                 }
             }
         }
-        for (_, m) in hand_meshes(motion, f, right, left)? {
+        for m in hand_meshes(motion, Some(&[f]), right, left)?.remove(0) {
             meshes.push((m, [0.9, 0.72, 0.6]));
         }
         let d: Vec<Drawable> = meshes.iter().map(|(m, c)| Drawable { mesh: m, colour: *c }).collect();

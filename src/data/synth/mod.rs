@@ -359,10 +359,7 @@ pub fn generate(out: &Path, cfg: &SynthConfig) -> Result<Dataset> {
                     }
                     let r = generate_one(cfg, i, &objects, &splits, &hands).and_then(|g| {
                         write_motion(&out.join(&g.info.motion), &g.motion)?;
-                        let png = out.join(&g.info.image);
-                        let mut bytes = Vec::new();
-                        g.image.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)?;
-                        crate::util::write_atomic(&png, &bytes).with_context(|| format!("cannot write {}", png.display()))?;
+                        crate::util::write_png(&out.join(&g.info.image), &g.image)?;
                         if i < 24 {
                             sheet.lock().expect("no poisoned lock").push((i, g.image.clone(), g.info.task.clone()));
                         }
@@ -390,9 +387,7 @@ pub fn generate(out: &Path, cfg: &SynthConfig) -> Result<Dataset> {
     tiles.sort_by_key(|t| t.0);
     let tiles: Vec<(image::RgbImage, String)> = tiles.into_iter().take(12).map(|(_, img, t)| (img, t)).collect();
     let grid = crate::render::text::grid(&tiles, 4);
-    let mut bytes = Vec::new();
-    grid.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)?;
-    crate::util::write_atomic(&out.join("contact_sheet.png"), &bytes)?;
+    crate::util::write_png(&out.join("contact_sheet.png"), &grid)?;
     Dataset::write_index(out, &index)?;
     Dataset::open(out)
 }
