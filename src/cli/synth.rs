@@ -19,6 +19,10 @@ pub struct SynthArgs {
     /// Frames per sequence (F).
     #[arg(long, default_value_t = crate::motion::DEFAULT_FRAMES)]
     pub frames: usize,
+    /// Frame rate, Hz: the scripted motions span the same seconds whatever the frame count, so
+    /// fewer frames at a lower rate give the same motion, sampled more coarsely.
+    #[arg(long, default_value_t = crate::motion::DEFAULT_FPS)]
+    pub fps: f64,
     /// Image width and height, pixels.
     #[arg(long, default_value_t = 256)]
     pub image_size: u32,
@@ -38,7 +42,7 @@ pub struct SynthArgs {
 
 /// Runs `sight synth`.
 pub fn run(a: &SynthArgs) -> Result<()> {
-    let mut cfg = SynthConfig { sequences: a.sequences, seed: a.seed, frames: a.frames, image_size: a.image_size, instances: a.instances, ..SynthConfig::default() };
+    let mut cfg = SynthConfig { sequences: a.sequences, seed: a.seed, frames: a.frames, fps: a.fps, image_size: a.image_size, instances: a.instances, ..SynthConfig::default() };
     if let Some(t) = a.threads {
         cfg.threads = t;
     }

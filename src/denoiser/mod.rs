@@ -98,7 +98,7 @@ impl Denoiser {
         let text_layers = (0..cfg.text_layers)
             .map(|i| EncoderLayer::new(cfg.text_latent, 4.min(cfg.text_latent / 16).max(1), cfg.text_latent * 2, vb.pp(format!("text_encoder.{i}"))))
             .collect::<Result<_>>()?;
-        let pos = vb.get_with_hints((cfg.max_frames, c), "sequence_embedding", candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 })?;
+        let pos = vb.get_with_hints((cfg.max_frames, c), "sequence_embedding", candle_nn::Init::Randn { mean: 0.0, stdev: 1.0 })?;
         Ok(Denoiser {
             cfg: cfg.clone(),
             time1: linear(c, e, vb.pp("time_embed.0"))?,

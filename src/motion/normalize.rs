@@ -80,12 +80,13 @@ pub fn denormalize(n: &Normalized) -> Motion {
 /// Standard deviations below this are replaced by 1 (constant features such as finger-slot translations).
 const MIN_STD: f64 = 1e-6;
 
-/// Per-feature mean and standard deviation of packed motions, stored with a model.
+/// Per-feature means and pooled scales (one for 6D rotation values, one for translations) of
+/// packed motions, stored with a model.
 #[derive(Clone, Debug, PartialEq)]
 pub struct NormStats {
     /// Mean of each of the J * 9 features.
     pub mean: Vec<f32>,
-    /// Standard deviation of each feature (>= 1e-6; constant features get 1).
+    /// Scale of each feature: its quantity's pooled standard deviation (constant features get 1).
     pub std: Vec<f32>,
 }
 
@@ -122,19 +123,27 @@ impl NormStats {
         if layout.is_none() {
             return Err("no motions to compute statistics from".into());
         }
-        let mut mean = Vec::with_capacity(sum.len());
-        let mut std = Vec::with_capacity(sum.len());
+        // Per-feature means; one pooled scale per quantity (6D rotation values, translations):
+        // per-feature scales would blow the fingers' tiny variations up to the wrist's size and
+        // make them dominate the loss, while the wrist path is what the task decides.
+        let mut mean = vec![0f32; sum.len()];
+        let mut var = vec![0f64; sum.len()];
+        let (mut pooled, mut weight) = ([0f64; 2], [0f64; 2]);
         for i in 0..sum.len() {
             if count[i] == 0.0 {
-                mean.push(0.0);
-                std.push(1.0);
                 continue;
             }
             let m = sum[i] / count[i];
-            let var = (sq[i] / count[i] - m * m).max(0.0);
-            mean.push(m as f32);
-            std.push(if var.sqrt() < MIN_STD { 1.0 } else { var.sqrt() as f32 });
+            mean[i] = m as f32;
+            var[i] = (sq[i] / count[i] - m * m).max(0.0);
+            if var[i].sqrt() >= MIN_STD {
+                let g = usize::from(i % SLOT >= 6);
+                pooled[g] += var[i] * count[i];
+                weight[g] += count[i];
+            }
         }
+        let scale: Vec<f32> = (0..2).map(|g| if weight[g] > 0.0 { (pooled[g] / weight[g]).sqrt().max(MIN_STD) as f32 } else { 1.0 }).collect();
+        let std: Vec<f32> = (0..sum.len()).map(|i| if count[i] == 0.0 || var[i].sqrt() < MIN_STD { 1.0 } else { scale[usize::from(i % SLOT >= 6)] }).collect();
         Ok(NormStats { mean, std })
     }
 
@@ -251,6 +260,9 @@ mod tests {
         // Finger-slot translations are constant zero: std 1, mean 0.
         assert_eq!(stats.std[SLOT + 6], 1.0);
         assert_eq!(stats.mean[SLOT + 6], 0.0);
+        // The varying features of one quantity share one scale.
+        let rot: Vec<f32> = (0..layout.features()).filter(|i| i % SLOT < 6 && stats.std[*i] != 1.0).map(|i| stats.std[i]).collect();
+        assert!(!rot.is_empty() && rot.iter().all(|s| *s == rot[0]), "{rot:?}");
         let mut d = a.data.clone();
         stats.apply(&mut d);
         stats.invert(&mut d);
