@@ -6,6 +6,7 @@
 //! (text and image encoders), [`denoiser`], [`diffusion`] (schedule, loss, samplers); the
 //! command-line front end is [`cli`].
 
+pub mod bag;
 pub mod cli;
 pub mod data;
 pub mod denoiser;
@@ -19,6 +20,7 @@ pub mod model;
 pub mod motion;
 pub mod render;
 pub mod retrieval;
+pub mod ros;
 pub mod train;
 pub mod util;
 pub mod vision;

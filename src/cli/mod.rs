@@ -2,8 +2,10 @@
 
 mod data;
 mod db;
+mod demo;
 mod eval;
 mod hand;
+mod node;
 mod sample;
 mod synth;
 mod train;
@@ -40,8 +42,15 @@ pub enum Command {
     /// Evaluate a checkpoint on a dataset.
     #[command(subcommand)]
     Eval(eval::EvalCommand),
+    /// Run the ROS 2 node.
+    Node(node::NodeArgs),
+    /// Run the node's pipeline over a bag's images into an output MCAP bag.
+    Replay(node::ReplayArgs),
+    /// Inspect or record bags.
+    #[command(subcommand)]
+    Bag(node::BagCommand),
     /// Replay the demo recording through the pipeline with the embedded default model.
-    Demo,
+    Demo(demo::DemoArgs),
 }
 
 /// Runs the command line and maps errors to exit code 1 with a one-paragraph message.
@@ -56,9 +65,10 @@ pub fn main() -> ExitCode {
         Command::Sample(a) => sample::run(&a),
         Command::Eval(c) => eval::run(&c),
         Command::Db(c) => db::run(&c),
-        Command::Demo => Err(anyhow::anyhow!(
-            "`sight demo` is not yet available: it needs the ROS 2 node and the embedded model, which have not landed yet"
-        )),
+        Command::Node(a) => node::run_node(&a),
+        Command::Replay(a) => node::run_replay(&a),
+        Command::Bag(c) => node::run_bag(&c),
+        Command::Demo(a) => demo::run(&a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,43 @@
+# Parameters of `sight node` (ROS 2 params-file layout). Pass with
+#   sight node --params-file config/sight_node.yaml [--ros-args -p NAME:=VALUE -r FROM:=TO]
+# Every parameter is listed with its default.
+sight_node:
+  ros__parameters:
+    # --- DDS ---
+    domain_id: 0                 # ROS_DOMAIN_ID of the graph to join (0-232)
+    loopback_only: false         # true: all DDS traffic stays on 127.0.0.1
+
+    # --- model ---
+    checkpoint: models/default   # checkpoint directory (sight train writes one)
+    database: models/default/db  # retrieval database (sight db build); "" disables retrieval and guidance
+
+    # --- inputs ---
+    image_topic: /camera/image_raw                      # sensor_msgs/Image: rgb8, bgr8, rgba8, bgra8, mono8 (sensor-data QoS)
+    compressed_image_topic: /camera/image_raw/compressed # sensor_msgs/CompressedImage: jpeg, png; "" = not subscribed
+    task_topic: /sight/task                             # std_msgs/String, e.g. "pour kettle" (reliable)
+    detections_topic: /hand_detections                  # vision_msgs/Detection2DArray; bbox centre = wrist pixel; "" = off
+    detection_class: ""                                 # only detections whose best class id is this one ("" = any)
+    wrist_pose_topic: /hand/wrist_pose                  # geometry_msgs/PoseStamped: the right wrist in the camera frame; "" = off
+    hint_max_age: 1.0                                   # s a detection or wrist pose stays valid for later images
+    # Without detections the crop is centred on the image centre. Without a wrist pose the
+    # trajectories are published in wrist_origin_frame (below) instead of the camera frame.
+
+    # --- outputs (reliable QoS) ---
+    trajectories_topic: /sight/trajectories   # sight_msgs/HoiTrajectories
+    markers_topic: /sight/markers             # visualization_msgs/MarkerArray (hand skeletons, object mesh at keyframes)
+    diagnostics_topic: /diagnostics           # diagnostic_msgs/DiagnosticArray (counters, latency, errors)
+    wrist_origin_frame: sight_wrist_origin    # frame id when no wrist pose anchors the answer: camera optical
+                                              # axes (x right, y down, z forward), origin at the right wrist's first-frame position
+    marker_keyframes: 6                       # keyframes drawn per answer
+
+    # --- sampling ---
+    samples: 1              # K samples per image (one message carries all K)
+    sampler: ddim           # ddim, or ddpm (all 1000 steps, as the paper)
+    steps: 20               # DDIM steps
+    eta: 0.0                # DDIM eta (0 = deterministic)
+    seed: 0                 # seed of the first request; request n uses seed + n
+    cfg_scale: 0.0          # classifier-free guidance scale; 0 = the checkpoint's
+    guidance: true          # penetration guidance with the retrieved mesh
+    guidance_scale: 7.0     # the paper's 7
+    guidance_start: 0.1     # fraction of steps before guidance starts (the paper: 100 of 1000)
+    two_hands: false        # generate the left hand too

@@ -1,0 +1,111 @@
+//! rosbag2 recordings: reading MCAP and sqlite3 (.db3) bags with their metadata.yaml, writing
+//! MCAP bags that ROS 2 tools, `rosbags` and Foxglove open, and the CDR encoding of messages.
+
+pub mod cdr;
+pub mod demo;
+pub mod replay;
+mod metadata;
+mod mcap_io;
+mod sqlite;
+
+pub use cdr::{decode, encode};
+pub use mcap_io::BagWriter;
+pub use metadata::Metadata;
+
+use anyhow::{Context, Result, bail};
+use std::path::{Path, PathBuf};
+
+/// One recorded message: topic, type, receive time and CDR bytes (with the encapsulation header).
+#[derive(Clone, Debug)]
+pub struct BagMessage {
+    /// Topic name, e.g. "/camera/image_raw".
+    pub topic: String,
+    /// Type, "pkg/msg/Name".
+    pub ty: String,
+    /// Log time, nanoseconds since the Unix epoch.
+    pub log_time: u64,
+    /// Serialised message.
+    pub data: Vec<u8>,
+}
+
+/// A topic of a bag and how many messages it holds.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct TopicInfo {
+    /// Topic name.
+    pub name: String,
+    /// Type, "pkg/msg/Name".
+    pub ty: String,
+    /// Messages on the topic.
+    pub count: usize,
+}
+
+/// A bag read into memory, its messages in log-time order.
+#[derive(Clone, Debug)]
+pub struct Bag {
+    /// The files read.
+    pub files: Vec<PathBuf>,
+    /// "mcap" or "sqlite3".
+    pub storage: String,
+    /// Topics with their message counts.
+    pub topics: Vec<TopicInfo>,
+    /// All messages, by log time.
+    pub messages: Vec<BagMessage>,
+}
+
+fn storage_of(path: &Path) -> Result<&'static str> {
+    match path.extension().and_then(|e| e.to_str()) {
+        Some("mcap") => Ok("mcap"),
+        Some("db3") => Ok("sqlite3"),
+        _ => bail!("{}: not a bag file (expected .mcap or .db3)", path.display()),
+    }
+}
+
+/// Reads a bag: a rosbag2 directory (with metadata.yaml), or one .mcap or .db3 file.
+pub fn read(path: &Path) -> Result<Bag> {
+    let (files, storage): (Vec<PathBuf>, String) = if path.is_dir() {
+        let meta_path = path.join("metadata.yaml");
+        if meta_path.exists() {
+            let meta = Metadata::read(&meta_path)?;
+            let files: Vec<PathBuf> = meta.relative_file_paths.iter().map(|f| path.join(f)).collect();
+            if files.is_empty() {
+                bail!("{}: lists no bag files", meta_path.display());
+            }
+            (files, meta.storage_identifier)
+        } else {
+            let mut files: Vec<PathBuf> = std::fs::read_dir(path)
+                .with_context(|| format!("cannot list bag directory {}", path.display()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| storage_of(p).is_ok())
+                .collect();
+            files.sort();
+            let Some(first) = files.first() else { bail!("{}: no metadata.yaml and no .mcap or .db3 file", path.display()) };
+            let s = storage_of(first)?.to_string();
+            (files, s)
+        }
+    } else if path.exists() {
+        (vec![path.to_path_buf()], storage_of(path)?.to_string())
+    } else {
+        bail!("bag {} does not exist", path.display());
+    };
+    let mut messages = Vec::new();
+    for f in &files {
+        if !f.exists() {
+            bail!("bag file {} (listed in metadata.yaml) does not exist", f.display());
+        }
+        let mut m = match storage.as_str() {
+            "mcap" => mcap_io::read(f)?,
+            "sqlite3" => sqlite::read(f)?,
+            other => bail!("{}: storage '{other}' is not supported (mcap or sqlite3)", path.display()),
+        };
+        messages.append(&mut m);
+    }
+    messages.sort_by_key(|m| m.log_time);
+    let mut topics: Vec<TopicInfo> = Vec::new();
+    for m in &messages {
+        match topics.iter_mut().find(|t| t.name == m.topic) {
+            Some(t) => t.count += 1,
+            None => topics.push(TopicInfo { name: m.topic.clone(), ty: m.ty.clone(), count: 1 }),
+        }
+    }
+    Ok(Bag { files, storage, topics, messages })
+}

@@ -1,0 +1,219 @@
+//! The node's parameters: defaults, a ROS 2 params YAML (`sight_node: ros__parameters: ...`) and
+//! `--ros-args` (`-p NAME:=VALUE`, `-r FROM:=TO`, `--params-file F`), as rclcpp reads them.
+
+use anyhow::{Context, Result, anyhow, bail};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// Every parameter of `sight node` (documented in config/sight_node.yaml).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct Params {
+    /// DDS domain id.
+    pub domain_id: u16,
+    /// Keep all DDS traffic on 127.0.0.1 (tests, single-machine setups).
+    pub loopback_only: bool,
+    /// Checkpoint directory.
+    pub checkpoint: String,
+    /// Retrieval database directory ("" disables retrieval and penetration guidance).
+    pub database: String,
+    /// Raw camera images (sensor_msgs/Image).
+    pub image_topic: String,
+    /// Compressed camera images (sensor_msgs/CompressedImage); "" to not subscribe.
+    pub compressed_image_topic: String,
+    /// Task text (std_msgs/String).
+    pub task_topic: String,
+    /// Hand detections (vision_msgs/Detection2DArray) placing the wrist crop; "" to not subscribe.
+    pub detections_topic: String,
+    /// Only detections whose best class id is this one place the crop ("" accepts any).
+    pub detection_class: String,
+    /// The right wrist's 3D pose in the camera frame (geometry_msgs/PoseStamped); "" to not subscribe.
+    pub wrist_pose_topic: String,
+    /// Output trajectories (sight_msgs/HoiTrajectories).
+    pub trajectories_topic: String,
+    /// Output markers for RViz and Foxglove (visualization_msgs/MarkerArray).
+    pub markers_topic: String,
+    /// Output diagnostics (diagnostic_msgs/DiagnosticArray).
+    pub diagnostics_topic: String,
+    /// Frame id of trajectories that no wrist pose anchors (camera axes, origin at the right wrist's first-frame position).
+    pub wrist_origin_frame: String,
+    /// Samples K per request.
+    pub samples: u32,
+    /// "ddim" or "ddpm".
+    pub sampler: String,
+    /// DDIM steps.
+    pub steps: u32,
+    /// DDIM eta.
+    pub eta: f64,
+    /// Seed of the first request (each request adds its sequence number).
+    pub seed: u64,
+    /// Classifier-free guidance scale (0: the model's).
+    pub cfg_scale: f64,
+    /// Penetration guidance with the retrieved mesh.
+    pub guidance: bool,
+    /// Penetration guidance scale.
+    pub guidance_scale: f64,
+    /// Fraction of the denoising steps before penetration guidance starts.
+    pub guidance_start: f64,
+    /// Generate both hands.
+    pub two_hands: bool,
+    /// Keyframes drawn in the marker array.
+    pub marker_keyframes: u32,
+    /// Seconds a detection or wrist pose stays valid for later images.
+    pub hint_max_age: f64,
+}
+
+impl Default for Params {
+    fn default() -> Self {
+        Params {
+            domain_id: 0,
+            loopback_only: false,
+            checkpoint: "models/default".into(),
+            database: "models/default/db".into(),
+            image_topic: "/camera/image_raw".into(),
+            compressed_image_topic: "/camera/image_raw/compressed".into(),
+            task_topic: "/sight/task".into(),
+            detections_topic: "/hand_detections".into(),
+            detection_class: String::new(),
+            wrist_pose_topic: "/hand/wrist_pose".into(),
+            trajectories_topic: "/sight/trajectories".into(),
+            markers_topic: "/sight/markers".into(),
+            diagnostics_topic: "/diagnostics".into(),
+            wrist_origin_frame: "sight_wrist_origin".into(),
+            samples: 1,
+            sampler: "ddim".into(),
+            steps: 20,
+            eta: 0.0,
+            seed: 0,
+            cfg_scale: 0.0,
+            guidance: true,
+            guidance_scale: 7.0,
+            guidance_start: 0.1,
+            two_hands: false,
+            marker_keyframes: 6,
+            hint_max_age: 1.0,
+        }
+    }
+}
+
+/// The node's name: the key of its section in a params file.
+pub const NODE_NAME: &str = "sight_node";
+
+/// Parameters and topic remappings after defaults, params files and `--ros-args`.
+#[derive(Clone, Debug, Default)]
+pub struct Resolved {
+    /// The parameters.
+    pub params: Params,
+    /// `FROM -> TO` topic remappings.
+    pub remap: BTreeMap<String, String>,
+}
+
+impl Resolved {
+    /// The topic `name` after remapping.
+    pub fn topic(&self, name: &str) -> String {
+        self.remap.get(name).cloned().unwrap_or_else(|| name.to_string())
+    }
+}
+
+fn set(params: &mut Params, name: &str, value: serde_yaml::Value) -> Result<()> {
+    let mut map = serde_yaml::to_value(&*params)?;
+    let m = map.as_mapping_mut().ok_or_else(|| anyhow!("parameters are not a mapping"))?;
+    let key = serde_yaml::Value::String(name.to_string());
+    let Some(old) = m.get(&key) else { bail!("unknown parameter '{name}' (see config/sight_node.yaml)") };
+    // `-p steps:=10` arrives as YAML; a string parameter given a number keeps the text.
+    let value = match (old, &value) {
+        (serde_yaml::Value::String(_), v) if !v.is_string() => serde_yaml::Value::String(serde_yaml::to_string(v)?.trim().to_string()),
+        (serde_yaml::Value::Number(o), serde_yaml::Value::Number(n)) if o.is_f64() && !n.is_f64() => serde_yaml::Value::Number(n.as_f64().unwrap_or(0.0).into()),
+        _ => value,
+    };
+    m.insert(key, value);
+    *params = serde_yaml::from_value(map).map_err(|e| anyhow!("parameter '{name}': {e}"))?;
+    Ok(())
+}
+
+/// Applies a ROS 2 params YAML: the `sight_node` (or `/**`) section's `ros__parameters`.
+pub fn apply_file(params: &mut Params, path: &Path) -> Result<()> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read params file {}", path.display()))?;
+    let doc: serde_yaml::Value = serde_yaml::from_str(&text).map_err(|e| anyhow!("{}: not YAML: {e}", path.display()))?;
+    let mut found = false;
+    for key in ["/**", NODE_NAME, &format!("/{NODE_NAME}")] {
+        let Some(section) = doc.get(key) else { continue };
+        let p = section.get("ros__parameters").ok_or_else(|| anyhow!("{}: section '{key}' has no ros__parameters", path.display()))?;
+        let map = p.as_mapping().ok_or_else(|| anyhow!("{}: ros__parameters of '{key}' is not a mapping", path.display()))?;
+        for (k, v) in map {
+            let name = k.as_str().ok_or_else(|| anyhow!("{}: a parameter name is not text", path.display()))?;
+            set(params, name, v.clone()).with_context(|| path.display().to_string())?;
+        }
+        found = true;
+    }
+    if !found {
+        bail!("{}: no '{NODE_NAME}' or '/**' section", path.display());
+    }
+    Ok(())
+}
+
+fn split_assign<'a>(s: &'a str, what: &str) -> Result<(&'a str, &'a str)> {
+    s.split_once(":=").ok_or_else(|| anyhow!("{what} '{s}' is not NAME:=VALUE"))
+}
+
+/// Resolves parameters from an optional params file and the words after `--ros-args`.
+pub fn resolve(params_file: Option<&Path>, ros_args: &[String]) -> Result<Resolved> {
+    let mut r = Resolved::default();
+    if let Some(f) = params_file {
+        apply_file(&mut r.params, f)?;
+    }
+    let mut it = ros_args.iter().map(String::as_str).peekable();
+    while let Some(w) = it.next() {
+        match w {
+            "--ros-args" | "--" => {}
+            "-p" | "--param" => {
+                let a = it.next().ok_or_else(|| anyhow!("{w} needs NAME:=VALUE"))?;
+                let (name, value) = split_assign(a, "parameter")?;
+                let name = name.strip_prefix(&format!("{NODE_NAME}:")).unwrap_or(name);
+                let v: serde_yaml::Value = serde_yaml::from_str(value).unwrap_or(serde_yaml::Value::String(value.to_string()));
+                set(&mut r.params, name, v)?;
+            }
+            "-r" | "--remap" => {
+                let a = it.next().ok_or_else(|| anyhow!("{w} needs FROM:=TO"))?;
+                let (from, to) = split_assign(a, "remapping")?;
+                if from == "__node" || from == "__ns" {
+                    bail!("remapping {from} is not supported");
+                }
+                r.remap.insert(from.to_string(), to.to_string());
+            }
+            "--params-file" => {
+                let f = it.next().ok_or_else(|| anyhow!("--params-file needs a file"))?;
+                apply_file(&mut r.params, Path::new(f))?;
+            }
+            other => bail!("unsupported ROS argument '{other}' (-p, -r, --params-file)"),
+        }
+    }
+    check(&r.params)?;
+    Ok(r)
+}
+
+/// Rejects parameter values the node cannot run with.
+pub fn check(p: &Params) -> Result<()> {
+    if p.domain_id > 232 {
+        bail!("domain_id {} is out of range (0-232)", p.domain_id);
+    }
+    if p.sampler != "ddim" && p.sampler != "ddpm" {
+        bail!("sampler '{}' is not ddim or ddpm", p.sampler);
+    }
+    if p.samples == 0 || p.samples > 64 {
+        bail!("samples {} is out of range (1-64)", p.samples);
+    }
+    if p.steps == 0 {
+        bail!("steps must be at least 1");
+    }
+    if !(0.0..=1.0).contains(&p.guidance_start) {
+        bail!("guidance_start {} is not in [0, 1]", p.guidance_start);
+    }
+    for (n, t) in [("image_topic", &p.image_topic), ("task_topic", &p.task_topic), ("trajectories_topic", &p.trajectories_topic), ("markers_topic", &p.markers_topic), ("diagnostics_topic", &p.diagnostics_topic)] {
+        if !t.starts_with('/') {
+            bail!("{n} '{t}' must be an absolute topic name");
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,248 @@
+//! The node's pipeline, shared by the live node, bag replay and the demo: one image and task
+//! (plus, when known, the wrist pixel and the wrist's 3D position) -> retrieval, guided sampling,
+//! and the answer as sight_msgs/HoiTrajectories plus a visualization_msgs/MarkerArray.
+
+use super::params::Params;
+use super::types::*;
+use crate::diffusion::sampler::{Guidance, GuidanceTarget, SampleSettings, SamplerKind};
+use crate::geometry::mesh::Mesh;
+use crate::guidance::penetration::PenetrationGuidance;
+use crate::guidance::sdf::SdfGrid;
+use crate::hand::HandModel;
+use crate::model::infer::Request;
+use crate::model::output::{TrajectoriesJson, to_json};
+use crate::model::{PretrainedPaths, SightModel};
+use crate::motion::{Motion, Side};
+use crate::retrieval::Database;
+use anyhow::{Context, Result, bail};
+use candle_core::{DType, Device};
+use image::RgbImage;
+use nalgebra::{Isometry3, Vector3};
+use std::path::Path;
+use std::time::Instant;
+
+/// One request to the pipeline.
+#[derive(Clone, Debug)]
+pub struct Input {
+    /// The camera image.
+    pub image: RgbImage,
+    /// The image's header (stamp and camera frame).
+    pub header: Header,
+    /// The task text.
+    pub task: String,
+    /// The wrist pixel that centres the crop (None: the image centre).
+    pub wrist_px: Option<(f64, f64)>,
+    /// The right wrist's position in the camera frame, metres (None: trajectories stay in the wrist-origin frame).
+    pub wrist_position: Option<Vector3<f64>>,
+    /// When the image arrived (for the latency).
+    pub received: Instant,
+    /// Sequence number of the request (added to the seed).
+    pub sequence: u64,
+}
+
+/// The pipeline's answer.
+pub struct Output {
+    /// The trajectory message.
+    pub trajectories: HoiTrajectories,
+    /// Markers of the first sample.
+    pub markers: MarkerArray,
+    /// The samples, in the frame of `trajectories.header.frame_id`.
+    pub motions: Vec<Motion>,
+    /// Parts of the retrieved mesh (empty without retrieval).
+    pub mesh: Vec<Mesh>,
+}
+
+/// Model, database and hand models, loaded once.
+pub struct Pipeline {
+    /// The model.
+    pub model: SightModel,
+    db: Option<Database>,
+    right: HandModel,
+    left: HandModel,
+    hand32: HandModel,
+    params: Params,
+}
+
+fn pose_msg(p: &crate::model::output::PoseJson) -> Pose {
+    Pose {
+        position: Point { x: p.position[0], y: p.position[1], z: p.position[2] },
+        orientation: Quaternion { x: p.orientation[0], y: p.orientation[1], z: p.orientation[2], w: p.orientation[3] },
+    }
+}
+
+/// Seconds as a builtin_interfaces/Duration.
+pub fn duration(secs: f64) -> Duration {
+    let s = secs.max(0.0);
+    Duration { sec: s.floor() as i32, nanosec: ((s - s.floor()) * 1e9).round().min(999_999_999.0) as u32 }
+}
+
+/// Nanoseconds since the epoch as a builtin_interfaces/Time.
+pub fn time(ns: u64) -> Time {
+    Time { sec: (ns / 1_000_000_000) as i32, nanosec: (ns % 1_000_000_000) as u32 }
+}
+
+/// A builtin_interfaces/Time as nanoseconds since the epoch.
+pub fn nanos(t: &Time) -> u64 {
+    (t.sec.max(0) as u64) * 1_000_000_000 + t.nanosec as u64
+}
+
+/// The samples of a trajectories JSON as messages.
+pub fn samples_msg(json: &TrajectoriesJson) -> Vec<HoiSample> {
+    json.samples
+        .iter()
+        .map(|s| HoiSample {
+            hands: s
+                .hands
+                .iter()
+                .map(|h| HandTrajectory {
+                    side: if h.side == Side::Right { "right" } else { "left" }.into(),
+                    wrist: h.frames.iter().map(|f| pose_msg(&f.wrist)).collect(),
+                    joint_rotations: h.frames.iter().flat_map(|f| f.joint_rotations.iter().map(|q| Quaternion { x: q[0], y: q[1], z: q[2], w: q[3] })).collect(),
+                    joints: h.frames.iter().flat_map(|f| f.joints.iter().map(|p| Point { x: p[0], y: p[1], z: p[2] })).collect(),
+                    betas: h.betas.iter().map(|b| *b as f32).collect(),
+                })
+                .collect(),
+            object: ObjectTrajectory {
+                base: s.object.as_ref().and_then(|o| o.parts.first()).map(|p| p.iter().map(pose_msg).collect()).unwrap_or_default(),
+                moving: s.object.as_ref().and_then(|o| o.parts.get(1)).map(|p| p.iter().map(pose_msg).collect()).unwrap_or_default(),
+                ..Default::default()
+            },
+            max_penetration: 0.0,
+        })
+        .collect()
+}
+
+/// Largest penetration depth (metres) of hand vertices into the parts, by their grids.
+fn max_penetration(m: &Motion, grids: &[SdfGrid], right: &HandModel, left: &HandModel) -> Result<f64> {
+    let Some(obj) = &m.object else { return Ok(0.0) };
+    let hands = crate::render::preview::hand_meshes(m, None, right, left)?;
+    let mut depth: f64 = 0.0;
+    for (f, meshes) in hands.iter().enumerate() {
+        for (part, grid) in obj.parts.iter().zip(grids) {
+            let inv = part[f].inverse();
+            for v in meshes.iter().flat_map(|h| &h.vertices) {
+                depth = depth.max(-grid.signed_distance(&(inv * nalgebra::Point3::from(*v)).coords));
+            }
+        }
+    }
+    Ok(depth)
+}
+
+/// Moves a motion by `t` (all positions; rotations unchanged).
+fn translate(m: &mut Motion, t: &Vector3<f64>) {
+    for h in &mut m.hands {
+        h.wrist.iter_mut().for_each(|w| *w += t);
+    }
+    let shift = Isometry3::translation(t.x, t.y, t.z);
+    if let Some(o) = &mut m.object {
+        o.parts.iter_mut().for_each(|p| p.iter_mut().for_each(|q| *q = shift * *q));
+    }
+}
+
+impl Pipeline {
+    /// Loads the checkpoint and (unless `params.database` is "") the retrieval database.
+    pub fn load(params: &Params) -> Result<Pipeline> {
+        let ck = Path::new(&params.checkpoint);
+        if !ck.exists() {
+            bail!("no checkpoint at {}: set the 'checkpoint' parameter (models/README.md says how to train one)", ck.display());
+        }
+        let model = SightModel::load(ck, &PretrainedPaths::default())?;
+        let db = match params.database.as_str() {
+            "" => None,
+            d => {
+                let db = Database::open(Path::new(d)).with_context(|| format!("retrieval database {d}"))?;
+                db.require_model(&model)?;
+                Some(db)
+            }
+        };
+        let right = crate::hand::builtin::builtin(Side::Right);
+        let left = crate::hand::builtin::builtin(Side::Left);
+        let hand32 = right.to(DType::F32, &Device::Cpu)?;
+        Ok(Pipeline { model, db, right, left, hand32, params: params.clone() })
+    }
+
+    /// Answers one request; `dropped` is the node's count of superseded images so far.
+    pub fn answer(&self, input: &Input, dropped: u64) -> Result<Output> {
+        let p = &self.params;
+        let task = input.task.trim();
+        if task.is_empty() {
+            bail!("the task text is empty");
+        }
+        let (w, h) = (input.image.width() as f64, input.image.height() as f64);
+        let wrist = input.wrist_px.unwrap_or((w / 2.0, h / 2.0));
+        if !(0.0..w).contains(&wrist.0) || !(0.0..h).contains(&wrist.1) {
+            bail!("wrist pixel ({:.1}, {:.1}) is outside the {w}x{h} image", wrist.0, wrist.1);
+        }
+        let hit = match &self.db {
+            Some(db) => Some(db.query_image(&self.model, &input.image, wrist, task)?),
+            None => None,
+        };
+        let (grids, mesh) = match (&self.db, &hit) {
+            (Some(db), Some(hit)) => (db.grids(&hit.entry.instance)?, db.meshes(&hit.entry.instance)?),
+            _ => (Vec::new(), Vec::new()),
+        };
+        let guidance = (p.guidance && !grids.is_empty()).then(|| PenetrationGuidance {
+            stats: self.model.stats.clone(),
+            layout: self.model.cfg.layout.clone(),
+            hand: self.hand32.clone(),
+            betas: self.model.cfg.betas,
+            grids: grids.clone(),
+            scale: p.guidance_scale,
+            start: p.guidance_start,
+        });
+        let mut req = Request::new(&self.model, &input.image, Some(wrist), task);
+        req.samples = p.samples as usize;
+        let kind = if p.sampler == "ddpm" { SamplerKind::Ddpm } else { SamplerKind::Ddim { steps: p.steps as usize, eta: p.eta } };
+        req.settings = SampleSettings { kind, seed: p.seed.wrapping_add(input.sequence), target: GuidanceTarget::PosteriorMean };
+        if p.cfg_scale > 0.0 {
+            req.cfg_scale = p.cfg_scale;
+        }
+        req.two_hands = p.two_hands;
+        let mut steps = 0u32;
+        let mut motions = self.model.generate(&req, guidance.as_ref().map(|g| g as &dyn Guidance), &mut |_, _| steps += 1)?;
+        let (frame_id, anchor) = match &input.wrist_position {
+            Some(t) => {
+                motions.iter_mut().for_each(|m| translate(m, t));
+                (input.header.frame_id.clone(), "camera")
+            }
+            None => (p.wrist_origin_frame.clone(), "wrist_origin"),
+        };
+        let json = to_json(&motions, task, &frame_id, serde_json::Value::Null, &self.right, &self.left)?;
+        let mut samples = samples_msg(&json);
+        for (s, m) in samples.iter_mut().zip(&motions) {
+            if let (Some(hit), Some(db)) = (&hit, &self.db) {
+                s.object.mesh_id = hit.entry.instance.clone();
+                s.object.category = hit.entry.category.clone();
+                s.object.retrieval_score = hit.image_score as f32;
+                if let Some(first) = db.index.meshes.get(&hit.entry.instance).and_then(|dm| dm.parts.first()) {
+                    let abs = std::fs::canonicalize(db.root.join(first)).unwrap_or_else(|_| db.root.join(first));
+                    s.object.mesh_uri = format!("file://{}", abs.display());
+                }
+            }
+            if !grids.is_empty() {
+                s.max_penetration = max_penetration(m, &grids, &self.right, &self.left)? as f32;
+            }
+        }
+        let fps = motions.first().map_or(30.0, |m| m.fps);
+        let header = Header { stamp: input.header.stamp.clone(), frame_id };
+        let markers = super::markers::markers(&header, &motions, &mesh, p.marker_keyframes as usize, &self.right, &self.left)?;
+        let trajectories = HoiTrajectories {
+            header,
+            task: task.to_string(),
+            frame_period: duration(1.0 / fps),
+            frames: json.frames as u32,
+            samples,
+            info: InferenceInfo {
+                sampler: p.sampler.clone(),
+                steps,
+                cfg_scale: req.cfg_scale as f32,
+                guidance: if guidance.is_some() { "retrieved" } else { "none" }.into(),
+                guidance_scale: if guidance.is_some() { p.guidance_scale as f32 } else { 0.0 },
+                latency: input.received.elapsed().as_secs_f32(),
+                dropped_images: dropped,
+                anchor: anchor.into(),
+            },
+        };
+        Ok(Output { trajectories, markers, motions, mesh })
+    }
+}

@@ -1,0 +1,255 @@
+"""Independent DDS peer for the node test: Eclipse Cyclone DDS (Python), on loopback only.
+
+    dds_peer.py DOMAIN
+
+Publishes a task, two malformed images (unknown encoding, short data) and then a valid rgb8
+image to the sight node, and subscribes to its trajectories and diagnostics. Prints one JSON
+object: the decoded trajectory message's content and the diagnostics' counters.
+"""
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass
+
+DOMAIN = int(sys.argv[1])
+os.environ["CYCLONEDDS_URI"] = (
+    "<CycloneDDS><Domain id='any'><General><Interfaces><NetworkInterface name='lo'/></Interfaces>"
+    "<AllowMulticast>false</AllowMulticast></General><Discovery><ParticipantIndex>auto</ParticipantIndex>"
+    "<MaxAutoParticipantIndex>50</MaxAutoParticipantIndex>"
+    "<Peers><Peer address='127.0.0.1'/></Peers></Discovery></Domain></CycloneDDS>"
+)
+
+import cyclonedds.idl.annotations as annotate  # noqa: E402
+from cyclonedds.core import Policy, Qos  # noqa: E402
+from cyclonedds.domain import DomainParticipant  # noqa: E402
+from cyclonedds.idl import IdlStruct  # noqa: E402
+from cyclonedds.idl.types import float32, float64, int32, sequence, uint8, uint32, uint64  # noqa: E402
+from cyclonedds.pub import DataWriter  # noqa: E402
+from cyclonedds.sub import DataReader  # noqa: E402
+from cyclonedds.topic import Topic  # noqa: E402
+from cyclonedds.util import duration  # noqa: E402
+
+
+def ros(name):
+    pkg, typ = name.split("/")
+    return f"{pkg}::msg::dds_::{typ}_"
+
+
+@dataclass
+@annotate.final
+class Time(IdlStruct, typename=ros("builtin_interfaces/Time")):
+    sec: int32
+    nanosec: uint32
+
+
+@dataclass
+@annotate.final
+class Duration(IdlStruct, typename=ros("builtin_interfaces/Duration")):
+    sec: int32
+    nanosec: uint32
+
+
+@dataclass
+@annotate.final
+class Header(IdlStruct, typename=ros("std_msgs/Header")):
+    stamp: Time
+    frame_id: str
+
+
+@dataclass
+@annotate.final
+class String(IdlStruct, typename=ros("std_msgs/String")):
+    data: str
+
+
+@dataclass
+@annotate.final
+class Image(IdlStruct, typename=ros("sensor_msgs/Image")):
+    header: Header
+    height: uint32
+    width: uint32
+    encoding: str
+    is_bigendian: uint8
+    step: uint32
+    data: sequence[uint8]
+
+
+@dataclass
+@annotate.final
+class Point(IdlStruct, typename=ros("geometry_msgs/Point")):
+    x: float64
+    y: float64
+    z: float64
+
+
+@dataclass
+@annotate.final
+class Quaternion(IdlStruct, typename=ros("geometry_msgs/Quaternion")):
+    x: float64
+    y: float64
+    z: float64
+    w: float64
+
+
+@dataclass
+@annotate.final
+class Pose(IdlStruct, typename=ros("geometry_msgs/Pose")):
+    position: Point
+    orientation: Quaternion
+
+
+@dataclass
+@annotate.final
+class HandTrajectory(IdlStruct, typename=ros("sight_msgs/HandTrajectory")):
+    side: str
+    wrist: sequence[Pose]
+    joint_rotations: sequence[Quaternion]
+    joints: sequence[Point]
+    betas: sequence[float32]
+
+
+@dataclass
+@annotate.final
+class ObjectTrajectory(IdlStruct, typename=ros("sight_msgs/ObjectTrajectory")):
+    base: sequence[Pose]
+    moving: sequence[Pose]
+    mesh_id: str
+    mesh_uri: str
+    category: str
+    retrieval_score: float32
+
+
+@dataclass
+@annotate.final
+class HoiSample(IdlStruct, typename=ros("sight_msgs/HoiSample")):
+    hands: sequence[HandTrajectory]
+    object: ObjectTrajectory
+    max_penetration: float32
+
+
+@dataclass
+@annotate.final
+class InferenceInfo(IdlStruct, typename=ros("sight_msgs/InferenceInfo")):
+    sampler: str
+    steps: uint32
+    cfg_scale: float32
+    guidance: str
+    guidance_scale: float32
+    latency: float32
+    dropped_images: uint64
+    anchor: str
+
+
+@dataclass
+@annotate.final
+class HoiTrajectories(IdlStruct, typename=ros("sight_msgs/HoiTrajectories")):
+    header: Header
+    task: str
+    frame_period: Duration
+    frames: uint32
+    samples: sequence[HoiSample]
+    info: InferenceInfo
+
+
+@dataclass
+@annotate.final
+class KeyValue(IdlStruct, typename=ros("diagnostic_msgs/KeyValue")):
+    key: str
+    value: str
+
+
+@dataclass
+@annotate.final
+class DiagnosticStatus(IdlStruct, typename=ros("diagnostic_msgs/DiagnosticStatus")):
+    level: uint8
+    name: str
+    message: str
+    hardware_id: str
+    values: sequence[KeyValue]
+
+
+@dataclass
+@annotate.final
+class DiagnosticArray(IdlStruct, typename=ros("diagnostic_msgs/DiagnosticArray")):
+    header: Header
+    status: sequence[DiagnosticStatus]
+
+
+reliable = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(10), Policy.Durability.Volatile)
+best_effort = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(1), Policy.Durability.Volatile)
+
+dp = DomainParticipant(DOMAIN)
+task_w = DataWriter(dp, Topic(dp, "rt/sight/task", String), qos=reliable)
+image_w = DataWriter(dp, Topic(dp, "rt/camera/image_raw", Image), qos=best_effort)
+traj_r = DataReader(dp, Topic(dp, "rt/sight/trajectories", HoiTrajectories), qos=reliable)
+diag_r = DataReader(dp, Topic(dp, "rt/diagnostics", DiagnosticArray), qos=reliable)
+
+
+def wait_matched(entity, what, timeout=30.0):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        st = entity.get_publication_matched_status() if hasattr(entity, "get_publication_matched_status") else entity.get_subscription_matched_status()
+        if st.current_count > 0:
+            return
+        time.sleep(0.1)
+    sys.exit(f"no match for {what} within {timeout} s")
+
+
+wait_matched(task_w, "the task writer")
+wait_matched(image_w, "the image writer")
+wait_matched(traj_r, "the trajectory reader")
+
+W, H = 96, 96
+header = Header(stamp=Time(sec=1700000000, nanosec=42), frame_id="camera_color_optical_frame")
+pixels = bytes((x * 2) % 256 if c == 0 else (y * 2) % 256 if c == 1 else 128 for y in range(H) for x in range(W) for c in range(3))
+task_w.write(String(data="pour kettle"))
+time.sleep(0.5)
+image_w.write(Image(header=header, height=H, width=W, encoding="yuv422_weird", is_bigendian=0, step=W * 2, data=list(pixels[: W * H * 2])))
+image_w.write(Image(header=header, height=H, width=W, encoding="rgb8", is_bigendian=0, step=W * 3, data=list(pixels[:100])))
+time.sleep(0.5)
+
+result = None
+diag = {}
+t0 = time.time()
+last_send = 0.0
+while time.time() - t0 < 120 and result is None:
+    if time.time() - last_send > 10:
+        image_w.write(Image(header=header, height=H, width=W, encoding="rgb8", is_bigendian=0, step=W * 3, data=list(pixels)))
+        last_send = time.time()
+    for m in traj_r.take(10):
+        if isinstance(m, HoiTrajectories):
+            result = m
+    for d in diag_r.take(10):
+        if isinstance(d, DiagnosticArray):
+            for s in d.status:
+                diag = {kv.key: kv.value for kv in s.values}
+    time.sleep(0.05)
+
+if result is None:
+    sys.exit("no trajectories within 120 s")
+time.sleep(0.5)
+for d in diag_r.take(10):
+    if isinstance(d, DiagnosticArray):
+        for s in d.status:
+            diag = {kv.key: kv.value for kv in s.values}
+
+s0 = result.samples[0]
+print(json.dumps({
+    "task": result.task,
+    "frame_id": result.header.frame_id,
+    "stamp": [result.header.stamp.sec, result.header.stamp.nanosec],
+    "frames": result.frames,
+    "frame_period_ns": result.frame_period.sec * 10**9 + result.frame_period.nanosec,
+    "samples": len(result.samples),
+    "sides": [h.side for h in s0.hands],
+    "wrist": len(s0.hands[0].wrist),
+    "joint_rotations": len(s0.hands[0].joint_rotations),
+    "joints": len(s0.hands[0].joints),
+    "first_joint": [s0.hands[0].joints[0].x, s0.hands[0].joints[0].y, s0.hands[0].joints[0].z],
+    "quat_norm": (lambda q: (q.x**2 + q.y**2 + q.z**2 + q.w**2) ** 0.5)(s0.hands[0].wrist[0].orientation),
+    "base": len(s0.object.base),
+    "mesh_id": s0.object.mesh_id,
+    "info": {"sampler": result.info.sampler, "steps": result.info.steps, "guidance": result.info.guidance, "anchor": result.info.anchor},
+    "diagnostics": diag,
+}))
