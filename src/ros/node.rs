@@ -52,9 +52,10 @@ pub fn context(domain: u16, loopback: bool) -> Result<Context> {
     }
 }
 
-/// Sensor-data QoS (best effort, keep last 1), for camera images.
+/// Sensor-data QoS (rclcpp's SensorDataQoS: best effort, volatile, keep last 5), for camera
+/// images; the mailbox, not DDS, decides which image is answered, so drops are counted.
 pub fn sensor_qos() -> QosProfile {
-    QosProfile::subscription_default().reliability_best_effort().durability(Durability::Volatile).history(History::KeepLast { depth: 1 })
+    QosProfile::subscription_default().reliability_best_effort().durability(Durability::Volatile).history(History::KeepLast { depth: 5 })
 }
 
 /// Reliable QoS (keep last 10), for tasks, hints and outputs.

@@ -153,8 +153,8 @@ pub fn apply_file(params: &mut Params, path: &Path) -> Result<()> {
     Ok(())
 }
 
-fn split_assign<'a>(s: &'a str, what: &str) -> Result<(&'a str, &'a str)> {
-    s.split_once(":=").ok_or_else(|| anyhow!("{what} '{s}' is not NAME:=VALUE"))
+fn split_assign<'a>(s: &'a str, what: &str, form: &str) -> Result<(&'a str, &'a str)> {
+    s.split_once(":=").ok_or_else(|| anyhow!("{what} '{s}' is not {form}"))
 }
 
 /// Resolves parameters from an optional params file and the words after `--ros-args`.
@@ -169,14 +169,14 @@ pub fn resolve(params_file: Option<&Path>, ros_args: &[String]) -> Result<Resolv
             "--ros-args" | "--" => {}
             "-p" | "--param" => {
                 let a = it.next().ok_or_else(|| anyhow!("{w} needs NAME:=VALUE"))?;
-                let (name, value) = split_assign(a, "parameter")?;
+                let (name, value) = split_assign(a, "parameter", "NAME:=VALUE")?;
                 let name = name.strip_prefix(&format!("{NODE_NAME}:")).unwrap_or(name);
                 let v: serde_yaml::Value = serde_yaml::from_str(value).unwrap_or(serde_yaml::Value::String(value.to_string()));
                 set(&mut r.params, name, v)?;
             }
             "-r" | "--remap" => {
                 let a = it.next().ok_or_else(|| anyhow!("{w} needs FROM:=TO"))?;
-                let (from, to) = split_assign(a, "remapping")?;
+                let (from, to) = split_assign(a, "remapping", "FROM:=TO")?;
                 if from == "__node" || from == "__ns" {
                     bail!("remapping {from} is not supported");
                 }

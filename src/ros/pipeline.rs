@@ -200,6 +200,13 @@ impl Pipeline {
         req.two_hands = p.two_hands;
         let mut steps = 0u32;
         let mut motions = self.model.generate(&req, guidance.as_ref().map(|g| g as &dyn Guidance), &mut |_, _| steps += 1)?;
+        // The normalised frame puts the right wrist at the origin in frame 0; a sample does so only
+        // approximately, so move it there exactly: the answer starts where the observed wrist is.
+        for m in &mut motions {
+            if let Some(w0) = m.hand(Side::Right).or(m.hands.first()).and_then(|h| h.wrist.first()).copied() {
+                translate(m, &-w0);
+            }
+        }
         let (frame_id, anchor) = match &input.wrist_position {
             Some(t) => {
                 motions.iter_mut().for_each(|m| translate(m, t));

@@ -3,8 +3,9 @@
     dds_peer.py DOMAIN
 
 Publishes a task, two malformed images (unknown encoding, short data) and then a valid rgb8
-image to the sight node, and subscribes to its trajectories and diagnostics. Prints one JSON
-object: the decoded trajectory message's content and the diagnostics' counters.
+image to the sight node, then a burst of six images; subscribes to its trajectories and
+diagnostics. Prints one JSON object: the decoded first answer, the answers to the burst and the
+diagnostics' counters.
 """
 import json
 import os
@@ -228,7 +229,27 @@ while time.time() - t0 < 120 and result is None:
 
 if result is None:
     sys.exit("no trajectories within 120 s")
-time.sleep(0.5)
+
+# A burst of images while the node is busy: it must answer the newest and count the rest as dropped.
+answers_after_burst = 0
+for i in range(6):
+    image_w.write(Image(header=Header(stamp=Time(sec=1700000001, nanosec=i), frame_id="camera_color_optical_frame"), height=H, width=W, encoding="rgb8", is_bigendian=0, step=W * 3, data=list(pixels)))
+    time.sleep(0.002)
+t0 = time.time()
+last_stamp = None
+while time.time() - t0 < 60:
+    for m in traj_r.take(10):
+        if isinstance(m, HoiTrajectories):
+            answers_after_burst += 1
+            last_stamp = [m.header.stamp.sec, m.header.stamp.nanosec]
+    for d in diag_r.take(10):
+        if isinstance(d, DiagnosticArray):
+            for s in d.status:
+                diag = {kv.key: kv.value for kv in s.values}
+    if last_stamp == [1700000001, 5]:
+        break
+    time.sleep(0.05)
+time.sleep(1.0)
 for d in diag_r.take(10):
     if isinstance(d, DiagnosticArray):
         for s in d.status:
@@ -252,4 +273,6 @@ print(json.dumps({
     "mesh_id": s0.object.mesh_id,
     "info": {"sampler": result.info.sampler, "steps": result.info.steps, "guidance": result.info.guidance, "anchor": result.info.anchor},
     "diagnostics": diag,
+    "answers_after_burst": answers_after_burst,
+    "last_stamp": last_stamp,
 }))

@@ -17,9 +17,23 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 ROOT = Path(__file__).resolve().parents[2]
 
 
+# vision_msgs (4.x, as in Humble and Jazzy) is not in rosbags' stores: its official definitions.
+VISION_MSGS = {
+    "vision_msgs/msg/Point2D": "float64 x\nfloat64 y\n",
+    "vision_msgs/msg/Pose2D": "vision_msgs/Point2D position\nfloat64 theta\n",
+    "vision_msgs/msg/BoundingBox2D": "vision_msgs/Pose2D center\nfloat64 size_x\nfloat64 size_y\n",
+    "vision_msgs/msg/ObjectHypothesis": "string class_id\nfloat64 score\n",
+    "vision_msgs/msg/ObjectHypothesisWithPose": "vision_msgs/ObjectHypothesis hypothesis\ngeometry_msgs/PoseWithCovariance pose\n",
+    "vision_msgs/msg/Detection2D": "std_msgs/Header header\nvision_msgs/ObjectHypothesisWithPose[] results\nvision_msgs/BoundingBox2D bbox\nstring id\n",
+    "vision_msgs/msg/Detection2DArray": "std_msgs/Header header\nvision_msgs/Detection2D[] detections\n",
+}
+
+
 def typestore():
     ts = get_typestore(Stores.ROS2_JAZZY)
     types = {}
+    for name, text in VISION_MSGS.items():
+        types.update(get_types_from_msg(text, name))
     for f in sorted((ROOT / "msg" / "sight_msgs" / "msg").glob("*.msg")):
         types.update(get_types_from_msg(f.read_text(), f"sight_msgs/msg/{f.stem}"))
     ts.register(types)
@@ -28,7 +42,7 @@ def typestore():
 
 def plain(v):
     if dataclasses.is_dataclass(v):
-        return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v) if not f.name.startswith("__") and not f.name.isupper()}
     if isinstance(v, np.ndarray):
         return [plain(x) for x in v.tolist()]
     if isinstance(v, (list, tuple)):
