@@ -272,3 +272,45 @@ fn training_with_frozen_clip_and_siglip_caches_their_features() {
     // Without the encoders it was trained with, the checkpoint does not load.
     assert!(SightModel::load(&ck, &PretrainedPaths::default()).is_err());
 }
+
+#[test]
+fn retrieval_database_round_trip_finds_the_instance_and_refuses_corruption() {
+    let data = tiny_dataset("db");
+    let dir = data.parent().unwrap().to_path_buf();
+    let ck = dir.join("ck");
+    let out = sight(&["train", "--data", data.to_str().unwrap(), "--out", ck.to_str().unwrap(), "--config", tiny_config(&dir, 1).to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let db = dir.join("db");
+    let out = sight(&["db", "build", "--data", data.to_str().unwrap(), "--checkpoint", ck.to_str().unwrap(), "--out", db.to_str().unwrap(), "--grid-cell", "0.01"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    // Querying with a training image, its wrist pixel and task finds that sequence's instance.
+    let ds = sight::data::format::Dataset::open(&data).unwrap();
+    let opened = sight::retrieval::Database::open(&db).unwrap();
+    let mut right = 0;
+    let train: Vec<_> = ds.sequences(Some(sight::data::format::Split::Train)).take(6).collect();
+    for s in &train {
+        let (u, v) = sight::train::data::crop_centre(s);
+        let o = sight(&["db", "query", "--db", db.to_str().unwrap(), "--image", data.join(&s.image).to_str().unwrap(), "--task", &s.task, "--wrist", &format!("{u},{v}")]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let hit: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(hit["category"], s.category.as_str(), "the task filter keeps the category");
+        right += (hit["instance"] == s.instance.as_str()) as usize;
+    }
+    assert_eq!(right, train.len(), "an image that is in the database retrieves its own instance");
+    assert_eq!(opened.index.entries.len(), ds.sequences(Some(sight::data::format::Split::Train)).count());
+    // Corruption is reported with the file's name.
+    let broken = dir.join("broken");
+    std::fs::create_dir_all(&broken).unwrap();
+    for e in std::fs::read_dir(&db).unwrap() {
+        let e = e.unwrap();
+        if e.path().is_file() {
+            std::fs::copy(e.path(), broken.join(e.file_name())).unwrap();
+        }
+    }
+    std::fs::write(broken.join("features.safetensors"), b"\x08\x00\x00\x00\x00\x00\x00\x00{bad json").unwrap();
+    let e = format!("{:#}", sight::retrieval::Database::open(&broken).err().unwrap());
+    assert!(e.contains("features.safetensors"), "{e}");
+    std::fs::write(broken.join("db.json"), b"{\"format\": 3}").unwrap();
+    let e = format!("{:#}", sight::retrieval::Database::open(&broken).err().unwrap());
+    assert!(e.contains("db.json"), "{e}");
+}

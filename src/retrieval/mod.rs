@@ -81,8 +81,12 @@ pub struct Database {
     pub root: PathBuf,
     /// Index.
     pub index: DbIndex,
-    /// Unit-normalised image features `(N, Di)`.
+    /// Image features `(N, Di)`, centred on their mean and unit-normalised.
     pub image: Tensor,
+    /// Mean of the stored image features `(1, Di)`, subtracted from queries too: a component all
+    /// crops share (a jointly trained CNN's pooled activations have a large one) would otherwise
+    /// push every cosine towards 1 and hide the differences retrieval needs.
+    pub image_mean: Tensor,
     /// Unit-normalised pooled text features `(N, Dt)`.
     pub text: Tensor,
 }
@@ -216,13 +220,17 @@ impl Database {
                 bail!("{}: entry {i} names unknown mesh '{}'", p.display(), e.instance);
             }
         }
-        Ok(Database { root: root.to_path_buf(), index, image: unit_rows(&image.to_dtype(DType::F32)?)?, text: unit_rows(&text_t.to_dtype(DType::F32)?)? })
+        let image = image.to_dtype(DType::F32)?;
+        let image_mean = image.mean_keepdim(0)?;
+        let image = unit_rows(&image.broadcast_sub(&image_mean)?)?;
+        Ok(Database { root: root.to_path_buf(), index, image, image_mean, text: unit_rows(&text_t.to_dtype(DType::F32)?)? })
     }
 
-    /// The best entry for an image feature `(Di,)` and a text feature `(Dt,)`: highest image cosine
+    /// The best entry for an image feature `(Di,)` and a text feature `(Dt,)`: highest cosine of
+    /// mean-centred image features
     /// among entries with text cosine at least the threshold (all entries if none qualifies).
     pub fn query(&self, image_feature: &Tensor, text_feature: &Tensor) -> Result<Hit> {
-        let f = unit_rows(&image_feature.to_dtype(DType::F32)?.reshape((1, ()))?)?;
+        let f = unit_rows(&image_feature.to_dtype(DType::F32)?.reshape((1, ()))?.broadcast_sub(&self.image_mean)?)?;
         let t = unit_rows(&text_feature.to_dtype(DType::F32)?.reshape((1, ()))?)?;
         let is: Vec<f32> = self.image.matmul(&f.t()?)?.flatten_all()?.to_vec1()?;
         let ts: Vec<f32> = self.text.matmul(&t.t()?)?.flatten_all()?.to_vec1()?;
