@@ -32,6 +32,9 @@ pub enum EvalCommand {
         /// Seed.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Classifier-free guidance scale (default: the model's).
+        #[arg(long)]
+        cfg_scale: Option<f64>,
         /// Also write the table to this Markdown file.
         #[arg(long)]
         out: Option<PathBuf>,
@@ -98,7 +101,7 @@ fn run_guidance(a: &GuidanceArgs) -> Result<()> {
 pub fn run(c: &EvalCommand) -> Result<()> {
     match c {
         EvalCommand::Guidance(a) => run_guidance(a),
-        EvalCommand::Tasks { checkpoint, data, split, per_task, sampler, steps, seed, out } => {
+        EvalCommand::Tasks { checkpoint, data, split, per_task, sampler, steps, seed, cfg_scale, out } => {
             let split = match split.as_str() {
                 "test" => Split::Test,
                 "train" => Split::Train,
@@ -109,7 +112,7 @@ pub fn run(c: &EvalCommand) -> Result<()> {
             let ex = crate::train::data::prepare(&ds, Some(split), &model.cfg.layout, &model.cfg.crop, model.cfg.frames, Some(256))?;
             let (val, rec, vel) = crate::train::validation_loss(&model, &ex, 64)?;
             let settings = super::sample::settings(sampler, *steps, 0.0, *seed)?;
-            let rows = crate::eval::tasks::evaluate(&model, &ds, split, *per_task, &settings)?;
+            let rows = crate::eval::tasks::evaluate(&model, &ds, split, *per_task, &settings, *cfg_scale)?;
             let mut text = format!("held-out loss on {} {split:?} sequences: {val:.4} (rec {rec:.4}, vel {vel:.4})\n\n", ex.len());
             text += &crate::eval::tasks::markdown(&rows);
             print!("{text}");

@@ -56,8 +56,9 @@ fn add(a: &mut TaskStats, b: &TaskStats, w: f64) {
 }
 
 /// For up to `per_task` sequences of each task in `split`, samples one motion from the sequence's
-/// image and task and compares statistics with the ground truth. Reports progress per sequence.
-pub fn evaluate(model: &SightModel, ds: &Dataset, split: Split, per_task: usize, settings: &SampleSettings) -> Result<BTreeMap<String, TaskRow>> {
+/// image and task (with `cfg_scale`, default the model's) and compares statistics with the ground
+/// truth. Reports progress per sequence.
+pub fn evaluate(model: &SightModel, ds: &Dataset, split: Split, per_task: usize, settings: &SampleSettings, cfg_scale: Option<f64>) -> Result<BTreeMap<String, TaskRow>> {
     let chosen = super::pick_per_task(ds, split, per_task);
     let total: usize = chosen.values().map(Vec::len).sum();
     let pb = crate::util::progress(total as u64, "eval tasks");
@@ -70,6 +71,9 @@ pub fn evaluate(model: &SightModel, ds: &Dataset, split: Split, per_task: usize,
             let mut req = Request::new(model, &img, Some(crop_centre(s)), task);
             req.settings = SampleSettings { seed: settings.seed + i as u64, ..settings.clone() };
             req.articulated = Some(s.articulated);
+            if let Some(c) = cfg_scale {
+                req.cfg_scale = c;
+            }
             let sampled = model.generate(&req, None, &mut |_, _| {})?;
             let w = 1.0 / seqs.len() as f64;
             add(&mut row.truth, &stats(&gt), w);

@@ -23,23 +23,39 @@ use nalgebra::Vector3;
 pub fn penetration_loss(points: &Tensor, grid: &SdfGrid) -> Result<(Tensor, usize)> {
     let n = points.dim(0)?;
     let p: Vec<f32> = points.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+    let hits = inside_points(&p, grid);
     let mut mask = vec![0f32; n];
     let mut near = vec![0f32; n * 3];
-    let mut inside = 0;
-    for i in 0..n {
-        let v = Vector3::new(p[i * 3] as f64, p[i * 3 + 1] as f64, p[i * 3 + 2] as f64);
-        if grid.signed_distance(&v) < 0.0 {
-            if let Some(q) = grid.nearest_vertex(&v) {
-                mask[i] = 1.0;
-                near[i * 3..i * 3 + 3].copy_from_slice(&[q.x as f32, q.y as f32, q.z as f32]);
-                inside += 1;
-            }
-        }
+    for (i, q) in &hits {
+        mask[*i] = 1.0;
+        near[i * 3..i * 3 + 3].copy_from_slice(q);
     }
     let dev = points.device();
     let mask = Tensor::from_vec(mask, (n, 1), dev)?.to_dtype(points.dtype())?;
     let near = Tensor::from_vec(near, (n, 3), dev)?.to_dtype(points.dtype())?;
-    Ok(((points - near)?.sqr()?.broadcast_mul(&mask)?.sum_all()?, inside))
+    Ok(((points - near)?.sqr()?.broadcast_mul(&mask)?.sum_all()?, hits.len()))
+}
+
+/// The points (flat x, y, z values) inside the grid's mesh, with their nearest mesh vertices.
+fn inside_points(p: &[f32], grid: &SdfGrid) -> Vec<(usize, [f32; 3])> {
+    let mut out = Vec::new();
+    for (i, c) in p.chunks_exact(3).enumerate() {
+        let v = Vector3::new(c[0] as f64, c[1] as f64, c[2] as f64);
+        if grid.signed_distance(&v) < 0.0 {
+            if let Some(q) = grid.nearest_vertex(&v) {
+                out.push((i, [q.x as f32, q.y as f32, q.z as f32]));
+            }
+        }
+    }
+    out
+}
+
+/// A sample decoded for the hand model: local joint rotations `(N, 16, 3, 3)`, wrist positions
+/// `(N, 3)` and, per object part, its rotation `(N, 3, 3)` and position `(N, 3)` in the wrist frame.
+struct Decoded {
+    rot: Tensor,
+    wrist: Tensor,
+    parts: Vec<(Tensor, Tensor)>,
 }
 
 /// Penetration guidance for samples of a model with the given layout and statistics.
@@ -61,41 +77,109 @@ pub struct PenetrationGuidance {
 }
 
 impl PenetrationGuidance {
-    /// `L_pen` summed over samples and frames of standardised motions `x` `(K, F, feats)`, with the
-    /// number of penetrating hand vertices. Differentiable in `x`.
-    pub fn loss(&self, x: &Tensor) -> Result<(Tensor, usize)> {
-        let (k, f, _) = x.dims3()?;
-        let kf = k * f;
+    /// Decodes standardised rows `(N, feats)` (one per sample and frame).
+    fn decode(&self, rows: &Tensor) -> Result<Decoded> {
+        let n = rows.dim(0)?;
         let j = self.layout.joints();
-        let raw = self.stats.invert_tensor(x)?.reshape((kf, j, SLOT))?;
+        let raw = self.stats.invert_tensor(rows)?.reshape((n, j, SLOT))?;
         let hs = self.layout.hand_slot(Side::Right).ok_or_else(|| candle_core::Error::Msg("layout has no right hand".into()))?;
         let hand = raw.narrow(1, hs, HAND_JOINTS)?;
-        let rot = rot6d_to_matrix(&hand.narrow(2, 0, 6)?.contiguous()?)?; // (KF, 16, 3, 3)
-        let wrist = raw.narrow(1, hs, 1)?.narrow(2, 6, 3)?.squeeze(1)?; // (KF, 3)
-        let dev = x.device();
-        let betas = Tensor::from_vec(self.betas.map(|b| b as f32).to_vec(), (1, BETAS), dev)?;
-        let j0 = self.hand.rest_joints(&betas)?.narrow(1, 0, 1)?.squeeze(1)?; // (1, 3)
-        let out = self.hand.forward(&rot, &betas.repeat((kf, 1))?, &wrist.broadcast_sub(&j0)?)?;
-        let verts = out.vertices; // (KF, V, 3)
-        let r_w = rot.narrow(1, 0, 1)?.squeeze(1)?; // global wrist rotation (KF, 3, 3)
-        let mut total = Tensor::zeros((), x.dtype(), dev)?;
-        let mut inside = 0;
-        for (p, grid) in self.grids.iter().enumerate() {
+        let rot = rot6d_to_matrix(&hand.narrow(2, 0, 6)?.contiguous()?)?; // (N, 16, 3, 3)
+        let wrist = raw.narrow(1, hs, 1)?.narrow(2, 6, 3)?.squeeze(1)?; // (N, 3)
+        let r_w = rot.narrow(1, 0, 1)?.squeeze(1)?; // global wrist rotation (N, 3, 3)
+        let mut parts = Vec::new();
+        for p in 0..self.grids.len() {
             let Some(s) = self.layout.part_slot(p) else { break };
-            let slot = raw.narrow(1, s, 1)?.squeeze(1)?; // (KF, 9)
+            let slot = raw.narrow(1, s, 1)?.squeeze(1)?; // (N, 9)
             let r_rel = rot6d_to_matrix(&slot.narrow(1, 0, 6)?.contiguous()?)?;
             let t_rel = slot.narrow(1, 6, 3)?;
             // The part's pose in the wrist frame: R = R_w R_rel, t = R_w t_rel + wrist.
             let r_o = r_w.matmul(&r_rel)?;
             let t_o = (r_w.matmul(&t_rel.unsqueeze(2)?)?.squeeze(2)? + &wrist)?;
+            parts.push((r_o, t_o));
+        }
+        Ok(Decoded { rot, wrist, parts })
+    }
+
+    /// The hand model's inputs for decoded rows: shape coefficients and the translation that puts
+    /// the wrist joint at the decoded wrist position.
+    fn hand_inputs(&self, d: &Decoded) -> Result<(Tensor, Tensor)> {
+        let n = d.rot.dim(0)?;
+        let betas = Tensor::from_vec(self.betas.map(|b| b as f32).to_vec(), (1, BETAS), d.rot.device())?;
+        let j0 = self.hand.rest_joints(&betas)?.narrow(1, 0, 1)?.squeeze(1)?; // (1, 3)
+        Ok((betas.repeat((n, 1))?, d.wrist.broadcast_sub(&j0)?))
+    }
+
+    /// `L_pen` summed over samples and frames of standardised motions `x` `(K, F, feats)`, with the
+    /// number of penetrating hand vertices. Differentiable in `x`.
+    pub fn loss(&self, x: &Tensor) -> Result<(Tensor, usize)> {
+        let (k, f, feats) = x.dims3()?;
+        let d = self.decode(&x.reshape((k * f, feats))?)?;
+        let (betas, trans) = self.hand_inputs(&d)?;
+        let verts = self.hand.forward(&d.rot, &betas, &trans)?.vertices; // (KF, V, 3)
+        let mut total = Tensor::zeros((), x.dtype(), x.device())?;
+        let mut inside = 0;
+        for ((r_o, t_o), grid) in d.parts.iter().zip(&self.grids) {
             // Hand vertices in the part's frame: (v - t) R (row vectors).
-            let local = verts.broadcast_sub(&t_o.unsqueeze(1)?)?.matmul(&r_o)?;
-            let nv = local.dim(1)?;
-            let (l, n) = penetration_loss(&local.reshape((kf * nv, 3))?, grid)?;
+            let local = verts.broadcast_sub(&t_o.unsqueeze(1)?)?.matmul(r_o)?;
+            let (l, n) = penetration_loss(&local.reshape(((), 3))?, grid)?;
             total = (total + l)?;
             inside += n;
         }
         Ok((total, inside))
+    }
+
+    /// The gradient of [`PenetrationGuidance::loss`] w.r.t. `x`, computed fast: a forward pass
+    /// without autograd finds the penetrating (row, vertex) pairs and their nearest mesh vertices
+    /// (constants of the step, as the paper's min); the differentiated pass then covers only the
+    /// rows and vertices that penetrate. None when nothing penetrates.
+    pub fn loss_gradient(&self, x: &Tensor) -> Result<Option<Tensor>> {
+        let (k, f, feats) = x.dims3()?;
+        let rows = x.detach().reshape((k * f, feats))?;
+        let d = self.decode(&rows)?;
+        let (betas, trans) = self.hand_inputs(&d)?;
+        let verts = self.hand.forward(&d.rot, &betas, &trans)?.vertices;
+        let nv = verts.dim(1)?;
+        let mut hits: Vec<(usize, usize, usize, [f32; 3])> = Vec::new(); // (row, vertex, part, nearest)
+        for (pi, ((r_o, t_o), grid)) in d.parts.iter().zip(&self.grids).enumerate() {
+            let local: Vec<f32> = verts.broadcast_sub(&t_o.unsqueeze(1)?)?.matmul(r_o)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+            hits.extend(inside_points(&local, grid).into_iter().map(|(i, q)| (i / nv, i % nv, pi, q)));
+        }
+        if hits.is_empty() {
+            return Ok(None);
+        }
+        let mut sel_rows: Vec<u32> = hits.iter().map(|h| h.0 as u32).collect();
+        let mut sel_verts: Vec<u32> = hits.iter().map(|h| h.1 as u32).collect();
+        sel_rows.sort_unstable();
+        sel_rows.dedup();
+        sel_verts.sort_unstable();
+        sel_verts.dedup();
+        let (nr, nu) = (sel_rows.len(), sel_verts.len());
+        let dev = x.device();
+        let mut mask = vec![vec![0f32; nr * nu]; d.parts.len()];
+        let mut near = vec![vec![0f32; nr * nu * 3]; d.parts.len()];
+        for (r, v, p, q) in &hits {
+            let i = sel_rows.binary_search(&(*r as u32)).expect("selected") * nu + sel_verts.binary_search(&(*v as u32)).expect("selected");
+            mask[*p][i] = 1.0;
+            near[*p][i * 3..i * 3 + 3].copy_from_slice(q);
+        }
+        let row_ids = Tensor::from_vec(sel_rows, nr, dev)?;
+        let vert_ids = Tensor::from_vec(sel_verts, nu, dev)?;
+        let sub = Var::from_tensor(&rows.index_select(&row_ids, 0)?)?;
+        let ds = self.decode(sub.as_tensor())?;
+        let (betas, trans) = self.hand_inputs(&ds)?;
+        let v = self.hand.forward_vertices(&ds.rot, &betas, &trans, &vert_ids)?; // (R, U, 3)
+        let mut total = Tensor::zeros((), x.dtype(), dev)?;
+        for (p, (r_o, t_o)) in ds.parts.iter().enumerate() {
+            let local = v.broadcast_sub(&t_o.unsqueeze(1)?)?.matmul(r_o)?;
+            let m = Tensor::from_vec(std::mem::take(&mut mask[p]), (nr, nu, 1), dev)?.to_dtype(x.dtype())?;
+            let q = Tensor::from_vec(std::mem::take(&mut near[p]), (nr, nu, 3), dev)?.to_dtype(x.dtype())?;
+            total = (total + (local - q)?.sqr()?.broadcast_mul(&m)?.sum_all()?)?;
+        }
+        let g = total.backward()?;
+        let Some(g) = g.get(sub.as_tensor()) else { return Ok(None) };
+        let full = Tensor::zeros((k * f, feats), x.dtype(), dev)?.index_add(&row_ids, g, 0)?;
+        Ok(Some(full.reshape((k, f, feats))?))
     }
 }
 
@@ -104,16 +188,7 @@ impl Guidance for PenetrationGuidance {
         if (step as f64) < self.start * total as f64 || self.grids.is_empty() {
             return Ok(None);
         }
-        let v = Var::from_tensor(&x0_hat.detach())?;
-        let (loss, inside) = self.loss(v.as_tensor())?;
-        if inside == 0 {
-            return Ok(None);
-        }
-        let g = loss.backward()?;
-        match g.get(v.as_tensor()) {
-            Some(grad) => Ok(Some((grad * self.scale)?)),
-            None => Ok(None),
-        }
+        Ok(self.loss_gradient(x0_hat)?.map(|g| g * self.scale).transpose()?)
     }
 }
 
@@ -173,6 +248,13 @@ mod tests {
             x[o + 7] = 0.063;
         }
         let mut x = Tensor::from_vec(x, (1, 2, feats), &Device::Cpu).unwrap();
+        // The fast gradient (penetrating rows and vertices only) is the full autograd gradient.
+        let v = Var::from_tensor(&x).unwrap();
+        let full = g.loss(v.as_tensor()).unwrap().0.backward().unwrap().get(v.as_tensor()).unwrap().clone();
+        let fast = g.loss_gradient(&x).unwrap().unwrap();
+        let diff = (&full - &fast).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let size = full.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(size > 0.0 && diff <= 1e-5 * size.max(1.0), "fast gradient differs by {diff} (max {size})");
         let (l0, n0) = g.loss(&x).unwrap();
         assert!(n0 > 20, "the hand starts inside the cube ({n0} vertices)");
         for _ in 0..150 {

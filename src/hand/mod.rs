@@ -152,19 +152,49 @@ impl HandModel {
     /// Forward pass from local joint rotation matrices `(B, 16, 3, 3)` (MANO order), `betas` `(B, 10)`
     /// and translation `trans` `(B, 3)`. Differentiable in all three inputs.
     pub fn forward(&self, rot: &Tensor, betas: &Tensor, trans: &Tensor) -> Result<HandOutput> {
-        let b = rot.dim(0)?;
-        let v = self.num_vertices();
         let v_shaped = self.shaped_vertices(betas)?;
         let joints = self.j_regressor.broadcast_matmul(&v_shaped)?; // (B, 16, 3)
-        let v_posed = match &self.posedirs {
-            Some(pd) => {
-                let fingers = rot.narrow(1, 1, HAND_JOINTS - 1)?;
-                let feat = (&fingers - eye_like(&fingers)?)?.reshape((b, (HAND_JOINTS - 1) * 9))?;
-                (v_shaped + feat.matmul(pd)?.reshape((b, v, 3))?)?
-            }
-            None => v_shaped,
+        let v_posed = self.pose_blend(rot, v_shaped, None)?;
+        let (a, g_pos) = self.chain(rot, &joints)?;
+        let vertices = skin(&a, &v_posed, &self.weights, trans)?;
+        let mano_joints = g_pos.broadcast_add(&trans.unsqueeze(1)?)?;
+        let tip_ids = Tensor::new(&self.tips.map(|x| x as u32), rot.device())?;
+        let tips = vertices.index_select(&tip_ids, 1)?;
+        let all = Tensor::cat(&[&mano_joints, &tips], 1)?;
+        let order = Tensor::new(&OPENPOSE_ORDER.map(|x| x as u32), rot.device())?;
+        let joints21 = all.index_select(&order, 1)?;
+        Ok(HandOutput { vertices, joints: joints21, mano_joints })
+    }
+
+    /// The posed positions `(B, N, 3)` of only the vertices `ids` (N indices), as [`HandModel::forward`]
+    /// computes them: the same chain, skinning just those rows (guidance differentiates only the
+    /// vertices that penetrate).
+    pub fn forward_vertices(&self, rot: &Tensor, betas: &Tensor, trans: &Tensor, ids: &Tensor) -> Result<Tensor> {
+        let v_shaped = self.shaped_vertices(betas)?;
+        let joints = self.j_regressor.broadcast_matmul(&v_shaped)?;
+        let v_posed = self.pose_blend(rot, v_shaped.index_select(ids, 1)?, Some(ids))?;
+        let (a, _) = self.chain(rot, &joints)?;
+        skin(&a, &v_posed, &self.weights.index_select(ids, 0)?, trans)
+    }
+
+    /// Adds the pose blend shapes (MANO's (R - I) of the 15 finger joints) to shaped vertices
+    /// `(B, N, 3)`, which are the vertices `ids` when given.
+    fn pose_blend(&self, rot: &Tensor, v_shaped: Tensor, ids: Option<&Tensor>) -> Result<Tensor> {
+        let Some(pd) = &self.posedirs else { return Ok(v_shaped) };
+        let (b, n) = (rot.dim(0)?, v_shaped.dim(1)?);
+        let pd = match ids {
+            Some(ids) => pd.reshape(((HAND_JOINTS - 1) * 9, self.num_vertices(), 3))?.index_select(ids, 1)?.reshape(((HAND_JOINTS - 1) * 9, n * 3))?,
+            None => pd.clone(),
         };
-        // Kinematic chain: global rotation and position of each joint.
+        let fingers = rot.narrow(1, 1, HAND_JOINTS - 1)?;
+        let feat = (&fingers - eye_like(&fingers)?)?.reshape((b, (HAND_JOINTS - 1) * 9))?;
+        v_shaped + feat.matmul(&pd)?.reshape((b, n, 3))?
+    }
+
+    /// The kinematic chain: per joint the skinning transform `x -> G_rot x + (G_pos - G_rot J_rest)`
+    /// as 12 values `(B, 16, 12)`, and the global joint positions `(B, 16, 3)`.
+    fn chain(&self, rot: &Tensor, joints: &Tensor) -> Result<(Tensor, Tensor)> {
+        let b = rot.dim(0)?;
         let mut g_rot: Vec<Tensor> = Vec::with_capacity(HAND_JOINTS);
         let mut g_pos: Vec<Tensor> = Vec::with_capacity(HAND_JOINTS);
         for j in 0..HAND_JOINTS {
@@ -183,23 +213,9 @@ impl HandModel {
         // stack along dim 1 yields a strided layout that matmul refuses for B > 1.
         let g_rot = Tensor::stack(&g_rot, 1)?.contiguous()?; // (B, 16, 3, 3)
         let g_pos = Tensor::stack(&g_pos, 1)?.contiguous()?; // (B, 16, 3)
-        // Skinning transform of joint j: x -> G_rot x + (G_pos - G_rot J_rest).
         let moved_rest = g_rot.matmul(&joints.unsqueeze(3)?)?.squeeze(3)?;
         let a_t = (&g_pos - moved_rest)?;
-        let a = Tensor::cat(&[g_rot.reshape((b, HAND_JOINTS, 9))?, a_t], 2)?; // (B, 16, 12)
-        let t = self.weights.broadcast_matmul(&a)?; // (B, V, 12)
-        let t_rot = t.narrow(2, 0, 9)?.reshape((b, v, 3, 3))?;
-        let t_tr = t.narrow(2, 9, 3)?;
-        let skinned = t_rot.broadcast_mul(&v_posed.unsqueeze(2)?)?.sum(D::Minus1)?;
-        let trans = trans.unsqueeze(1)?;
-        let vertices = (skinned + t_tr)?.broadcast_add(&trans)?;
-        let mano_joints = g_pos.broadcast_add(&trans)?;
-        let tip_ids = Tensor::new(&self.tips.map(|x| x as u32), rot.device())?;
-        let tips = vertices.index_select(&tip_ids, 1)?;
-        let all = Tensor::cat(&[&mano_joints, &tips], 1)?;
-        let order = Tensor::new(&OPENPOSE_ORDER.map(|x| x as u32), rot.device())?;
-        let joints21 = all.index_select(&order, 1)?;
-        Ok(HandOutput { vertices, joints: joints21, mano_joints })
+        Ok((Tensor::cat(&[g_rot.reshape((b, HAND_JOINTS, 9))?, a_t], 2)?, g_pos))
     }
 
     /// Checks the shapes and index ranges of every field; `what` names the source in errors.
@@ -278,6 +294,18 @@ pub fn load_hand(mano: Option<&std::path::Path>, side: Side) -> anyhow::Result<H
             Ok(builtin::builtin(side))
         }
     }
+}
+
+
+/// Linear blend skinning: per-joint transforms `a` `(B, 16, 12)`, posed rest vertices `(B, N, 3)`,
+/// their weights `(N, 16)`, then the translation `(B, 3)`.
+fn skin(a: &Tensor, v_posed: &Tensor, weights: &Tensor, trans: &Tensor) -> Result<Tensor> {
+    let (b, n) = (v_posed.dim(0)?, v_posed.dim(1)?);
+    let t = weights.broadcast_matmul(a)?; // (B, N, 12)
+    let t_rot = t.narrow(2, 0, 9)?.reshape((b, n, 3, 3))?;
+    let t_tr = t.narrow(2, 9, 3)?;
+    let skinned = t_rot.broadcast_mul(&v_posed.unsqueeze(2)?)?.sum(D::Minus1)?;
+    (skinned + t_tr)?.broadcast_add(&trans.unsqueeze(1)?)
 }
 
 #[cfg(test)]
