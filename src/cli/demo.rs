@@ -46,9 +46,15 @@ fn describe(t: &HoiTrajectories) -> String {
     let travel = base.first().map_or(0.0, |b0| {
         base.iter().map(|p| ((p.position.x - b0.position.x).powi(2) + (p.position.y - b0.position.y).powi(2) + (p.position.z - b0.position.z).powi(2)).sqrt()).fold(0.0, f64::max)
     });
+    let q = |q: &Quaternion| nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
+    let hinge: Vec<f64> = base.iter().zip(&s.object.moving).map(|(b, m)| q(&b.orientation).angle_to(&q(&m.orientation)).to_degrees()).collect();
+    let hinge = match hinge.is_empty() {
+        true => String::new(),
+        false => format!(", hinge sweeps {:.0} deg", hinge.iter().cloned().fold(f64::MIN, f64::max) - hinge.iter().cloned().fold(f64::MAX, f64::min)),
+    };
     let mesh = if s.object.mesh_id.is_empty() { "no mesh".to_string() } else { format!("{} ({}, score {:.2})", s.object.mesh_id, s.object.category, s.object.retrieval_score) };
     format!(
-        "'{}': {} frames in {}; object tilts {tilt:.0} deg, travels {:.1} cm; mesh {mesh}; penetration {:.1} mm; {:.2} s",
+        "'{}': {} frames in {}; object tilts {tilt:.0} deg, travels {:.1} cm{hinge}; mesh {mesh}; penetration {:.1} mm; {:.2} s",
         t.task,
         t.frames,
         t.header.frame_id,
