@@ -102,11 +102,13 @@ fn bad_pose_files_and_paths_fail_clearly() {
 }
 
 #[test]
-fn help_lists_subcommands_and_demo_says_not_yet() {
+fn help_lists_subcommands_and_demo_names_a_missing_recording() {
     let out = sight(&["--help"]);
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(text.contains("hand") && text.contains("demo"), "{text}");
-    let out = sight(&["demo"]);
+    for c in ["hand", "synth", "train", "sample", "node", "replay", "bag", "demo"] {
+        assert!(text.contains(c), "{c} missing from: {text}");
+    }
+    let out = sight(&["demo", "--bag", "/nonexistent/bag"]);
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("not yet available"));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no recording at /nonexistent/bag"));
 }
