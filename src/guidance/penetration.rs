@@ -7,6 +7,7 @@
 //! model's prediction x0_hat. Inside tests and nearest vertices come from each part's
 //! [`SdfGrid`](super::sdf::SdfGrid) and are constants of the step (as the paper's min is).
 
+use super::fast::FastHand;
 use super::sdf::SdfGrid;
 use crate::diffusion::sampler::Guidance;
 use crate::hand::HandModel;
@@ -130,19 +131,29 @@ impl PenetrationGuidance {
     }
 
     /// The gradient of [`PenetrationGuidance::loss`] w.r.t. `x`, computed fast: a forward pass
-    /// without autograd finds the penetrating (row, vertex) pairs and their nearest mesh vertices
+    /// without autograd ([`FastHand`]) finds the penetrating (row, vertex) pairs and their nearest mesh vertices
     /// (constants of the step, as the paper's min); the differentiated pass then covers only the
     /// rows and vertices that penetrate. None when nothing penetrates.
     pub fn loss_gradient(&self, x: &Tensor) -> Result<Option<Tensor>> {
         let (k, f, feats) = x.dims3()?;
         let rows = x.detach().reshape((k * f, feats))?;
         let d = self.decode(&rows)?;
-        let (betas, trans) = self.hand_inputs(&d)?;
-        let verts = self.hand.forward(&d.rot, &betas, &trans)?.vertices;
-        let nv = verts.dim(1)?;
+        let betas = Tensor::from_vec(self.betas.map(|b| b as f32).to_vec(), (1, BETAS), x.device())?;
+        let verts = FastHand::new(&self.hand, &betas)?.pose(&d.rot, &d.wrist)?;
+        let nv = verts.first().map_or(0, Vec::len);
         let mut hits: Vec<(usize, usize, usize, [f32; 3])> = Vec::new(); // (row, vertex, part, nearest)
         for (pi, ((r_o, t_o), grid)) in d.parts.iter().zip(&self.grids).enumerate() {
-            let local: Vec<f32> = verts.broadcast_sub(&t_o.unsqueeze(1)?)?.matmul(r_o)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+            let r: Vec<f32> = r_o.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+            let t: Vec<f32> = t_o.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+            // Hand vertices in the part's frame: R^T (v - t).
+            let mut local = Vec::with_capacity(verts.len() * nv * 3);
+            for (row, vs) in verts.iter().enumerate() {
+                let (m, o) = (&r[row * 9..row * 9 + 9], &t[row * 3..row * 3 + 3]);
+                for v in vs {
+                    let q = [v[0] - o[0], v[1] - o[1], v[2] - o[2]];
+                    local.extend([m[0] * q[0] + m[3] * q[1] + m[6] * q[2], m[1] * q[0] + m[4] * q[1] + m[7] * q[2], m[2] * q[0] + m[5] * q[1] + m[8] * q[2]]);
+                }
+            }
             hits.extend(inside_points(&local, grid).into_iter().map(|(i, q)| (i / nv, i % nv, pi, q)));
         }
         if hits.is_empty() {
