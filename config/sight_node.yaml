@@ -40,4 +40,6 @@ sight_node:
     guidance: true          # penetration guidance with the retrieved mesh
     guidance_scale: 7.0     # the paper's 7
     guidance_start: 0.1     # fraction of steps before guidance starts (the paper: 100 of 1000)
+    guidance_target: x0     # where the gradient applies: x0 (predicted clean sample) or mean (posterior mean)
+    guidance_exact: false   # exact inside tests (parry3d) instead of the signed-distance grids; slower
     two_hands: false        # generate the left hand too

@@ -67,9 +67,12 @@ pub struct GuidanceArgs {
     /// Fraction of the denoising steps before guidance starts.
     #[arg(long, default_value_t = 0.1)]
     pub start: f64,
-    /// Apply the gradient to the predicted x0 instead of the posterior mean.
+    /// Where the guidance gradient applies: x0 (the predicted clean sample) or mean (the posterior mean).
+    #[arg(long, default_value = "x0")]
+    pub target: String,
+    /// Guide with exact inside tests and nearest vertices instead of the signed-distance grids.
     #[arg(long)]
-    pub on_x0: bool,
+    pub exact: bool,
     /// Seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -84,10 +87,12 @@ fn run_guidance(a: &GuidanceArgs) -> Result<()> {
     let db = crate::retrieval::Database::open(&a.db)?;
     db.require_model(&model)?;
     let mut settings = if a.steps == 0 { super::sample::settings("ddpm", 0, 0.0, a.seed)? } else { super::sample::settings("ddim", a.steps, 0.0, a.seed)? };
-    if a.on_x0 {
-        settings.target = crate::diffusion::sampler::GuidanceTarget::PredictedX0;
-    }
-    let cfg = crate::eval::guidance::AblationConfig { per_task: a.per_task, settings, scale: a.scale, start: a.start, voxel: 0.005 };
+    settings.target = match a.target.as_str() {
+        "x0" => crate::diffusion::sampler::GuidanceTarget::PredictedX0,
+        "mean" => crate::diffusion::sampler::GuidanceTarget::PosteriorMean,
+        other => bail!("unknown guidance target '{other}' (x0 or mean)"),
+    };
+    let cfg = crate::eval::guidance::AblationConfig { per_task: a.per_task, settings, scale: a.scale, start: a.start, voxel: 0.005, exact: a.exact };
     let res = crate::eval::guidance::run(&model, &ds, &db, &cfg)?;
     let text = crate::eval::guidance::markdown(&res);
     print!("{text}");

@@ -6,7 +6,7 @@
 use super::geometry::{GeometryMetrics, ObjectGeometry, SequenceGeometry, aggregate, sequence};
 use crate::data::format::{Dataset, SequenceInfo, Split};
 use crate::diffusion::sampler::{Guidance, SampleSettings};
-use crate::guidance::penetration::PenetrationGuidance;
+use crate::guidance::penetration::{ExactPart, PenetrationGuidance};
 use crate::guidance::sdf::SdfGrid;
 use crate::hand::HandModel;
 use crate::model::SightModel;
@@ -60,6 +60,8 @@ pub struct AblationConfig {
     pub start: f64,
     /// IV voxel and CR distance, metres.
     pub voxel: f64,
+    /// Guide with exact inside tests instead of the grids.
+    pub exact: bool,
 }
 
 /// Results: per source the metrics, plus ground truth and retrieval accuracy.
@@ -109,14 +111,18 @@ pub fn run(model: &SightModel, ds: &Dataset, db: &Database, cfg: &AblationConfig
         cat_ok += (hit.entry.category == s.category) as usize;
         inst_ok += (hit.entry.instance == s.instance) as usize;
         for src in MeshSource::ALL {
-            let grids = match src {
+            // The guiding part grids and, for the exact path, their meshes.
+            let source: Option<(Vec<SdfGrid>, Vec<crate::geometry::mesh::Mesh>)> = match src {
                 MeshSource::None => None,
-                MeshSource::Retrieved => Some(db.grids(&hit.entry.instance)?),
+                MeshSource::Retrieved => Some((db.grids(&hit.entry.instance)?, if cfg.exact { db.meshes(&hit.entry.instance)? } else { vec![] })),
                 MeshSource::Random => {
                     let pool = by_cat.get(s.category.as_str()).cloned().unwrap_or_default();
                     match pool.is_empty() {
                         true => None,
-                        false => Some(db.grids(pool[rng.random_range(0..pool.len())])?),
+                        false => {
+                            let pick = pool[rng.random_range(0..pool.len())];
+                            Some((db.grids(pick)?, if cfg.exact { db.meshes(pick)? } else { vec![] }))
+                        }
                     }
                 }
                 MeshSource::Truth => {
@@ -124,18 +130,22 @@ pub fn run(model: &SightModel, ds: &Dataset, db: &Database, cfg: &AblationConfig
                         let g = gt_mesh.parts.iter().map(|p| SdfGrid::build(p, db.index.grid_cell, 0.02)).collect::<Result<Vec<_>>>()?;
                         gt_grids.insert(s.mesh.clone(), g);
                     }
-                    Some(gt_grids[&s.mesh].clone())
+                    Some((gt_grids[&s.mesh].clone(), if cfg.exact { gt_mesh.parts.clone() } else { vec![] }))
                 }
             };
-            let guidance = grids.map(|grids| PenetrationGuidance {
-                stats: model.stats.clone(),
-                layout: model.cfg.layout.clone(),
-                hand: hand32.clone(),
-                betas: model.cfg.betas,
-                grids,
-                scale: cfg.scale,
-                start: cfg.start,
-            });
+            let guidance = match source {
+                None => None,
+                Some((grids, meshes)) => Some(PenetrationGuidance {
+                    stats: model.stats.clone(),
+                    layout: model.cfg.layout.clone(),
+                    hand: hand32.clone(),
+                    betas: model.cfg.betas,
+                    grids,
+                    exact: meshes.iter().map(ExactPart::new).collect::<std::result::Result<Vec<_>, String>>().map_err(|e| anyhow::anyhow!(e))?,
+                    scale: cfg.scale,
+                    start: cfg.start,
+                }),
+            };
             let mut req = Request::new(model, &img, Some(wrist), &s.task);
             req.settings = SampleSettings { seed: cfg.settings.seed + i as u64, ..cfg.settings.clone() };
             req.articulated = Some(s.articulated);

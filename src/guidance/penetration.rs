@@ -9,6 +9,9 @@
 
 use super::fast::FastHand;
 use super::sdf::SdfGrid;
+use crate::geometry::inside::Solid;
+use crate::geometry::mesh::Mesh;
+use kiddo::{KdTree, SquaredEuclidean};
 use crate::diffusion::sampler::Guidance;
 use crate::hand::HandModel;
 use crate::motion::normalize::NormStats;
@@ -18,10 +21,53 @@ use crate::motion::{BETAS, HAND_JOINTS, Side};
 use candle_core::{DType, Result, Tensor, Var};
 use nalgebra::Vector3;
 
+/// Answers, for a point in a part's frame, whether it is inside the part and which mesh vertex is
+/// nearest: from the signed-distance grid (fast, the default) or exactly ([`ExactPart`]).
+pub trait Inside {
+    /// The nearest mesh vertex of a point inside the part; None outside.
+    fn inside_nearest(&self, p: &Vector3<f64>) -> Option<Vector3<f64>>;
+}
+
+impl Inside for SdfGrid {
+    fn inside_nearest(&self, p: &Vector3<f64>) -> Option<Vector3<f64>> {
+        if self.signed_distance(p) < 0.0 { self.nearest_vertex(p) } else { None }
+    }
+}
+
+/// The exact path: parry3d's inside test and a k-d tree over the mesh vertices (the evaluation's
+/// geometry), for checking the grid or guiding without its one-cell approximation.
+pub struct ExactPart {
+    solid: Solid,
+    tree: KdTree<f64, 3>,
+    vertices: Vec<Vector3<f64>>,
+}
+
+impl ExactPart {
+    /// Builds the exact queries of a closed part mesh.
+    pub fn new(mesh: &Mesh) -> std::result::Result<ExactPart, String> {
+        let solid = Solid::new(mesh)?;
+        let mut tree: KdTree<f64, 3> = KdTree::new();
+        for (i, v) in mesh.vertices.iter().enumerate() {
+            tree.add(&[v.x, v.y, v.z], i as u64);
+        }
+        Ok(ExactPart { solid, tree, vertices: mesh.vertices.clone() })
+    }
+}
+
+impl Inside for ExactPart {
+    fn inside_nearest(&self, p: &Vector3<f64>) -> Option<Vector3<f64>> {
+        if !self.solid.contains(p) {
+            return None;
+        }
+        let n = self.tree.nearest_one::<SquaredEuclidean>(&[p.x, p.y, p.z]);
+        Some(self.vertices[n.item as usize])
+    }
+}
+
 /// `L_pen` of points `(N, 3)` given in a part's frame, and the inside mask and nearest vertices it
 /// used: points whose grid distance is negative contribute their squared distance to the nearest
 /// mesh vertex. Differentiable in `points`.
-pub fn penetration_loss(points: &Tensor, grid: &SdfGrid) -> Result<(Tensor, usize)> {
+pub fn penetration_loss(points: &Tensor, grid: &dyn Inside) -> Result<(Tensor, usize)> {
     let n = points.dim(0)?;
     let p: Vec<f32> = points.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
     let hits = inside_points(&p, grid);
@@ -37,15 +83,12 @@ pub fn penetration_loss(points: &Tensor, grid: &SdfGrid) -> Result<(Tensor, usiz
     Ok(((points - near)?.sqr()?.broadcast_mul(&mask)?.sum_all()?, hits.len()))
 }
 
-/// The points (flat x, y, z values) inside the grid's mesh, with their nearest mesh vertices.
-fn inside_points(p: &[f32], grid: &SdfGrid) -> Vec<(usize, [f32; 3])> {
+/// The points (flat x, y, z values) inside the part, with their nearest mesh vertices.
+fn inside_points(p: &[f32], part: &dyn Inside) -> Vec<(usize, [f32; 3])> {
     let mut out = Vec::new();
     for (i, c) in p.chunks_exact(3).enumerate() {
-        let v = Vector3::new(c[0] as f64, c[1] as f64, c[2] as f64);
-        if grid.signed_distance(&v) < 0.0 {
-            if let Some(q) = grid.nearest_vertex(&v) {
-                out.push((i, [q.x as f32, q.y as f32, q.z as f32]));
-            }
+        if let Some(q) = part.inside_nearest(&Vector3::new(c[0] as f64, c[1] as f64, c[2] as f64)) {
+            out.push((i, [q.x as f32, q.y as f32, q.z as f32]));
         }
     }
     out
@@ -71,6 +114,8 @@ pub struct PenetrationGuidance {
     pub betas: [f64; BETAS],
     /// One grid per object part (base, moving part), in part frames.
     pub grids: Vec<SdfGrid>,
+    /// Exact queries per part; when not empty they replace the grids (slower).
+    pub exact: Vec<ExactPart>,
     /// Guidance scale (the paper: 7).
     pub scale: f64,
     /// Fraction of the denoising steps before guidance starts (the paper: 100 of 1000).
@@ -78,6 +123,14 @@ pub struct PenetrationGuidance {
 }
 
 impl PenetrationGuidance {
+    /// The inside queries per part: the exact ones when given, else the grids.
+    fn parts(&self) -> Vec<&dyn Inside> {
+        match self.exact.is_empty() {
+            true => self.grids.iter().map(|g| g as &dyn Inside).collect(),
+            false => self.exact.iter().map(|e| e as &dyn Inside).collect(),
+        }
+    }
+
     /// Decodes standardised rows `(N, feats)` (one per sample and frame).
     fn decode(&self, rows: &Tensor) -> Result<Decoded> {
         let n = rows.dim(0)?;
@@ -89,7 +142,7 @@ impl PenetrationGuidance {
         let wrist = raw.narrow(1, hs, 1)?.narrow(2, 6, 3)?.squeeze(1)?; // (N, 3)
         let r_w = rot.narrow(1, 0, 1)?.squeeze(1)?; // global wrist rotation (N, 3, 3)
         let mut parts = Vec::new();
-        for p in 0..self.grids.len() {
+        for p in 0..self.parts().len() {
             let Some(s) = self.layout.part_slot(p) else { break };
             let slot = raw.narrow(1, s, 1)?.squeeze(1)?; // (N, 9)
             let r_rel = rot6d_to_matrix(&slot.narrow(1, 0, 6)?.contiguous()?)?;
@@ -120,7 +173,7 @@ impl PenetrationGuidance {
         let verts = self.hand.forward(&d.rot, &betas, &trans)?.vertices; // (KF, V, 3)
         let mut total = Tensor::zeros((), x.dtype(), x.device())?;
         let mut inside = 0;
-        for ((r_o, t_o), grid) in d.parts.iter().zip(&self.grids) {
+        for ((r_o, t_o), grid) in d.parts.iter().zip(self.parts()) {
             // Hand vertices in the part's frame: (v - t) R (row vectors).
             let local = verts.broadcast_sub(&t_o.unsqueeze(1)?)?.matmul(r_o)?;
             let (l, n) = penetration_loss(&local.reshape(((), 3))?, grid)?;
@@ -142,7 +195,7 @@ impl PenetrationGuidance {
         let verts = FastHand::new(&self.hand, &betas)?.pose(&d.rot, &d.wrist)?;
         let nv = verts.first().map_or(0, Vec::len);
         let mut hits: Vec<(usize, usize, usize, [f32; 3])> = Vec::new(); // (row, vertex, part, nearest)
-        for (pi, ((r_o, t_o), grid)) in d.parts.iter().zip(&self.grids).enumerate() {
+        for (pi, ((r_o, t_o), grid)) in d.parts.iter().zip(self.parts()).enumerate() {
             let r: Vec<f32> = r_o.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
             let t: Vec<f32> = t_o.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
             // Hand vertices in the part's frame: R^T (v - t).
@@ -196,7 +249,7 @@ impl PenetrationGuidance {
 
 impl Guidance for PenetrationGuidance {
     fn gradient(&self, x0_hat: &Tensor, step: usize, total: usize, _t: usize) -> Result<Option<Tensor>> {
-        if (step as f64) < self.start * total as f64 || self.grids.is_empty() {
+        if (step as f64) < self.start * total as f64 || self.parts().is_empty() {
             return Ok(None);
         }
         Ok(self.loss_gradient(x0_hat)?.map(|g| g * self.scale).transpose()?)
@@ -244,7 +297,7 @@ mod tests {
         let feats = layout.features();
         let stats = NormStats { mean: vec![0.0; feats], std: vec![1.0; feats] };
         let hand = crate::hand::builtin::builtin(Side::Right).to(DType::F32, &Device::Cpu).unwrap();
-        let g = PenetrationGuidance { stats, layout: layout.clone(), hand, betas: [0.0; BETAS], grids: vec![SdfGrid::build(&cube(), 0.004, 0.02).unwrap()], scale: 1.0, start: 0.0 };
+        let g = PenetrationGuidance { stats, layout: layout.clone(), hand, betas: [0.0; BETAS], grids: vec![SdfGrid::build(&cube(), 0.004, 0.02).unwrap()], exact: vec![], scale: 1.0, start: 0.0 };
         // Two frames: every rotation the identity, wrist at the origin; the cube 6 cm along the
         // palm direction (+y) and 5 cm toward the fingers, so the palm sinks about 1.5 cm into it.
         let mut x = vec![0f32; 2 * feats];
@@ -259,6 +312,7 @@ mod tests {
             x[o + 7] = 0.063;
         }
         let mut x = Tensor::from_vec(x, (1, 2, feats), &Device::Cpu).unwrap();
+        let x0 = x.clone();
         // The fast gradient (penetrating rows and vertices only) is the full autograd gradient.
         let v = Var::from_tensor(&x).unwrap();
         let full = g.loss(v.as_tensor()).unwrap().0.backward().unwrap().get(v.as_tensor()).unwrap().clone();
@@ -278,8 +332,14 @@ mod tests {
         eprintln!("L_pen {a} -> {b}, inside {n0} -> {n1}");
         assert!(n1 * 5 < n0, "{n0} -> {n1} vertices inside");
         assert!(b < a * 0.1, "L_pen {a} -> {b}");
+        // The exact path finds about the same penetration as the grid (they differ within a cell).
+        let (_, n_grid) = g.loss(&x0).unwrap();
+        let exact = PenetrationGuidance { exact: vec![ExactPart::new(&cube()).unwrap()], grids: vec![], ..g };
+        let (_, n_exact) = exact.loss(&x0).unwrap();
+        assert!(n_exact > 20 && (n_exact as f64 - n_grid as f64).abs() <= 0.2 * n_grid as f64, "exact {n_exact} vs grid {n_grid}");
+        assert!(exact.loss_gradient(&x0).unwrap().is_some());
         // Before the start fraction, no gradient.
-        let late = PenetrationGuidance { start: 0.5, ..g };
+        let late = PenetrationGuidance { start: 0.5, ..exact };
         assert!(late.gradient(&x, 0, 10, 0).unwrap().is_none());
     }
 }

@@ -56,6 +56,10 @@ pub struct Params {
     pub guidance_scale: f64,
     /// Fraction of the denoising steps before penetration guidance starts.
     pub guidance_start: f64,
+    /// Where the guidance gradient applies: "x0" (the predicted clean sample) or "mean" (the posterior mean).
+    pub guidance_target: String,
+    /// Exact inside tests and nearest vertices instead of the signed-distance grids (slower).
+    pub guidance_exact: bool,
     /// Generate both hands.
     pub two_hands: bool,
     /// Keyframes drawn in the marker array.
@@ -90,6 +94,8 @@ impl Default for Params {
             guidance: true,
             guidance_scale: 7.0,
             guidance_start: 0.1,
+            guidance_target: "x0".into(),
+            guidance_exact: false,
             two_hands: false,
             marker_keyframes: 6,
             hint_max_age: 1.0,
@@ -206,6 +212,9 @@ pub fn check(p: &Params) -> Result<()> {
     }
     if p.steps == 0 {
         bail!("steps must be at least 1");
+    }
+    if p.guidance_target != "x0" && p.guidance_target != "mean" {
+        bail!("guidance_target '{}' is not x0 or mean", p.guidance_target);
     }
     if !(0.0..=1.0).contains(&p.guidance_start) {
         bail!("guidance_start {} is not in [0, 1]", p.guidance_start);

@@ -6,7 +6,7 @@ use super::params::Params;
 use super::types::*;
 use crate::diffusion::sampler::{Guidance, GuidanceTarget, SampleSettings, SamplerKind};
 use crate::geometry::mesh::Mesh;
-use crate::guidance::penetration::PenetrationGuidance;
+use crate::guidance::penetration::{ExactPart, PenetrationGuidance};
 use crate::guidance::sdf::SdfGrid;
 use crate::hand::HandModel;
 use crate::model::infer::Request;
@@ -187,13 +187,21 @@ impl Pipeline {
             hand: self.hand32.clone(),
             betas: self.model.cfg.betas,
             grids: grids.clone(),
+            exact: match p.guidance_exact {
+                true => mesh.iter().map(ExactPart::new).collect::<std::result::Result<Vec<_>, String>>().unwrap_or_else(|e| {
+                    tracing::warn!("exact guidance unavailable ({e}); using the grids");
+                    Vec::new()
+                }),
+                false => Vec::new(),
+            },
             scale: p.guidance_scale,
             start: p.guidance_start,
         });
         let mut req = Request::new(&self.model, &input.image, Some(wrist), task);
         req.samples = p.samples as usize;
         let kind = if p.sampler == "ddpm" { SamplerKind::Ddpm } else { SamplerKind::Ddim { steps: p.steps as usize, eta: p.eta } };
-        req.settings = SampleSettings { kind, seed: p.seed.wrapping_add(input.sequence), target: GuidanceTarget::PosteriorMean };
+        let target = if p.guidance_target == "mean" { GuidanceTarget::PosteriorMean } else { GuidanceTarget::PredictedX0 };
+        req.settings = SampleSettings { kind, seed: p.seed.wrapping_add(input.sequence), target };
         if p.cfg_scale > 0.0 {
             req.cfg_scale = p.cfg_scale;
         }
