@@ -116,13 +116,19 @@ fn tiny_config(dir: &Path, epochs: usize) -> std::path::PathBuf {
     p
 }
 
-#[test]
-fn training_writes_a_checkpoint_log_and_resumes() {
-    let data = tiny_dataset("train");
+/// A tiny dataset and a checkpoint trained on it for `epochs`: (data, scratch dir, checkpoint).
+fn tiny_trained(name: &str, epochs: usize) -> (std::path::PathBuf, std::path::PathBuf, std::path::PathBuf) {
+    let data = tiny_dataset(name);
     let dir = data.parent().unwrap().to_path_buf();
     let ck = dir.join("ck");
-    let out = sight(&["train", "--data", data.to_str().unwrap(), "--out", ck.to_str().unwrap(), "--config", tiny_config(&dir, 2).to_str().unwrap()]);
+    let out = sight(&["train", "--data", data.to_str().unwrap(), "--out", ck.to_str().unwrap(), "--config", tiny_config(&dir, epochs).to_str().unwrap()]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    (data, dir, ck)
+}
+
+#[test]
+fn training_writes_a_checkpoint_log_and_resumes() {
+    let (data, dir, ck) = tiny_trained("train", 2);
     let log = std::fs::read_to_string(ck.join("train_log.csv")).unwrap();
     assert_eq!(log.lines().count(), 3, "header + 2 epochs:\n{log}");
     let m = SightModel::load(&ck, &PretrainedPaths::default()).unwrap();
@@ -275,11 +281,7 @@ fn training_with_frozen_clip_and_siglip_caches_their_features() {
 
 #[test]
 fn retrieval_database_round_trip_finds_the_instance_and_refuses_corruption() {
-    let data = tiny_dataset("db");
-    let dir = data.parent().unwrap().to_path_buf();
-    let ck = dir.join("ck");
-    let out = sight(&["train", "--data", data.to_str().unwrap(), "--out", ck.to_str().unwrap(), "--config", tiny_config(&dir, 1).to_str().unwrap()]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (data, dir, ck) = tiny_trained("db", 1);
     let db = dir.join("db");
     let out = sight(&["db", "build", "--data", data.to_str().unwrap(), "--checkpoint", ck.to_str().unwrap(), "--out", db.to_str().unwrap(), "--grid-cell", "0.01"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
