@@ -1,5 +1,6 @@
 //! The `sight` command line: one subcommand per job, each in its own file.
 
+mod bench;
 mod data;
 mod db;
 mod demo;
@@ -51,6 +52,8 @@ pub enum Command {
     Bag(node::BagCommand),
     /// Replay the demo recording through the pipeline with the embedded default model.
     Demo(demo::DemoArgs),
+    /// Latency figures of the pipeline on this machine (samplers, guidance, parts).
+    Bench(bench::BenchArgs),
 }
 
 /// Runs the command line and maps errors to exit code 1 with a one-paragraph message.
@@ -69,6 +72,7 @@ pub fn main() -> ExitCode {
         Command::Replay(a) => node::run_replay(&a),
         Command::Bag(c) => node::run_bag(&c),
         Command::Demo(a) => demo::run(&a),
+        Command::Bench(a) => bench::run(&a),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,0 +1,125 @@
+//! `sight bench`: end-to-end latency figures of the pipeline on one machine, in one run: per
+//! request p50/p95 for each sampler with and without guidance, the denoiser step against its
+//! multiply-accumulate count and a plain matmul of the same size, retrieval, encoders, peak memory.
+
+use super::node::ParamArgs;
+use crate::bag::decode;
+use crate::ros::pipeline::{Input, Pipeline};
+use crate::ros::types::{Image, StringMsg};
+use anyhow::{Result, anyhow, bail};
+use candle_core::{DType, Device, Tensor};
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// Arguments of `sight bench`.
+#[derive(clap::Args, Debug)]
+pub struct BenchArgs {
+    /// Recording whose first image and task are the request.
+    #[arg(long, default_value = "bags/demo")]
+    pub bag: PathBuf,
+    /// Requests per setting (p50 and p95 over them).
+    #[arg(long, default_value_t = 5)]
+    pub requests: usize,
+    /// Leave out DDPM-1000 (the slowest setting).
+    #[arg(long)]
+    pub no_ddpm: bool,
+    /// Parameters (checkpoint, database, ...).
+    #[command(flatten)]
+    pub params: ParamArgs,
+}
+
+fn percentile(v: &mut [f64], q: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * q).round() as usize]
+}
+
+fn time_ms(n: usize, mut f: impl FnMut() -> Result<()>) -> Result<Vec<f64>> {
+    (0..n)
+        .map(|_| {
+            let t = Instant::now();
+            f()?;
+            Ok(t.elapsed().as_secs_f64() * 1e3)
+        })
+        .collect()
+}
+
+/// Peak resident memory of this process, MB (Linux).
+fn peak_mb() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    line.split_whitespace().nth(1)?.parse::<f64>().ok().map(|kb| kb / 1024.0)
+}
+
+/// Runs `sight bench`.
+pub fn run(a: &BenchArgs) -> Result<()> {
+    if a.requests == 0 {
+        bail!("--requests must be at least 1");
+    }
+    let r = a.params.resolve()?;
+    let bag = crate::bag::read(&a.bag)?;
+    let img_msg = bag.messages.iter().find(|m| m.ty == "sensor_msgs/msg/Image").ok_or_else(|| anyhow!("{} has no sensor_msgs/Image", a.bag.display()))?;
+    let task_msg = bag.messages.iter().find(|m| m.ty == "std_msgs/msg/String").ok_or_else(|| anyhow!("{} has no task", a.bag.display()))?;
+    let img: Image = decode(&img_msg.data, "image")?;
+    let task: StringMsg = decode(&task_msg.data, "task")?;
+    let image = crate::ros::image::from_image(&img)?;
+    let mut rows = Vec::new();
+    let settings: Vec<(&str, &str, u32)> = [("DDPM-1000", "ddpm", 1000), ("DDIM-50", "ddim", 50), ("DDIM-20", "ddim", 20)].into_iter().filter(|s| !(a.no_ddpm && s.1 == "ddpm")).collect();
+    let mut frames = 0;
+    let pb = crate::util::progress((settings.len() * 2) as u64, "bench");
+    for (label, sampler, steps) in &settings {
+        for guidance in [false, true] {
+            let mut p = r.params.clone();
+            p.sampler = sampler.to_string();
+            p.steps = *steps;
+            p.guidance = guidance;
+            let pipeline = Pipeline::load(&p)?;
+            frames = pipeline.model.cfg.frames;
+            let input = Input { image: image.clone(), header: img.header.clone(), task: task.data.clone(), wrist_px: None, wrist_position: None, received: Instant::now(), sequence: 0 };
+            crate::util::say(&pb, &format!("bench: {label}, guidance {}", if guidance { "on" } else { "off" }));
+            let mut t = time_ms(a.requests, || pipeline.answer(&Input { received: Instant::now(), ..input.clone() }, 0).map(|_| ()))?;
+            rows.push(format!("| {label} | {} | {:.0} | {:.0} |", if guidance { "retrieved mesh" } else { "none" }, percentile(&mut t, 0.5), percentile(&mut t, 0.95)));
+            pb.inc(1);
+        }
+    }
+    pb.finish_and_clear();
+    let pipeline = Pipeline::load(&r.params)?;
+    let m = &pipeline.model;
+    let (f, feats) = (m.cfg.frames, m.cfg.features());
+    let crop = Tensor::zeros((1, 3, m.cfg.crop.size as usize, m.cfg.crop.size as usize), DType::F32, &Device::Cpu)?;
+    let cond = m.conditions(&[task.data.as_str()], &crop)?;
+    let enc = m.denoiser.encode_conditions(&cond)?;
+    let n_cond = enc.0.dim(1)?;
+    let x = Tensor::randn(0f32, 1.0, (2, f, feats), &Device::Cpu)?;
+    let enc2 = (Tensor::cat(&[&enc.0, &enc.0], 0)?, Tensor::cat(&[&enc.1, &enc.1], 0)?, Tensor::cat(&[&enc.2, &enc.2], 0)?);
+    let tt = Tensor::full(500f32, 2, &Device::Cpu)?;
+    let fm = Tensor::ones((2, f), DType::F32, &Device::Cpu)?;
+    let mut step = time_ms(50, || Ok(m.denoiser.forward_encoded(&x, &tt, &enc2, &fm).map(|_| ())?))?;
+    let step_ms = percentile(&mut step, 0.5);
+    let macs = 2 * m.denoiser.macs(feats, f, n_cond);
+    // A plain matmul with the same multiply-accumulates, as the matmul-bound reference.
+    let c = m.denoiser.config().latent;
+    let rows_m = ((macs as f64 / (c * c) as f64).ceil() as usize).max(1);
+    let a_m = Tensor::randn(0f32, 1.0, (rows_m, c), &Device::Cpu)?;
+    let b_m = Tensor::randn(0f32, 1.0, (c, c), &Device::Cpu)?;
+    let mut mm = time_ms(50, || Ok(a_m.matmul(&b_m).map(|_| ())?))?;
+    let mm_ms = percentile(&mut mm, 0.5);
+    let gflops = |ms: f64| 2.0 * macs as f64 / (ms * 1e-3) / 1e9;
+    let mut text = time_ms(50, || Ok(m.text.encode(&[task.data.as_str()]).map(|_| ())?))?;
+    let mut imgenc = time_ms(50, || Ok(m.image.encode(&crop).map(|_| ())?))?;
+    let db = crate::retrieval::Database::open(std::path::Path::new(&r.params.database))?;
+    let centre = (image.width() as f64 / 2.0, image.height() as f64 / 2.0);
+    let mut query = time_ms(50, || db.query_image(m, &image, centre, &task.data).map(|_| ()))?;
+    println!("Machine: {} cores; F = {frames} frames, K = 1 sample, CFG pair batched; task '{}'\n", std::thread::available_parallelism().map_or(0, |n| n.get()), task.data);
+    println!("| sampler | guidance | p50 (ms) | p95 (ms) |\n|---|---|---|---|");
+    rows.iter().for_each(|r| println!("{r}"));
+    println!("\n| part | median |\n|---|---|");
+    println!("| denoiser step (CFG pair) | {step_ms:.2} ms, {:.1} GFLOP/s for {:.1} MFLOP |", gflops(step_ms), 2.0 * macs as f64 / 1e6);
+    println!("| plain matmul, same FLOPs ({rows_m}x{c} by {c}x{c}) | {mm_ms:.2} ms, {:.1} GFLOP/s (step / matmul = {:.1}x) |", gflops(mm_ms), step_ms / mm_ms);
+    println!("| text encoder | {:.3} ms |", percentile(&mut text, 0.5));
+    println!("| image encoder | {:.3} ms |", percentile(&mut imgenc, 0.5));
+    println!("| retrieval query incl. encoding ({} entries) | {:.2} ms |", db.index.entries.len(), percentile(&mut query, 0.5));
+    if let Some(mb) = peak_mb() {
+        println!("| peak resident memory | {mb:.0} MB |");
+    }
+    Ok(())
+}
