@@ -364,6 +364,15 @@ fn demo_replays_the_recording_into_a_bag_rosbags_opens() {
     assert_eq!(msgs.iter().filter(|m| m["type"] == "visualization_msgs/msg/MarkerArray").count(), images);
     assert_eq!(msgs.len(), input.messages.len() + 2 * images, "inputs are copied beside the answers");
     let tasks: Vec<String> = input.messages.iter().filter(|m| m.ty == "std_msgs/msg/String").map(|m| decode::<StringMsg>(&m.data, "t").unwrap().data).collect();
+    // The schemas embedded in the MCAP alone decode it (mcap-ros2-support, as Foxglove).
+    let mcap = std::fs::read_dir(dir.join("bag")).unwrap().map(|e| e.unwrap().path()).find(|p| p.extension().is_some_and(|e| e == "mcap")).unwrap();
+    let out = run_peer("mcap_peer.py", &[mcap.to_str().unwrap()]);
+    let m: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(m["counts"]["/sight/trajectories"], images);
+    assert_eq!(m["counts"]["/sight/markers"], images);
+    assert_eq!(m["tasks"], serde_json::json!(tasks));
+    let frames = answers[0]["msg"]["frames"].as_u64().unwrap();
+    assert!(m["joints"].as_array().unwrap().iter().all(|j| j.as_u64() == Some(21 * frames)));
     for (a, t) in answers.iter().zip(&tasks) {
         assert_eq!(a["msg"]["task"], t.as_str());
         assert_eq!(a["msg"]["info"]["anchor"], "camera", "the recording has wrist poses");
