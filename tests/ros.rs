@@ -296,16 +296,16 @@ fn default_model() -> PathBuf {
 #[test]
 fn node_answers_an_independent_dds_implementation_on_loopback() {
     let model = default_model();
-    // Test-only domain id; every participant is bound to 127.0.0.1.
+    // Test-only domain id; every participant is bound to 127.0.0.1. The task topic is remapped.
     let domain = "77";
     let mut node = std::process::Command::new(env!("CARGO_BIN_EXE_sight"))
         .current_dir(root())
-        .args(["node", "--ros-args", "-p", &format!("domain_id:={domain}"), "-p", "loopback_only:=true", "-p", &format!("checkpoint:={}", model.display()), "-p", "steps:=10"])
+        .args(["node", "--ros-args", "-p", &format!("domain_id:={domain}"), "-p", "loopback_only:=true", "-p", &format!("checkpoint:={}", model.display()), "-p", "steps:=10", "-r", "/sight/task:=/test/task"])
         .env("RUST_LOG", "warn")
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    let out = std::process::Command::new(common::python()).arg(root().join("tests/peers/dds_peer.py")).arg(domain).output().unwrap();
+    let out = std::process::Command::new(common::python()).arg(root().join("tests/peers/dds_peer.py")).args([domain, "/test/task"]).output().unwrap();
     let alive = node.try_wait().unwrap().is_none();
     let _ = node.kill();
     let node_out = node.wait_with_output().unwrap();

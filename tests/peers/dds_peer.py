@@ -1,6 +1,6 @@
 """Independent DDS peer for the node test: Eclipse Cyclone DDS (Python), on loopback only.
 
-    dds_peer.py DOMAIN
+    dds_peer.py DOMAIN [TASK_TOPIC]
 
 Publishes a task, two malformed images (unknown encoding, short data) and then a valid rgb8
 image to the sight node, then a burst of six images; subscribes to its trajectories and
@@ -14,6 +14,7 @@ import time
 from dataclasses import dataclass
 
 DOMAIN = int(sys.argv[1])
+TASK_TOPIC = sys.argv[2] if len(sys.argv) > 2 else "/sight/task"
 os.environ["CYCLONEDDS_URI"] = (
     "<CycloneDDS><Domain id='any'><General><Interfaces><NetworkInterface name='lo'/></Interfaces>"
     "<AllowMulticast>false</AllowMulticast></General><Discovery><ParticipantIndex>auto</ParticipantIndex>"
@@ -181,7 +182,7 @@ reliable = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.
 best_effort = Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(1), Policy.Durability.Volatile)
 
 dp = DomainParticipant(DOMAIN)
-task_w = DataWriter(dp, Topic(dp, "rt/sight/task", String), qos=reliable)
+task_w = DataWriter(dp, Topic(dp, "rt" + TASK_TOPIC, String), qos=reliable)
 image_w = DataWriter(dp, Topic(dp, "rt/camera/image_raw", Image), qos=best_effort)
 traj_r = DataReader(dp, Topic(dp, "rt/sight/trajectories", HoiTrajectories), qos=reliable)
 diag_r = DataReader(dp, Topic(dp, "rt/diagnostics", DiagnosticArray), qos=reliable)
