@@ -96,7 +96,10 @@ pub fn sample(
     for (i, &t) in ts.iter().enumerate() {
         let prev: isize = ts.get(i + 1).map_or(-1, |&p| p as isize);
         let (ab, ab_prev) = (schedule.ab(t as isize), schedule.ab(prev));
-        let mut x0 = model(&x, t)?;
+        // Detached: the weights are trainable variables, so every output would otherwise carry its
+        // autograd graph, and the chain through all steps kept every intermediate alive (3.9 GB
+        // after DDPM's 1000 steps).
+        let mut x0 = model(&x, t)?.detach();
         let grad = match guidance {
             Some(g) => g.gradient(&x0, i, total, t)?,
             None => None,
@@ -133,7 +136,7 @@ pub fn sample(
                 if prev >= 0 && sigma > 0.0 { (mean + (randn(&mut rng, shape, device)? * sigma)?)? } else { mean }
             }
         };
-        x = next;
+        x = next.detach();
         on_step(i, total);
     }
     Ok(x)
