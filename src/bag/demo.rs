@@ -61,11 +61,7 @@ pub fn record_synth(ds: &Dataset, count: usize, out: &Path) -> Result<Vec<String
         }
         let motion = ds.load_motion(s)?;
         if let Some(h) = motion.hand(Side::Right).or(motion.hands.first()) {
-            let p = h.wrist_pose(0);
-            let q = crate::motion::rotation::quat_xyzw(&p.rotation);
-            let v = p.translation.vector;
-            let pose = Pose { position: Point { x: v.x, y: v.y, z: v.z }, orientation: Quaternion { x: q[0], y: q[1], z: q[2], w: q[3] } };
-            w.write(WRIST_TOPIC, at + 2_000, &PoseStamped { header: header.clone(), pose })?;
+            w.write(WRIST_TOPIC, at + 2_000, &PoseStamped { header: header.clone(), pose: Pose::from(&h.wrist_pose(0)) })?;
         }
         let img = ds.load_image(s)?;
         w.write(IMAGE_TOPIC, at + 3_000, &crate::ros::image::to_image(&img, header))?;

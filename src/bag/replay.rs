@@ -2,7 +2,7 @@
 //! beside a copy of the input messages.
 
 use super::{Bag, BagMessage, BagWriter, decode};
-use crate::ros::pipeline::{Input, Output, Pipeline};
+use crate::ros::pipeline::{Input, Output, Pipeline, wrist_from_detections};
 use crate::ros::types::*;
 use anyhow::{Result, bail};
 use std::path::Path;
@@ -119,7 +119,15 @@ pub fn replay(bag: &Bag, pipeline: &Pipeline, topics: &ReplayTopics, every: usiz
                     continue;
                 }
             };
-            let wrist_px = det.as_ref().and_then(|d| d.detections.first()).map(|d| (d.bbox.center.position.x, d.bbox.center.position.y));
+            // As the node: the best detection of the configured class, else the image centre.
+            let wrist_px = match det.as_ref().map(|d| wrist_from_detections(d, &pipeline.params().detection_class, image.width(), image.height())) {
+                Some(Ok(px)) => px,
+                Some(Err(e)) => {
+                    tracing::warn!("{what}: {e}; cropping at the image centre");
+                    None
+                }
+                None => None,
+            };
             let wrist_position = wrist.as_ref().map(|p| nalgebra::Vector3::new(p.pose.position.x, p.pose.position.y, p.pose.position.z));
             let input = Input { image, header, task: t.clone(), wrist_px, wrist_position, received: Instant::now(), sequence: seen as u64 };
             match pipeline.answer(&input, 0) {

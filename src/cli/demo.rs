@@ -35,23 +35,19 @@ pub struct DemoArgs {
 /// One line per answer: what came back.
 fn describe(t: &HoiTrajectories) -> String {
     let Some(s) = t.samples.first() else { return format!("'{}': no samples", t.task) };
-    let base = &s.object.base;
-    let tilt = match (base.first(), base.iter().map(|p| p.orientation.clone()).collect::<Vec<_>>()) {
-        (Some(_), qs) => {
-            let q = |q: &Quaternion| nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
-            qs.iter().map(|x| q(x).angle_to(&q(&qs[0]))).fold(0.0, f64::max).to_degrees()
-        }
-        _ => 0.0,
+    // The task statistics of the evaluation, on the object poses the message carries.
+    let part = |poses: &[Pose]| poses.iter().map(nalgebra::Isometry3::from).collect::<Vec<_>>();
+    let mut parts = vec![part(&s.object.base)];
+    if !s.object.moving.is_empty() {
+        parts.push(part(&s.object.moving));
+    }
+    let articulated = parts.len() > 1;
+    let st = match s.object.base.is_empty() {
+        true => crate::eval::tasks::TaskStats::default(),
+        false => crate::eval::tasks::stats(&crate::motion::Motion { fps: 0.0, hands: vec![], object: Some(crate::motion::ObjectTrack { parts }) }),
     };
-    let travel = base.first().map_or(0.0, |b0| {
-        base.iter().map(|p| ((p.position.x - b0.position.x).powi(2) + (p.position.y - b0.position.y).powi(2) + (p.position.z - b0.position.z).powi(2)).sqrt()).fold(0.0, f64::max)
-    });
-    let q = |q: &Quaternion| nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
-    let hinge: Vec<f64> = base.iter().zip(&s.object.moving).map(|(b, m)| q(&b.orientation).angle_to(&q(&m.orientation)).to_degrees()).collect();
-    let hinge = match hinge.is_empty() {
-        true => String::new(),
-        false => format!(", hinge sweeps {:.0} deg", hinge.iter().cloned().fold(f64::MIN, f64::max) - hinge.iter().cloned().fold(f64::MAX, f64::min)),
-    };
+    let (tilt, travel) = (st.tilt_deg, st.travel_cm / 100.0);
+    let hinge = if articulated { format!(", hinge sweeps {:.0} deg", st.hinge_deg) } else { String::new() };
     let mesh = if s.object.mesh_id.is_empty() { "no mesh".to_string() } else { format!("{} ({}, score {:.2})", s.object.mesh_id, s.object.category, s.object.retrieval_score) };
     format!(
         "'{}': {} frames in {}; object tilts {tilt:.0} deg, travels {:.1} cm{hinge}; mesh {mesh}; penetration {:.1} mm; {:.2} s",

@@ -24,11 +24,6 @@ fn point(v: &nalgebra::Vector3<f64>) -> Point {
     Point { x: v.x, y: v.y, z: v.z }
 }
 
-fn iso_pose(p: &nalgebra::Isometry3<f64>) -> Pose {
-    let q = crate::motion::rotation::quat_xyzw(&p.rotation);
-    Pose { position: point(&p.translation.vector), orientation: Quaternion { x: q[0], y: q[1], z: q[2], w: q[3] } }
-}
-
 fn identity() -> Pose {
     Pose { orientation: Quaternion { w: 1.0, ..Default::default() }, ..Default::default() }
 }
@@ -66,7 +61,7 @@ pub fn markers(header: &Header, motions: &[Motion], mesh: &[Mesh], keyframes: us
         }
         if let Some(o) = &m.object {
             for (pi, part) in o.parts.iter().enumerate() {
-                let mut mk = Marker { header: header.clone(), ns: format!("sight/object{pi}"), id, pose: iso_pose(&part[f]), color: colour(s, 0.5), ..Default::default() };
+                let mut mk = Marker { header: header.clone(), ns: format!("sight/object{pi}"), id, pose: Pose::from(&part[f]), color: colour(s, 0.5), ..Default::default() };
                 match tris.get(pi) {
                     Some(t) => {
                         mk.r#type = TRIANGLE_LIST;

@@ -122,25 +122,6 @@ struct Hints {
     wrist: Option<(Instant, PoseStamped)>,
 }
 
-/// The wrist pixel from the best matching detection, if it lies inside the image.
-fn wrist_from_detections(d: &Detection2DArray, class: &str, w: u32, h: u32) -> Result<Option<(f64, f64)>> {
-    let best = d
-        .detections
-        .iter()
-        .filter_map(|det| {
-            let top = det.results.iter().max_by(|a, b| a.hypothesis.score.total_cmp(&b.hypothesis.score));
-            let ok = class.is_empty() || top.is_some_and(|t| t.hypothesis.class_id == class);
-            ok.then(|| (top.map_or(0.0, |t| t.hypothesis.score), det))
-        })
-        .max_by(|a, b| a.0.total_cmp(&b.0));
-    let Some((_, det)) = best else { return Ok(None) };
-    let (x, y) = (det.bbox.center.position.x, det.bbox.center.position.y);
-    if !(x.is_finite() && y.is_finite()) || x < 0.0 || y < 0.0 || x >= w as f64 || y >= h as f64 {
-        anyhow::bail!("detection centre ({x:.1}, {y:.1}) is outside the {w}x{h} image");
-    }
-    Ok(Some((x, y)))
-}
-
 /// Runs the node until `stop` is set. `on_answer` sees every published answer (the demo's live
 /// mode and tests use it).
 pub fn run(r: &Resolved, stop: Arc<AtomicBool>, mut on_answer: Option<Box<dyn FnMut(&HoiTrajectories) + Send>>) -> Result<Counters> {
@@ -261,7 +242,7 @@ pub fn run(r: &Resolved, stop: Arc<AtomicBool>, mut on_answer: Option<Box<dyn Fn
             };
             let fresh = |at: &Instant| at.elapsed() <= max_age;
             let wrist_px = match &hints.detections {
-                Some((at, d)) if fresh(at) => match wrist_from_detections(d, &p.detection_class, img.width(), img.height()) {
+                Some((at, d)) if fresh(at) => match super::pipeline::wrist_from_detections(d, &p.detection_class, img.width(), img.height()) {
                     Ok(px) => px,
                     Err(e) => {
                         tracing::warn!("{}: {e}; cropping at the image centre", p.detections_topic);

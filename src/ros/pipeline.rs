@@ -128,6 +128,26 @@ fn max_penetration(m: &Motion, grids: &[SdfGrid], right: &HandModel, left: &Hand
     Ok(depth)
 }
 
+/// The wrist pixel from the best-scoring detection whose class is `class` (any when empty); an
+/// error when it lies outside the `w` x `h` image.
+pub fn wrist_from_detections(d: &Detection2DArray, class: &str, w: u32, h: u32) -> Result<Option<(f64, f64)>> {
+    let best = d
+        .detections
+        .iter()
+        .filter_map(|det| {
+            let top = det.results.iter().max_by(|a, b| a.hypothesis.score.total_cmp(&b.hypothesis.score));
+            let ok = class.is_empty() || top.is_some_and(|t| t.hypothesis.class_id == class);
+            ok.then(|| (top.map_or(0.0, |t| t.hypothesis.score), det))
+        })
+        .max_by(|a, b| a.0.total_cmp(&b.0));
+    let Some((_, det)) = best else { return Ok(None) };
+    let (x, y) = (det.bbox.center.position.x, det.bbox.center.position.y);
+    if !(x.is_finite() && y.is_finite()) || x < 0.0 || y < 0.0 || x >= w as f64 || y >= h as f64 {
+        anyhow::bail!("detection centre ({x:.1}, {y:.1}) is outside the {w}x{h} image");
+    }
+    Ok(Some((x, y)))
+}
+
 /// Moves a motion by `t` (all positions; rotations unchanged).
 fn translate(m: &mut Motion, t: &Vector3<f64>) {
     for h in &mut m.hands {
@@ -159,6 +179,11 @@ impl Pipeline {
         let left = crate::hand::builtin::builtin(Side::Left);
         let hand32 = right.to(DType::F32, &Device::Cpu)?;
         Ok(Pipeline { model, db, right, left, hand32, params: params.clone() })
+    }
+
+    /// The parameters it answers with.
+    pub fn params(&self) -> &Params {
+        &self.params
     }
 
     /// Answers one request; `dropped` is the node's count of superseded images so far.

@@ -33,12 +33,6 @@ impl<T: RosType> RosType for Vec<T> {
     }
 }
 
-impl<T: RosType, const N: usize> RosType for [T; N] {
-    fn ros_type() -> String {
-        format!("{}[{N}]", T::ros_type())
-    }
-}
-
 /// A fixed-size float64 array (`float64[N]`), serialised as CDR arrays are: N values, no length.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Fixed<const N: usize>(pub [f64; N]);
@@ -144,6 +138,20 @@ ros_msg! { /// geometry_msgs/Pose.
     Pose = "geometry_msgs/msg/Pose" { /// Position, metres.
     position: Point, /// Orientation.
     orientation: Quaternion } }
+impl From<&nalgebra::Isometry3<f64>> for Pose {
+    fn from(p: &nalgebra::Isometry3<f64>) -> Pose {
+        let (v, q) = (p.translation.vector, crate::motion::rotation::quat_xyzw(&p.rotation));
+        Pose { position: Point { x: v.x, y: v.y, z: v.z }, orientation: Quaternion { x: q[0], y: q[1], z: q[2], w: q[3] } }
+    }
+}
+
+impl From<&Pose> for nalgebra::Isometry3<f64> {
+    fn from(p: &Pose) -> nalgebra::Isometry3<f64> {
+        let (t, q) = (&p.position, &p.orientation);
+        nalgebra::Isometry3::from_parts(nalgebra::Translation3::new(t.x, t.y, t.z), nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z)))
+    }
+}
+
 ros_msg! { /// geometry_msgs/PoseStamped.
     PoseStamped = "geometry_msgs/msg/PoseStamped" { /// Stamp and frame.
     header: Header, /// The pose.
