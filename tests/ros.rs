@@ -114,7 +114,7 @@ fn rosbags_decodes_every_message_the_rust_side_writes() {
     let dir = scratch("rosbags-decode");
     let bag = dir.join("out");
     let traj = sample_trajectories();
-    let markers = sight::ros::markers::markers(&traj.header, &[], &[], 3, &sight::hand::builtin::builtin(sight::motion::Side::Right), &sight::hand::builtin::builtin(sight::motion::Side::Left)).unwrap();
+    let markers = sight::ros::markers::markers(&traj.header, &[], &[], &[], 3);
     let mut marker = markers.markers[0].clone();
     marker.points = vec![Point { x: 1.0, y: 2.0, z: 3.0 }];
     marker.colors = vec![ColorRgba { r: 0.25, g: 0.5, b: 0.75, a: 1.0 }];

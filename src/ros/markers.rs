@@ -3,10 +3,7 @@
 
 use super::types::*;
 use crate::geometry::mesh::Mesh;
-use crate::hand::HandModel;
-use crate::model::output::hand_joints;
 use crate::motion::Motion;
-use anyhow::Result;
 
 /// Parent of each of the 21 OpenPose joints (the wrist has none).
 const OPENPOSE_PARENT: [usize; 21] = [0, 0, 1, 2, 3, 0, 5, 6, 7, 0, 9, 10, 11, 0, 13, 14, 15, 0, 17, 18, 19];
@@ -28,17 +25,16 @@ fn identity() -> Pose {
     Pose { orientation: Quaternion { w: 1.0, ..Default::default() }, ..Default::default() }
 }
 
-/// The markers of the first motion: a DELETEALL, then per keyframe one skeleton line list per
-/// hand and one marker per object part.
-pub fn markers(header: &Header, motions: &[Motion], mesh: &[Mesh], keyframes: usize, right: &HandModel, left: &HandModel) -> Result<MarkerArray> {
+/// The markers of the first motion, whose posed 21 joints are `joints[hand][frame]`: a DELETEALL,
+/// then per keyframe one skeleton line list per hand and one marker per object part.
+pub fn markers(header: &Header, motions: &[Motion], joints: &[Vec<Vec<[f64; 3]>>], mesh: &[Mesh], keyframes: usize) -> MarkerArray {
     let mut out = vec![Marker { header: header.clone(), ns: "sight".into(), action: DELETEALL, pose: identity(), ..Default::default() }];
-    let Some(m) = motions.first() else { return Ok(MarkerArray { markers: out }) };
+    let Some(m) = motions.first() else { return MarkerArray { markers: out } };
     let frames = m.frames();
     if frames == 0 || keyframes == 0 {
-        return Ok(MarkerArray { markers: out });
+        return MarkerArray { markers: out };
     }
     let keys: Vec<usize> = (0..keyframes).map(|i| if keyframes == 1 { 0 } else { i * (frames - 1) / (keyframes - 1) }).collect();
-    let joints = hand_joints(m, right, left)?;
     let tris: Vec<Vec<Point>> = mesh.iter().map(|part| part.faces.iter().flat_map(|f| f.iter().map(|&i| point(&part.vertices[i as usize]))).collect()).collect();
     let mut id = 0;
     for (k, &f) in keys.iter().enumerate() {
@@ -78,5 +74,5 @@ pub fn markers(header: &Header, motions: &[Motion], mesh: &[Mesh], keyframes: us
             }
         }
     }
-    Ok(MarkerArray { markers: out })
+    MarkerArray { markers: out }
 }

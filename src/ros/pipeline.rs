@@ -265,7 +265,9 @@ impl Pipeline {
         }
         let fps = motions.first().map_or(30.0, |m| m.fps);
         let header = Header { stamp: input.header.stamp.clone(), frame_id };
-        let markers = super::markers::markers(&header, &motions, &mesh, p.marker_keyframes as usize, &self.right, &self.left)?;
+        // The first sample's joints, posed once by to_json.
+        let joints: Vec<Vec<Vec<[f64; 3]>>> = json.samples.first().map(|s| s.hands.iter().map(|h| h.frames.iter().map(|f| f.joints.clone()).collect()).collect()).unwrap_or_default();
+        let markers = super::markers::markers(&header, &motions, &joints, &mesh, p.marker_keyframes as usize);
         let trajectories = HoiTrajectories {
             header,
             task: task.to_string(),
