@@ -41,6 +41,22 @@ pub enum EvalCommand {
     },
     /// ID / IV / CR with no guidance and with guidance on the retrieved, a random and the true mesh.
     Guidance(GuidanceArgs),
+    /// Trains the action classifier (GRU) on the ground-truth train motions and saves it; prints
+    /// its accuracy on the ground-truth train and test motions.
+    Classifier {
+        /// Dataset directory.
+        #[arg(long)]
+        data: PathBuf,
+        /// Output directory (classifier.json, classifier.safetensors).
+        #[arg(long)]
+        out: PathBuf,
+        /// Epochs.
+        #[arg(long, default_value_t = 30)]
+        epochs: usize,
+        /// Seed.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
 }
 
 /// Arguments of `sight eval guidance`.
@@ -86,13 +102,24 @@ fn run_guidance(a: &GuidanceArgs) -> Result<()> {
     let ds = Dataset::open(&a.data)?;
     let db = crate::retrieval::Database::open(&a.db)?;
     db.require_model(&model)?;
-    let mut settings = if a.steps == 0 { super::sample::settings("ddpm", 0, 0.0, a.seed)? } else { super::sample::settings("ddim", a.steps, 0.0, a.seed)? };
+    let mut settings = if a.steps == 0 {
+        super::sample::settings("ddpm", 0, 0.0, a.seed)?
+    } else {
+        super::sample::settings("ddim", a.steps, 0.0, a.seed)?
+    };
     settings.target = match a.target.as_str() {
         "x0" => crate::diffusion::sampler::GuidanceTarget::PredictedX0,
         "mean" => crate::diffusion::sampler::GuidanceTarget::PosteriorMean,
         other => bail!("unknown guidance target '{other}' (x0 or mean)"),
     };
-    let cfg = crate::eval::guidance::AblationConfig { per_task: a.per_task, settings, scale: a.scale, start: a.start, voxel: 0.005, exact: a.exact };
+    let cfg = crate::eval::guidance::AblationConfig {
+        per_task: a.per_task,
+        settings,
+        scale: a.scale,
+        start: a.start,
+        voxel: 0.005,
+        exact: a.exact,
+    };
     let res = crate::eval::guidance::run(&model, &ds, &db, &cfg)?;
     let text = crate::eval::guidance::markdown(&res);
     print!("{text}");
@@ -106,7 +133,42 @@ fn run_guidance(a: &GuidanceArgs) -> Result<()> {
 pub fn run(c: &EvalCommand) -> Result<()> {
     match c {
         EvalCommand::Guidance(a) => run_guidance(a),
-        EvalCommand::Tasks { checkpoint, data, split, per_task, sampler, steps, seed, cfg_scale, out } => {
+        EvalCommand::Classifier {
+            data,
+            out,
+            epochs,
+            seed,
+        } => {
+            let ds = Dataset::open(data)?;
+            let ts = crate::eval::classifier::TrainSettings {
+                epochs: *epochs,
+                seed: *seed,
+                ..Default::default()
+            };
+            let start = std::time::Instant::now();
+            let c = crate::eval::classifier::train_on(&ds, &ts)?;
+            c.save(out)?;
+            println!(
+                "classifier: {} classes, accuracy train {:.3}, test {:.3} ({:.0} s); saved to {}",
+                c.cfg.classes.len(),
+                c.cfg.accuracy.0,
+                c.cfg.accuracy.1,
+                start.elapsed().as_secs_f64(),
+                out.display()
+            );
+            Ok(())
+        }
+        EvalCommand::Tasks {
+            checkpoint,
+            data,
+            split,
+            per_task,
+            sampler,
+            steps,
+            seed,
+            cfg_scale,
+            out,
+        } => {
             let split = match split.as_str() {
                 "test" => Split::Test,
                 "train" => Split::Train,
@@ -114,11 +176,22 @@ pub fn run(c: &EvalCommand) -> Result<()> {
             };
             let model = SightModel::load(checkpoint, &PretrainedPaths::default())?;
             let ds = Dataset::open(data)?;
-            let ex = crate::train::data::prepare(&ds, Some(split), &model.cfg.layout, &model.cfg.crop, model.cfg.frames, Some(256))?;
+            let ex = crate::train::data::prepare(
+                &ds,
+                Some(split),
+                &model.cfg.layout,
+                &model.cfg.crop,
+                model.cfg.frames,
+                Some(256),
+            )?;
             let (val, rec, vel) = crate::train::validation_loss(&model, &ex, 64)?;
             let settings = super::sample::settings(sampler, *steps, 0.0, *seed)?;
-            let rows = crate::eval::tasks::evaluate(&model, &ds, split, *per_task, &settings, *cfg_scale)?;
-            let mut text = format!("held-out loss on {} {split:?} sequences: {val:.4} (rec {rec:.4}, vel {vel:.4})\n\n", ex.len());
+            let rows =
+                crate::eval::tasks::evaluate(&model, &ds, split, *per_task, &settings, *cfg_scale)?;
+            let mut text = format!(
+                "held-out loss on {} {split:?} sequences: {val:.4} (rec {rec:.4}, vel {vel:.4})\n\n",
+                ex.len()
+            );
             text += &crate::eval::tasks::markdown(&rows);
             print!("{text}");
             if let Some(p) = out {
