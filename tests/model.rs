@@ -224,26 +224,34 @@ fn checkpoints_roundtrip_and_refuse_corruption_and_other_encoders() {
 
 #[test]
 fn a_fresh_denoiser_predicts_zero_and_has_the_documented_shapes() {
-    use sight::denoiser::{Conditions, Denoiser, DenoiserConfig};
-    let vm = VarMap::new();
-    let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
-    let cfg = DenoiserConfig { latent: 32, layers: 2, heads: 4, ff: 64, time_embed: 64, text_latent: 16, text_layers: 1, max_frames: 20, cond_drop: 0.1 };
-    let d = Denoiser::new(&cfg, 27, 8, 12, vb).unwrap();
+    use sight::denoiser::{Arch, Conditions, Denoiser, DenoiserConfig};
     let dev = Device::Cpu;
-    let c = Conditions {
-        text: Tensor::rand(0f32, 1f32, (3, 4, 8), &dev).unwrap(),
-        text_mask: Tensor::new(&[[1f32, 1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]], &dev).unwrap(),
-        image: Tensor::rand(0f32, 1f32, (3, 12), &dev).unwrap(),
-        image_mask: Tensor::new(&[1f32, 0.0, 1.0], &dev).unwrap(),
-    };
-    let x = Tensor::rand(-1f32, 1f32, (3, 20, 27), &dev).unwrap();
-    let t = Tensor::new(&[0f32, 10.0, 999.0], &dev).unwrap();
-    let y = d.forward(&x, &t, &c, &Tensor::ones((3, 20), DType::F32, &dev).unwrap()).unwrap();
-    assert_eq!(y.dims(), &[3, 20, 27]);
-    assert_eq!(y.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap(), 0.0, "zero-initialised output layer");
+    let cfg = DenoiserConfig { latent: 32, layers: 2, heads: 4, ff: 64, time_embed: 64, text_latent: 16, text_layers: 1, max_frames: 20, cond_drop: 0.1 };
+    for arch in [Arch::Sight, Arch::Mdm, Arch::MotionDiffuse, Arch::ReMoDiffuse] {
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        let d = Denoiser::new(&cfg, arch, 27, 8, 12, vb).unwrap();
+        let c = Conditions {
+            text: Tensor::rand(0f32, 1f32, (3, 4, 8), &dev).unwrap(),
+            text_mask: Tensor::new(&[[1f32, 1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]], &dev).unwrap(),
+            image: Tensor::rand(0f32, 1f32, (3, 12), &dev).unwrap(),
+            image_mask: Tensor::new(&[1f32, 0.0, 1.0], &dev).unwrap(),
+            retrieved: (arch == Arch::ReMoDiffuse).then(|| Tensor::rand(-1f32, 1f32, (3, 2, 20, 27), &dev).unwrap()),
+        };
+        let x = Tensor::rand(-1f32, 1f32, (3, 20, 27), &dev).unwrap();
+        let t = Tensor::new(&[0f32, 10.0, 999.0], &dev).unwrap();
+        let y = d.forward(&x, &t, &c, &Tensor::ones((3, 20), DType::F32, &dev).unwrap()).unwrap();
+        assert_eq!(y.dims(), &[3, 20, 27], "{arch:?}");
+        assert_eq!(y.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap(), 0.0, "{arch:?}: zero-initialised output layer");
+        if arch == Arch::ReMoDiffuse {
+            // Two retrieved motions of 20 frames add 2 x 10 condition tokens to 4 text + 1 image.
+            assert_eq!(d.encode_conditions(&c).unwrap().0.dims(), &[3, 25, 32]);
+        }
+        let too_long = Tensor::rand(-1f32, 1f32, (3, 21, 27), &dev).unwrap();
+        assert!(d.forward(&too_long, &t, &c, &Tensor::ones((3, 21), DType::F32, &dev).unwrap()).is_err());
+    }
+    let d = Denoiser::new(&cfg, Arch::Sight, 27, 8, 12, VarBuilder::from_varmap(&VarMap::new(), DType::F32, &dev)).unwrap();
     assert!(d.macs(27, 20, 5) > 0);
-    let too_long = Tensor::rand(-1f32, 1f32, (3, 21, 27), &dev).unwrap();
-    assert!(d.forward(&too_long, &t, &c, &Tensor::ones((3, 21), DType::F32, &dev).unwrap()).is_err());
 }
 
 #[test]

@@ -5,6 +5,63 @@ use crate::model::{PretrainedPaths, SightModel};
 use anyhow::{Result, bail};
 use std::path::PathBuf;
 
+/// `sight eval`: the full suite (ACC / DIV / FID / ID / IV / CR tables and the report), or one of
+/// the subcommands.
+#[derive(clap::Args, Debug)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+pub struct EvalArgs {
+    /// A single evaluation instead of the suite.
+    #[command(subcommand)]
+    pub command: Option<EvalCommand>,
+    /// The suite's arguments.
+    #[command(flatten)]
+    pub suite: SuiteArgs,
+}
+
+/// Arguments of the suite (`sight eval` without a subcommand).
+#[derive(clap::Args, Debug)]
+pub struct SuiteArgs {
+    /// SIGHT-Fusion checkpoint (the retrieval database must have been built for it).
+    #[arg(long, required = true)]
+    pub checkpoint: Option<PathBuf>,
+    /// Dataset directory.
+    #[arg(long, required = true)]
+    pub data: Option<PathBuf>,
+    /// Split to evaluate (train or test).
+    #[arg(long, default_value = "test")]
+    pub split: String,
+    /// Retrieval database (guided rows and the Chamfer table need it).
+    #[arg(long)]
+    pub db: Option<PathBuf>,
+    /// Action classifier directory (`sight eval classifier`).
+    #[arg(long, default_value = "models/default/classifier")]
+    pub classifier: PathBuf,
+    /// Baseline checkpoints for Table 1 (any `sight train --arch` output), in row order.
+    #[arg(long = "baseline")]
+    pub baselines: Vec<PathBuf>,
+    /// Evaluations with different seeds (the paper: 20 for HOI4D, 5 for H2O).
+    #[arg(long, default_value_t = 5)]
+    pub runs: usize,
+    /// Test sequences per task (0: all).
+    #[arg(long, default_value_t = 8)]
+    pub per_task: usize,
+    /// Sampler (ddpm or ddim).
+    #[arg(long, default_value = "ddim")]
+    pub sampler: String,
+    /// DDIM steps.
+    #[arg(long, default_value_t = 20)]
+    pub steps: usize,
+    /// Penetration guidance scale.
+    #[arg(long, default_value_t = 7.0)]
+    pub scale: f64,
+    /// Base seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Report directory (report.md, report.json, per_action.png, trajectories.png).
+    #[arg(long, default_value = "report")]
+    pub out: PathBuf,
+}
+
 /// Subcommands of `sight eval`.
 #[derive(clap::Subcommand, Debug)]
 pub enum EvalCommand {
@@ -129,8 +186,82 @@ fn run_guidance(a: &GuidanceArgs) -> Result<()> {
     Ok(())
 }
 
+fn label_of(m: &SightModel) -> String {
+    format!("{} ({} ep)", m.cfg.label(), m.cfg.epoch)
+}
+
+fn run_suite(a: &SuiteArgs) -> Result<()> {
+    use crate::eval::guidance::MeshSource;
+    use crate::eval::suite::{Method, SuiteConfig, Table};
+    let (Some(checkpoint), Some(data)) = (&a.checkpoint, &a.data) else { bail!("sight eval needs --checkpoint and --data (or a subcommand)") };
+    let split = parse_split(&a.split)?;
+    let main = SightModel::load(checkpoint, &PretrainedPaths::default())?;
+    let ds = Dataset::open(data)?;
+    let db = a.db.as_deref().map(crate::retrieval::Database::open).transpose()?;
+    if let Some(d) = &db {
+        d.require_model(&main)?;
+    }
+    let classifier = crate::eval::classifier::Classifier::load(&a.classifier)?;
+    let baselines: Vec<SightModel> = a.baselines.iter().map(|p| SightModel::load(p, &PretrainedPaths::default())).collect::<Result<_>>()?;
+    let mut models: Vec<&SightModel> = vec![&main];
+    models.extend(baselines.iter());
+    let ours = label_of(&main);
+    let guided = if db.is_some() { MeshSource::Retrieved } else { MeshSource::None };
+    let mut t1: Vec<Method> = baselines.iter().enumerate().map(|(i, b)| Method::new(label_of(b), i + 1, MeshSource::None)).collect();
+    t1.push(Method::new(if db.is_some() { format!("{ours} + guidance") } else { ours.clone() }, 0, guided));
+    let mut tables = vec![Table { title: "Table 1: baselines (synthetic benchmark)".into(), methods: t1 }];
+    let text_only = Method { drop_image: true, ..Method::new("Text", 0, MeshSource::None) };
+    let image_only = Method { drop_text: true, ..Method::new("Object Img.", 0, MeshSource::None) };
+    let mut t3 = vec![text_only, image_only, Method::new("Text + Object Img.", 0, MeshSource::None)];
+    if db.is_some() {
+        t3.push(Method::new("Text + Object Img. + Guidance (ours)", 0, MeshSource::Retrieved));
+        tables.push(Table { title: "Table 3: conditioning (conditions dropped at sampling, one model)".into(), methods: t3 });
+        tables.push(Table {
+            title: "Table 4: guidance mesh".into(),
+            methods: vec![
+                Method::new("True mesh", 0, MeshSource::Truth),
+                Method::new("No guidance", 0, MeshSource::None),
+                Method::new("Rand. mesh in category", 0, MeshSource::Random),
+                Method::new("Retrieved mesh (ours)", 0, MeshSource::Retrieved),
+            ],
+        });
+    } else {
+        tables.push(Table { title: "Table 3: conditioning (conditions dropped at sampling, one model)".into(), methods: t3 });
+    }
+    let settings = super::sample::settings(&a.sampler, a.steps, 0.0, a.seed)?;
+    let sampler = if a.sampler == "ddpm" { "DDPM-1000".to_string() } else { format!("DDIM-{}", a.steps) };
+    let cfg = SuiteConfig { split, per_task: a.per_task, runs: a.runs.max(1), settings, sampler, scale: a.scale, start: 0.1, voxel: 0.005 };
+    let rep = crate::eval::suite::run(&models, &ds, db.as_ref(), &classifier, &tables, &cfg)?;
+    let machine = format!("{} CPU threads, {}", std::thread::available_parallelism().map_or(0, |n| n.get()), std::env::consts::ARCH);
+    let header = format!(
+        "# sight evaluation report
+
+Command: `sight {}`
+Machine: {machine}. Classifier: `{}` ({} classes; ground-truth accuracy train {:.3}, test {:.3}).
+",
+        std::env::args().skip(1).collect::<Vec<_>>().join(" "),
+        a.classifier.display(),
+        classifier.cfg.classes.len(),
+        classifier.cfg.accuracy.0,
+        classifier.cfg.accuracy.1
+    );
+    crate::eval::report::write(&rep, &ds, &a.out, &header)?;
+    print!("{}", crate::eval::report::markdown(&rep, &header));
+    eprintln!("report written to {}", a.out.display());
+    Ok(())
+}
+
+fn parse_split(s: &str) -> Result<Split> {
+    match s {
+        "test" => Ok(Split::Test),
+        "train" => Ok(Split::Train),
+        other => bail!("unknown split '{other}' (train or test)"),
+    }
+}
+
 /// Runs `sight eval`.
-pub fn run(c: &EvalCommand) -> Result<()> {
+pub fn run(a: &EvalArgs) -> Result<()> {
+    let Some(c) = &a.command else { return run_suite(&a.suite) };
     match c {
         EvalCommand::Guidance(a) => run_guidance(a),
         EvalCommand::Classifier {
@@ -169,11 +300,7 @@ pub fn run(c: &EvalCommand) -> Result<()> {
             cfg_scale,
             out,
         } => {
-            let split = match split.as_str() {
-                "test" => Split::Test,
-                "train" => Split::Train,
-                other => bail!("unknown split '{other}' (train or test)"),
-            };
+            let split = parse_split(split)?;
             let model = SightModel::load(checkpoint, &PretrainedPaths::default())?;
             let ds = Dataset::open(data)?;
             let ex = crate::train::data::prepare(

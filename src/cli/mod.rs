@@ -40,9 +40,8 @@ pub enum Command {
     /// Build or query the mesh retrieval database.
     #[command(subcommand)]
     Db(db::DbCommand),
-    /// Evaluate a checkpoint on a dataset.
-    #[command(subcommand)]
-    Eval(eval::EvalCommand),
+    /// Evaluate a checkpoint on a dataset: the full suite and report, or one subcommand.
+    Eval(eval::EvalArgs),
     /// Run the ROS 2 node.
     Node(node::NodeArgs),
     /// Run the node's pipeline over a bag's images into an output MCAP bag.

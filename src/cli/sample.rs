@@ -6,7 +6,6 @@ use crate::model::infer::Request;
 use crate::model::{PretrainedPaths, SightModel};
 use crate::motion::Side;
 use anyhow::{Context, Result, anyhow, bail};
-use nalgebra::{Isometry3, Translation3};
 use std::path::PathBuf;
 
 /// Frame of the written trajectories.
@@ -127,13 +126,7 @@ pub fn run(a: &SampleArgs) -> Result<()> {
     if let Some(p) = &a.preview {
         // The wrist frame has no depth: place the first-frame wrist 0.45 m in front of the camera.
         let mut shown = motions[0].clone();
-        let shift = Isometry3::from_parts(Translation3::new(0.0, 0.0, 0.45), nalgebra::UnitQuaternion::identity());
-        for h in &mut shown.hands {
-            h.wrist.iter_mut().for_each(|w| w.z += 0.45);
-        }
-        if let Some(o) = &mut shown.object {
-            o.parts.iter_mut().for_each(|part| part.iter_mut().for_each(|q| *q = shift * *q));
-        }
+        shown.translate(&nalgebra::Vector3::new(0.0, 0.0, 0.45));
         let cube = crate::geometry::tube::slab(nalgebra::Vector3::new(-0.03, 0.0, 0.0), nalgebra::Vector3::new(0.03, 0.0, 0.0), 0.03, 0.03, nalgebra::Vector3::z(), 2);
         let parts = vec![cube.clone(); shown.object.as_ref().map_or(0, |o| o.parts.len())];
         let k = crate::render::Intrinsics::from_fov(img.width(), img.height(), 1.05);

@@ -23,6 +23,12 @@ pub struct TrainArgs {
     /// Override: batch size.
     #[arg(long)]
     pub batch: Option<usize>,
+    /// Override: network family (sight, mdm, motiondiffuse, remodiffuse).
+    #[arg(long, value_enum)]
+    pub arch: Option<crate::denoiser::Arch>,
+    /// Condition a baseline on the crop image as well (the paper's "-I" variants).
+    #[arg(long)]
+    pub image_cond: bool,
     /// Override: size preset (small or paper).
     #[arg(long)]
     pub preset: Option<String>,
@@ -48,6 +54,12 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     }
     if let Some(b) = a.batch {
         tc.batch = b;
+    }
+    if let Some(arch) = a.arch {
+        tc.arch = arch;
+    }
+    if a.image_cond {
+        tc.image_cond = true;
     }
     if let Some(p) = &a.preset {
         tc.preset = p.clone();

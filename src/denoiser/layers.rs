@@ -66,17 +66,27 @@ impl EfficientAttention {
     /// `x` `(B, T, C)` motion tokens with mask `x_mask` `(B, T)`; `cond` `(B, N, C)` with mask
     /// `cond_mask` `(B, N)` (0 = absent); `emb` `(B, E)`. Returns `x` plus the attention branch.
     pub fn forward(&self, x: &Tensor, x_mask: &Tensor, cond: &Tensor, cond_mask: &Tensor, emb: &Tensor) -> Result<Tensor> {
-        let (b, t, c) = x.dims3()?;
-        let h = self.heads;
-        let dh = c / h;
         let xn = self.norm.forward(x)?;
         let kv_in = Tensor::cat(&[self.cond_norm.forward(cond)?, xn.clone()], 1)?; // (B, N+T, C)
         let mask = Tensor::cat(&[cond_mask, x_mask], 1)?.unsqueeze(D::Minus1)?; // (B, N+T, 1)
+        self.attend(x, &xn, &kv_in, &mask, emb)
+    }
+
+    /// Cross-attention only (MotionDiffuse): motion queries over the condition tokens alone.
+    pub fn cross(&self, x: &Tensor, cond: &Tensor, cond_mask: &Tensor, emb: &Tensor) -> Result<Tensor> {
+        let xn = self.norm.forward(x)?;
+        self.attend(x, &xn, &self.cond_norm.forward(cond)?, &cond_mask.unsqueeze(D::Minus1)?, emb)
+    }
+
+    fn attend(&self, x: &Tensor, xn: &Tensor, kv_in: &Tensor, mask: &Tensor, emb: &Tensor) -> Result<Tensor> {
+        let (b, t, c) = x.dims3()?;
+        let h = self.heads;
+        let dh = c / h;
         let n = kv_in.dim(1)?;
-        let q = self.query.forward(&xn)?.reshape((b, t, h, dh))?;
+        let q = self.query.forward(xn)?.reshape((b, t, h, dh))?;
         // Absent tokens: key += -1e6 before the softmax over the sequence, value *= 0.
-        let k = self.key.forward(&kv_in)?.broadcast_add(&((mask.clone() - 1.0)? * 1e6)?)?.reshape((b, n, h, dh))?;
-        let v = self.value.forward(&kv_in)?.broadcast_mul(&mask)?.reshape((b, n, h, dh))?;
+        let k = self.key.forward(kv_in)?.broadcast_add(&((mask.clone() - 1.0)? * 1e6)?)?.reshape((b, n, h, dh))?;
+        let v = self.value.forward(kv_in)?.broadcast_mul(mask)?.reshape((b, n, h, dh))?;
         let q = candle_nn::ops::softmax_last_dim(&q)?; // over the head's features
         let k = candle_nn::ops::softmax(&k, 1)?; // over the sequence
         // attention = k^T v per head: (B, H, dh, dh); y = q attention: (B, H, T, dh).

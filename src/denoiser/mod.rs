@@ -6,6 +6,11 @@
 //! frames through a linear layer plus a learned position embedding; then `layers` x (efficient
 //! attention over [condition tokens; motion tokens] + FFN, each with a stylization block); a
 //! zero-initialised output layer. The network predicts x0.
+//!
+//! The baselines of the paper's Table 1 share the condition path and differ in the body
+//! ([`Arch`]): MDM's softmax transformer encoder over [condition token; motion tokens],
+//! MotionDiffuse's efficient self-attention + cross-attention (predicting the noise), and
+//! ReMoDiffuse's decoder with retrieved training motions as extra condition tokens.
 
 pub mod layers;
 
@@ -13,6 +18,53 @@ use candle_core::{D, DType, Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder, linear};
 use layers::{EfficientAttention, EncoderLayer, Ffn, zero_linear};
 use serde::{Deserialize, Serialize};
+
+/// The network family of a model.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Arch {
+    /// SIGHT-Fusion: the ReMoDiffuse-style decoder over text and crop-image condition tokens.
+    #[default]
+    Sight,
+    /// MDM: a softmax transformer encoder; the condition is one prepended token.
+    Mdm,
+    /// MotionDiffuse: efficient self-attention, cross-attention to the text, FFN; predicts noise.
+    #[value(name = "motiondiffuse")]
+    MotionDiffuse,
+    /// ReMoDiffuse: the decoder with two retrieved training motions as condition tokens.
+    #[value(name = "remodiffuse")]
+    ReMoDiffuse,
+}
+
+impl Arch {
+    /// The name the paper's tables use.
+    pub fn label(self) -> &'static str {
+        match self {
+            Arch::Sight => "SIGHT-Fusion",
+            Arch::Mdm => "MDM",
+            Arch::MotionDiffuse => "MotionDiffuse",
+            Arch::ReMoDiffuse => "ReMoDiffuse",
+        }
+    }
+
+    /// Whether the network predicts the noise (else x0).
+    pub fn predicts_noise(self) -> bool {
+        self == Arch::MotionDiffuse
+    }
+}
+
+/// Motion tokens kept per retrieved motion (frames are subsampled to at most this many).
+pub const RETRIEVED_TOKENS: usize = 12;
+
+/// The layers between the motion embedding and the output layer.
+enum Body {
+    /// Efficient attention over [condition; motion] + FFN per layer (SIGHT, ReMoDiffuse).
+    Decoder { attn: Vec<EfficientAttention>, ffn: Vec<Ffn> },
+    /// MDM: the embedding becomes one token in front of the motion; softmax encoder layers.
+    Encoder { token: Linear, layers: Vec<EncoderLayer> },
+    /// MotionDiffuse: self-attention over the motion, cross-attention to the condition, FFN.
+    SelfCross { sa: Vec<EfficientAttention>, ca: Vec<EfficientAttention>, ffn: Vec<Ffn> },
+}
 
 /// Sizes of the denoiser.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -61,6 +113,8 @@ pub struct Conditions {
     pub image: Tensor,
     /// Image mask `(B,)`, f32; zero drops the image.
     pub image_mask: Tensor,
+    /// Retrieved standardised motions `(B, R, F, feats)` (ReMoDiffuse only); dropped with the text.
+    pub retrieved: Option<Tensor>,
 }
 
 /// Sinusoidal embedding `(B, dim)` of timesteps `(B,)`.
@@ -75,6 +129,7 @@ pub fn timestep_embedding(t: &Tensor, dim: usize) -> Result<Tensor> {
 /// The denoiser network.
 pub struct Denoiser {
     cfg: DenoiserConfig,
+    arch: Arch,
     time1: Linear,
     time2: Linear,
     text_in: Linear,
@@ -85,22 +140,44 @@ pub struct Denoiser {
     image_emb: Linear,
     joint_embed: Linear,
     pos: Tensor,
-    attn: Vec<EfficientAttention>,
-    ffn: Vec<Ffn>,
+    retrieved_embed: Option<Linear>,
+    body: Body,
     out: Linear,
 }
 
 impl Denoiser {
-    /// Builds the network for `feats` values per frame, text tokens of width `text_dim` and image
-    /// features of width `image_dim`, with parameters under `vb`.
-    pub fn new(cfg: &DenoiserConfig, feats: usize, text_dim: usize, image_dim: usize, vb: VarBuilder) -> Result<Self> {
+    /// Builds the network of family `arch` for `feats` values per frame, text tokens of width
+    /// `text_dim` and image features of width `image_dim`, with parameters under `vb`.
+    pub fn new(cfg: &DenoiserConfig, arch: Arch, feats: usize, text_dim: usize, image_dim: usize, vb: VarBuilder) -> Result<Self> {
         let (c, e) = (cfg.latent, cfg.time_embed);
         let text_layers = (0..cfg.text_layers)
             .map(|i| EncoderLayer::new(cfg.text_latent, 4.min(cfg.text_latent / 16).max(1), cfg.text_latent * 2, vb.pp(format!("text_encoder.{i}"))))
             .collect::<Result<_>>()?;
         let pos = vb.get_with_hints((cfg.max_frames, c), "sequence_embedding", candle_nn::Init::Randn { mean: 0.0, stdev: 1.0 })?;
+        let decoder = |name: &str| -> Result<(Vec<EfficientAttention>, Vec<Ffn>)> {
+            Ok((
+                (0..cfg.layers).map(|i| EfficientAttention::new(c, cfg.heads, e, vb.pp(format!("decoder.{i}.{name}")))).collect::<Result<_>>()?,
+                (0..cfg.layers).map(|i| Ffn::new(c, cfg.ff, e, vb.pp(format!("decoder.{i}.ffn")))).collect::<Result<_>>()?,
+            ))
+        };
+        let body = match arch {
+            Arch::Sight | Arch::ReMoDiffuse => {
+                let (attn, ffn) = decoder("sa")?;
+                Body::Decoder { attn, ffn }
+            }
+            Arch::Mdm => Body::Encoder {
+                token: linear(e, c, vb.pp("cond_token"))?,
+                layers: (0..cfg.layers).map(|i| EncoderLayer::new(c, cfg.heads, cfg.ff, vb.pp(format!("encoder.{i}")))).collect::<Result<_>>()?,
+            },
+            Arch::MotionDiffuse => {
+                let (sa, ffn) = decoder("sa")?;
+                let ca = (0..cfg.layers).map(|i| EfficientAttention::new(c, cfg.heads, e, vb.pp(format!("decoder.{i}.ca")))).collect::<Result<_>>()?;
+                Body::SelfCross { sa, ca, ffn }
+            }
+        };
         Ok(Denoiser {
             cfg: cfg.clone(),
+            arch,
             time1: linear(c, e, vb.pp("time_embed.0"))?,
             time2: linear(e, e, vb.pp("time_embed.2"))?,
             text_in: linear(text_dim, cfg.text_latent, vb.pp("text_pre_proj"))?,
@@ -111,8 +188,8 @@ impl Denoiser {
             image_emb: linear(image_dim, e, vb.pp("image_emb"))?,
             joint_embed: linear(feats, c, vb.pp("joint_embed"))?,
             pos,
-            attn: (0..cfg.layers).map(|i| EfficientAttention::new(c, cfg.heads, e, vb.pp(format!("decoder.{i}.sa")))).collect::<Result<_>>()?,
-            ffn: (0..cfg.layers).map(|i| Ffn::new(c, cfg.ff, e, vb.pp(format!("decoder.{i}.ffn")))).collect::<Result<_>>()?,
+            retrieved_embed: if arch == Arch::ReMoDiffuse { Some(linear(feats, c, vb.pp("retrieved_embed"))?) } else { None },
+            body,
             out: zero_linear(c, feats, vb.pp("out"))?,
         })
     }
@@ -120,6 +197,11 @@ impl Denoiser {
     /// The configuration.
     pub fn config(&self) -> &DenoiserConfig {
         &self.cfg
+    }
+
+    /// The network family.
+    pub fn arch(&self) -> Arch {
+        self.arch
     }
 
     /// Condition tokens `(B, N, C)`, their mask `(B, N)` and the condition part of the embedding
@@ -135,9 +217,20 @@ impl Denoiser {
         let has_text = c.text_mask.max(D::Minus1)?.unsqueeze(1)?;
         let im = c.image_mask.unsqueeze(1)?;
         let emb = (self.text_emb.forward(&pooled)?.broadcast_mul(&has_text)? + self.image_emb.forward(&c.image)?.broadcast_mul(&im)?)?;
-        let tokens = Tensor::cat(&[self.text_tokens.forward(&t)?, self.image_token.forward(&c.image)?.unsqueeze(1)?], 1)?;
-        let mask = Tensor::cat(&[c.text_mask.clone(), c.image_mask.unsqueeze(1)?], 1)?;
-        Ok((tokens, mask, emb))
+        let mut tokens = vec![self.text_tokens.forward(&t)?, self.image_token.forward(&c.image)?.unsqueeze(1)?];
+        let mut mask = vec![c.text_mask.clone(), c.image_mask.unsqueeze(1)?];
+        if let (Some(r), Some(embed)) = (&c.retrieved, &self.retrieved_embed) {
+            let (b, n, f, _) = r.dims4()?;
+            let stride = f.div_ceil(RETRIEVED_TOKENS).max(1);
+            let idx: Vec<u32> = (0..f).step_by(stride).map(|i| i as u32).collect();
+            let keep = Tensor::new(idx.as_slice(), r.device())?;
+            let sub = r.index_select(&keep, 2)?; // (B, R, F', feats)
+            let pos = self.pos.index_select(&keep, 0)?; // (F', C)
+            let tok = embed.forward(&sub)?.broadcast_add(&pos)?.reshape((b, n * idx.len(), self.cfg.latent))?;
+            mask.push(has_text.broadcast_as((b, n * idx.len()))?.contiguous()?);
+            tokens.push(tok);
+        }
+        Ok((Tensor::cat(&tokens, 1)?, Tensor::cat(&mask, 1)?, emb))
     }
 
     /// Predicts x0 `(B, F, feats)` from noisy `x` `(B, F, feats)` at timesteps `t` `(B,)`, with
@@ -150,9 +243,32 @@ impl Denoiser {
         let te = self.time2.forward(&candle_nn::ops::silu(&self.time1.forward(&timestep_embedding(t, self.cfg.latent)?)?)?)?;
         let emb = (te + &cond.2)?;
         let mut h = self.joint_embed.forward(x)?.broadcast_add(&self.pos.narrow(0, 0, f)?.unsqueeze(0)?)?;
-        for (a, ff) in self.attn.iter().zip(&self.ffn) {
-            h = a.forward(&h, frame_mask, &cond.0, &cond.1, &emb)?;
-            h = ff.forward(&h, &emb)?;
+        match &self.body {
+            Body::Decoder { attn, ffn } => {
+                for (a, ff) in attn.iter().zip(ffn) {
+                    h = a.forward(&h, frame_mask, &cond.0, &cond.1, &emb)?;
+                    h = ff.forward(&h, &emb)?;
+                }
+            }
+            Body::Encoder { token, layers } => {
+                let tok = token.forward(&emb)?.unsqueeze(1)?;
+                let mut z = Tensor::cat(&[&tok, &h], 1)?;
+                let mask = Tensor::cat(&[&frame_mask.narrow(1, 0, 1)?.ones_like()?, frame_mask], 1)?;
+                for l in layers {
+                    z = l.forward(&z, &mask)?;
+                }
+                h = z.narrow(1, 1, f)?;
+            }
+            Body::SelfCross { sa, ca, ffn } => {
+                let (b, c) = (h.dim(0)?, self.cfg.latent);
+                let none = Tensor::zeros((b, 0, c), h.dtype(), h.device())?;
+                let none_mask = Tensor::zeros((b, 0), DType::F32, h.device())?;
+                for ((s, x), ff) in sa.iter().zip(ca).zip(ffn) {
+                    h = s.forward(&h, frame_mask, &none, &none_mask, &emb)?;
+                    h = x.cross(&h, &cond.0, &cond.1, &emb)?;
+                    h = ff.forward(&h, &emb)?;
+                }
+            }
         }
         self.out.forward(&h)
     }

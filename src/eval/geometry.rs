@@ -57,6 +57,22 @@ impl ObjectGeometry {
     }
 }
 
+/// Symmetric Chamfer distance between two point sets: the mean of the two directed mean
+/// nearest-neighbour distances, metres.
+pub fn chamfer(a: &[V3], b: &[V3]) -> f64 {
+    let directed = |from: &[V3], to: &[V3]| -> f64 {
+        let mut tree: KdTree<f64, 3> = KdTree::new();
+        for (k, v) in to.iter().enumerate() {
+            tree.add(&[v.x, v.y, v.z], k as u64);
+        }
+        from.iter().map(|p| tree.nearest_one::<SquaredEuclidean>(&[p.x, p.y, p.z]).distance.sqrt()).sum::<f64>() / from.len().max(1) as f64
+    };
+    if a.is_empty() || b.is_empty() {
+        return f64::NAN;
+    }
+    0.5 * (directed(a, b) + directed(b, a))
+}
+
 /// Metrics of one sequence.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct SequenceGeometry {

@@ -4,7 +4,8 @@
 //! trajectory, with exact geometry.
 
 use super::geometry::{GeometryMetrics, ObjectGeometry, SequenceGeometry, aggregate, sequence};
-use crate::data::format::{Dataset, SequenceInfo, Split};
+use crate::data::format::{Dataset, ObjectMesh, SequenceInfo, Split};
+use crate::geometry::mesh::Mesh;
 use crate::diffusion::sampler::{Guidance, SampleSettings};
 use crate::guidance::penetration::{ExactPart, PenetrationGuidance};
 use crate::guidance::sdf::SdfGrid;
@@ -77,7 +78,70 @@ pub struct Ablation {
     pub step_seconds: (f64, f64),
 }
 
-fn metrics_of(m: &Motion, geom: &ObjectGeometry, right: &HandModel, left: &HandModel, voxel: f64) -> Result<SequenceGeometry> {
+/// Builds the penetration guidance of each mesh source for a test sequence, caching the
+/// ground-truth grids and drawing random meshes from a seeded generator.
+pub struct GuidanceBuilder<'a> {
+    model: &'a SightModel,
+    db: &'a Database,
+    hand32: HandModel,
+    by_cat: HashMap<String, Vec<String>>,
+    rng: rand_chacha::ChaCha8Rng,
+    gt_grids: HashMap<String, Vec<SdfGrid>>,
+    scale: f64,
+    start: f64,
+    exact: bool,
+}
+
+impl<'a> GuidanceBuilder<'a> {
+    /// A builder with the guidance `scale`, the fraction of steps before it `start`s, and the
+    /// `exact` inside tests or the database's grids.
+    pub fn new(model: &'a SightModel, db: &'a Database, scale: f64, start: f64, exact: bool) -> Result<GuidanceBuilder<'a>> {
+        let mut by_cat: HashMap<String, Vec<String>> = HashMap::new();
+        for (k, m) in &db.index.meshes {
+            by_cat.entry(m.category.clone()).or_default().push(k.clone());
+        }
+        let hand32 = crate::hand::builtin::builtin(Side::Right).to(DType::F32, &Device::Cpu)?;
+        Ok(GuidanceBuilder { model, db, hand32, by_cat, rng: rand_chacha::ChaCha8Rng::seed_from_u64(7), gt_grids: HashMap::new(), scale, start, exact })
+    }
+
+    /// The guidance from `src` for sequence `s` whose ground-truth mesh is `gt` and for which the
+    /// database retrieved instance `retrieved` (None for no guidance or an empty category).
+    pub fn build(&mut self, src: MeshSource, s: &SequenceInfo, gt: &ObjectMesh, retrieved: &str) -> Result<Option<PenetrationGuidance>> {
+        let exact = self.exact;
+        let (grids, meshes): (Vec<SdfGrid>, Vec<Mesh>) = match src {
+            MeshSource::None => return Ok(None),
+            MeshSource::Retrieved => (self.db.grids(retrieved)?, if exact { self.db.meshes(retrieved)? } else { vec![] }),
+            MeshSource::Random => {
+                let pool = self.by_cat.get(s.category.as_str()).cloned().unwrap_or_default();
+                if pool.is_empty() {
+                    return Ok(None);
+                }
+                let pick = &pool[self.rng.random_range(0..pool.len())];
+                (self.db.grids(pick)?, if exact { self.db.meshes(pick)? } else { vec![] })
+            }
+            MeshSource::Truth => {
+                if !self.gt_grids.contains_key(&s.mesh) {
+                    let g = gt.parts.iter().map(|p| SdfGrid::build(p, self.db.index.grid_cell, 0.02)).collect::<Result<Vec<_>>>()?;
+                    self.gt_grids.insert(s.mesh.clone(), g);
+                }
+                (self.gt_grids[&s.mesh].clone(), if exact { gt.parts.clone() } else { vec![] })
+            }
+        };
+        Ok(Some(PenetrationGuidance {
+            stats: self.model.stats.clone(),
+            layout: self.model.cfg.layout.clone(),
+            hand: self.hand32.clone(),
+            betas: self.model.cfg.betas,
+            grids,
+            exact: meshes.iter().map(ExactPart::new).collect::<std::result::Result<Vec<_>, String>>().map_err(|e| anyhow::anyhow!(e))?,
+            scale: self.scale,
+            start: self.start,
+        }))
+    }
+}
+
+/// ID / IV / CR of a motion against the ground-truth object geometry.
+pub fn metrics_of(m: &Motion, geom: &ObjectGeometry, right: &HandModel, left: &HandModel, voxel: f64) -> Result<SequenceGeometry> {
     let hands = crate::render::preview::hand_meshes(m, None, right, left)?;
     let poses = m.object.as_ref().map(|o| o.parts.clone()).unwrap_or_default();
     sequence(&hands, &poses, geom, voxel, 0.005)
@@ -87,20 +151,14 @@ fn metrics_of(m: &Motion, geom: &ObjectGeometry, right: &HandModel, left: &HandM
 pub fn run(model: &SightModel, ds: &Dataset, db: &Database, cfg: &AblationConfig) -> Result<Ablation> {
     let right = crate::hand::builtin::builtin(Side::Right);
     let left = crate::hand::builtin::builtin(Side::Left);
-    let hand32 = right.to(DType::F32, &Device::Cpu)?;
     let chosen = super::pick_per_task(ds, Split::Test, cfg.per_task);
     let seqs: Vec<&SequenceInfo> = chosen.values().flatten().copied().collect();
-    let mut by_cat: HashMap<&str, Vec<&str>> = HashMap::new();
-    for (k, m) in &db.index.meshes {
-        by_cat.entry(m.category.as_str()).or_default().push(k.as_str());
-    }
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let mut builder = GuidanceBuilder::new(model, db, cfg.scale, cfg.start, cfg.exact)?;
     let pb = crate::util::progress((seqs.len() * MeshSource::ALL.len()) as u64, "ablation");
     let mut per: BTreeMap<MeshSource, Vec<SequenceGeometry>> = BTreeMap::new();
     let mut truth = Vec::new();
     let (mut cat_ok, mut inst_ok) = (0usize, 0usize);
     let (mut t_plain, mut n_plain, mut t_guided, mut n_guided) = (0.0, 0usize, 0.0, 0usize);
-    let mut gt_grids: HashMap<String, Vec<SdfGrid>> = HashMap::new();
     for (i, s) in seqs.iter().enumerate() {
         let gt_mesh = ds.load_mesh(&s.mesh)?;
         let geom = ObjectGeometry::new(&gt_mesh.parts, cfg.voxel)?;
@@ -111,41 +169,7 @@ pub fn run(model: &SightModel, ds: &Dataset, db: &Database, cfg: &AblationConfig
         cat_ok += (hit.entry.category == s.category) as usize;
         inst_ok += (hit.entry.instance == s.instance) as usize;
         for src in MeshSource::ALL {
-            // The guiding part grids and, for the exact path, their meshes.
-            let source: Option<(Vec<SdfGrid>, Vec<crate::geometry::mesh::Mesh>)> = match src {
-                MeshSource::None => None,
-                MeshSource::Retrieved => Some((db.grids(&hit.entry.instance)?, if cfg.exact { db.meshes(&hit.entry.instance)? } else { vec![] })),
-                MeshSource::Random => {
-                    let pool = by_cat.get(s.category.as_str()).cloned().unwrap_or_default();
-                    match pool.is_empty() {
-                        true => None,
-                        false => {
-                            let pick = pool[rng.random_range(0..pool.len())];
-                            Some((db.grids(pick)?, if cfg.exact { db.meshes(pick)? } else { vec![] }))
-                        }
-                    }
-                }
-                MeshSource::Truth => {
-                    if !gt_grids.contains_key(&s.mesh) {
-                        let g = gt_mesh.parts.iter().map(|p| SdfGrid::build(p, db.index.grid_cell, 0.02)).collect::<Result<Vec<_>>>()?;
-                        gt_grids.insert(s.mesh.clone(), g);
-                    }
-                    Some((gt_grids[&s.mesh].clone(), if cfg.exact { gt_mesh.parts.clone() } else { vec![] }))
-                }
-            };
-            let guidance = match source {
-                None => None,
-                Some((grids, meshes)) => Some(PenetrationGuidance {
-                    stats: model.stats.clone(),
-                    layout: model.cfg.layout.clone(),
-                    hand: hand32.clone(),
-                    betas: model.cfg.betas,
-                    grids,
-                    exact: meshes.iter().map(ExactPart::new).collect::<std::result::Result<Vec<_>, String>>().map_err(|e| anyhow::anyhow!(e))?,
-                    scale: cfg.scale,
-                    start: cfg.start,
-                }),
-            };
+            let guidance = builder.build(src, s, &gt_mesh, &hit.entry.instance)?;
             let mut req = Request::new(model, &img, Some(wrist), &s.task);
             req.settings = SampleSettings { seed: cfg.settings.seed + i as u64, ..cfg.settings.clone() };
             req.articulated = Some(s.articulated);

@@ -6,6 +6,8 @@ pub mod classifier;
 pub mod geometry;
 pub mod guidance;
 pub mod metrics;
+pub mod report;
+pub mod suite;
 pub mod tasks;
 
 use crate::data::format::{Dataset, SequenceInfo, Split};

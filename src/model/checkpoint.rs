@@ -18,6 +18,7 @@ impl SightModel {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
         let mut tensors: HashMap<String, Tensor> = self.varmap.data().lock().expect("no poisoned lock").iter().map(|(k, v)| (k.clone(), v.as_tensor().clone())).collect();
         tensors.extend(self.stats.to_named_tensors()?);
+        tensors.extend(self.bank.iter().enumerate().map(|(i, t)| (format!("bank.{i}"), t.clone())));
         let cfg = serde_json::to_string_pretty(&self.cfg)?;
         let meta = BTreeMap::from([("format".to_string(), MODEL_FORMAT.to_string()), ("config".to_string(), cfg.clone())]);
         crate::util::save_tensors(&dir.join(WEIGHTS), &tensors, meta)?;
@@ -37,7 +38,15 @@ impl SightModel {
             bail!("{what}: a '{}' version {} model, this build reads '{MODEL_FORMAT}' version {MODEL_VERSION}", cfg.format, cfg.version);
         }
         let stats = NormStats::from_named_tensors(&tensors).map_err(|e| anyhow!("{what}: {e}"))?;
-        let model = SightModel::new(cfg, stats, pretrained).map_err(|e| anyhow!("{what}: {e:#}"))?;
+        let mut model = SightModel::new(cfg, stats, pretrained).map_err(|e| anyhow!("{what}: {e:#}"))?;
+        for (i, b) in model.cfg.bank.iter().enumerate() {
+            let t = tensors.get(&format!("bank.{i}")).ok_or_else(|| anyhow!("{what}: missing retrieval bank tensor 'bank.{i}'"))?;
+            let want = [b.ids.len(), model.cfg.frames, model.cfg.features()];
+            if t.dims() != want {
+                bail!("{what}: retrieval bank tensor 'bank.{i}' has shape {:?}, expected {want:?}", t.dims());
+            }
+            model.bank.push(t.to_dtype(candle_core::DType::F32)?);
+        }
         for (name, var) in model.varmap.data().lock().expect("no poisoned lock").iter() {
             let t = tensors.get(name).ok_or_else(|| anyhow!("{what}: missing tensor '{name}'"))?;
             if t.dims() != var.dims() {

@@ -30,6 +30,10 @@ pub struct Request<'a> {
     pub two_hands: bool,
     /// Whether the object has a moving part (None: as the training data had it for this task).
     pub articulated: Option<bool>,
+    /// Condition on the image only (the text is dropped, as condition dropout trained for).
+    pub drop_text: bool,
+    /// Condition on the text only (the image is dropped).
+    pub drop_image: bool,
 }
 
 impl<'a> Request<'a> {
@@ -44,6 +48,8 @@ impl<'a> Request<'a> {
             cfg_scale: model.cfg.cfg_scale,
             two_hands: false,
             articulated: None,
+            drop_text: false,
+            drop_image: false,
         }
     }
 }
@@ -72,7 +78,13 @@ impl SightModel {
         let c = crop(req.image, u, v, &self.cfg.crop).map_err(|e| anyhow!("crop: {e}"))?;
         let crop_t = crate::vision::to_tensor(&c, &self.device)?.unsqueeze(0)?.repeat((k, 1, 1, 1))?;
         let texts: Vec<&str> = vec![req.task; k];
-        let cond = self.conditions(&texts, &crop_t)?;
+        let mut cond = self.conditions(&texts, &crop_t)?;
+        if req.drop_text {
+            cond.text_mask = cond.text_mask.zeros_like()?;
+        }
+        if req.drop_image {
+            cond.image_mask = cond.image_mask.zeros_like()?;
+        }
         let guided = (req.cfg_scale - 1.0).abs() > 1e-9;
         // Conditional and unconditional halves share one batched forward pass per step.
         let enc = if guided {
@@ -81,6 +93,7 @@ impl SightModel {
                 text_mask: Tensor::cat(&[&cond.text_mask, &cond.text_mask.zeros_like()?], 0)?,
                 image: Tensor::cat(&[&cond.image, &cond.image], 0)?,
                 image_mask: Tensor::cat(&[&cond.image_mask, &cond.image_mask.zeros_like()?], 0)?,
+                retrieved: cond.retrieved.as_ref().map(|r| Tensor::cat(&[r, r], 0)).transpose()?,
             };
             self.denoiser.encode_conditions(&both)?
         } else {
@@ -93,7 +106,7 @@ impl SightModel {
         let mut model = |x: &Tensor, t: usize| -> candle_core::Result<Tensor> {
             let tt = Tensor::full(t as f32, rows, x.device())?;
             let xin = if guided { Tensor::cat(&[x, x], 0)? } else { x.clone() };
-            let out = self.denoiser.forward_encoded(&xin, &tt, &enc, &frame_mask)?;
+            let out = self.predict_x0(&xin, t, &tt, &enc, &frame_mask)?;
             if guided {
                 let (c, u) = (out.narrow(0, 0, k)?, out.narrow(0, k, k)?);
                 &u + ((c - &u)? * scale)?
@@ -103,6 +116,17 @@ impl SightModel {
         };
         let x = sample(&self.schedule, &[k, f, feats], &self.device, &req.settings, &mut model, guidance, on_step)?;
         self.decode(&x, req.two_hands, req.articulated.unwrap_or_else(|| self.task_articulated(req.task)))
+    }
+
+    /// The denoiser's x0 prediction for `x` at step `t` (`tt` the `(B,)` tensor of it); a
+    /// noise-predicting network's output is turned into x0 with the schedule.
+    pub fn predict_x0(&self, x: &Tensor, t: usize, tt: &Tensor, enc: &(Tensor, Tensor, Tensor), frame_mask: &Tensor) -> candle_core::Result<Tensor> {
+        let out = self.denoiser.forward_encoded(x, tt, enc, frame_mask)?;
+        if !self.cfg.arch.predicts_noise() {
+            return Ok(out);
+        }
+        let ab = self.schedule.ab(t as isize);
+        (x - (out * (1.0 - ab).sqrt())?)? / ab.sqrt()
     }
 
     /// Standardised model output `(K, F, feats)` -> motions (normalised wrist frame).

@@ -8,7 +8,7 @@ pub mod checkpoint;
 pub mod infer;
 pub mod output;
 
-use crate::denoiser::{Conditions, Denoiser, DenoiserConfig};
+use crate::denoiser::{Arch, Conditions, Denoiser, DenoiserConfig};
 use crate::diffusion::{DiffusionConfig, Schedule};
 use crate::encode::builtin::{BuiltinImage, BuiltinText};
 use crate::encode::pretrained::{ClipText, SiglipImage};
@@ -59,8 +59,14 @@ pub struct ModelConfig {
     pub format: String,
     /// Format version.
     pub version: u32,
-    /// Architecture ("sight").
-    pub arch: String,
+    /// Network family.
+    pub arch: Arch,
+    /// Whether the crop image conditions the model (false for the text-only baselines).
+    #[serde(default = "yes")]
+    pub image_cond: bool,
+    /// ReMoDiffuse's retrieval bank: per task, the training sequences whose motions it holds.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub bank: Vec<BankTask>,
     /// Denoiser sizes.
     pub denoiser: DenoiserConfig,
     /// Diffusion schedule.
@@ -89,7 +95,31 @@ pub struct ModelConfig {
     pub step: usize,
 }
 
+fn yes() -> bool {
+    true
+}
+
+/// One task's entries of a retrieval bank.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BankTask {
+    /// Task text.
+    pub task: String,
+    /// Training sequence ids, in the order of the bank tensor's rows.
+    pub ids: Vec<String>,
+}
+
 impl ModelConfig {
+    /// The name of the model in tables: the family's, with "-I" for an image-conditioned baseline.
+    pub fn label(&self) -> String {
+        match (self.arch, self.image_cond) {
+            (Arch::Sight, true) => Arch::Sight.label().into(),
+            (Arch::Sight, false) => "SIGHT-Fusion (text only)".into(),
+            (a, true) => format!("{}-I", a.label()),
+            (a, false) => a.label().into(),
+        }
+    }
+
     /// Values per frame of the motion tensor.
     pub fn features(&self) -> usize {
         self.layout.features()
@@ -123,6 +153,8 @@ pub struct SightModel {
     pub schedule: Schedule,
     /// Device.
     pub device: Device,
+    /// ReMoDiffuse's retrieval bank: per entry of `cfg.bank`, standardised motions `(n, F, feats)`.
+    pub bank: Vec<Tensor>,
 }
 
 impl SightModel {
@@ -152,17 +184,65 @@ impl SightModel {
             }
         };
         cfg.encoders.require_same(&EncoderSpec { text: text_spec, image: image_spec }).map_err(|e| anyhow!(e))?;
-        let denoiser = Denoiser::new(&cfg.denoiser, cfg.features(), text.dim(), image.dim(), vb.pp("denoiser"))?;
+        let denoiser = Denoiser::new(&cfg.denoiser, cfg.arch, cfg.features(), text.dim(), image.dim(), vb.pp("denoiser"))?;
         let schedule = Schedule::new(&cfg.diffusion);
-        Ok(SightModel { cfg, varmap, denoiser, text, image, stats, schedule, device })
+        Ok(SightModel { cfg, varmap, denoiser, text, image, stats, schedule, device, bank: Vec::new() })
     }
 
-    /// Encodes task texts and crops `(B, 3, S, S)` into denoiser conditions (all present).
+    /// Encodes task texts and crops `(B, 3, S, S)` into denoiser conditions (the image only if the
+    /// model is image-conditioned; retrieved motions for ReMoDiffuse).
     pub fn conditions(&self, texts: &[&str], crops: &Tensor) -> Result<Conditions> {
         let t = self.text.encode(texts)?;
         let image = self.image.encode(crops)?;
-        let image_mask = Tensor::ones(texts.len(), DType::F32, &self.device)?;
-        Ok(Conditions { text: t.tokens, text_mask: t.mask, image, image_mask })
+        let retrieved = self.retrieve(texts, &[], None)?;
+        Ok(Conditions { text: t.tokens, text_mask: t.mask, image, image_mask: self.image_mask(texts.len())?, retrieved })
+    }
+
+    /// The image mask of a batch of `b`: ones, or zeros for a text-only model.
+    pub fn image_mask(&self, b: usize) -> Result<Tensor> {
+        Ok(Tensor::full(if self.cfg.image_cond { 1f32 } else { 0f32 }, b, &self.device)?)
+    }
+
+    /// ReMoDiffuse's retrieved motions `(B, 2, F, feats)` for tasks (None for other families).
+    /// The bank entry is the task's own, else the one whose text feature is closest in cosine.
+    /// Training passes each example's id in `exclude` (its own motion is not retrieved) and an
+    /// `rng` to draw two of the entry's motions; inference takes the first two.
+    pub fn retrieve(&self, texts: &[&str], exclude: &[&str], mut rng: Option<&mut dyn rand::RngCore>) -> Result<Option<Tensor>> {
+        if self.cfg.arch != Arch::ReMoDiffuse {
+            return Ok(None);
+        }
+        if self.bank.is_empty() {
+            return Err(anyhow!("this ReMoDiffuse model has an empty retrieval bank"));
+        }
+        let mut rows = Vec::with_capacity(texts.len());
+        for (i, task) in texts.iter().enumerate() {
+            let e = match self.cfg.bank.iter().position(|b| b.task == *task) {
+                Some(e) => e,
+                None => self.nearest_bank_task(task)?,
+            };
+            let ids = &self.cfg.bank[e].ids;
+            let pool: Vec<usize> = (0..ids.len()).filter(|&k| exclude.get(i).is_none_or(|x| ids[k] != *x)).collect();
+            let pool = if pool.is_empty() { (0..ids.len()).collect() } else { pool };
+            let pick: Vec<u32> = match rng.as_deref_mut() {
+                Some(r) => (0..2).map(|_| pool[rand::Rng::random_range(r, 0..pool.len())] as u32).collect(),
+                None => (0..2).map(|k| pool[k % pool.len()] as u32).collect(),
+            };
+            rows.push(self.bank[e].index_select(&Tensor::new(pick.as_slice(), &self.device)?, 0)?);
+        }
+        Ok(Some(Tensor::stack(&rows, 0)?))
+    }
+
+    fn nearest_bank_task(&self, task: &str) -> Result<usize> {
+        let pooled = |t: &[&str]| -> Result<Tensor> {
+            let f = self.text.encode(t)?;
+            let m = f.mask.unsqueeze(2)?;
+            Ok(f.tokens.broadcast_mul(&m)?.sum(1)?.broadcast_div(&m.sum(1)?.clamp(1.0, f64::MAX)?)?)
+        };
+        let names: Vec<&str> = self.cfg.bank.iter().map(|b| b.task.as_str()).collect();
+        let q = pooled(&[task])?;
+        let k = pooled(&names)?;
+        let cos = k.matmul(&q.t()?)?.squeeze(1)?.broadcast_div(&(k.sqr()?.sum(1)?.sqrt()? * q.sqr()?.sum_all()?.sqrt()?.to_scalar::<f32>()? as f64)?.clamp(1e-12, f64::MAX)?)?;
+        Ok(cos.argmax(0)?.to_scalar::<u32>()? as usize)
     }
 
     /// Number of trainable parameters.

@@ -96,6 +96,17 @@ pub struct Motion {
 }
 
 impl Motion {
+    /// Moves every position by `t` (rotations unchanged).
+    pub fn translate(&mut self, t: &Vector3<f64>) {
+        for h in &mut self.hands {
+            h.wrist.iter_mut().for_each(|w| *w += t);
+        }
+        let shift = Isometry3::translation(t.x, t.y, t.z);
+        if let Some(o) = &mut self.object {
+            o.parts.iter_mut().for_each(|p| p.iter_mut().for_each(|q| *q = shift * *q));
+        }
+    }
+
     /// Number of frames (0 for an empty motion).
     pub fn frames(&self) -> usize {
         self.hands

@@ -193,7 +193,13 @@ impl Database {
 
     /// Queries with an image and a task through `model`'s encoders.
     pub fn query_image(&self, model: &SightModel, img: &image::RgbImage, wrist: (f64, f64), task: &str) -> Result<Hit> {
-        let crop = crate::vision::crop(img, wrist.0, wrist.1, &model.cfg.crop).map_err(|e| anyhow!("crop: {e}"))?;
+        self.query_crop(model, img, wrist, &model.cfg.crop, task)
+    }
+
+    /// [`Database::query_image`] with the crop centred on `centre` and shaped by `crop` (a whole
+    /// image query: the image centre and scale 1).
+    pub fn query_crop(&self, model: &SightModel, img: &image::RgbImage, centre: (f64, f64), crop: &crate::vision::CropConfig, task: &str) -> Result<Hit> {
+        let crop = crate::vision::crop(img, centre.0, centre.1, crop).map_err(|e| anyhow!("crop: {e}"))?;
         let c = crate::vision::to_tensor(&crop, &Device::Cpu)?.unsqueeze(0)?;
         let f = image_features(model, &c)?.squeeze(0)?;
         let t = text_features(model, &[task])?.squeeze(0)?;

@@ -17,7 +17,7 @@ use crate::retrieval::Database;
 use anyhow::{Context, Result, bail};
 use candle_core::{DType, Device};
 use image::RgbImage;
-use nalgebra::{Isometry3, Vector3};
+use nalgebra::Vector3;
 use std::path::Path;
 use std::time::Instant;
 
@@ -148,17 +148,6 @@ pub fn wrist_from_detections(d: &Detection2DArray, class: &str, w: u32, h: u32) 
     Ok(Some((x, y)))
 }
 
-/// Moves a motion by `t` (all positions; rotations unchanged).
-fn translate(m: &mut Motion, t: &Vector3<f64>) {
-    for h in &mut m.hands {
-        h.wrist.iter_mut().for_each(|w| *w += t);
-    }
-    let shift = Isometry3::translation(t.x, t.y, t.z);
-    if let Some(o) = &mut m.object {
-        o.parts.iter_mut().for_each(|p| p.iter_mut().for_each(|q| *q = shift * *q));
-    }
-}
-
 impl Pipeline {
     /// Loads the checkpoint and (unless `params.database` is "") the retrieval database.
     pub fn load(params: &Params) -> Result<Pipeline> {
@@ -237,12 +226,12 @@ impl Pipeline {
         // approximately, so move it there exactly: the answer starts where the observed wrist is.
         for m in &mut motions {
             if let Some(w0) = m.hand(Side::Right).or(m.hands.first()).and_then(|h| h.wrist.first()).copied() {
-                translate(m, &-w0);
+                m.translate(&-w0);
             }
         }
         let (frame_id, anchor) = match &input.wrist_position {
             Some(t) => {
-                motions.iter_mut().for_each(|m| translate(m, t));
+                motions.iter_mut().for_each(|m| m.translate(t));
                 (input.header.frame_id.clone(), "camera")
             }
             None => (p.wrist_origin_frame.clone(), "wrist_origin"),

@@ -5,7 +5,7 @@ pub mod adamw;
 pub mod data;
 
 use crate::data::format::{Dataset, Split};
-use crate::denoiser::{Conditions, DenoiserConfig};
+use crate::denoiser::{Arch, Conditions, DenoiserConfig};
 use crate::diffusion::DiffusionConfig;
 use crate::encode::{EncoderSpec, ImageSpec, TextSpec};
 use crate::encode::builtin::vocabulary;
@@ -29,7 +29,13 @@ use std::path::Path;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
-    /// Size preset of the denoiser: "small" (CPU) or "paper".
+    /// Network family: SIGHT-Fusion or one of the paper's baselines.
+    pub arch: Arch,
+    /// Condition a baseline on the crop image too (the paper's "-I" variants); SIGHT-Fusion always is.
+    pub image_cond: bool,
+    /// Training motions per task in ReMoDiffuse's retrieval bank.
+    pub bank_per_task: usize,
+    /// Size preset of the denoiser: "small" (CPU) or "paper" (per family, as FACTS.md lists).
     pub preset: String,
     /// Overrides of the preset's sizes.
     pub denoiser: Option<DenoiserConfig>,
@@ -76,6 +82,9 @@ pub struct TrainConfig {
 impl Default for TrainConfig {
     fn default() -> Self {
         TrainConfig {
+            arch: Arch::Sight,
+            image_cond: false,
+            bank_per_task: 8,
             preset: "small".into(),
             denoiser: None,
             epochs: 250,
@@ -152,8 +161,9 @@ impl FrozenFeatures {
         Ok(FrozenFeatures { image: frozen_image.then_some(image), text: frozen_text.then_some(text) })
     }
 
-    /// Conditions of a batch: cached features for frozen encoders, the model's own otherwise.
-    fn conditions(&self, model: &SightModel, ex: &[&Example], crops: &Tensor, texts: &[&str]) -> Result<Conditions> {
+    /// Conditions of a batch: cached features for frozen encoders, the model's own otherwise;
+    /// ReMoDiffuse's retrieved motions drawn with `rng` (None: the first two).
+    fn conditions(&self, model: &SightModel, ex: &[&Example], crops: &Tensor, texts: &[&str], rng: Option<&mut dyn rand::RngCore>) -> Result<Conditions> {
         let b = ex.len();
         let (tokens, mask) = match &self.text {
             Some(t) => {
@@ -169,20 +179,32 @@ impl FrozenFeatures {
             Some(i) => Tensor::stack(&ex.iter().map(|e| &i[&e.info.id]).collect::<Vec<_>>(), 0)?,
             None => model.image.encode(crops)?,
         };
-        Ok(Conditions { text: tokens, text_mask: mask, image, image_mask: Tensor::ones(b, DType::F32, &model.device)? })
+        let ids: Vec<&str> = ex.iter().map(|e| e.info.id.as_str()).collect();
+        let retrieved = model.retrieve(texts, &ids, rng)?;
+        Ok(Conditions { text: tokens, text_mask: mask, image, image_mask: model.image_mask(b)?, retrieved })
     }
 }
 
 impl TrainConfig {
-    /// The denoiser sizes: overrides, else the preset.
+    /// The denoiser sizes: overrides, else the preset. The paper preset follows each family's
+    /// public config (MDM: 8 layers, 4 heads; MotionDiffuse: 8 layers); the small preset is the
+    /// same for all, so CPU comparisons cost the same. MotionDiffuse has no condition dropout
+    /// (it samples without classifier-free guidance).
     pub fn denoiser_config(&self, frames: usize) -> Result<DenoiserConfig> {
         let mut d = match (&self.denoiser, self.preset.as_str()) {
             (Some(d), _) => d.clone(),
             (None, "small") => DenoiserConfig::small(),
-            (None, "paper") => DenoiserConfig::paper(),
+            (None, "paper") => match self.arch {
+                Arch::Mdm => DenoiserConfig { layers: 8, heads: 4, ..DenoiserConfig::paper() },
+                Arch::MotionDiffuse => DenoiserConfig { layers: 8, ..DenoiserConfig::paper() },
+                _ => DenoiserConfig::paper(),
+            },
             (None, p) => bail!("unknown preset '{p}' (small or paper)"),
         };
         d.max_frames = d.max_frames.max(frames);
+        if self.arch == Arch::MotionDiffuse {
+            d.cond_drop = 0.0;
+        }
         Ok(d)
     }
 }
@@ -215,7 +237,7 @@ fn batch_loss(model: &SightModel, feats_src: &FrozenFeatures, ex: &[&Example], t
     let noise = randn(rng, (b, f, feats))?;
     let xt = model.schedule.q_sample(&x0, ts, &noise)?;
     let refs: Vec<&str> = texts.iter().map(String::as_str).collect();
-    let mut c: Conditions = feats_src.conditions(model, ex, &crops, &refs)?;
+    let mut c: Conditions = feats_src.conditions(model, ex, &crops, &refs, Some(rng))?;
     if drop > 0.0 {
         let keep_t: Vec<f32> = (0..b).map(|_| if rng.random_bool(drop) { 0.0 } else { 1.0 }).collect();
         let keep_i: Vec<f32> = (0..b).map(|_| if rng.random_bool(drop) { 0.0 } else { 1.0 }).collect();
@@ -224,8 +246,29 @@ fn batch_loss(model: &SightModel, feats_src: &FrozenFeatures, ex: &[&Example], t
     }
     let t = Tensor::from_vec(ts.iter().map(|&t| t as f32).collect::<Vec<_>>(), b, &model.device)?;
     let frame_mask = Tensor::ones((b, f), DType::F32, &model.device)?;
-    let x0_hat = model.denoiser.forward(&xt, &t, &c, &frame_mask)?;
-    Ok(crate::diffusion::loss(&x0_hat, &x0, &mask, model.cfg.diffusion.lambda_vel)?)
+    let out = model.denoiser.forward(&xt, &t, &c, &frame_mask)?;
+    if model.cfg.arch.predicts_noise() {
+        // MotionDiffuse's objective: the masked MSE of the predicted noise.
+        return Ok(crate::diffusion::loss(&out, &noise, &mask, 0.0)?);
+    }
+    Ok(crate::diffusion::loss(&out, &x0, &mask, model.cfg.diffusion.lambda_vel)?)
+}
+
+/// Fills ReMoDiffuse's retrieval bank with the first `per_task` training motions of each task.
+fn build_bank(model: &mut SightModel, train_ex: &[Example], per_task: usize) -> Result<()> {
+    let mut by_task: BTreeMap<&str, Vec<&Example>> = BTreeMap::new();
+    for e in train_ex {
+        let v = by_task.entry(e.info.task.as_str()).or_default();
+        if v.len() < per_task.max(1) {
+            v.push(e);
+        }
+    }
+    for (task, ex) in by_task {
+        let (x0, ..) = batch(&ex, &model.stats, model.cfg.encoders.crop_size(), &model.device)?;
+        model.cfg.bank.push(crate::model::BankTask { task: task.to_string(), ids: ex.iter().map(|e| e.info.id.clone()).collect() });
+        model.bank.push(x0);
+    }
+    Ok(())
 }
 
 /// Validation loss over `val` at fixed timesteps and noise (no dropout), so epochs compare.
@@ -303,7 +346,9 @@ pub fn train(data_dir: &Path, out: &Path, tc: &TrainConfig, resume: bool, pretra
         let cfg = ModelConfig {
             format: MODEL_FORMAT.into(),
             version: MODEL_VERSION,
-            arch: "sight".into(),
+            arch: tc.arch,
+            image_cond: tc.arch == Arch::Sight || tc.image_cond,
+            bank: Vec::new(),
             denoiser: tc.denoiser_config(frames)?,
             diffusion: tc.diffusion.clone(),
             layout: layout.clone(),
@@ -311,7 +356,7 @@ pub fn train(data_dir: &Path, out: &Path, tc: &TrainConfig, resume: bool, pretra
             fps: ds.index.sequences[0].fps,
             encoders: EncoderSpec { text: text_spec, image: image_spec },
             crop,
-            cfg_scale: tc.cfg_scale,
+            cfg_scale: if tc.arch == Arch::MotionDiffuse { 1.0 } else { tc.cfg_scale },
             betas,
             tasks,
             data: DataFingerprint { dir: data_dir.display().to_string(), sequences: train_ex.len(), index_hash: fnv_hex(&index_bytes) },
@@ -319,7 +364,10 @@ pub fn train(data_dir: &Path, out: &Path, tc: &TrainConfig, resume: bool, pretra
             step: 0,
         };
         let paths = PretrainedPaths { clip: tc.clip.clone().or(pretrained.clip.clone()), siglip: tc.siglip.clone().or(pretrained.siglip.clone()) };
-        let model = SightModel::new(cfg, stats, &paths)?;
+        let mut model = SightModel::new(cfg, stats, &paths)?;
+        if model.cfg.arch == Arch::ReMoDiffuse {
+            build_bank(&mut model, &train_ex, tc.bank_per_task)?;
+        }
         let opt = AdamW::new(model.varmap.data().lock().expect("no poisoned lock").iter().map(|(k, v)| (k.clone(), v.clone())).collect(), tc.lr, tc.weight_decay)?;
         (model, opt)
     };

@@ -1,0 +1,341 @@
+//! The evaluation suite behind `sight eval`: for every method (a model, the conditions it keeps
+//! and the mesh that guides it) and every run (seed), one sample per chosen test sequence;
+//! ACC, FID and DIV from the action classifier's features and ID / IV / CR against the
+//! ground-truth mesh; a ground-truth row; and the mesh-retrieval Chamfer distances of the
+//! Supp. table. Methods shared by several tables are sampled once.
+
+use super::classifier::Classifier;
+use super::geometry::{GeometryMetrics, ObjectGeometry, SequenceGeometry, aggregate, chamfer};
+use super::guidance::{GuidanceBuilder, MeshSource, metrics_of};
+use super::metrics::{div_halves, div_pairs, fid, mean_ci};
+use crate::data::format::{Dataset, SequenceInfo, Split};
+use crate::diffusion::sampler::{Guidance, SampleSettings};
+use crate::model::SightModel;
+use crate::model::infer::Request;
+use crate::motion::{Motion, Side};
+use crate::retrieval::{Database, Hit};
+use crate::train::data::crop_centre;
+use anyhow::{Result, anyhow, bail};
+use rand::{Rng, SeedableRng};
+use serde::Serialize;
+use std::collections::BTreeMap;
+
+/// One row of a table: which model, which conditions, which guidance.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Method {
+    /// Row label.
+    pub label: String,
+    /// Index into the models given to [`run`].
+    pub model: usize,
+    /// Sample without the text (image only).
+    pub drop_text: bool,
+    /// Sample without the image (text only).
+    pub drop_image: bool,
+    /// The mesh that guides sampling.
+    #[serde(serialize_with = "ser_source")]
+    pub guide: MeshSource,
+}
+
+fn ser_split<S: serde::Serializer>(m: &Split, s: S) -> std::result::Result<S::Ok, S::Error> {
+    s.serialize_str(&format!("{m:?}").to_lowercase())
+}
+
+fn ser_source<S: serde::Serializer>(m: &MeshSource, s: S) -> std::result::Result<S::Ok, S::Error> {
+    s.serialize_str(m.label())
+}
+
+impl Method {
+    /// A method with every condition and the given guidance.
+    pub fn new(label: impl Into<String>, model: usize, guide: MeshSource) -> Method {
+        Method { label: label.into(), model, drop_text: false, drop_image: false, guide }
+    }
+
+    fn key(&self) -> (usize, bool, bool, MeshSource) {
+        (self.model, self.drop_text, self.drop_image, self.guide)
+    }
+}
+
+/// A table of the report.
+#[derive(Clone, Debug, Serialize)]
+pub struct Table {
+    /// Title ("Table 1: ...").
+    pub title: String,
+    /// Rows after the ground truth.
+    pub methods: Vec<Method>,
+}
+
+/// Settings of a suite run.
+#[derive(Clone, Debug, Serialize)]
+pub struct SuiteConfig {
+    /// The split evaluated.
+    #[serde(serialize_with = "ser_split")]
+    pub split: Split,
+    /// Sequences per task (0: all).
+    pub per_task: usize,
+    /// Evaluations with different seeds.
+    pub runs: usize,
+    /// Sampler (its seed is the base seed).
+    #[serde(skip)]
+    pub settings: SampleSettings,
+    /// Sampler, as text for the report.
+    pub sampler: String,
+    /// Penetration guidance scale and the fraction of steps before it starts.
+    pub scale: f64,
+    /// Fraction of steps before guidance starts.
+    pub start: f64,
+    /// IV voxel side, metres.
+    pub voxel: f64,
+}
+
+/// The metrics of one run of one method.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct Scores {
+    /// Share of samples the classifier assigns to their task.
+    pub acc: f64,
+    /// FID of the samples' features to the ground truth's of the same sequences.
+    pub fid: f64,
+    /// DIV, the paper's wording: FID between two random halves of the samples.
+    pub div_halves: f64,
+    /// DIV, action2motion's definition: mean feature distance over 200 random pairs.
+    pub div_pairs: f64,
+    /// Largest penetration depth, cm.
+    pub id_cm: f64,
+    /// Mean hand volume inside the object at the frame of largest depth, cm^3.
+    pub iv_cm3: f64,
+    /// Contact ratio.
+    pub cr: f64,
+}
+
+/// Everything measured for one method (or the ground truth).
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct MethodResult {
+    /// Row label.
+    pub label: String,
+    /// Per run.
+    pub runs: Vec<Scores>,
+    /// Per task, the accuracy of each run.
+    pub per_action_acc: BTreeMap<String, Vec<f64>>,
+    /// First-run samples of the example sequences (see [`Report::examples`]).
+    #[serde(skip)]
+    pub examples: Vec<Motion>,
+}
+
+impl MethodResult {
+    /// Mean and 95% half-width of a metric over the runs.
+    pub fn stat(&self, f: impl Fn(&Scores) -> f64) -> (f64, f64) {
+        mean_ci(&self.runs.iter().map(f).collect::<Vec<_>>())
+    }
+}
+
+/// One Chamfer row: query type, mean and 95% half-width over runs, cm.
+#[derive(Clone, Debug, Serialize)]
+pub struct ChamferRow {
+    /// Query type.
+    pub query: String,
+    /// Mean over runs of the mean Chamfer distance, cm.
+    pub mean_cm: f64,
+    /// 95% half-width, cm.
+    pub ci_cm: f64,
+}
+
+/// The suite's results.
+#[derive(Clone, Debug, Serialize)]
+pub struct Report {
+    /// Settings.
+    pub config: SuiteConfig,
+    /// Sequences evaluated per run.
+    pub sequences: usize,
+    /// Ground-truth row (FID: ground-truth test against as many train motions).
+    pub truth: MethodResult,
+    /// The tables with their results, rows in table order.
+    pub tables: Vec<(Table, Vec<MethodResult>)>,
+    /// Mesh-retrieval Chamfer distances (random / whole image / object crop).
+    pub chamfer: Vec<ChamferRow>,
+    /// Sequence ids whose first-run samples are kept for the trajectory figure.
+    pub examples: Vec<String>,
+    /// Seconds the suite took.
+    pub seconds: f64,
+}
+
+/// What is computed once per test sequence.
+struct SeqCtx<'a> {
+    info: &'a SequenceInfo,
+    truth: Motion,
+    image: image::RgbImage,
+    geom: ObjectGeometry,
+    truth_geom: SequenceGeometry,
+    hit: Option<Hit>,
+    class: usize,
+}
+
+fn scores_of(classifier: &Classifier, motions: &[Motion], labels: &[usize], truth_feats: &[Vec<f64>], geo: &GeometryMetrics, rng: &mut impl Rng) -> Result<(Scores, Vec<usize>)> {
+    let (feats, preds) = classifier.features(motions)?;
+    let acc = preds.iter().zip(labels).filter(|(a, b)| a == b).count() as f64 / labels.len().max(1) as f64;
+    let s = Scores { acc, fid: fid(&feats, truth_feats), div_halves: div_halves(&feats, rng), div_pairs: div_pairs(&feats, 200, rng), id_cm: geo.id_cm, iv_cm3: geo.iv_cm3, cr: geo.cr };
+    Ok((s, preds))
+}
+
+fn per_action(acc: &mut BTreeMap<String, Vec<f64>>, ctx: &[SeqCtx], preds: &[usize]) {
+    let mut hits: BTreeMap<&str, (usize, usize)> = BTreeMap::new();
+    for (c, p) in ctx.iter().zip(preds) {
+        let e = hits.entry(c.info.task.as_str()).or_default();
+        e.0 += (c.class == *p) as usize;
+        e.1 += 1;
+    }
+    for (t, (ok, n)) in hits {
+        acc.entry(t.to_string()).or_default().push(ok as f64 / n as f64);
+    }
+}
+
+/// Runs the suite over `tables` with `models`, on the test split of `ds`. `db` is needed for
+/// guided methods and the Chamfer table. Shows one progress bar over all samples.
+pub fn run(models: &[&SightModel], ds: &Dataset, db: Option<&Database>, classifier: &Classifier, tables: &[Table], cfg: &SuiteConfig) -> Result<Report> {
+    let start = std::time::Instant::now();
+    let right = crate::hand::builtin::builtin(Side::Right);
+    let left = crate::hand::builtin::builtin(Side::Left);
+    let mut unique: Vec<Method> = Vec::new();
+    for m in tables.iter().flat_map(|t| &t.methods) {
+        if m.model >= models.len() {
+            bail!("method '{}' refers to model {} of {}", m.label, m.model, models.len());
+        }
+        if m.guide != MeshSource::None && db.is_none() {
+            bail!("method '{}' is guided: give a retrieval database (--db)", m.label);
+        }
+        if !unique.iter().any(|u| u.key() == m.key()) {
+            unique.push(m.clone());
+        }
+    }
+    let chosen = super::pick_per_task(ds, cfg.split, if cfg.per_task == 0 { usize::MAX } else { cfg.per_task });
+    let seqs: Vec<&SequenceInfo> = chosen.values().flatten().copied().collect();
+    if seqs.len() < 4 {
+        bail!("{}: only {} sequences in the split; FID and DIV need at least 4", ds.root.display(), seqs.len());
+    }
+    let pb = crate::util::progress(seqs.len() as u64, "prepare");
+    let mut ctx = Vec::with_capacity(seqs.len());
+    for s in &seqs {
+        let mesh = ds.load_mesh(&s.mesh)?;
+        let geom = ObjectGeometry::new(&mesh.parts, cfg.voxel)?;
+        let truth = ds.load_motion(s)?;
+        let truth_geom = metrics_of(&truth, &geom, &right, &left, cfg.voxel)?;
+        let image = ds.load_image(s)?;
+        let hit = match db {
+            Some(d) => Some(d.query_image(models[0], &image, crop_centre(s), &s.task)?),
+            None => None,
+        };
+        let class = classifier.class_of(&s.task).ok_or_else(|| anyhow!("the classifier does not know task '{}'", s.task))?;
+        ctx.push(SeqCtx { info: s, truth, image, geom, truth_geom, hit, class });
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    // Example sequences for the figure: the first of up to three tasks.
+    let examples: Vec<usize> = chosen.values().take(3).map(|v| seqs.iter().position(|s| s.id == v[0].id).expect("chosen")).collect();
+    let labels: Vec<usize> = ctx.iter().map(|c| c.class).collect();
+    let truth_motions: Vec<Motion> = ctx.iter().map(|c| c.truth.clone()).collect();
+    let (truth_feats, truth_preds) = classifier.features(&truth_motions)?;
+    // Ground-truth row. Its FID compares test motions with as many train motions.
+    let train_motions: Vec<Motion> = ds.sequences(Some(Split::Train)).take(ctx.len()).map(|s| ds.load_motion(s)).collect::<Result<_>>()?;
+    let (train_feats, _) = classifier.features(&train_motions)?;
+    let truth_geo = aggregate(&ctx.iter().map(|c| c.truth_geom).collect::<Vec<_>>());
+    let mut truth = MethodResult { label: "Ground truth".into(), ..Default::default() };
+    for r in 0..cfg.runs {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1000 + r as u64);
+        let acc = truth_preds.iter().zip(&labels).filter(|(a, b)| a == b).count() as f64 / labels.len() as f64;
+        truth.runs.push(Scores {
+            acc,
+            fid: fid(&truth_feats, &train_feats),
+            div_halves: div_halves(&truth_feats, &mut rng),
+            div_pairs: div_pairs(&truth_feats, 200, &mut rng),
+            id_cm: truth_geo.id_cm,
+            iv_cm3: truth_geo.iv_cm3,
+            cr: truth_geo.cr,
+        });
+        per_action(&mut truth.per_action_acc, &ctx, &truth_preds);
+    }
+    truth.examples = examples.iter().map(|&i| ctx[i].truth.clone()).collect();
+
+    let pb = crate::util::progress((unique.len() * cfg.runs * ctx.len()) as u64, "eval");
+    let mut results: Vec<MethodResult> = Vec::new();
+    for m in &unique {
+        let model = models[m.model];
+        let mut res = MethodResult { label: m.label.clone(), ..Default::default() };
+        let mut builder = db.map(|d| GuidanceBuilder::new(model, d, cfg.scale, cfg.start, false)).transpose()?;
+        for r in 0..cfg.runs {
+            pb.set_message(format!("{} run {}", m.label, r + 1));
+            let (mut motions, mut geos) = (Vec::with_capacity(ctx.len()), Vec::with_capacity(ctx.len()));
+            for (i, c) in ctx.iter().enumerate() {
+                let guidance = match (&mut builder, &c.hit) {
+                    (Some(b), Some(h)) => b.build(m.guide, c.info, &ds.load_mesh(&c.info.mesh)?, &h.entry.instance)?,
+                    _ => None,
+                };
+                let mut req = Request::new(model, &c.image, Some(crop_centre(c.info)), &c.info.task);
+                req.settings = SampleSettings { seed: cfg.settings.seed + (r * 100_003 + i) as u64, ..cfg.settings.clone() };
+                req.articulated = Some(c.info.articulated);
+                req.drop_text = m.drop_text;
+                req.drop_image = m.drop_image;
+                let mut sample = model.generate(&req, guidance.as_ref().map(|g| g as &dyn Guidance), &mut |_, _| {})?;
+                let motion = sample.remove(0);
+                geos.push(metrics_of(&motion, &c.geom, &right, &left, cfg.voxel)?);
+                motions.push(motion);
+                pb.inc(1);
+            }
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1000 + r as u64);
+            let (scores, preds) = scores_of(classifier, &motions, &labels, &truth_feats, &aggregate(&geos), &mut rng)?;
+            res.runs.push(scores);
+            per_action(&mut res.per_action_acc, &ctx, &preds);
+            if r == 0 {
+                res.examples = examples.iter().map(|&i| motions[i].clone()).collect();
+            }
+        }
+        results.push(res);
+    }
+    pb.finish_and_clear();
+    let chamfer = match db {
+        Some(d) => chamfer_rows(models[0], ds, d, &ctx, cfg.runs)?,
+        None => Vec::new(),
+    };
+    let tables = tables
+        .iter()
+        .map(|t| {
+            let rows = t.methods.iter().map(|m| MethodResult { label: m.label.clone(), ..results[unique.iter().position(|u| u.key() == m.key()).expect("unique")].clone() }).collect();
+            (t.clone(), rows)
+        })
+        .collect();
+    Ok(Report { config: cfg.clone(), sequences: ctx.len(), truth, tables, chamfer, examples: examples.iter().map(|&i| ctx[i].info.id.clone()).collect(), seconds: start.elapsed().as_secs_f64() })
+}
+
+/// Chamfer distance (cm) between the ground-truth mesh and the mesh retrieved by a random pick
+/// (a new one per run), a whole-image query (image centre, crop side = the shorter image side)
+/// and the object crop at the wrist (what the pipeline uses). Vertices of all parts, part frames.
+fn chamfer_rows(model: &SightModel, ds: &Dataset, db: &Database, ctx: &[SeqCtx], runs: usize) -> Result<Vec<ChamferRow>> {
+    let verts = |parts: &[crate::geometry::mesh::Mesh]| -> Vec<nalgebra::Vector3<f64>> { parts.iter().flat_map(|p| p.vertices.iter().copied()).collect() };
+    let instances: Vec<&String> = db.index.meshes.keys().collect();
+    let whole = crate::vision::CropConfig { scale: 1.0, ..model.cfg.crop };
+    let (mut image_cd, mut crop_cd) = (0.0, 0.0);
+    let mut random_cd = vec![0.0; runs.max(1)];
+    let mut cache: BTreeMap<String, Vec<nalgebra::Vector3<f64>>> = BTreeMap::new();
+    let mut db_verts = |k: &str| -> Result<Vec<nalgebra::Vector3<f64>>> {
+        if !cache.contains_key(k) {
+            cache.insert(k.to_string(), verts(&db.meshes(k)?));
+        }
+        Ok(cache[k].clone())
+    };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(99);
+    for c in ctx {
+        let gt = verts(&ds.load_mesh(&c.info.mesh)?.parts);
+        let centre = (c.image.width() as f64 / 2.0, c.image.height() as f64 / 2.0);
+        let hit = db.query_crop(model, &c.image, centre, &whole, &c.info.task)?;
+        image_cd += chamfer(&gt, &db_verts(&hit.entry.instance)?);
+        let own = c.hit.as_ref().map(|h| h.entry.instance.clone()).ok_or_else(|| anyhow!("no retrieval hit"))?;
+        crop_cd += chamfer(&gt, &db_verts(&own)?);
+        for r in random_cd.iter_mut() {
+            *r += chamfer(&gt, &db_verts(instances[rng.random_range(0..instances.len())])?);
+        }
+    }
+    let n = ctx.len() as f64 * 0.01; // mean, in cm
+    let (rm, rc) = mean_ci(&random_cd.iter().map(|x| x / n).collect::<Vec<_>>());
+    Ok(vec![
+        ChamferRow { query: "Random".into(), mean_cm: rm, ci_cm: rc },
+        ChamferRow { query: "Whole image".into(), mean_cm: image_cd / n, ci_cm: 0.0 },
+        ChamferRow { query: "Object crop (ours)".into(), mean_cm: crop_cd / n, ci_cm: 0.0 },
+    ])
+}
