@@ -100,32 +100,6 @@ fn clip_and_siglip_load_from_files_in_the_real_layout() {
     assert!(e.contains("model.safetensors"), "{e}");
 }
 
-fn tiny_dataset(name: &str) -> std::path::PathBuf {
-    let d = scratch(name);
-    let data = d.join("data");
-    let out = sight(&["synth", "--out", data.to_str().unwrap(), "--sequences", "24", "--instances", "4", "--frames", "16", "--image-size", "64"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    data
-}
-
-fn tiny_config(dir: &Path, epochs: usize) -> std::path::PathBuf {
-    let p = dir.join("train.json");
-    let cfg = serde_json::json!({"denoiser": {"latent": 32, "layers": 2, "heads": 2, "ff": 64, "time_embed": 32, "text_latent": 16, "text_layers": 1, "max_frames": 16, "cond_drop": 0.1},
-        "epochs": epochs, "batch": 8, "text_dim": 8, "image_dim": 8, "crop": {"scale": 0.6, "size": 16}, "val_every": 1, "warmup": 0});
-    std::fs::write(&p, cfg.to_string()).unwrap();
-    p
-}
-
-/// A tiny dataset and a checkpoint trained on it for `epochs`: (data, scratch dir, checkpoint).
-fn tiny_trained(name: &str, epochs: usize) -> (std::path::PathBuf, std::path::PathBuf, std::path::PathBuf) {
-    let data = tiny_dataset(name);
-    let dir = data.parent().unwrap().to_path_buf();
-    let ck = dir.join("ck");
-    let out = sight(&["train", "--data", data.to_str().unwrap(), "--out", ck.to_str().unwrap(), "--config", tiny_config(&dir, epochs).to_str().unwrap()]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    (data, dir, ck)
-}
-
 #[test]
 fn training_writes_a_checkpoint_log_and_resumes() {
     let (data, dir, ck) = tiny_trained("train", 2);

@@ -1,0 +1,96 @@
+//! The evaluation suite and the baselines end to end on tiny configurations: every `--arch`
+//! trains, samples and round-trips through its checkpoint; `sight eval` writes a report with the
+//! paper's tables, every number, and the figures.
+
+mod common;
+use common::*;
+
+fn ok(out: &std::process::Output) {
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+}
+
+#[test]
+fn every_baseline_trains_samples_and_round_trips() {
+    let data = tiny_dataset("arch");
+    let dir = data.parent().unwrap().to_path_buf();
+    let cfg = tiny_config(&dir, 1);
+    let ds = sight::data::format::Dataset::open(&data).unwrap();
+    let s = ds.sequences(Some(sight::data::format::Split::Test)).next().unwrap();
+    for (arch, image) in [("mdm", false), ("motiondiffuse", true), ("remodiffuse", false)] {
+        let ck = dir.join(arch);
+        let mut args = vec!["train", "--data", data.to_str().unwrap(), "--out", ck.to_str().unwrap(), "--config", cfg.to_str().unwrap(), "--arch", arch];
+        if image {
+            args.push("--image-cond");
+        }
+        ok(&sight(&args));
+        let m = sight::model::SightModel::load(&ck, &Default::default()).unwrap();
+        assert_eq!(serde_json::to_value(m.cfg.arch).unwrap(), arch);
+        assert_eq!(m.cfg.image_cond, image);
+        if arch == "motiondiffuse" {
+            // MotionDiffuse samples without classifier-free guidance, so trains without dropout.
+            assert_eq!((m.cfg.cfg_scale, m.cfg.denoiser.cond_drop), (1.0, 0.0));
+        }
+        if arch == "remodiffuse" {
+            // The bank holds training motions only, one entry per task seen in training.
+            assert!(!m.cfg.bank.is_empty());
+            let train_ids: Vec<&str> = ds.sequences(Some(sight::data::format::Split::Train)).map(|s| s.id.as_str()).collect();
+            assert!(m.cfg.bank.iter().flat_map(|b| &b.ids).all(|id| train_ids.contains(&id.as_str())));
+            assert_eq!(m.bank.len(), m.cfg.bank.len());
+        }
+        let out = dir.join(format!("{arch}.json"));
+        ok(&sight(&["sample", "--checkpoint", ck.to_str().unwrap(), "--image", data.join(&s.image).to_str().unwrap(), "--task", &s.task, "--steps", "4", "--out", out.to_str().unwrap()]));
+        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+        assert_eq!(json["samples"].as_array().unwrap().len(), 1, "{arch}");
+    }
+    // A ReMoDiffuse checkpoint without its bank tensor names the missing tensor.
+    let weights = dir.join("remodiffuse/model.safetensors");
+    let (mut tensors, meta) = sight::util::load_tensors(&weights, "sight-model").unwrap();
+    tensors.remove("bank.0");
+    sight::util::save_tensors(&weights, &tensors, meta).unwrap();
+    let e = format!("{:#}", sight::model::SightModel::load(&dir.join("remodiffuse"), &Default::default()).err().unwrap());
+    assert!(e.contains("bank.0"), "{e}");
+}
+
+#[test]
+fn the_suite_writes_a_report_for_a_tiny_run() {
+    let (data, dir, ck) = tiny_trained("suite", 1);
+    let (d, c, db, baseline, rep) = (data.to_str().unwrap(), ck.to_str().unwrap(), dir.join("db"), dir.join("mdm"), dir.join("report"));
+    ok(&sight(&["train", "--data", d, "--out", baseline.to_str().unwrap(), "--config", tiny_config(&dir, 1).to_str().unwrap(), "--arch", "mdm"]));
+    ok(&sight(&["db", "build", "--data", d, "--checkpoint", c, "--out", db.to_str().unwrap(), "--grid-cell", "0.01"]));
+    let clf = dir.join("classifier");
+    ok(&sight(&["eval", "classifier", "--data", d, "--out", clf.to_str().unwrap(), "--epochs", "2"]));
+    // Without a classifier the suite says which file is missing and how to make one.
+    let e = sight(&["eval", "--checkpoint", c, "--data", d, "--classifier", dir.join("none").to_str().unwrap()]);
+    assert!(!e.status.success());
+    let msg = String::from_utf8_lossy(&e.stderr);
+    assert!(msg.contains("classifier.json") && msg.contains("sight eval classifier"), "{msg}");
+    let args = ["eval", "--checkpoint", c, "--data", d, "--db", db.to_str().unwrap(), "--classifier", clf.to_str().unwrap(), "--baseline", baseline.to_str().unwrap(), "--runs", "2", "--per-task", "0", "--steps", "3", "--out", rep.to_str().unwrap()];
+    ok(&sight(&args));
+    let md = std::fs::read_to_string(rep.join("report.md")).unwrap();
+    for needle in ["Table 1", "Table 3", "Table 4", "Chamfer", "Ground truth", "MDM (1 ep)", "SIGHT-Fusion (1 ep) + guidance", "Rand. mesh in category", "Object Img."] {
+        assert!(md.contains(needle), "report.md lacks '{needle}':\n{md}");
+    }
+    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(rep.join("report.json")).unwrap()).unwrap();
+    let tables = json["tables"].as_array().unwrap();
+    assert_eq!(tables.len(), 3);
+    for t in tables {
+        for row in t[1].as_array().unwrap() {
+            let runs = row["runs"].as_array().unwrap();
+            assert_eq!(runs.len(), 2, "one score set per run");
+            for r in runs {
+                for k in ["acc", "fid", "div_halves", "div_pairs", "id_cm", "iv_cm3", "cr"] {
+                    let v = r[k].as_f64().unwrap_or(f64::NAN);
+                    assert!(v.is_finite() && v >= -1e-9, "{k} = {v}");
+                }
+                assert!(r["acc"].as_f64().unwrap() <= 1.0);
+            }
+        }
+    }
+    // The ground truth's own accuracy is the classifier's on the same sequences.
+    assert_eq!(json["truth"]["runs"].as_array().unwrap().len(), 2);
+    assert_eq!(json["chamfer"].as_array().unwrap().len(), 3);
+    for png in ["per_action.png", "trajectories.png"] {
+        let img = image::open(rep.join(png)).unwrap();
+        assert!(img.width() > 100 && img.height() > 100, "{png}");
+    }
+}
