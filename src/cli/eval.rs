@@ -39,6 +39,9 @@ pub struct SuiteArgs {
     /// Baseline checkpoints for Table 1 (any `sight train --arch` output), in row order.
     #[arg(long = "baseline")]
     pub baselines: Vec<PathBuf>,
+    /// A model trained on scene crops (`models/train_scene.json`) for Table 3's scene-image rows.
+    #[arg(long)]
+    pub scene_checkpoint: Option<PathBuf>,
     /// Evaluations with different seeds (the paper: 20 for HOI4D, 5 for H2O).
     #[arg(long, default_value_t = 5)]
     pub runs: usize,
@@ -186,6 +189,8 @@ fn run_guidance(a: &GuidanceArgs) -> Result<()> {
     Ok(())
 }
 
+const T3: &str = "Table 3: conditioning (wrist-crop rows: one model, conditions dropped at sampling; scene rows: a model trained on scene crops)";
+
 fn label_of(m: &SightModel) -> String {
     format!("{} ({} ep)", m.cfg.label(), m.cfg.epoch)
 }
@@ -203,8 +208,15 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
     }
     let classifier = crate::eval::classifier::Classifier::load(&a.classifier)?;
     let baselines: Vec<SightModel> = a.baselines.iter().map(|p| SightModel::load(p, &PretrainedPaths::default())).collect::<Result<_>>()?;
+    let scene = a.scene_checkpoint.as_deref().map(|p| SightModel::load(p, &PretrainedPaths::default())).transpose()?;
+    if let Some(s) = &scene {
+        if !s.cfg.crop.scene {
+            bail!("--scene-checkpoint {}: that model was trained on wrist crops, not scene crops", a.scene_checkpoint.as_ref().expect("given").display());
+        }
+    }
     let mut models: Vec<&SightModel> = vec![&main];
     models.extend(baselines.iter());
+    models.extend(scene.iter());
     let ours = label_of(&main);
     let guided = if db.is_some() { MeshSource::Retrieved } else { MeshSource::None };
     let mut t1: Vec<Method> = baselines.iter().enumerate().map(|(i, b)| Method::new(label_of(b), i + 1, MeshSource::None)).collect();
@@ -212,10 +224,20 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
     let mut tables = vec![Table { title: "Table 1: baselines (synthetic benchmark)".into(), methods: t1 }];
     let text_only = Method { drop_image: true, ..Method::new("Text", 0, MeshSource::None) };
     let image_only = Method { drop_text: true, ..Method::new("Object Img.", 0, MeshSource::None) };
-    let mut t3 = vec![text_only, image_only, Method::new("Text + Object Img.", 0, MeshSource::None)];
+    let mut t3 = vec![text_only];
+    if let Some(s) = &scene {
+        let i = models.len() - 1;
+        let ep = s.cfg.epoch;
+        t3.push(Method { drop_text: true, ..Method::new(format!("Scene Img. ({ep} ep)"), i, MeshSource::None) });
+        t3.push(image_only);
+        t3.push(Method::new(format!("Text + Scene Img. ({ep} ep)"), i, MeshSource::None));
+    } else {
+        t3.push(image_only);
+    }
+    t3.push(Method::new("Text + Object Img.", 0, MeshSource::None));
     if db.is_some() {
         t3.push(Method::new("Text + Object Img. + Guidance (ours)", 0, MeshSource::Retrieved));
-        tables.push(Table { title: "Table 3: conditioning (conditions dropped at sampling, one model)".into(), methods: t3 });
+        tables.push(Table { title: T3.into(), methods: t3 });
         tables.push(Table {
             title: "Table 4: guidance mesh".into(),
             methods: vec![
@@ -226,9 +248,11 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
             ],
         });
     } else {
-        tables.push(Table { title: "Table 3: conditioning (conditions dropped at sampling, one model)".into(), methods: t3 });
+        tables.push(Table { title: T3.into(), methods: t3 });
     }
-    let settings = super::sample::settings(&a.sampler, a.steps, 0.0, a.seed)?;
+    let mut settings = super::sample::settings(&a.sampler, a.steps, 0.0, a.seed)?;
+    // As the node's default: guidance moves the predicted x0 (on the posterior mean it barely acts).
+    settings.target = crate::diffusion::sampler::GuidanceTarget::PredictedX0;
     let sampler = if a.sampler == "ddpm" { "DDPM-1000".to_string() } else { format!("DDIM-{}", a.steps) };
     let cfg = SuiteConfig { split, per_task: a.per_task, runs: a.runs.max(1), settings, sampler, scale: a.scale, start: 0.1, voxel: 0.005 };
     let rep = crate::eval::suite::run(&models, &ds, db.as_ref(), &classifier, &tables, &cfg)?;

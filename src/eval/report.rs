@@ -32,7 +32,7 @@ fn row(r: &MethodResult) -> String {
 pub fn markdown(rep: &Report, header: &str) -> String {
     let mut s = String::from(header);
     s += &format!(
-        "\n{} test sequences per run, {} runs, sampler {}; guidance scale {} from {:.0}% of the steps. Each cell: mean ± 95% confidence half-width (1.96 std / sqrt(runs)).\n\
+        "\n{} sequences per run, {} runs, sampler {}; guidance on the predicted x0, scale {} from {:.0}% of the steps. Each cell: mean ± 95% confidence half-width (1.96 std / sqrt(runs)).\n\
          DIV (halves) is the paper's wording, the FID between two random halves of the samples; DIV (pairs) is action2motion's, the mean feature distance over 200 random pairs; for both, closer to the ground truth is better. The ground truth's FID compares its test motions with as many train motions.\n",
         rep.sequences, rep.config.runs, rep.config.sampler, rep.config.scale, rep.config.start * 100.0
     );

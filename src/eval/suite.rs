@@ -309,7 +309,7 @@ pub fn run(models: &[&SightModel], ds: &Dataset, db: Option<&Database>, classifi
 fn chamfer_rows(model: &SightModel, ds: &Dataset, db: &Database, ctx: &[SeqCtx], runs: usize) -> Result<Vec<ChamferRow>> {
     let verts = |parts: &[crate::geometry::mesh::Mesh]| -> Vec<nalgebra::Vector3<f64>> { parts.iter().flat_map(|p| p.vertices.iter().copied()).collect() };
     let instances: Vec<&String> = db.index.meshes.keys().collect();
-    let whole = crate::vision::CropConfig { scale: 1.0, ..model.cfg.crop };
+    let whole = crate::vision::CropConfig { scale: 1.0, scene: true, ..model.cfg.crop };
     let (mut image_cd, mut crop_cd) = (0.0, 0.0);
     let mut random_cd = vec![0.0; runs.max(1)];
     let mut cache: BTreeMap<String, Vec<nalgebra::Vector3<f64>>> = BTreeMap::new();

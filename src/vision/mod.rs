@@ -12,19 +12,23 @@ pub struct CropConfig {
     pub scale: f64,
     /// Output side, pixels (the image encoder's input size).
     pub size: u32,
+    /// Centre the crop on the image centre instead of the wrist (the paper's "scene image"
+    /// conditioning ablation).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub scene: bool,
 }
 
 impl Default for CropConfig {
     fn default() -> Self {
-        CropConfig { scale: 0.6, size: 64 }
+        CropConfig { scale: 0.6, size: 64, scene: false }
     }
 }
 
 /// Grey used where the crop extends past the image border.
 const PAD: Rgb<u8> = Rgb([127, 127, 127]);
 
-/// A square crop of `img` centred on the wrist pixel `(u, v)`, padded with grey past the borders and
-/// resized (bilinear) to `cfg.size`. Errors on a non-finite wrist or an empty image.
+/// A square crop of `img` centred on the wrist pixel `(u, v)` (on the image centre for a scene
+/// crop), padded with grey past the borders and resized (bilinear) to `cfg.size`. Errors on a non-finite wrist or an empty image.
 pub fn crop(img: &RgbImage, u: f64, v: f64, cfg: &CropConfig) -> Result<RgbImage, String> {
     if img.width() == 0 || img.height() == 0 {
         return Err("empty image".into());
@@ -36,6 +40,7 @@ pub fn crop(img: &RgbImage, u: f64, v: f64, cfg: &CropConfig) -> Result<RgbImage
         return Err(format!("crop scale {} / size {} must be positive", cfg.scale, cfg.size));
     }
     let side = (cfg.scale * img.width().min(img.height()) as f64).max(1.0);
+    let (u, v) = if cfg.scene { (img.width() as f64 / 2.0, img.height() as f64 / 2.0) } else { (u, v) };
     let (x0, y0) = (u - side / 2.0, v - side / 2.0);
     let n = cfg.size;
     let step = side / n as f64;
@@ -100,7 +105,7 @@ mod tests {
                 img.put_pixel(x, y, Rgb([255, 0, 0]));
             }
         }
-        let cfg = CropConfig { scale: 0.5, size: 20 };
+        let cfg = CropConfig { scale: 0.5, size: 20, scene: false };
         let c = crop(&img, 72.0, 22.0, &cfg).unwrap();
         assert_eq!(c.dimensions(), (20, 20));
         let centre = c.get_pixel(10, 10);
@@ -112,5 +117,10 @@ mod tests {
         assert!(crop(&img, f64::NAN, 1.0, &cfg).is_err());
         let t = to_tensor(&c, &Device::Cpu).unwrap();
         assert_eq!(t.dims(), &[3, 20, 20]);
+        // A scene crop ignores the wrist: any wrist gives the centred crop of the whole height.
+        let scene = CropConfig { scale: 1.0, size: 20, scene: true };
+        let a = crop(&img, 2.0, 2.0, &scene).unwrap();
+        assert_eq!(a, crop(&img, 90.0, 70.0, &scene).unwrap());
+        assert_ne!(*a.get_pixel(0, 0), PAD, "an 80x80 centred crop of a 100x80 image needs no padding");
     }
 }
