@@ -61,6 +61,9 @@ pub struct Pipeline {
     left: HandModel,
     hand32: HandModel,
     params: Params,
+    /// Grids and part meshes of instances retrieved so far: reading and parsing them from disk
+    /// on every request cost more than the retrieval itself.
+    geometry: std::sync::Mutex<std::collections::HashMap<String, (Vec<SdfGrid>, Vec<Mesh>)>>,
 }
 
 fn pose_msg(p: &crate::model::output::PoseJson) -> Pose {
@@ -167,7 +170,7 @@ impl Pipeline {
         let right = crate::hand::builtin::builtin(Side::Right);
         let left = crate::hand::builtin::builtin(Side::Left);
         let hand32 = right.to(DType::F32, &Device::Cpu)?;
-        Ok(Pipeline { model, db, right, left, hand32, params: params.clone() })
+        Ok(Pipeline { model, db, right, left, hand32, params: params.clone(), geometry: Default::default() })
     }
 
     /// The parameters it answers with.
@@ -192,7 +195,14 @@ impl Pipeline {
             None => None,
         };
         let (grids, mesh) = match (&self.db, &hit) {
-            (Some(db), Some(hit)) => (db.grids(&hit.entry.instance)?, db.meshes(&hit.entry.instance)?),
+            (Some(db), Some(hit)) => {
+                let mut cache = self.geometry.lock().map_err(|_| anyhow::anyhow!("geometry cache poisoned by an earlier panic"))?;
+                if !cache.contains_key(&hit.entry.instance) {
+                    let loaded = (db.grids(&hit.entry.instance)?, db.meshes(&hit.entry.instance)?);
+                    cache.insert(hit.entry.instance.clone(), loaded);
+                }
+                cache[&hit.entry.instance].clone()
+            }
             _ => (Vec::new(), Vec::new()),
         };
         let guidance = (p.guidance && !grids.is_empty()).then(|| PenetrationGuidance {
