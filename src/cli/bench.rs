@@ -23,6 +23,10 @@ pub struct BenchArgs {
     /// Leave out DDPM-1000 (the slowest setting).
     #[arg(long)]
     pub no_ddpm: bool,
+    /// Sample this many frames instead of the model's own (speed only: a model trained on fewer
+    /// frames has untrained positions beyond them; at most its position embedding's size).
+    #[arg(long)]
+    pub frames: Option<usize>,
     /// Parameters (checkpoint, database, ...).
     #[command(flatten)]
     pub params: ParamArgs,
@@ -51,6 +55,17 @@ fn peak_mb() -> Option<f64> {
 }
 
 /// Runs `sight bench`.
+fn set_frames(p: &mut Pipeline, frames: Option<usize>) -> Result<()> {
+    if let Some(f) = frames {
+        let max = p.model.denoiser.config().max_frames;
+        if f == 0 || f > max {
+            bail!("--frames {f}: the model takes 1 to {max} frames");
+        }
+        p.model.cfg.frames = f;
+    }
+    Ok(())
+}
+
 pub fn run(a: &BenchArgs) -> Result<()> {
     if a.requests == 0 {
         bail!("--requests must be at least 1");
@@ -72,7 +87,8 @@ pub fn run(a: &BenchArgs) -> Result<()> {
             p.sampler = sampler.to_string();
             p.steps = *steps;
             p.guidance = guidance;
-            let pipeline = Pipeline::load(&p)?;
+            let mut pipeline = Pipeline::load(&p)?;
+            set_frames(&mut pipeline, a.frames)?;
             frames = pipeline.model.cfg.frames;
             let input = Input { image: image.clone(), header: img.header.clone(), task: task.data.clone(), wrist_px: None, wrist_position: None, received: Instant::now(), sequence: 0 };
             crate::util::say(&pb, &format!("bench: {label}, guidance {}", if guidance { "on" } else { "off" }));
@@ -82,7 +98,8 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         }
     }
     pb.finish_and_clear();
-    let pipeline = Pipeline::load(&r.params)?;
+    let mut pipeline = Pipeline::load(&r.params)?;
+    set_frames(&mut pipeline, a.frames)?;
     let m = &pipeline.model;
     let (f, feats) = (m.cfg.frames, m.cfg.features());
     let crop = Tensor::zeros((1, 3, m.cfg.crop.size as usize, m.cfg.crop.size as usize), DType::F32, &Device::Cpu)?;
