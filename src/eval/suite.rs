@@ -85,6 +85,9 @@ pub struct SuiteConfig {
     pub start: f64,
     /// IV voxel side, metres.
     pub voxel: f64,
+    /// Tasks whose first sequence goes into the trajectory figure (unknown ones are skipped; with
+    /// none left, the first task's).
+    pub example_tasks: Vec<String>,
 }
 
 /// The metrics of one run of one method.
@@ -227,8 +230,11 @@ pub fn run(models: &[&SightModel], ds: &Dataset, db: Option<&Database>, classifi
         pb.inc(1);
     }
     pb.finish_and_clear();
-    // Example sequences for the figure: the first of up to three tasks.
-    let examples: Vec<usize> = chosen.values().take(3).map(|v| seqs.iter().position(|s| s.id == v[0].id).expect("chosen")).collect();
+    // Example sequences for the figure: the first of each example task.
+    let mut examples: Vec<usize> = cfg.example_tasks.iter().filter_map(|t| chosen.get(t)).map(|v| seqs.iter().position(|s| s.id == v[0].id).expect("chosen")).collect();
+    if examples.is_empty() {
+        examples.push(0);
+    }
     let labels: Vec<usize> = ctx.iter().map(|c| c.class).collect();
     let truth_motions: Vec<Motion> = ctx.iter().map(|c| c.truth.clone()).collect();
     let (truth_feats, truth_preds) = classifier.features(&truth_motions)?;
