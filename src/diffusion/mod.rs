@@ -85,6 +85,13 @@ impl Schedule {
         let s = Tensor::from_vec(s, &shape[..x0.rank()], x0.device())?;
         x0.broadcast_mul(&a)? + noise.broadcast_mul(&s)?
     }
+
+    /// The x0 that `x_t` and a noise prediction `eps` at step `t` imply (inverts [`Schedule::q_sample`]),
+    /// for noise-predicting networks.
+    pub fn x0_from_eps(&self, x: &Tensor, t: usize, eps: &Tensor) -> Result<Tensor> {
+        let ab = self.ab(t as isize);
+        (x - (eps * (1.0 - ab).sqrt())?)? / ab.sqrt()
+    }
 }
 
 /// The paper's loss on predicted `x0_hat` vs `x0` `(B, F, feats)` with an element mask of the same
@@ -113,6 +120,19 @@ pub fn loss(x0_hat: &Tensor, x0: &Tensor, mask: &Tensor, lambda_vel: f64) -> Res
 mod tests {
     use super::*;
     use candle_core::Device;
+
+    #[test]
+    fn the_noise_prediction_inverts_q_sample() {
+        let s = Schedule::new(&DiffusionConfig::default());
+        let x0 = Tensor::randn(0f32, 1.0, (1, 6, 9), &Device::Cpu).unwrap();
+        let noise = Tensor::randn(0f32, 1.0, (1, 6, 9), &Device::Cpu).unwrap();
+        for t in [0, 500, 999] {
+            let xt = s.q_sample(&x0, &[t], &noise).unwrap();
+            let back = s.x0_from_eps(&xt, t, &noise).unwrap();
+            let err = (back - &x0).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(err < 1e-2, "t = {t}: {err}");
+        }
+    }
 
     #[test]
     fn schedule_matches_the_linear_definition() {

@@ -125,8 +125,7 @@ impl SightModel {
         if !self.cfg.arch.predicts_noise() {
             return Ok(out);
         }
-        let ab = self.schedule.ab(t as isize);
-        (x - (out * (1.0 - ab).sqrt())?)? / ab.sqrt()
+        self.schedule.x0_from_eps(x, t, &out)
     }
 
     /// Standardised model output `(K, F, feats)` -> motions (normalised wrist frame).
