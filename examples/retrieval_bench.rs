@@ -14,7 +14,7 @@ fn main() -> anyhow::Result<()> {
     let index = DbIndex { entries, meshes, ..real.index.clone() };
     let image = Tensor::randn(0f32, 1.0, (n, di), &dev)?;
     let norm = |t: &Tensor| -> anyhow::Result<Tensor> { Ok(t.broadcast_div(&t.sqr()?.sum_keepdim(1)?.sqrt()?)?) };
-    let db = Database { root: real.root.clone(), index, image_mean: image.mean_keepdim(0)?, image: norm(&image)?, text: norm(&Tensor::randn(0f32, 1.0, (n, dt), &dev)?)? };
+    let db = Database::from_parts(real.root.clone(), index, norm(&image)?, image.mean_keepdim(0)?, norm(&Tensor::randn(0f32, 1.0, (n, dt), &dev)?)?);
     let mut times = Vec::new();
     for i in 0..200 {
         let q = Tensor::randn(0f32, 1.0, di, &dev)?;

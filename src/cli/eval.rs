@@ -240,7 +240,9 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
     t3.push(Method::new("Text + Object Img.", 0, MeshSource::None));
     if db.is_some() {
         t3.push(Method::new("Text + Object Img. + Guidance (ours)", 0, MeshSource::Retrieved));
-        tables.push(Table { title: T3.into(), methods: t3 });
+    }
+    tables.push(Table { title: T3.into(), methods: t3 });
+    if db.is_some() {
         tables.push(Table {
             title: "Table 4: guidance mesh".into(),
             methods: vec![
@@ -250,8 +252,6 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
                 Method::new("Retrieved mesh (ours)", 0, MeshSource::Retrieved),
             ],
         });
-    } else {
-        tables.push(Table { title: T3.into(), methods: t3 });
     }
     let mut settings = super::sample::settings(&a.sampler, a.steps, 0.0, a.seed)?;
     // As the node's default: guidance moves the predicted x0 (on the posterior mean it barely acts).

@@ -117,8 +117,8 @@ pub fn trajectories(rep: &Report, ds: &Dataset) -> Result<RgbImage> {
     for (e, id) in rep.examples.iter().enumerate() {
         let info = ds.index.sequences.iter().find(|s| &s.id == id).with_context(|| format!("example sequence '{id}'"))?;
         let mesh = ds.load_mesh(&info.mesh)?;
-        let mut k = info.intrinsics;
-        k = crate::render::Intrinsics { fx: k.fx / 2.0, fy: k.fy / 2.0, cx: k.cx / 2.0, cy: k.cy / 2.0, width: k.width / 2, height: k.height / 2 };
+        let i = info.intrinsics;
+        let k = crate::render::Intrinsics { fx: i.fx / 2.0, fy: i.fy / 2.0, cx: i.cx / 2.0, cy: i.cy / 2.0, width: i.width / 2, height: i.height / 2 };
         let gt = &rep.truth.examples[e];
         let origin = crate::motion::normalize::normalize(gt).origin;
         let mut shown = vec![(gt.clone(), format!("{}: ground truth", info.task))];

@@ -8,7 +8,7 @@ use super::classifier::Classifier;
 use super::geometry::{GeometryMetrics, ObjectGeometry, SequenceGeometry, aggregate, chamfer};
 use super::guidance::{GuidanceBuilder, MeshSource, metrics_of};
 use super::metrics::{div_halves, div_pairs, fid, mean_ci};
-use crate::data::format::{Dataset, SequenceInfo, Split};
+use crate::data::format::{Dataset, ObjectMesh, SequenceInfo, Split};
 use crate::diffusion::sampler::{Guidance, SampleSettings};
 use crate::model::SightModel;
 use crate::model::infer::Request;
@@ -165,6 +165,7 @@ struct SeqCtx<'a> {
     info: &'a SequenceInfo,
     truth: Motion,
     image: image::RgbImage,
+    mesh: ObjectMesh,
     geom: ObjectGeometry,
     truth_geom: SequenceGeometry,
     hit: Option<Hit>,
@@ -226,7 +227,7 @@ pub fn run(models: &[&SightModel], ds: &Dataset, db: Option<&Database>, classifi
             None => None,
         };
         let class = classifier.class_of(&s.task).ok_or_else(|| anyhow!("the classifier does not know task '{}'", s.task))?;
-        ctx.push(SeqCtx { info: s, truth, image, geom, truth_geom, hit, class });
+        ctx.push(SeqCtx { info: s, truth, image, mesh, geom, truth_geom, hit, class });
         pb.inc(1);
     }
     pb.finish_and_clear();
@@ -270,7 +271,7 @@ pub fn run(models: &[&SightModel], ds: &Dataset, db: Option<&Database>, classifi
             let (mut motions, mut geos) = (Vec::with_capacity(ctx.len()), Vec::with_capacity(ctx.len()));
             for (i, c) in ctx.iter().enumerate() {
                 let guidance = match (&mut builder, &c.hit) {
-                    (Some(b), Some(h)) => b.build(m.guide, c.info, &ds.load_mesh(&c.info.mesh)?, &h.entry.instance)?,
+                    (Some(b), Some(h)) => b.build(m.guide, c.info, &c.mesh, &h.entry.instance)?,
                     _ => None,
                 };
                 let mut req = Request::new(model, &c.image, Some(crop_centre(c.info)), &c.info.task);
@@ -296,7 +297,7 @@ pub fn run(models: &[&SightModel], ds: &Dataset, db: Option<&Database>, classifi
     }
     pb.finish_and_clear();
     let chamfer = match db {
-        Some(d) => chamfer_rows(models[0], ds, d, &ctx, cfg.runs)?,
+        Some(d) => chamfer_rows(models[0], d, &ctx, cfg.runs)?,
         None => Vec::new(),
     };
     let tables = tables
@@ -312,22 +313,16 @@ pub fn run(models: &[&SightModel], ds: &Dataset, db: Option<&Database>, classifi
 /// Chamfer distance (cm) between the ground-truth mesh and the mesh retrieved by a random pick
 /// (a new one per run), a whole-image query (image centre, crop side = the shorter image side)
 /// and the object crop at the wrist (what the pipeline uses). Vertices of all parts, part frames.
-fn chamfer_rows(model: &SightModel, ds: &Dataset, db: &Database, ctx: &[SeqCtx], runs: usize) -> Result<Vec<ChamferRow>> {
+fn chamfer_rows(model: &SightModel, db: &Database, ctx: &[SeqCtx], runs: usize) -> Result<Vec<ChamferRow>> {
     let verts = |parts: &[crate::geometry::mesh::Mesh]| -> Vec<nalgebra::Vector3<f64>> { parts.iter().flat_map(|p| p.vertices.iter().copied()).collect() };
     let instances: Vec<&String> = db.index.meshes.keys().collect();
     let whole = crate::vision::CropConfig { scale: 1.0, scene: true, ..model.cfg.crop };
     let (mut image_cd, mut crop_cd) = (0.0, 0.0);
     let mut random_cd = vec![0.0; runs.max(1)];
-    let mut cache: BTreeMap<String, Vec<nalgebra::Vector3<f64>>> = BTreeMap::new();
-    let mut db_verts = |k: &str| -> Result<Vec<nalgebra::Vector3<f64>>> {
-        if !cache.contains_key(k) {
-            cache.insert(k.to_string(), verts(&db.meshes(k)?));
-        }
-        Ok(cache[k].clone())
-    };
+    let db_verts = |k: &str| -> Result<Vec<nalgebra::Vector3<f64>>> { Ok(verts(&db.meshes(k)?)) };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(99);
     for c in ctx {
-        let gt = verts(&ds.load_mesh(&c.info.mesh)?.parts);
+        let gt = verts(&c.mesh.parts);
         let centre = (c.image.width() as f64 / 2.0, c.image.height() as f64 / 2.0);
         let hit = db.query_crop(model, &c.image, centre, &whole, &c.info.task)?;
         image_cd += chamfer(&gt, &db_verts(&hit.entry.instance)?);

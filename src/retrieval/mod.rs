@@ -17,6 +17,7 @@ use candle_core::{D, DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
 
 /// The `format` of `db.json`.
 pub const DB_FORMAT: &str = "sight-retrieval-db";
@@ -89,6 +90,15 @@ pub struct Database {
     pub image_mean: Tensor,
     /// Unit-normalised pooled text features `(N, Dt)`.
     pub text: Tensor,
+    /// Part meshes and grids of instances read so far: parsing them from disk on every request
+    /// cost more than the retrieval itself.
+    loaded: Mutex<Loaded>,
+}
+
+#[derive(Default)]
+struct Loaded {
+    meshes: HashMap<String, Vec<Mesh>>,
+    grids: HashMap<String, Vec<SdfGrid>>,
 }
 
 /// The answer of a query.
@@ -229,7 +239,7 @@ impl Database {
         let image = image.to_dtype(DType::F32)?;
         let image_mean = image.mean_keepdim(0)?;
         let image = unit_rows(&image.broadcast_sub(&image_mean)?)?;
-        Ok(Database { root: root.to_path_buf(), index, image, image_mean, text: unit_rows(&text_t.to_dtype(DType::F32)?)? })
+        Ok(Database::from_parts(root.to_path_buf(), index, image, image_mean, unit_rows(&text_t.to_dtype(DType::F32)?)?))
     }
 
     /// The best entry for an image feature `(Di,)` and a text feature `(Dt,)`: highest cosine of
@@ -248,14 +258,38 @@ impl Database {
         Ok(Hit { row, entry: self.index.entries[row].clone(), image_score: is[row] as f64, text_score: ts[row] as f64 })
     }
 
-    /// The part meshes of an instance.
-    pub fn meshes(&self, instance: &str) -> Result<Vec<Mesh>> {
-        let m = self.index.meshes.get(instance).ok_or_else(|| anyhow!("no mesh '{instance}' in the database"))?;
-        m.parts.iter().map(|p| Mesh::read_obj(&self.root.join(p)).map_err(|e| anyhow!(e))).collect()
+    /// A database from its parts: image features centred and unit-normalised with their mean,
+    /// unit-normalised text features (as [`Database::open`] prepares them).
+    pub fn from_parts(root: PathBuf, index: DbIndex, image: Tensor, image_mean: Tensor, text: Tensor) -> Database {
+        Database { root, index, image, image_mean, text, loaded: Default::default() }
     }
 
-    /// The signed-distance grids of an instance's parts.
+    fn loaded(&self) -> Result<std::sync::MutexGuard<'_, Loaded>> {
+        self.loaded.lock().map_err(|_| anyhow!("retrieval database cache poisoned by an earlier panic"))
+    }
+
+    /// The part meshes of an instance (read once, then from memory).
+    pub fn meshes(&self, instance: &str) -> Result<Vec<Mesh>> {
+        if let Some(m) = self.loaded()?.meshes.get(instance) {
+            return Ok(m.clone());
+        }
+        let m = self.index.meshes.get(instance).ok_or_else(|| anyhow!("no mesh '{instance}' in the database"))?;
+        let parts: Vec<Mesh> = m.parts.iter().map(|p| Mesh::read_obj(&self.root.join(p)).map_err(|e| anyhow!(e))).collect::<Result<_>>()?;
+        self.loaded()?.meshes.insert(instance.to_string(), parts.clone());
+        Ok(parts)
+    }
+
+    /// The signed-distance grids of an instance's parts (read once, then from memory).
     pub fn grids(&self, instance: &str) -> Result<Vec<SdfGrid>> {
+        if let Some(g) = self.loaded()?.grids.get(instance) {
+            return Ok(g.clone());
+        }
+        let g = self.read_grids(instance)?;
+        self.loaded()?.grids.insert(instance.to_string(), g.clone());
+        Ok(g)
+    }
+
+    fn read_grids(&self, instance: &str) -> Result<Vec<SdfGrid>> {
         let m = self.index.meshes.get(instance).ok_or_else(|| anyhow!("no mesh '{instance}' in the database"))?;
         let path = self.root.join(&m.grids);
         let (t, _) = crate::util::load_tensors(&path, "sight-sdf-grids")?;

@@ -61,9 +61,6 @@ pub struct Pipeline {
     left: HandModel,
     hand32: HandModel,
     params: Params,
-    /// Grids and part meshes of instances retrieved so far: reading and parsing them from disk
-    /// on every request cost more than the retrieval itself.
-    geometry: std::sync::Mutex<std::collections::HashMap<String, (Vec<SdfGrid>, Vec<Mesh>)>>,
 }
 
 fn pose_msg(p: &crate::model::output::PoseJson) -> Pose {
@@ -170,7 +167,7 @@ impl Pipeline {
         let right = crate::hand::builtin::builtin(Side::Right);
         let left = crate::hand::builtin::builtin(Side::Left);
         let hand32 = right.to(DType::F32, &Device::Cpu)?;
-        Ok(Pipeline { model, db, right, left, hand32, params: params.clone(), geometry: Default::default() })
+        Ok(Pipeline { model, db, right, left, hand32, params: params.clone() })
     }
 
     /// The parameters it answers with.
@@ -195,14 +192,7 @@ impl Pipeline {
             None => None,
         };
         let (grids, mesh) = match (&self.db, &hit) {
-            (Some(db), Some(hit)) => {
-                let mut cache = self.geometry.lock().map_err(|_| anyhow::anyhow!("geometry cache poisoned by an earlier panic"))?;
-                if !cache.contains_key(&hit.entry.instance) {
-                    let loaded = (db.grids(&hit.entry.instance)?, db.meshes(&hit.entry.instance)?);
-                    cache.insert(hit.entry.instance.clone(), loaded);
-                }
-                cache[&hit.entry.instance].clone()
-            }
+            (Some(db), Some(hit)) => (db.grids(&hit.entry.instance)?, db.meshes(&hit.entry.instance)?),
             _ => (Vec::new(), Vec::new()),
         };
         let guidance = (p.guidance && !grids.is_empty()).then(|| PenetrationGuidance {
