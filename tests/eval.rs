@@ -94,3 +94,50 @@ fn the_suite_writes_a_report_for_a_tiny_run() {
         assert!(img.width() > 100 && img.height() > 100, "{png}");
     }
 }
+
+/// A guidance hook that records the batch it was given and pushes every value down by 0.1.
+struct Recording(std::cell::RefCell<Vec<usize>>);
+
+impl sight::diffusion::sampler::Guidance for Recording {
+    fn gradient(&self, x0: &candle_core::Tensor, _: usize, _: usize, _: usize) -> candle_core::Result<Option<candle_core::Tensor>> {
+        self.0.borrow_mut().push(x0.dim(0)?);
+        Ok(Some((x0.ones_like()? * 0.1)?))
+    }
+}
+
+#[test]
+fn batched_requests_match_a_single_one_and_each_hook_steers_only_its_own() {
+    use sight::data::format::{Dataset, Split};
+    use sight::diffusion::sampler::{Guidance, GuidanceTarget, SampleSettings, SamplerKind};
+    use sight::model::infer::Request;
+    let (data, _dir, ck) = tiny_trained("batch", 1);
+    let model = sight::model::SightModel::load(&ck, &Default::default()).unwrap();
+    let ds = Dataset::open(&data).unwrap();
+    let seqs: Vec<_> = ds.sequences(Some(Split::Train)).take(2).cloned().collect();
+    let images: Vec<_> = seqs.iter().map(|s| ds.load_image(s).unwrap()).collect();
+    let settings = SampleSettings { kind: SamplerKind::Ddim { steps: 5, eta: 0.0 }, seed: 3, target: GuidanceTarget::PredictedX0 };
+    let reqs: Vec<Request> = seqs
+        .iter()
+        .zip(&images)
+        .enumerate()
+        .map(|(i, (s, img))| Request { samples: i + 1, settings: settings.clone(), ..Request::new(&model, img, None, &s.task) })
+        .collect();
+    let x = |m: &sight::motion::Motion| m.hands[0].wrist.iter().map(|p| p.x).collect::<Vec<f64>>();
+    // One request batched alone is the same as generating it.
+    let single = model.generate(&reqs[0], None, &mut |_, _| {}).unwrap();
+    let alone = model.generate_batch(&reqs[..1], &[None], &mut |_, _| {}).unwrap();
+    assert_eq!(x(&single[0]), x(&alone[0][0]));
+    // Two requests: K = 1 and K = 2 come back as such; a hook on the second sees only its 2 rows
+    // and leaves the first request's sample exactly as without it.
+    let plain = model.generate_batch(&reqs, &[None, None], &mut |_, _| {}).unwrap();
+    assert_eq!((plain.len(), plain[0].len(), plain[1].len()), (2, 1, 2));
+    let hook = Recording(Default::default());
+    let steered = model.generate_batch(&reqs, &[None, Some(&hook as &dyn Guidance)], &mut |_, _| {}).unwrap();
+    assert_eq!(*hook.0.borrow(), vec![2; 5]);
+    assert_eq!(x(&plain[0][0]), x(&steered[0][0]));
+    assert_ne!(x(&plain[1][0]), x(&steered[1][0]));
+    // Requests with different samplers cannot share a batch.
+    let other = Request { settings: SampleSettings { kind: SamplerKind::Ddpm, ..settings.clone() }, ..reqs[1].clone() };
+    let err = model.generate_batch(&[reqs[0].clone(), other], &[None, None], &mut |_, _| {}).unwrap_err();
+    assert!(err.to_string().contains("share sampler"), "{err}");
+}

@@ -60,6 +60,9 @@ pub struct SuiteArgs {
     /// Base seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Test sequences sampled together in one batched forward pass per step.
+    #[arg(long, default_value_t = 32)]
+    pub batch: usize,
     /// Tasks shown in the trajectory figure, comma-separated.
     #[arg(long, default_value = "pour kettle,open laptop")]
     pub examples: String,
@@ -257,7 +260,7 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
     // As the node's default: guidance moves the predicted x0 (on the posterior mean it barely acts).
     settings.target = crate::diffusion::sampler::GuidanceTarget::PredictedX0;
     let sampler = if a.sampler == "ddpm" { "DDPM-1000".to_string() } else { format!("DDIM-{}", a.steps) };
-    let cfg = SuiteConfig { split, per_task: a.per_task, runs: a.runs.max(1), settings, sampler, scale: a.scale, start: 0.1, voxel: 0.005, example_tasks: a.examples.split(',').map(|t| t.trim().to_string()).filter(|t| !t.is_empty()).collect() };
+    let cfg = SuiteConfig { split, per_task: a.per_task, runs: a.runs.max(1), settings, sampler, scale: a.scale, start: 0.1, voxel: 0.005, batch: a.batch, example_tasks: a.examples.split(',').map(|t| t.trim().to_string()).filter(|t| !t.is_empty()).collect() };
     let rep = crate::eval::suite::run(&models, &ds, db.as_ref(), &classifier, &tables, &cfg)?;
     let machine = format!("{} CPU threads, {}", std::thread::available_parallelism().map_or(0, |n| n.get()), std::env::consts::ARCH);
     let header = format!(

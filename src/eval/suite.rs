@@ -85,6 +85,8 @@ pub struct SuiteConfig {
     pub start: f64,
     /// IV voxel side, metres.
     pub voxel: f64,
+    /// Test sequences sampled together in one batch (one seed per batch).
+    pub batch: usize,
     /// Tasks whose first sequence goes into the trajectory figure (unknown ones are skipped; with
     /// none left, the first task's).
     pub example_tasks: Vec<String>,
@@ -267,23 +269,30 @@ pub fn run(models: &[&SightModel], ds: &Dataset, db: Option<&Database>, classifi
         let mut res = MethodResult { label: m.label.clone(), ..Default::default() };
         let mut builder = db.map(|d| GuidanceBuilder::new(model, d, cfg.scale, cfg.start, false)).transpose()?;
         for r in 0..cfg.runs {
-            pb.set_message(format!("{} run {}", m.label, r + 1));
             let (mut motions, mut geos) = (Vec::with_capacity(ctx.len()), Vec::with_capacity(ctx.len()));
-            for (i, c) in ctx.iter().enumerate() {
-                let guidance = match (&mut builder, &c.hit) {
-                    (Some(b), Some(h)) => b.build(m.guide, c.info, &c.mesh, &h.entry.instance)?,
-                    _ => None,
-                };
-                let mut req = Request::new(model, &c.image, Some(crop_centre(c.info)), &c.info.task);
-                req.settings = SampleSettings { seed: cfg.settings.seed + (r * 100_003 + i) as u64, ..cfg.settings.clone() };
-                req.articulated = Some(c.info.articulated);
-                req.drop_text = m.drop_text;
-                req.drop_image = m.drop_image;
-                let mut sample = model.generate(&req, guidance.as_ref().map(|g| g as &dyn Guidance), &mut |_, _| {})?;
-                let motion = sample.remove(0);
-                geos.push(metrics_of(&motion, &c.geom, &right, &left, cfg.voxel)?);
-                motions.push(motion);
-                pb.inc(1);
+            for (ci, chunk) in ctx.chunks(cfg.batch.max(1)).enumerate() {
+                let mut hooks = Vec::with_capacity(chunk.len());
+                let mut reqs = Vec::with_capacity(chunk.len());
+                for c in chunk {
+                    hooks.push(match (&mut builder, &c.hit) {
+                        (Some(b), Some(h)) => b.build(m.guide, c.info, &c.mesh, &h.entry.instance)?,
+                        _ => None,
+                    });
+                    let mut req = Request::new(model, &c.image, Some(crop_centre(c.info)), &c.info.task);
+                    req.settings = SampleSettings { seed: cfg.settings.seed + (r * 100_003 + ci) as u64, ..cfg.settings.clone() };
+                    req.articulated = Some(c.info.articulated);
+                    req.drop_text = m.drop_text;
+                    req.drop_image = m.drop_image;
+                    reqs.push(req);
+                }
+                let hook_refs: Vec<Option<&dyn Guidance>> = hooks.iter().map(|g| g.as_ref().map(|g| g as &dyn Guidance)).collect();
+                let samples = model.generate_batch(&reqs, &hook_refs, &mut |i, n| pb.set_message(format!("{} run {}: step {}/{n}", m.label, r + 1, i + 1)))?;
+                for (c, mut sample) in chunk.iter().zip(samples) {
+                    let motion = sample.remove(0);
+                    geos.push(metrics_of(&motion, &c.geom, &right, &left, cfg.voxel)?);
+                    motions.push(motion);
+                    pb.inc(1);
+                }
             }
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1000 + r as u64);
             let (scores, preds) = scores_of(classifier, &motions, &labels, &truth_feats, &aggregate(&geos), &mut rng)?;

@@ -70,22 +70,44 @@ impl SightModel {
     /// Samples K motions for a request; `on_step(i, total)` reports progress. Returns motions in
     /// the normalised wrist frame (origin at the right wrist's first-frame position).
     pub fn generate(&self, req: &Request, guidance: Option<&dyn Guidance>, on_step: &mut dyn FnMut(usize, usize)) -> Result<Vec<Motion>> {
-        if req.task.trim().is_empty() {
-            return Err(anyhow!("the task text is empty"));
+        Ok(self.generate_batch(std::slice::from_ref(req), &[guidance], on_step)?.remove(0))
+    }
+
+    /// Samples several requests in one batch: every denoising step is one forward pass over all
+    /// their samples (and classifier-free-guidance pairs), which keeps both cores busy where one
+    /// request alone would leave them waiting. The requests must share sampler, seed and guidance
+    /// scale (the first request's are used; the noise of the batch is drawn from its seed, so a
+    /// request's samples differ from those it gets alone). `guidance[i]` steers request i.
+    pub fn generate_batch(&self, reqs: &[Request], guidance: &[Option<&dyn Guidance>], on_step: &mut dyn FnMut(usize, usize)) -> Result<Vec<Vec<Motion>>> {
+        let Some(first) = reqs.first() else { return Ok(Vec::new()) };
+        if guidance.len() != reqs.len() {
+            return Err(anyhow!("{} guidance hooks for {} requests", guidance.len(), reqs.len()));
         }
-        let k = req.samples.max(1);
-        let (u, v) = req.wrist.unwrap_or((req.image.width() as f64 / 2.0, req.image.height() as f64 / 2.0));
-        let c = crop(req.image, u, v, &self.cfg.crop).map_err(|e| anyhow!("crop: {e}"))?;
-        let crop_t = crate::vision::to_tensor(&c, &self.device)?.unsqueeze(0)?.repeat((k, 1, 1, 1))?;
-        let texts: Vec<&str> = vec![req.task; k];
-        let mut cond = self.conditions(&texts, &crop_t)?;
-        if req.drop_text {
-            cond.text_mask = cond.text_mask.zeros_like()?;
+        for r in reqs {
+            if r.task.trim().is_empty() {
+                return Err(anyhow!("the task text is empty"));
+            }
+            if r.settings.kind != first.settings.kind || r.settings.target != first.settings.target || (r.cfg_scale - first.cfg_scale).abs() > 1e-12 {
+                return Err(anyhow!("requests batched together must share sampler and guidance scale"));
+            }
         }
-        if req.drop_image {
-            cond.image_mask = cond.image_mask.zeros_like()?;
+        let ks: Vec<usize> = reqs.iter().map(|r| r.samples.max(1)).collect();
+        let k: usize = ks.iter().sum();
+        let mut crops = Vec::with_capacity(reqs.len());
+        let mut texts: Vec<&str> = Vec::with_capacity(k);
+        let (mut keep_text, mut keep_image) = (Vec::with_capacity(k), Vec::with_capacity(k));
+        for (r, &n) in reqs.iter().zip(&ks) {
+            let (u, v) = r.wrist.unwrap_or((r.image.width() as f64 / 2.0, r.image.height() as f64 / 2.0));
+            let c = crop(r.image, u, v, &self.cfg.crop).map_err(|e| anyhow!("crop: {e}"))?;
+            crops.push(crate::vision::to_tensor(&c, &self.device)?.unsqueeze(0)?.repeat((n, 1, 1, 1))?);
+            texts.extend(std::iter::repeat_n(r.task, n));
+            keep_text.extend(std::iter::repeat_n(if r.drop_text { 0f32 } else { 1.0 }, n));
+            keep_image.extend(std::iter::repeat_n(if r.drop_image { 0f32 } else { 1.0 }, n));
         }
-        let guided = (req.cfg_scale - 1.0).abs() > 1e-9;
+        let mut cond = self.conditions(&texts, &Tensor::cat(&crops, 0)?)?;
+        cond.text_mask = cond.text_mask.broadcast_mul(&Tensor::from_vec(keep_text, (k, 1), &self.device)?)?;
+        cond.image_mask = (cond.image_mask * Tensor::from_vec(keep_image, k, &self.device)?)?;
+        let guided = (first.cfg_scale - 1.0).abs() > 1e-9;
         // Conditional and unconditional halves share one batched forward pass per step.
         let enc = if guided {
             let both = crate::denoiser::Conditions {
@@ -102,7 +124,7 @@ impl SightModel {
         let (f, feats) = (self.cfg.frames, self.cfg.features());
         let rows = if guided { 2 * k } else { k };
         let frame_mask = Tensor::ones((rows, f), DType::F32, &self.device)?;
-        let scale = req.cfg_scale;
+        let scale = first.cfg_scale;
         let mut model = |x: &Tensor, t: usize| -> candle_core::Result<Tensor> {
             let tt = Tensor::full(t as f32, rows, x.device())?;
             let xin = if guided { Tensor::cat(&[x, x], 0)? } else { x.clone() };
@@ -114,8 +136,20 @@ impl SightModel {
                 Ok(out)
             }
         };
-        let x = sample(&self.schedule, &[k, f, feats], &self.device, &req.settings, &mut model, guidance, on_step)?;
-        self.decode(&x, req.two_hands, req.articulated.unwrap_or_else(|| self.task_articulated(req.task)))
+        let rows_of = RowGuidance::new(&ks, guidance);
+        let hook: Option<&dyn Guidance> = match guidance {
+            [single] => *single,
+            _ if guidance.iter().all(Option::is_none) => None,
+            _ => Some(&rows_of),
+        };
+        let x = sample(&self.schedule, &[k, f, feats], &self.device, &first.settings, &mut model, hook, on_step)?;
+        let mut out = Vec::with_capacity(reqs.len());
+        let mut at = 0;
+        for (r, &n) in reqs.iter().zip(&ks) {
+            out.push(self.decode(&x.narrow(0, at, n)?, r.two_hands, r.articulated.unwrap_or_else(|| self.task_articulated(r.task)))?);
+            at += n;
+        }
+        Ok(out)
     }
 
     /// The denoiser's x0 prediction for `x` at step `t` (`tt` the `(B,)` tensor of it); a
@@ -154,5 +188,45 @@ impl SightModel {
                 Ok(denormalize(&Normalized { motion: m, origin: Vector3::zeros(), reference: Some(Side::Right) }))
             })
             .collect()
+    }
+}
+
+/// Guidance for a batch of requests: each hook sees only its own request's rows.
+struct RowGuidance<'a> {
+    parts: Vec<(usize, usize, Option<&'a dyn Guidance>)>,
+}
+
+impl<'a> RowGuidance<'a> {
+    fn new(ks: &[usize], hooks: &[Option<&'a dyn Guidance>]) -> Self {
+        let mut at = 0;
+        let parts = ks
+            .iter()
+            .zip(hooks)
+            .map(|(&n, h)| {
+                at += n;
+                (at - n, n, *h)
+            })
+            .collect();
+        RowGuidance { parts }
+    }
+}
+
+impl Guidance for RowGuidance<'_> {
+    fn gradient(&self, x0_hat: &Tensor, step: usize, total: usize, t: usize) -> candle_core::Result<Option<Tensor>> {
+        let mut grads = Vec::with_capacity(self.parts.len());
+        let mut any = false;
+        for &(at, n, hook) in &self.parts {
+            let rows = x0_hat.narrow(0, at, n)?;
+            let g = match hook {
+                Some(h) => h.gradient(&rows, step, total, t)?,
+                None => None,
+            };
+            any |= g.is_some();
+            grads.push(match g {
+                Some(g) => g,
+                None => rows.zeros_like()?,
+            });
+        }
+        if any { Ok(Some(Tensor::cat(&grads, 0)?)) } else { Ok(None) }
     }
 }
