@@ -16,9 +16,9 @@ pub enum Variance {
     Large,
 }
 
-/// Diffusion settings stored with a model.
+/// Diffusion settings stored with a model (missing fields take the defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct DiffusionConfig {
     /// Number of diffusion steps T.
     pub steps: usize,
@@ -30,11 +30,14 @@ pub struct DiffusionConfig {
     pub variance: Variance,
     /// Weight of the velocity loss.
     pub lambda_vel: f64,
+    /// Weight of the trajectory values (each hand's wrist slot and the object parts' slots) in
+    /// both loss terms, relative to the finger joints' 1 (1 = the paper's unweighted mean).
+    pub trajectory_weight: f64,
 }
 
 impl Default for DiffusionConfig {
     fn default() -> Self {
-        DiffusionConfig { steps: 1000, beta_start: 1e-4, beta_end: 0.02, variance: Variance::Small, lambda_vel: 1.0 }
+        DiffusionConfig { steps: 1000, beta_start: 1e-4, beta_end: 0.02, variance: Variance::Small, lambda_vel: 1.0, trajectory_weight: 1.0 }
     }
 }
 
@@ -107,7 +110,8 @@ pub fn loss(x0_hat: &Tensor, x0: &Tensor, mask: &Tensor, lambda_vel: f64) -> Res
     let rec = masked_mean(&(x0_hat - x0)?, mask)?;
     let vel = if f > 1 {
         let dv = |x: &Tensor| -> Result<Tensor> { x.narrow(1, 1, f - 1)? - x.narrow(1, 0, f - 1)? };
-        let m = (mask.narrow(1, 1, f - 1)? * mask.narrow(1, 0, f - 1)?)?;
+        // The smaller weight of the two frames (for 0/1 masks: both counted).
+        let m = mask.narrow(1, 1, f - 1)?.minimum(&mask.narrow(1, 0, f - 1)?)?;
         masked_mean(&(dv(x0_hat)? - dv(x0)?)?, &m)?
     } else {
         rec.zeros_like()?
@@ -163,5 +167,18 @@ mod tests {
         let (_, rec, vel) = loss(&xh, &x0, &m, 1.0).unwrap();
         assert!((rec.to_scalar::<f32>().unwrap() - 0.25).abs() < 1e-6);
         assert!((vel.to_scalar::<f32>().unwrap() - 0.5).abs() < 1e-6);
+    }
+
+    #[test]
+    fn weighted_loss_is_a_weighted_mean() {
+        let d = Device::Cpu;
+        let x0 = Tensor::new(&[[[0f32, 0.0], [1.0, 0.0], [2.0, 0.0]]], &d).unwrap();
+        let xh = Tensor::new(&[[[1f32, 0.0], [1.0, 0.0], [1.0, 0.0]]], &d).unwrap();
+        // Feature 0 weighs 3, feature 1 weighs 1: rec = 3 * (1 + 0 + 1) / (3 * 3 + 3) = 0.5;
+        // vel: feature 0's two pairs, each error 1, weight 3: 6 / (3 * 2 + 2) = 0.75.
+        let w = Tensor::new(&[[[3f32, 1.0], [3.0, 1.0], [3.0, 1.0]]], &d).unwrap();
+        let (_, rec, vel) = loss(&xh, &x0, &w, 1.0).unwrap();
+        assert!((rec.to_scalar::<f32>().unwrap() - 0.5).abs() < 1e-6);
+        assert!((vel.to_scalar::<f32>().unwrap() - 0.75).abs() < 1e-6);
     }
 }

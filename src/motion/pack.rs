@@ -59,6 +59,18 @@ impl Layout {
     pub fn part_slot(&self, p: usize) -> Option<usize> {
         (p < self.object_parts).then(|| self.hands.len() * HAND_JOINTS + p)
     }
+
+    /// Per-value weights `(features,)`: `w` for the trajectory slots (each hand's wrist, every
+    /// object part), 1 for the finger joints.
+    pub fn trajectory_weights(&self, w: f32) -> Vec<f32> {
+        (0..self.features())
+            .map(|i| {
+                let slot = i / SLOT;
+                let finger = slot < self.hands.len() * HAND_JOINTS && slot % HAND_JOINTS != 0;
+                if finger { 1.0 } else { w }
+            })
+            .collect()
+    }
 }
 
 /// A packed motion: `data` is `(frames, J, 9)` row-major.
@@ -205,6 +217,19 @@ pub fn unpack(data: &[f32], frames: usize, layout: &Layout, info: &UnpackInfo) -
 
 #[cfg(test)]
 pub(crate) mod tests {
+    #[test]
+    fn trajectory_weights_cover_wrists_and_object_parts() {
+        let w = Layout::full().trajectory_weights(4.0);
+        assert_eq!(w.len(), 34 * SLOT);
+        let slot = |s: usize| w[s * SLOT..(s + 1) * SLOT].to_vec();
+        for s in [0, 16, 32, 33] {
+            assert_eq!(slot(s), vec![4.0; SLOT], "slot {s}");
+        }
+        for s in [1, 15, 17, 31] {
+            assert_eq!(slot(s), vec![1.0; SLOT], "slot {s}");
+        }
+    }
+
     use super::*;
 
     /// A deterministic motion with the given hands and object parts, for tests across the crate.

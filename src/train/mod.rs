@@ -231,8 +231,18 @@ fn randn(rng: &mut impl Rng, shape: (usize, usize, usize)) -> Result<Tensor> {
 }
 
 /// Loss of one batch at timesteps `ts` with noise drawn from `rng`, with condition dropout `drop`.
-fn batch_loss(model: &SightModel, feats_src: &FrozenFeatures, ex: &[&Example], ts: &[usize], rng: &mut impl Rng, drop: f64) -> Result<(Tensor, Tensor, Tensor)> {
+/// Training weighs the trajectory values by the configured `trajectory_weight`; validation
+/// (`weighted` false) reports the paper's unweighted loss, comparable across models.
+fn batch_loss(model: &SightModel, feats_src: &FrozenFeatures, ex: &[&Example], ts: &[usize], rng: &mut impl Rng, drop: f64, weighted: bool) -> Result<(Tensor, Tensor, Tensor)> {
     let (x0, mask, crops, texts) = batch(ex, &model.stats, model.cfg.encoders.crop_size(), &model.device)?;
+    let w = model.cfg.diffusion.trajectory_weight as f32;
+    let mask = if weighted && w != 1.0 {
+        // The masked means divide by the summed weights: a weighted mean on the same scale.
+        let weights = model.cfg.layout.trajectory_weights(w);
+        mask.broadcast_mul(&Tensor::from_vec(weights, (1, 1, mask.dim(2)?), &model.device)?)?
+    } else {
+        mask
+    };
     let (b, f, feats) = x0.dims3()?;
     let noise = randn(rng, (b, f, feats))?;
     let xt = model.schedule.q_sample(&x0, ts, &noise)?;
@@ -284,7 +294,7 @@ pub fn validation_loss_with(model: &SightModel, frozen: &FrozenFeatures, val: &[
     for chunk in val.chunks(batch_size.max(1)) {
         let ex: Vec<&Example> = chunk.iter().collect();
         let ts: Vec<usize> = (0..ex.len()).map(|i| (i * 7919 + 17) % steps).collect();
-        let (a, b, c) = batch_loss(model, frozen, &ex, &ts, &mut rng, 0.0)?;
+        let (a, b, c) = batch_loss(model, frozen, &ex, &ts, &mut rng, 0.0, false)?;
         let w = ex.len() as f64;
         tot += a.to_scalar::<f32>()? as f64 * w;
         rec += b.to_scalar::<f32>()? as f64 * w;
@@ -401,7 +411,7 @@ pub fn train(data_dir: &Path, out: &Path, tc: &TrainConfig, resume: bool, pretra
             opt.lr = tc.lr * decay * warm;
             let ex: Vec<&Example> = chunk.iter().map(|&i| &train_ex[i]).collect();
             let ts: Vec<usize> = (0..ex.len()).map(|_| rng.random_range(0..model.schedule.steps())).collect();
-            let (loss, rec, vel) = batch_loss(&model, &frozen, &ex, &ts, &mut rng, model.cfg.denoiser.cond_drop)?;
+            let (loss, rec, vel) = batch_loss(&model, &frozen, &ex, &ts, &mut rng, model.cfg.denoiser.cond_drop, true)?;
             let grads = loss.backward()?;
             let gnorm = opt.step_clipped(&grads, tc.grad_clip)?;
             let l = loss.to_scalar::<f32>()? as f64;
