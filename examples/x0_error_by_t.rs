@@ -47,7 +47,7 @@ fn main() -> anyhow::Result<()> {
         let tt = Tensor::full(t as f32, b, &model.device)?;
         let mut cells = Vec::new();
         for enc in &encs {
-            let sq = (model.denoiser.forward_encoded(&xt, &tt, enc, &frame_mask)? - &x0)?.sqr()?;
+            let sq = (model.predict_x0(&xt, t, &tt, enc, &frame_mask)? - &x0)?.sqr()?;
             let all = (&sq * &mask)?.sum_all()?.to_scalar::<f32>()? / mask.sum_all()?.to_scalar::<f32>()?;
             let w = (&sq * &wrist)?.sum_all()?.to_scalar::<f32>()? / wrist.sum_all()?.to_scalar::<f32>()?;
             cells.push(format!("{all:>6.3} / {w:>6.3}"));

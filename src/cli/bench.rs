@@ -3,9 +3,8 @@
 //! multiply-accumulate count and a plain matmul of the same size, retrieval, encoders, peak memory.
 
 use super::node::ParamArgs;
-use crate::bag::decode;
 use crate::ros::pipeline::{Input, Pipeline};
-use crate::ros::types::{Image, StringMsg};
+use crate::diffusion::sampler::{GuidanceTarget, SampleSettings, SamplerKind};
 use anyhow::{Result, anyhow, bail};
 use candle_core::{DType, Device, Tensor};
 use std::path::PathBuf;
@@ -54,7 +53,7 @@ fn peak_mb() -> Option<f64> {
     line.split_whitespace().nth(1)?.parse::<f64>().ok().map(|kb| kb / 1024.0)
 }
 
-/// Runs `sight bench`.
+/// Sets the pipeline's model to sample `frames` frames.
 fn set_frames(p: &mut Pipeline, frames: Option<usize>) -> Result<()> {
     if let Some(f) = frames {
         let max = p.model.denoiser.config().max_frames;
@@ -66,17 +65,14 @@ fn set_frames(p: &mut Pipeline, frames: Option<usize>) -> Result<()> {
     Ok(())
 }
 
+/// Runs `sight bench`.
 pub fn run(a: &BenchArgs) -> Result<()> {
     if a.requests == 0 {
         bail!("--requests must be at least 1");
     }
     let r = a.params.resolve()?;
-    let bag = crate::bag::read(&a.bag)?;
-    let img_msg = bag.messages.iter().find(|m| m.ty == "sensor_msgs/msg/Image").ok_or_else(|| anyhow!("{} has no sensor_msgs/Image", a.bag.display()))?;
-    let task_msg = bag.messages.iter().find(|m| m.ty == "std_msgs/msg/String").ok_or_else(|| anyhow!("{} has no task", a.bag.display()))?;
-    let img: Image = decode(&img_msg.data, "image")?;
-    let task: StringMsg = decode(&task_msg.data, "task")?;
-    let image = crate::ros::image::from_image(&img)?;
+    let input = crate::bag::replay::first_request(&a.bag)?;
+    let (image, task) = (input.image.clone(), input.task.clone());
     let mut rows = Vec::new();
     let settings: Vec<(&str, &str, u32)> = [("DDPM-1000", "ddpm", 1000), ("DDIM-50", "ddim", 50), ("DDIM-20", "ddim", 20)].into_iter().filter(|s| !(a.no_ddpm && s.1 == "ddpm")).collect();
     let mut frames = 0;
@@ -90,7 +86,6 @@ pub fn run(a: &BenchArgs) -> Result<()> {
             let mut pipeline = Pipeline::load(&p)?;
             set_frames(&mut pipeline, a.frames)?;
             frames = pipeline.model.cfg.frames;
-            let input = Input { image: image.clone(), header: img.header.clone(), task: task.data.clone(), wrist_px: None, wrist_position: None, received: Instant::now(), sequence: 0 };
             crate::util::say(&pb, &format!("bench: {label}, guidance {}", if guidance { "on" } else { "off" }));
             let mut t = time_ms(a.requests, || pipeline.answer(&Input { received: Instant::now(), ..input.clone() }, 0).map(|_| ()))?;
             rows.push(format!("| {label} | {} | {:.0} | {:.0} |", if guidance { "retrieved mesh" } else { "none" }, percentile(&mut t, 0.5), percentile(&mut t, 0.95)));
@@ -103,7 +98,7 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     let m = &pipeline.model;
     let (f, feats) = (m.cfg.frames, m.cfg.features());
     let crop = Tensor::zeros((1, 3, m.cfg.crop.size as usize, m.cfg.crop.size as usize), DType::F32, &Device::Cpu)?;
-    let cond = m.conditions(&[task.data.as_str()], &crop)?;
+    let cond = m.conditions(&[task.as_str()], &crop)?;
     let enc = m.denoiser.encode_conditions(&cond)?;
     let n_cond = enc.0.dim(1)?;
     let x = Tensor::randn(0f32, 1.0, (2, f, feats), &Device::Cpu)?;
@@ -121,17 +116,31 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     let mut mm = time_ms(50, || Ok(a_m.matmul(&b_m).map(|_| ())?))?;
     let mm_ms = percentile(&mut mm, 0.5);
     let gflops = |ms: f64| 2.0 * macs as f64 / (ms * 1e-3) / 1e9;
-    let mut text = time_ms(50, || Ok(m.text.encode(&[task.data.as_str()]).map(|_| ())?))?;
+    let mut text = time_ms(50, || Ok(m.text.encode(&[task.as_str()]).map(|_| ())?))?;
     let mut imgenc = time_ms(50, || Ok(m.image.encode(&crop).map(|_| ())?))?;
     let db = crate::retrieval::Database::open(std::path::Path::new(&r.params.database))?;
     let centre = (image.width() as f64 / 2.0, image.height() as f64 / 2.0);
-    let mut query = time_ms(50, || db.query_image(m, &image, centre, &task.data).map(|_| ()))?;
-    println!("Machine: {} cores; F = {frames} frames, K = 1 sample, CFG pair batched; task '{}'\n", std::thread::available_parallelism().map_or(0, |n| n.get()), task.data);
+    let mut query = time_ms(50, || db.query_image(m, &image, centre, &task).map(|_| ()))?;
+    // Guidance per step, timed inside one guided DDIM-20 request.
+    let hit = db.query_image(m, &image, centre, &task)?;
+    let hook = pipeline.guidance_for(&hit.entry.instance)?.ok_or_else(|| anyhow!("instance {} has no signed-distance grids", hit.entry.instance))?;
+    let timed = crate::guidance::Timed::new(&hook);
+    let mut req = crate::model::infer::Request::new(m, &image, Some(centre), &task);
+    req.settings = SampleSettings { kind: SamplerKind::Ddim { steps: 20, eta: 0.0 }, seed: 0, target: GuidanceTarget::PredictedX0 };
+    m.generate(&req, Some(&timed), &mut |_, _| {})?;
+    let calls = timed.calls.borrow();
+    // Steps before the guidance start return at once; the rest pose the hand and look for contact.
+    let mut ran: Vec<f64> = calls.iter().filter(|c| c.0 as f64 >= hook.start * calls.len() as f64).map(|c| c.1).collect();
+    let guided = calls.iter().filter(|c| c.2).count();
+    println!("Machine: {} cores; F = {frames} frames, K = 1 sample, CFG pair batched; task '{}'\n", std::thread::available_parallelism().map_or(0, |n| n.get()), task);
     println!("| sampler | guidance | p50 (ms) | p95 (ms) |\n|---|---|---|---|");
     rows.iter().for_each(|r| println!("{r}"));
     println!("\n| part | median |\n|---|---|");
     println!("| denoiser step (CFG pair) | {step_ms:.2} ms, {:.1} GFLOP/s for {:.1} MFLOP |", gflops(step_ms), 2.0 * macs as f64 / 1e6);
     println!("| plain matmul, same FLOPs ({rows_m}x{c} by {c}x{c}) | {mm_ms:.2} ms, {:.1} GFLOP/s (step / matmul = {:.1}x) |", gflops(mm_ms), step_ms / mm_ms);
+    if !ran.is_empty() {
+        println!("| penetration guidance per step (DDIM-20, {} of {} steps ran, {guided} returned a gradient) | {:.2} ms |", ran.len(), calls.len(), percentile(&mut ran, 0.5));
+    }
     println!("| text encoder | {:.3} ms |", percentile(&mut text, 0.5));
     println!("| image encoder | {:.3} ms |", percentile(&mut imgenc, 0.5));
     println!("| retrieval query incl. encoding ({} entries) | {:.2} ms |", db.index.entries.len(), percentile(&mut query, 0.5));

@@ -88,18 +88,22 @@ pub struct DenoiserConfig {
     pub max_frames: usize,
     /// Probability of dropping each condition during training (for classifier-free guidance).
     pub cond_drop: f64,
+    /// x0 = sqrt(ab) x_t + sqrt(1 - ab) output instead of the output alone
+    /// ([`crate::diffusion::Schedule::x0_from_skip`]); false in the paper.
+    #[serde(default)]
+    pub skip: bool,
 }
 
 impl DenoiserConfig {
     /// The paper's sizes (ReMoDiffuse's public config): latent 512, 4 layers, 8 heads, ff 1024,
     /// timestep embedding 2048, text latent 256.
     pub fn paper() -> Self {
-        DenoiserConfig { latent: 512, layers: 4, heads: 8, ff: 1024, time_embed: 2048, text_latent: 256, text_layers: 2, max_frames: 196, cond_drop: 0.1 }
+        DenoiserConfig { latent: 512, layers: 4, heads: 8, ff: 1024, time_embed: 2048, text_latent: 256, text_layers: 2, max_frames: 196, cond_drop: 0.1, skip: false }
     }
 
     /// A small configuration that trains on 2 CPU cores in minutes.
     pub fn small() -> Self {
-        DenoiserConfig { latent: 128, layers: 4, heads: 4, ff: 256, time_embed: 256, text_latent: 64, text_layers: 2, max_frames: 196, cond_drop: 0.1 }
+        DenoiserConfig { latent: 128, layers: 4, heads: 4, ff: 256, time_embed: 256, text_latent: 64, text_layers: 2, max_frames: 196, cond_drop: 0.1, skip: false }
     }
 }
 

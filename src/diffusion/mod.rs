@@ -89,6 +89,16 @@ impl Schedule {
         x0.broadcast_mul(&a)? + noise.broadcast_mul(&s)?
     }
 
+    /// x0 from a network with a skip connection (`DenoiserConfig::skip`):
+    /// `sqrt(ab_t) x_t + sqrt(1 - ab_t) out`, per row of the batch. The first term is the best
+    /// linear guess of x0 from x_t for unit-variance data, so near t = 0 the network need not copy
+    /// its input through its latent, and near t = T it predicts x0 alone (the v-parameterisation
+    /// of Salimans & Ho, 2022, with x0 = sqrt(ab) x_t - sqrt(1 - ab) v).
+    pub fn x0_from_skip(&self, x: &Tensor, t: &[usize], out: &Tensor) -> Result<Tensor> {
+        // The same coefficients as q_sample, with x_t in x0's place and the output in the noise's.
+        self.q_sample(x, t, out)
+    }
+
     /// The x0 that `x_t` and a noise prediction `eps` at step `t` imply (inverts [`Schedule::q_sample`]),
     /// for noise-predicting networks.
     pub fn x0_from_eps(&self, x: &Tensor, t: usize, eps: &Tensor) -> Result<Tensor> {
@@ -180,5 +190,24 @@ mod tests {
         let (_, rec, vel) = loss(&xh, &x0, &w, 1.0).unwrap();
         assert!((rec.to_scalar::<f32>().unwrap() - 0.5).abs() < 1e-6);
         assert!((vel.to_scalar::<f32>().unwrap() - 0.75).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_skip_connection_is_the_v_parameterisation() {
+        let s = Schedule::new(&DiffusionConfig::default());
+        let x0 = Tensor::randn(0f32, 1.0, (2, 6, 9), &Device::Cpu).unwrap();
+        let noise = Tensor::randn(0f32, 1.0, (2, 6, 9), &Device::Cpu).unwrap();
+        let ts = [3, 700];
+        let xt = s.q_sample(&x0, &ts, &noise).unwrap();
+        // The output that gives x0 back exactly is -v = sqrt(1 - ab) x0 - sqrt(ab) noise.
+        let coef = |f: fn(f64) -> f64| Tensor::from_vec(ts.iter().map(|&t| f(s.alphas_cumprod[t]) as f32).collect::<Vec<_>>(), (2, 1, 1), &Device::Cpu).unwrap();
+        let minus_v = (x0.broadcast_mul(&coef(|ab| (1.0 - ab).sqrt())).unwrap() - noise.broadcast_mul(&coef(f64::sqrt)).unwrap()).unwrap();
+        let back = s.x0_from_skip(&xt, &ts, &minus_v).unwrap();
+        let err = (back - &x0).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(err < 1e-4, "{err}");
+        // Near t = 0 a zero output already returns x_t, which is almost x0.
+        let near = s.x0_from_skip(&xt, &ts, &xt.zeros_like().unwrap()).unwrap().narrow(0, 0, 1).unwrap();
+        let err = (near - x0.narrow(0, 0, 1).unwrap()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(err < 0.1, "{err}");
     }
 }

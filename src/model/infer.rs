@@ -156,10 +156,13 @@ impl SightModel {
     /// noise-predicting network's output is turned into x0 with the schedule.
     pub fn predict_x0(&self, x: &Tensor, t: usize, tt: &Tensor, enc: &(Tensor, Tensor, Tensor), frame_mask: &Tensor) -> candle_core::Result<Tensor> {
         let out = self.denoiser.forward_encoded(x, tt, enc, frame_mask)?;
-        if !self.cfg.arch.predicts_noise() {
-            return Ok(out);
+        if self.cfg.arch.predicts_noise() {
+            return self.schedule.x0_from_eps(x, t, &out);
         }
-        self.schedule.x0_from_eps(x, t, &out)
+        if self.cfg.denoiser.skip {
+            return self.schedule.x0_from_skip(x, &vec![t; x.dim(0)?], &out);
+        }
+        Ok(out)
     }
 
     /// Standardised model output `(K, F, feats)` -> motions (normalised wrist frame).

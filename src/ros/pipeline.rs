@@ -175,6 +175,33 @@ impl Pipeline {
         &self.params
     }
 
+    /// The penetration guidance of the database's `instance` with this pipeline's parameters
+    /// (None without a database or when the instance has no grids).
+    pub fn guidance_for(&self, instance: &str) -> Result<Option<PenetrationGuidance>> {
+        let (Some(db), p) = (&self.db, &self.params) else { return Ok(None) };
+        let grids = db.grids(instance)?;
+        if grids.is_empty() {
+            return Ok(None);
+        }
+        let exact = match p.guidance_exact {
+            true => db.meshes(instance)?.iter().map(ExactPart::new).collect::<std::result::Result<Vec<_>, String>>().unwrap_or_else(|e| {
+                tracing::warn!("exact guidance unavailable ({e}); using the grids");
+                Vec::new()
+            }),
+            false => Vec::new(),
+        };
+        Ok(Some(PenetrationGuidance {
+            stats: self.model.stats.clone(),
+            layout: self.model.cfg.layout.clone(),
+            hand: self.hand32.clone(),
+            betas: self.model.cfg.betas,
+            grids,
+            exact,
+            scale: p.guidance_scale,
+            start: p.guidance_start,
+        }))
+    }
+
     /// Answers one request; `dropped` is the node's count of superseded images so far.
     pub fn answer(&self, input: &Input, dropped: u64) -> Result<Output> {
         let p = &self.params;
@@ -195,22 +222,10 @@ impl Pipeline {
             (Some(db), Some(hit)) => (db.grids(&hit.entry.instance)?, db.meshes(&hit.entry.instance)?),
             _ => (Vec::new(), Vec::new()),
         };
-        let guidance = (p.guidance && !grids.is_empty()).then(|| PenetrationGuidance {
-            stats: self.model.stats.clone(),
-            layout: self.model.cfg.layout.clone(),
-            hand: self.hand32.clone(),
-            betas: self.model.cfg.betas,
-            grids: grids.clone(),
-            exact: match p.guidance_exact {
-                true => mesh.iter().map(ExactPart::new).collect::<std::result::Result<Vec<_>, String>>().unwrap_or_else(|e| {
-                    tracing::warn!("exact guidance unavailable ({e}); using the grids");
-                    Vec::new()
-                }),
-                false => Vec::new(),
-            },
-            scale: p.guidance_scale,
-            start: p.guidance_start,
-        });
+        let guidance = match (&hit, p.guidance) {
+            (Some(hit), true) => self.guidance_for(&hit.entry.instance)?,
+            _ => None,
+        };
         let mut req = Request::new(&self.model, &input.image, Some(wrist), task);
         req.samples = p.samples as usize;
         let kind = if p.sampler == "ddpm" { SamplerKind::Ddpm } else { SamplerKind::Ddim { steps: p.steps as usize, eta: p.eta } };

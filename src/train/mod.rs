@@ -256,7 +256,10 @@ fn batch_loss(model: &SightModel, feats_src: &FrozenFeatures, ex: &[&Example], t
     }
     let t = Tensor::from_vec(ts.iter().map(|&t| t as f32).collect::<Vec<_>>(), b, &model.device)?;
     let frame_mask = Tensor::ones((b, f), DType::F32, &model.device)?;
-    let out = model.denoiser.forward(&xt, &t, &c, &frame_mask)?;
+    let mut out = model.denoiser.forward(&xt, &t, &c, &frame_mask)?;
+    if model.cfg.denoiser.skip && !model.cfg.arch.predicts_noise() {
+        out = model.schedule.x0_from_skip(&xt, ts, &out)?;
+    }
     if model.cfg.arch.predicts_noise() {
         // MotionDiffuse's objective: the masked MSE of the predicted noise.
         return Ok(crate::diffusion::loss(&out, &noise, &mask, 0.0)?);
