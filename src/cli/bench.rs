@@ -26,6 +26,16 @@ pub struct BenchArgs {
     /// frames has untrained positions beyond them; at most its position embedding's size).
     #[arg(long)]
     pub frames: Option<usize>,
+    /// Also measure quality: FID and IV of every sampler setting on this dataset's test split,
+    /// from the evaluation suite (at the model's own length).
+    #[arg(long)]
+    pub quality: Option<PathBuf>,
+    /// Test sequences per task for --quality.
+    #[arg(long, default_value_t = 4)]
+    pub per_task: usize,
+    /// Action classifier for --quality's FID.
+    #[arg(long, default_value = "models/default/classifier")]
+    pub classifier: PathBuf,
     /// Parameters (checkpoint, database, ...).
     #[command(flatten)]
     pub params: ParamArgs,
@@ -53,6 +63,36 @@ fn peak_mb() -> Option<f64> {
     line.split_whitespace().nth(1)?.parse::<f64>().ok().map(|kb| kb / 1024.0)
 }
 
+/// FID and IV of one sampler setting, unguided and guided, on `data`'s test split: the
+/// evaluation suite with the pipeline's guidance settings, all sequences in one batch.
+fn quality(a: &BenchArgs, p: &crate::ros::params::Params, data: &std::path::Path, sampler: &str, steps: u32) -> Result<[(f64, f64); 2]> {
+    use crate::eval::guidance::MeshSource;
+    use crate::eval::suite::{Method, SuiteConfig, Table};
+    let model = crate::model::SightModel::load(std::path::Path::new(&p.checkpoint), &Default::default())?;
+    let ds = crate::data::format::Dataset::open(data)?;
+    let db = crate::retrieval::Database::open(std::path::Path::new(&p.database))?;
+    let classifier = crate::eval::classifier::Classifier::load(&a.classifier)?;
+    let mut settings = super::sample::settings(sampler, steps as usize, 0.0, 0)?;
+    settings.target = if p.guidance_target == "mean" { GuidanceTarget::PosteriorMean } else { GuidanceTarget::PredictedX0 };
+    let methods = vec![Method::new("unguided", 0, MeshSource::None), Method::new("guided", 0, MeshSource::Retrieved)];
+    let tables = [Table { title: "quality".into(), methods }];
+    let cfg = SuiteConfig {
+        split: crate::data::format::Split::Test,
+        per_task: a.per_task,
+        runs: 1,
+        settings,
+        sampler: sampler.into(),
+        scale: p.guidance_scale,
+        start: p.guidance_start,
+        voxel: 0.005,
+        batch: usize::MAX,
+        example_tasks: Vec::new(),
+    };
+    let rep = crate::eval::suite::run(&[&model], &ds, Some(&db), &classifier, &tables, &cfg)?;
+    let rows = &rep.tables[0].1;
+    Ok([(rows[0].runs[0].fid, rows[0].runs[0].iv_cm3), (rows[1].runs[0].fid, rows[1].runs[0].iv_cm3)])
+}
+
 /// Sets the pipeline's model to sample `frames` frames.
 fn set_frames(p: &mut Pipeline, frames: Option<usize>) -> Result<()> {
     if let Some(f) = frames {
@@ -74,7 +114,7 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     let input = crate::bag::replay::first_request(&a.bag)?;
     let (image, task) = (input.image.clone(), input.task.clone());
     let mut rows = Vec::new();
-    let settings: Vec<(&str, &str, u32)> = [("DDPM-1000", "ddpm", 1000), ("DDIM-50", "ddim", 50), ("DDIM-20", "ddim", 20)].into_iter().filter(|s| !(a.no_ddpm && s.1 == "ddpm")).collect();
+    let settings: Vec<(&str, &str, u32)> = [("DDPM-1000", "ddpm", 1000), ("DDIM-50", "ddim", 50), ("DDIM-20", "ddim", 20), ("DDIM-10", "ddim", 10)].into_iter().filter(|s| !(a.no_ddpm && s.1 == "ddpm")).collect();
     let mut frames = 0;
     let pb = crate::util::progress((settings.len() * 2) as u64, "bench");
     for (label, sampler, steps) in &settings {
@@ -90,6 +130,14 @@ pub fn run(a: &BenchArgs) -> Result<()> {
             let mut t = time_ms(a.requests, || pipeline.answer(&Input { received: Instant::now(), ..input.clone() }, 0).map(|_| ()))?;
             rows.push(format!("| {label} | {} | {:.0} | {:.0} |", if guidance { "retrieved mesh" } else { "none" }, percentile(&mut t, 0.5), percentile(&mut t, 0.95)));
             pb.inc(1);
+        }
+        if let Some(data) = &a.quality {
+            crate::util::say(&pb, &format!("bench: {label}, quality on {}", data.display()));
+            let q = quality(a, &r.params, data, sampler, *steps)?;
+            let n = rows.len();
+            for (row, (fid, iv)) in rows[n - 2..].iter_mut().zip(q) {
+                row.push_str(&format!(" {fid:.2} | {iv:.2} |"));
+            }
         }
     }
     pb.finish_and_clear();
@@ -133,7 +181,11 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     let mut ran: Vec<f64> = calls.iter().filter(|c| c.0 as f64 >= hook.start * calls.len() as f64).map(|c| c.1).collect();
     let guided = calls.iter().filter(|c| c.2).count();
     println!("Machine: {} cores; F = {frames} frames, K = 1 sample, CFG pair batched; task '{}'\n", std::thread::available_parallelism().map_or(0, |n| n.get()), task);
-    println!("| sampler | guidance | p50 (ms) | p95 (ms) |\n|---|---|---|---|");
+    if a.quality.is_some() {
+        println!("| sampler | guidance | p50 (ms) | p95 (ms) | FID | IV (cm^3) |\n|---|---|---|---|---|---|");
+    } else {
+        println!("| sampler | guidance | p50 (ms) | p95 (ms) |\n|---|---|---|---|");
+    }
     rows.iter().for_each(|r| println!("{r}"));
     println!("\n| part | median |\n|---|---|");
     println!("| denoiser step (CFG pair) | {step_ms:.2} ms, {:.1} GFLOP/s for {:.1} MFLOP |", gflops(step_ms), 2.0 * macs as f64 / 1e6);
