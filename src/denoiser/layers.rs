@@ -114,7 +114,7 @@ impl Ffn {
 
     /// `x` `(B, T, C)` -> `x` plus the FFN branch.
     pub fn forward(&self, x: &Tensor, emb: &Tensor) -> Result<Tensor> {
-        let y = self.l2.forward(&self.l1.forward(x)?.gelu()?)?;
+        let y = self.l2.forward(&super::gelu::gelu_tanh(&self.l1.forward(x)?)?)?;
         x + self.style.forward(&y, emb)?
     }
 }
@@ -155,7 +155,7 @@ impl EncoderLayer {
         let att = candle_nn::ops::softmax_last_dim(&scores.broadcast_add(&bias)?)?;
         let y = att.matmul(&v)?.permute((0, 2, 1, 3))?.contiguous()?.reshape((b, l, c))?;
         let x = (x + self.out.forward(&y)?)?;
-        let y = self.ff2.forward(&self.ff1.forward(&self.norm2.forward(&x)?)?.gelu()?)?;
+        let y = self.ff2.forward(&super::gelu::gelu_tanh(&self.ff1.forward(&self.norm2.forward(&x)?)?)?)?;
         x + y
     }
 }

@@ -12,6 +12,7 @@
 //! MotionDiffuse's efficient self-attention + cross-attention (predicting the noise), and
 //! ReMoDiffuse's decoder with retrieved training motions as extra condition tokens.
 
+pub mod gelu;
 pub mod layers;
 
 use candle_core::{D, DType, Module, Result, Tensor};
