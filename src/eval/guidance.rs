@@ -127,16 +127,8 @@ impl<'a> GuidanceBuilder<'a> {
                 (self.gt_grids[&s.mesh].clone(), if exact { gt.parts.clone() } else { vec![] })
             }
         };
-        Ok(Some(PenetrationGuidance {
-            stats: self.model.stats.clone(),
-            layout: self.model.cfg.layout.clone(),
-            hand: self.hand32.clone(),
-            betas: self.model.cfg.betas,
-            grids,
-            exact: meshes.iter().map(ExactPart::new).collect::<std::result::Result<Vec<_>, String>>().map_err(|e| anyhow::anyhow!(e))?,
-            scale: self.scale,
-            start: self.start,
-        }))
+        let exact = meshes.iter().map(ExactPart::new).collect::<std::result::Result<Vec<_>, String>>().map_err(|e| anyhow::anyhow!(e))?;
+        Ok(Some(PenetrationGuidance::for_model(self.model, self.hand32.clone(), grids, exact, self.scale, self.start)))
     }
 }
 

@@ -123,6 +123,11 @@ pub struct PenetrationGuidance {
 }
 
 impl PenetrationGuidance {
+    /// Guidance for samples of `model`, with `hand` (f32) posed by the model's shape coefficients.
+    pub fn for_model(model: &crate::model::SightModel, hand: HandModel, grids: Vec<SdfGrid>, exact: Vec<ExactPart>, scale: f64, start: f64) -> Self {
+        PenetrationGuidance { stats: model.stats.clone(), layout: model.cfg.layout.clone(), hand, betas: model.cfg.betas, grids, exact, scale, start }
+    }
+
     /// The inside queries per part: the exact ones when given, else the grids.
     fn parts(&self) -> Vec<&dyn Inside> {
         match self.exact.is_empty() {

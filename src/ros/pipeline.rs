@@ -190,16 +190,7 @@ impl Pipeline {
             }),
             false => Vec::new(),
         };
-        Ok(Some(PenetrationGuidance {
-            stats: self.model.stats.clone(),
-            layout: self.model.cfg.layout.clone(),
-            hand: self.hand32.clone(),
-            betas: self.model.cfg.betas,
-            grids,
-            exact,
-            scale: p.guidance_scale,
-            start: p.guidance_start,
-        }))
+        Ok(Some(PenetrationGuidance::for_model(&self.model, self.hand32.clone(), grids, exact, p.guidance_scale, p.guidance_start)))
     }
 
     /// Answers one request; `dropped` is the node's count of superseded images so far.
