@@ -14,6 +14,7 @@ use std::hint::black_box;
 use std::path::Path;
 
 fn parts(c: &mut Criterion) {
+    sight::util::keep_workers_spinning();
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let params = Params {
         checkpoint: root.join("models/default").to_string_lossy().into_owned(),

@@ -37,6 +37,22 @@ pub fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
     pb
 }
 
+/// Spin budget of candle's CPU worker threads before they park, unless the user set
+/// `CANDLE_BARRIER_POOL_SPIN_LIMIT`.
+pub const WORKER_SPIN_LIMIT: &str = "5000000";
+
+/// Keeps candle's CPU worker threads spinning between the operations of a request instead of
+/// parking after candle's default 25,000 spins (tens of microseconds): on this project's 2-core VMs
+/// waking a parked worker for each of a denoising step's many small operations cost more than the
+/// operations (`sight bench --frames 196`: step 35-46 ms parked, 16-24 ms spinning; README, Speed).
+/// Must run before the first tensor operation, while the process has one thread.
+pub fn keep_workers_spinning() {
+    if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
+        // SAFETY: called first thing in main (and in the benchmarks), before any thread exists.
+        unsafe { std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", WORKER_SPIN_LIMIT) };
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
