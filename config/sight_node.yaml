@@ -33,7 +33,7 @@ sight_node:
     # --- sampling ---
     samples: 1              # K samples per image (one message carries all K)
     sampler: ddim           # ddim, or ddpm (all 1000 steps, as the paper)
-    steps: 20               # DDIM steps
+    steps: 10               # DDIM steps (10: the fast path; quality per setting in README, Speed)
     eta: 0.0                # DDIM eta (0 = deterministic)
     seed: 0                 # seed of the first request; request n uses seed + n
     cfg_scale: 0.0          # classifier-free guidance scale; 0 = the checkpoint's

@@ -131,14 +131,6 @@ pub fn run(a: &BenchArgs) -> Result<()> {
             rows.push(format!("| {label} | {} | {:.0} | {:.0} |", if guidance { "retrieved mesh" } else { "none" }, percentile(&mut t, 0.5), percentile(&mut t, 0.95)));
             pb.inc(1);
         }
-        if let Some(data) = &a.quality {
-            crate::util::say(&pb, &format!("bench: {label}, quality on {}", data.display()));
-            let q = quality(a, &r.params, data, sampler, *steps)?;
-            let n = rows.len();
-            for (row, (fid, iv)) in rows[n - 2..].iter_mut().zip(q) {
-                row.push_str(&format!(" {fid:.2} | {iv:.2} |"));
-            }
-        }
     }
     pb.finish_and_clear();
     let mut pipeline = Pipeline::load(&r.params)?;
@@ -180,6 +172,19 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     // Steps before the guidance start return at once; the rest pose the hand and look for contact.
     let mut ran: Vec<f64> = calls.iter().filter(|c| c.0 as f64 >= hook.start * calls.len() as f64).map(|c| c.1).collect();
     let guided = calls.iter().filter(|c| c.2).count();
+    // Read before --quality, whose batched evaluation would set the high-water mark instead.
+    let peak = peak_mb();
+    if let Some(data) = &a.quality {
+        let pb = crate::util::progress(settings.len() as u64, "quality");
+        for (i, (label, sampler, steps)) in settings.iter().enumerate() {
+            crate::util::say(&pb, &format!("bench: {label}, quality on {}", data.display()));
+            for (row, (fid, iv)) in rows[2 * i..2 * i + 2].iter_mut().zip(quality(a, &r.params, data, sampler, *steps)?) {
+                row.push_str(&format!(" {fid:.2} | {iv:.2} |"));
+            }
+            pb.inc(1);
+        }
+        pb.finish_and_clear();
+    }
     println!("Machine: {} cores; F = {frames} frames, K = 1 sample, CFG pair batched; task '{}'\n", std::thread::available_parallelism().map_or(0, |n| n.get()), task);
     if a.quality.is_some() {
         println!("| sampler | guidance | p50 (ms) | p95 (ms) | FID | IV (cm^3) |\n|---|---|---|---|---|---|");
@@ -196,8 +201,8 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     println!("| text encoder | {:.3} ms |", percentile(&mut text, 0.5));
     println!("| image encoder | {:.3} ms |", percentile(&mut imgenc, 0.5));
     println!("| retrieval query incl. encoding ({} entries) | {:.2} ms |", db.index.entries.len(), percentile(&mut query, 0.5));
-    if let Some(mb) = peak_mb() {
-        println!("| peak resident memory | {mb:.0} MB |");
+    if let Some(mb) = peak {
+        println!("| peak resident memory (pipeline only, before --quality) | {mb:.0} MB |");
     }
     Ok(())
 }

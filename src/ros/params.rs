@@ -87,7 +87,7 @@ impl Default for Params {
             wrist_origin_frame: "sight_wrist_origin".into(),
             samples: 1,
             sampler: "ddim".into(),
-            steps: 20,
+            steps: 10,
             eta: 0.0,
             seed: 0,
             cfg_scale: 0.0,
