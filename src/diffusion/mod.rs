@@ -89,14 +89,28 @@ impl Schedule {
         x0.broadcast_mul(&a)? + noise.broadcast_mul(&s)?
     }
 
-    /// x0 from a network with a skip connection (`DenoiserConfig::skip`):
-    /// `sqrt(ab_t) x_t + sqrt(1 - ab_t) out`, per row of the batch. The first term is the best
-    /// linear guess of x0 from x_t for unit-variance data, so near t = 0 the network need not copy
-    /// its input through its latent, and near t = T it predicts x0 alone (the v-parameterisation
-    /// of Salimans & Ho, 2022, with x0 = sqrt(ab) x_t - sqrt(1 - ab) v).
-    pub fn x0_from_skip(&self, x: &Tensor, t: &[usize], out: &Tensor) -> Result<Tensor> {
-        // The same coefficients as q_sample, with x_t in x0's place and the output in the noise's.
-        self.q_sample(x, t, out)
+    /// x0 from a network with a skip connection (`DenoiserConfig::skip`), per row of the batch and
+    /// per feature with data spread `s` (EDM's preconditioning in VP form):
+    /// `c_skip x_t + c_out out` with `c_skip = s^2 sqrt(ab) / (s^2 ab + 1 - ab)` and
+    /// `c_out = s sqrt(1 - ab) / sqrt(s^2 ab + 1 - ab)`. `c_skip x_t` is the best linear guess of
+    /// x0 from x_t for data of that spread, so near t = 0 the network need not copy its input
+    /// through its latent, and values that barely vary get no noise leaked into them. With `s` = 1
+    /// (or empty) this is the v-parameterisation of Salimans & Ho, 2022.
+    pub fn x0_from_skip(&self, x: &Tensor, t: &[usize], spread: &[f32], out: &Tensor) -> Result<Tensor> {
+        let (b, _, feats) = x.dims3()?;
+        let (mut skip, mut scale) = (Vec::with_capacity(b * feats), Vec::with_capacity(b * feats));
+        for &ti in t {
+            let ab = self.alphas_cumprod[ti];
+            for i in 0..feats {
+                let s2 = spread.get(i).map_or(1.0, |&s| (s as f64) * (s as f64));
+                let d = s2 * ab + 1.0 - ab;
+                skip.push((s2 * ab.sqrt() / d) as f32);
+                scale.push((s2.sqrt() * (1.0 - ab).sqrt() / d.sqrt()) as f32);
+            }
+        }
+        let skip = Tensor::from_vec(skip, (b, 1, feats), x.device())?;
+        let scale = Tensor::from_vec(scale, (b, 1, feats), x.device())?;
+        x.broadcast_mul(&skip)? + out.broadcast_mul(&scale)?
     }
 
     /// The x0 that `x_t` and a noise prediction `eps` at step `t` imply (inverts [`Schedule::q_sample`]),
@@ -133,7 +147,7 @@ pub fn loss(x0_hat: &Tensor, x0: &Tensor, mask: &Tensor, lambda_vel: f64) -> Res
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::Device;
+    use candle_core::{DType, Device};
 
     #[test]
     fn the_noise_prediction_inverts_q_sample() {
@@ -202,12 +216,24 @@ mod tests {
         // The output that gives x0 back exactly is -v = sqrt(1 - ab) x0 - sqrt(ab) noise.
         let coef = |f: fn(f64) -> f64| Tensor::from_vec(ts.iter().map(|&t| f(s.alphas_cumprod[t]) as f32).collect::<Vec<_>>(), (2, 1, 1), &Device::Cpu).unwrap();
         let minus_v = (x0.broadcast_mul(&coef(|ab| (1.0 - ab).sqrt())).unwrap() - noise.broadcast_mul(&coef(f64::sqrt)).unwrap()).unwrap();
-        let back = s.x0_from_skip(&xt, &ts, &minus_v).unwrap();
+        let back = s.x0_from_skip(&xt, &ts, &[], &minus_v).unwrap();
         let err = (back - &x0).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(err < 1e-4, "{err}");
         // Near t = 0 a zero output already returns x_t, which is almost x0.
-        let near = s.x0_from_skip(&xt, &ts, &xt.zeros_like().unwrap()).unwrap().narrow(0, 0, 1).unwrap();
+        let near = s.x0_from_skip(&xt, &ts, &[], &xt.zeros_like().unwrap()).unwrap().narrow(0, 0, 1).unwrap();
         let err = (near - x0.narrow(0, 0, 1).unwrap()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(err < 0.1, "{err}");
+    }
+
+    #[test]
+    fn a_feature_that_barely_varies_gets_no_noise_from_the_skip() {
+        let s = Schedule::new(&DiffusionConfig::default());
+        let xt = Tensor::ones((1, 2, 2), DType::F32, &Device::Cpu).unwrap();
+        let zero = xt.zeros_like().unwrap();
+        // Feature 0 spreads like unit-variance data (v-parameterisation), feature 1 hardly at all.
+        let x0 = s.x0_from_skip(&xt, &[500], &[1.0, 1e-3], &zero).unwrap().to_vec3::<f32>().unwrap();
+        let ab = s.alphas_cumprod[500];
+        assert!((x0[0][0][0] as f64 - ab.sqrt()).abs() < 1e-5);
+        assert!(x0[0][0][1].abs() < 1e-5, "{}", x0[0][0][1]);
     }
 }

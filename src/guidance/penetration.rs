@@ -300,7 +300,7 @@ mod tests {
     fn guidance_steps_push_a_penetrating_hand_out() {
         let layout = Layout::full();
         let feats = layout.features();
-        let stats = NormStats { mean: vec![0.0; feats], std: vec![1.0; feats] };
+        let stats = NormStats { mean: vec![0.0; feats], std: vec![1.0; feats], spread: Vec::new() };
         let hand = crate::hand::builtin::builtin(Side::Right).to(DType::F32, &Device::Cpu).unwrap();
         let g = PenetrationGuidance { stats, layout: layout.clone(), hand, betas: [0.0; BETAS], grids: vec![SdfGrid::build(&cube(), 0.004, 0.02).unwrap()], exact: vec![], scale: 1.0, start: 0.0 };
         // Two frames: every rotation the identity, wrist at the origin; the cube 6 cm along the

@@ -160,7 +160,7 @@ impl SightModel {
             return self.schedule.x0_from_eps(x, t, &out);
         }
         if self.cfg.denoiser.skip {
-            return self.schedule.x0_from_skip(x, &vec![t; x.dim(0)?], &out);
+            return self.schedule.x0_from_skip(x, &vec![t; x.dim(0)?], &self.stats.spread, &out);
         }
         Ok(out)
     }

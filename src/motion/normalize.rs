@@ -79,6 +79,8 @@ pub fn denormalize(n: &Normalized) -> Motion {
 
 /// Standard deviations below this are replaced by 1 (constant features such as finger-slot translations).
 const MIN_STD: f64 = 1e-6;
+/// Floor of [`NormStats::spread`] (a constant feature's skip coefficients then vanish).
+const MIN_SPREAD: f64 = 1e-3;
 
 /// Per-feature means and pooled scales (one for 6D rotation values, one for translations) of
 /// packed motions, stored with a model.
@@ -88,6 +90,10 @@ pub struct NormStats {
     pub mean: Vec<f32>,
     /// Scale of each feature: its quantity's pooled standard deviation (constant features get 1).
     pub std: Vec<f32>,
+    /// Each feature's own standard deviation after standardisation (1 where unknown): how much it
+    /// varies in the model's units, for the denoiser's skip connection. Empty in checkpoints
+    /// written before it existed.
+    pub spread: Vec<f32>,
 }
 
 impl NormStats {
@@ -144,7 +150,8 @@ impl NormStats {
         }
         let scale: Vec<f32> = (0..2).map(|g| if weight[g] > 0.0 { (pooled[g] / weight[g]).sqrt().max(MIN_STD) as f32 } else { 1.0 }).collect();
         let std: Vec<f32> = (0..sum.len()).map(|i| if count[i] == 0.0 || var[i].sqrt() < MIN_STD { 1.0 } else { scale[usize::from(i % SLOT >= 6)] }).collect();
-        Ok(NormStats { mean, std })
+        let spread = (0..sum.len()).map(|i| if count[i] == 0.0 { 1.0 } else { (var[i].sqrt() / std[i] as f64).max(MIN_SPREAD) as f32 }).collect();
+        Ok(NormStats { mean, std, spread })
     }
 
     /// Number of features.
@@ -187,7 +194,11 @@ impl NormStats {
     /// The statistics as named tensors (`norm.mean`, `norm.std`) for a safetensors checkpoint.
     pub fn to_named_tensors(&self) -> candle_core::Result<HashMap<String, Tensor>> {
         let (m, s) = self.tensors(&Device::Cpu, candle_core::DType::F32)?;
-        Ok(HashMap::from([("norm.mean".to_string(), m), ("norm.std".to_string(), s)]))
+        let mut t = HashMap::from([("norm.mean".to_string(), m), ("norm.std".to_string(), s)]);
+        if !self.spread.is_empty() {
+            t.insert("norm.spread".to_string(), Tensor::new(self.spread.as_slice(), &Device::Cpu)?);
+        }
+        Ok(t)
     }
 
     /// Reads statistics written by [`NormStats::to_named_tensors`], validating them.
@@ -207,7 +218,14 @@ impl NormStats {
         if let Some(i) = mean.iter().position(|m| !m.is_finite()) {
             return Err(format!("norm.mean[{i}] is not finite"));
         }
-        Ok(NormStats { mean, std })
+        let spread = if t.contains_key("norm.spread") { get("norm.spread")? } else { Vec::new() };
+        if !spread.is_empty() && spread.len() != mean.len() {
+            return Err(format!("norm.spread has {} values but norm.mean {}", spread.len(), mean.len()));
+        }
+        if let Some(i) = spread.iter().position(|s| !(s.is_finite() && *s > 0.0)) {
+            return Err(format!("norm.spread[{i}] = {} is not a positive number", spread[i]));
+        }
+        Ok(NormStats { mean, std, spread })
     }
 }
 
@@ -260,6 +278,11 @@ mod tests {
         // Finger-slot translations are constant zero: std 1, mean 0.
         assert_eq!(stats.std[SLOT + 6], 1.0);
         assert_eq!(stats.mean[SLOT + 6], 0.0);
+        // Each present feature's spread is its own std in standardised units; round trip keeps it.
+        assert_eq!(stats.spread.len(), stats.mean.len());
+        assert!(stats.spread.iter().all(|s| *s > 0.0));
+        assert_eq!(stats.spread[SLOT + 6], MIN_SPREAD as f32, "a constant feature gets the floor");
+        assert_eq!(NormStats::from_named_tensors(&stats.to_named_tensors().unwrap()).unwrap(), stats);
         // The varying features of one quantity share one scale.
         let rot: Vec<f32> = (0..layout.features()).filter(|i| i % SLOT < 6 && stats.std[*i] != 1.0).map(|i| stats.std[i]).collect();
         assert!(!rot.is_empty() && rot.iter().all(|s| *s == rot[0]), "{rot:?}");

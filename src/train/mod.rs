@@ -258,7 +258,7 @@ fn batch_loss(model: &SightModel, feats_src: &FrozenFeatures, ex: &[&Example], t
     let frame_mask = Tensor::ones((b, f), DType::F32, &model.device)?;
     let mut out = model.denoiser.forward(&xt, &t, &c, &frame_mask)?;
     if model.cfg.denoiser.skip && !model.cfg.arch.predicts_noise() {
-        out = model.schedule.x0_from_skip(&xt, ts, &out)?;
+        out = model.schedule.x0_from_skip(&xt, ts, &model.stats.spread, &out)?;
     }
     if model.cfg.arch.predicts_noise() {
         // MotionDiffuse's objective: the masked MSE of the predicted noise.
