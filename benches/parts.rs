@@ -6,8 +6,8 @@
 
 use candle_core::{DType, Device, Tensor};
 use criterion::{Criterion, criterion_group, criterion_main};
-use sight::diffusion::sampler::{Guidance, GuidanceTarget, SampleSettings, SamplerKind};
-use sight::model::infer::Request;
+use sight::cli::bench::{StepCase, timed_guidance};
+use sight::diffusion::sampler::Guidance;
 use sight::ros::params::Params;
 use sight::ros::pipeline::Pipeline;
 use std::hint::black_box;
@@ -29,32 +29,12 @@ fn parts(c: &mut Criterion) {
         let mut pipeline = Pipeline::load(&params).expect("default model");
         pipeline.model.cfg.frames = frames;
         let m = &pipeline.model;
-        let feats = m.cfg.features();
-        let s = m.cfg.crop.size as usize;
-        let crop = Tensor::zeros((1, 3, s, s), DType::F32, &Device::Cpu).unwrap();
-        let enc = m.denoiser.encode_conditions(&m.conditions(&[task], &crop).unwrap()).unwrap();
-        let n_cond = enc.0.dim(1).unwrap();
-        let pair = |t: &Tensor| Tensor::cat(&[t, t], 0).unwrap();
-        let enc2 = (pair(&enc.0), pair(&enc.1), pair(&enc.2));
-        let x = Tensor::randn(0f32, 1.0, (2, frames, feats), &Device::Cpu).unwrap();
-        let tt = Tensor::full(500f32, 2, &Device::Cpu).unwrap();
-        let fm = Tensor::ones((2, frames), DType::F32, &Device::Cpu).unwrap();
-        c.bench_function(&format!("denoiser step, CFG pair, F = {frames}"), |b| b.iter(|| black_box(m.denoiser.forward_encoded(&x, &tt, &enc2, &fm).unwrap())));
-        // The matmul-bound reference: one (rows x C) by (C x C) product with the step's MACs.
-        let macs = 2 * m.denoiser.macs(feats, frames, n_cond);
-        let lat = m.denoiser.config().latent;
-        let rows = (macs as f64 / (lat * lat) as f64).ceil() as usize;
-        let a = Tensor::randn(0f32, 1.0, (rows, lat), &Device::Cpu).unwrap();
-        let w = Tensor::randn(0f32, 1.0, (lat, lat), &Device::Cpu).unwrap();
-        c.bench_function(&format!("matmul with the step's {:.0} MFLOP, F = {frames}", 2.0 * macs as f64 / 1e6), |b| b.iter(|| black_box(a.matmul(&w).unwrap())));
+        let case = StepCase::new(m, task).unwrap();
+        c.bench_function(&format!("denoiser step, CFG pair, F = {frames}"), |b| b.iter(|| black_box(case.step(m).unwrap())));
+        c.bench_function(&format!("matmul with the step's {:.0} MFLOP, F = {frames}", 2.0 * case.macs as f64 / 1e6), |b| b.iter(|| black_box(case.matmul().unwrap())));
         // Guidance: record the predictions of a real guided request, then replay its last one.
-        let hit = db.query_image(m, image, centre, task).unwrap();
-        let hook = pipeline.guidance_for(&hit.entry.instance).unwrap().expect("grids");
-        let timed = sight::guidance::Timed::new(&hook);
-        let mut req = Request::new(m, image, Some(centre), task);
-        req.settings = SampleSettings { kind: SamplerKind::Ddim { steps: 20, eta: 0.0 }, seed: 0, target: GuidanceTarget::PredictedX0 };
-        m.generate(&req, Some(&timed), &mut |_, _| {}).unwrap();
-        if let Some(x0) = timed.inputs.borrow().last() {
+        let (hook, _, inputs) = timed_guidance(&pipeline, &db, image, centre, task).unwrap();
+        if let Some(x0) = inputs.last() {
             c.bench_function(&format!("penetration guidance, one step, F = {frames}"), |b| b.iter(|| black_box(hook.gradient(x0, 19, 20, 0).unwrap())));
         }
     }

@@ -70,17 +70,16 @@ fn image_of(m: &BagMessage) -> Result<(Header, image::RgbImage)> {
         Ok((i.header.clone(), crate::ros::image::from_image(&i).map_err(|e| anyhow::anyhow!("{what}: {e}"))?))
     }
 }
-/// The request of a recording's first image and task (what `sight bench` and `cargo bench` time).
-pub fn first_request(bag: &std::path::Path) -> Result<Input> {
-    let rec = super::read(bag)?;
-    let img_msg = rec.messages.iter().find(|m| m.ty == "sensor_msgs/msg/Image").ok_or_else(|| anyhow::anyhow!("{} has no sensor_msgs/Image", bag.display()))?;
-    let task_msg = rec.messages.iter().find(|m| m.ty == "std_msgs/msg/String").ok_or_else(|| anyhow::anyhow!("{} has no task", bag.display()))?;
-    let img: crate::ros::types::Image = super::decode(&img_msg.data, "image")?;
-    let task: crate::ros::types::StringMsg = super::decode(&task_msg.data, "task")?;
-    let image = crate::ros::image::from_image(&img)?;
-    Ok(Input { image, header: img.header, task: task.data, wrist_px: None, wrist_position: None, received: Instant::now(), sequence: 0 })
-}
 
+/// The request of a recording's first image and task (what `sight bench` and `cargo bench` time).
+pub fn first_request(bag: &Path) -> Result<Input> {
+    let rec = super::read(bag)?;
+    let img_msg = rec.messages.iter().find(|m| m.ty == IMAGE).ok_or_else(|| anyhow::anyhow!("{} has no {IMAGE}", bag.display()))?;
+    let task_msg = rec.messages.iter().find(|m| m.ty == "std_msgs/msg/String").ok_or_else(|| anyhow::anyhow!("{} has no task", bag.display()))?;
+    let (header, image) = image_of(img_msg)?;
+    let task: StringMsg = decode(&task_msg.data, "task")?;
+    Ok(Input { image, header, task: task.data, wrist_px: None, wrist_position: None, received: Instant::now(), sequence: 0 })
+}
 
 /// Replays `bag` through `pipeline`, answering every `every`-th image, into the MCAP bag `out`
 /// (answers on `trajectories_topic` and `markers_topic`, stamped with their image's log time).

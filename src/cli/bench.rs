@@ -3,8 +3,10 @@
 //! multiply-accumulate count and a plain matmul of the same size, retrieval, encoders, peak memory.
 
 use super::node::ParamArgs;
-use crate::ros::pipeline::{Input, Pipeline};
 use crate::diffusion::sampler::{GuidanceTarget, SampleSettings, SamplerKind};
+use crate::guidance::penetration::PenetrationGuidance;
+use crate::model::SightModel;
+use crate::ros::pipeline::{Input, Pipeline};
 use anyhow::{Result, anyhow, bail};
 use candle_core::{DType, Device, Tensor};
 use std::path::PathBuf;
@@ -63,22 +65,37 @@ fn peak_mb() -> Option<f64> {
     line.split_whitespace().nth(1)?.parse::<f64>().ok().map(|kb| kb / 1024.0)
 }
 
-/// FID and IV of one sampler setting, unguided and guided, on `data`'s test split: the
-/// evaluation suite with the pipeline's guidance settings, all sequences in one batch.
-fn quality(a: &BenchArgs, p: &crate::ros::params::Params, data: &std::path::Path, sampler: &str, steps: u32) -> Result<[(f64, f64); 2]> {
+/// What `--quality` evaluates with, read once for every sampler setting.
+struct QualityInputs {
+    model: SightModel,
+    ds: crate::data::format::Dataset,
+    db: crate::retrieval::Database,
+    classifier: crate::eval::classifier::Classifier,
+}
+
+impl QualityInputs {
+    fn load(a: &BenchArgs, p: &crate::ros::params::Params, data: &std::path::Path) -> Result<QualityInputs> {
+        Ok(QualityInputs {
+            model: SightModel::load(std::path::Path::new(&p.checkpoint), &Default::default())?,
+            ds: crate::data::format::Dataset::open(data)?,
+            db: crate::retrieval::Database::open(std::path::Path::new(&p.database))?,
+            classifier: crate::eval::classifier::Classifier::load(&a.classifier)?,
+        })
+    }
+}
+
+/// FID and IV of one sampler setting, unguided and guided, on the test split: the evaluation
+/// suite with the pipeline's guidance settings, all sequences in one batch.
+fn quality(q: &QualityInputs, per_task: usize, p: &crate::ros::params::Params, sampler: &str, steps: u32) -> Result<[(f64, f64); 2]> {
     use crate::eval::guidance::MeshSource;
     use crate::eval::suite::{Method, SuiteConfig, Table};
-    let model = crate::model::SightModel::load(std::path::Path::new(&p.checkpoint), &Default::default())?;
-    let ds = crate::data::format::Dataset::open(data)?;
-    let db = crate::retrieval::Database::open(std::path::Path::new(&p.database))?;
-    let classifier = crate::eval::classifier::Classifier::load(&a.classifier)?;
     let mut settings = super::sample::settings(sampler, steps as usize, 0.0, 0)?;
     settings.target = if p.guidance_target == "mean" { GuidanceTarget::PosteriorMean } else { GuidanceTarget::PredictedX0 };
     let methods = vec![Method::new("unguided", 0, MeshSource::None), Method::new("guided", 0, MeshSource::Retrieved)];
     let tables = [Table { title: "quality".into(), methods }];
     let cfg = SuiteConfig {
         split: crate::data::format::Split::Test,
-        per_task: a.per_task,
+        per_task,
         runs: 1,
         settings,
         sampler: sampler.into(),
@@ -88,9 +105,71 @@ fn quality(a: &BenchArgs, p: &crate::ros::params::Params, data: &std::path::Path
         batch: usize::MAX,
         example_tasks: Vec::new(),
     };
-    let rep = crate::eval::suite::run(&[&model], &ds, Some(&db), &classifier, &tables, &cfg)?;
+    let rep = crate::eval::suite::run(&[&q.model], &q.ds, Some(&q.db), &q.classifier, &tables, &cfg)?;
     let rows = &rep.tables[0].1;
     Ok([(rows[0].runs[0].fid, rows[0].runs[0].iv_cm3), (rows[1].runs[0].fid, rows[1].runs[0].iv_cm3)])
+}
+
+/// One denoiser step's inputs (a classifier-free-guidance pair at t = 500 for `task`, blank
+/// crop) and a plain matmul with the step's multiply-accumulates, the matmul-bound reference:
+/// what `sight bench` and `cargo bench` time.
+pub struct StepCase {
+    x: Tensor,
+    t: Tensor,
+    enc: (Tensor, Tensor, Tensor),
+    frame_mask: Tensor,
+    /// Multiply-accumulates of the step (both halves of the pair).
+    pub macs: u64,
+    /// The matmul's `(rows, C)` operand; the other is `(C, C)`.
+    pub matmul_a: Tensor,
+    matmul_b: Tensor,
+}
+
+impl StepCase {
+    /// The case for `m` at its configured number of frames.
+    pub fn new(m: &SightModel, task: &str) -> Result<StepCase> {
+        let (f, feats, s) = (m.cfg.frames, m.cfg.features(), m.cfg.crop.size as usize);
+        let crop = Tensor::zeros((1, 3, s, s), DType::F32, &Device::Cpu)?;
+        let enc = m.denoiser.encode_conditions(&m.conditions(&[task], &crop)?)?;
+        let macs = 2 * m.denoiser.macs(feats, f, enc.0.dim(1)?);
+        let pair = |t: &Tensor| Tensor::cat(&[t, t], 0);
+        let c = m.denoiser.config().latent;
+        let rows = ((macs as f64 / (c * c) as f64).ceil() as usize).max(1);
+        Ok(StepCase {
+            x: Tensor::randn(0f32, 1.0, (2, f, feats), &Device::Cpu)?,
+            t: Tensor::full(500f32, 2, &Device::Cpu)?,
+            enc: (pair(&enc.0)?, pair(&enc.1)?, pair(&enc.2)?),
+            frame_mask: Tensor::ones((2, f), DType::F32, &Device::Cpu)?,
+            macs,
+            matmul_a: Tensor::randn(0f32, 1.0, (rows, c), &Device::Cpu)?,
+            matmul_b: Tensor::randn(0f32, 1.0, (c, c), &Device::Cpu)?,
+        })
+    }
+
+    /// One denoiser step.
+    pub fn step(&self, m: &SightModel) -> Result<Tensor> {
+        Ok(m.denoiser.forward_encoded(&self.x, &self.t, &self.enc, &self.frame_mask)?)
+    }
+
+    /// The matmul of the same multiply-accumulates.
+    pub fn matmul(&self) -> Result<Tensor> {
+        Ok(self.matmul_a.matmul(&self.matmul_b)?)
+    }
+}
+
+/// Penetration guidance timed inside one guided DDIM-20 request for `task` on `image` (crop at
+/// `centre`, mesh retrieved from `db`): the hook, each call's (step, ms, returned a gradient),
+/// and the predictions of the calls that returned one.
+pub fn timed_guidance(pipeline: &Pipeline, db: &crate::retrieval::Database, image: &image::RgbImage, centre: (f64, f64), task: &str) -> Result<(PenetrationGuidance, Vec<(usize, f64, bool)>, Vec<Tensor>)> {
+    let m = &pipeline.model;
+    let hit = db.query_image(m, image, centre, task)?;
+    let hook = pipeline.guidance_for(&hit.entry.instance)?.ok_or_else(|| anyhow!("instance {} has no signed-distance grids", hit.entry.instance))?;
+    let timed = crate::guidance::Timed::new(&hook);
+    let mut req = crate::model::infer::Request::new(m, image, Some(centre), task);
+    req.settings = SampleSettings { kind: SamplerKind::Ddim { steps: 20, eta: 0.0 }, seed: 0, target: GuidanceTarget::PredictedX0 };
+    m.generate(&req, Some(&timed), &mut |_, _| {})?;
+    let (calls, inputs) = (timed.calls.into_inner(), timed.inputs.into_inner());
+    Ok((hook, calls, inputs))
 }
 
 /// Sets the pipeline's model to sample `frames` frames.
@@ -136,49 +215,31 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     let mut pipeline = Pipeline::load(&r.params)?;
     set_frames(&mut pipeline, a.frames)?;
     let m = &pipeline.model;
-    let (f, feats) = (m.cfg.frames, m.cfg.features());
     let crop = Tensor::zeros((1, 3, m.cfg.crop.size as usize, m.cfg.crop.size as usize), DType::F32, &Device::Cpu)?;
-    let cond = m.conditions(&[task.as_str()], &crop)?;
-    let enc = m.denoiser.encode_conditions(&cond)?;
-    let n_cond = enc.0.dim(1)?;
-    let x = Tensor::randn(0f32, 1.0, (2, f, feats), &Device::Cpu)?;
-    let enc2 = (Tensor::cat(&[&enc.0, &enc.0], 0)?, Tensor::cat(&[&enc.1, &enc.1], 0)?, Tensor::cat(&[&enc.2, &enc.2], 0)?);
-    let tt = Tensor::full(500f32, 2, &Device::Cpu)?;
-    let fm = Tensor::ones((2, f), DType::F32, &Device::Cpu)?;
-    let mut step = time_ms(50, || Ok(m.denoiser.forward_encoded(&x, &tt, &enc2, &fm).map(|_| ())?))?;
+    let case = StepCase::new(m, &task)?;
+    let mut step = time_ms(50, || case.step(m).map(|_| ()))?;
     let step_ms = percentile(&mut step, 0.5);
-    let macs = 2 * m.denoiser.macs(feats, f, n_cond);
-    // A plain matmul with the same multiply-accumulates, as the matmul-bound reference.
-    let c = m.denoiser.config().latent;
-    let rows_m = ((macs as f64 / (c * c) as f64).ceil() as usize).max(1);
-    let a_m = Tensor::randn(0f32, 1.0, (rows_m, c), &Device::Cpu)?;
-    let b_m = Tensor::randn(0f32, 1.0, (c, c), &Device::Cpu)?;
-    let mut mm = time_ms(50, || Ok(a_m.matmul(&b_m).map(|_| ())?))?;
+    let mut mm = time_ms(50, || case.matmul().map(|_| ()))?;
     let mm_ms = percentile(&mut mm, 0.5);
+    let (macs, (rows_m, c)) = (case.macs, case.matmul_a.dims2()?);
     let gflops = |ms: f64| 2.0 * macs as f64 / (ms * 1e-3) / 1e9;
     let mut text = time_ms(50, || Ok(m.text.encode(&[task.as_str()]).map(|_| ())?))?;
     let mut imgenc = time_ms(50, || Ok(m.image.encode(&crop).map(|_| ())?))?;
     let db = crate::retrieval::Database::open(std::path::Path::new(&r.params.database))?;
     let centre = (image.width() as f64 / 2.0, image.height() as f64 / 2.0);
     let mut query = time_ms(50, || db.query_image(m, &image, centre, &task).map(|_| ()))?;
-    // Guidance per step, timed inside one guided DDIM-20 request.
-    let hit = db.query_image(m, &image, centre, &task)?;
-    let hook = pipeline.guidance_for(&hit.entry.instance)?.ok_or_else(|| anyhow!("instance {} has no signed-distance grids", hit.entry.instance))?;
-    let timed = crate::guidance::Timed::new(&hook);
-    let mut req = crate::model::infer::Request::new(m, &image, Some(centre), &task);
-    req.settings = SampleSettings { kind: SamplerKind::Ddim { steps: 20, eta: 0.0 }, seed: 0, target: GuidanceTarget::PredictedX0 };
-    m.generate(&req, Some(&timed), &mut |_, _| {})?;
-    let calls = timed.calls.borrow();
+    let (hook, calls, _) = timed_guidance(&pipeline, &db, &image, centre, &task)?;
     // Steps before the guidance start return at once; the rest pose the hand and look for contact.
-    let mut ran: Vec<f64> = calls.iter().filter(|c| c.0 as f64 >= hook.start * calls.len() as f64).map(|c| c.1).collect();
+    let mut ran: Vec<f64> = calls.iter().filter(|c| hook.active(c.0, calls.len())).map(|c| c.1).collect();
     let guided = calls.iter().filter(|c| c.2).count();
     // Read before --quality, whose batched evaluation would set the high-water mark instead.
     let peak = peak_mb();
     if let Some(data) = &a.quality {
+        let q = QualityInputs::load(a, &r.params, data)?;
         let pb = crate::util::progress(settings.len() as u64, "quality");
         for (i, (label, sampler, steps)) in settings.iter().enumerate() {
             crate::util::say(&pb, &format!("bench: {label}, quality on {}", data.display()));
-            for (row, (fid, iv)) in rows[2 * i..2 * i + 2].iter_mut().zip(quality(a, &r.params, data, sampler, *steps)?) {
+            for (row, (fid, iv)) in rows[2 * i..2 * i + 2].iter_mut().zip(quality(&q, a.per_task, &r.params, sampler, *steps)?) {
                 row.push_str(&format!(" {fid:.2} | {iv:.2} |"));
             }
             pb.inc(1);

@@ -1,6 +1,6 @@
 //! The `sight` command line: one subcommand per job, each in its own file.
 
-mod bench;
+pub mod bench;
 mod data;
 mod db;
 mod demo;

@@ -89,8 +89,8 @@ pub struct DenoiserConfig {
     pub max_frames: usize,
     /// Probability of dropping each condition during training (for classifier-free guidance).
     pub cond_drop: f64,
-    /// x0 = sqrt(ab) x_t + sqrt(1 - ab) output instead of the output alone
-    /// ([`crate::diffusion::Schedule::x0_from_skip`]); false in the paper.
+    /// x0 = c_skip x_t + c_out output, with EDM's coefficients for each value's spread, instead of
+    /// the output alone ([`crate::diffusion::Schedule::x0_from_skip`]); false in the paper.
     #[serde(default)]
     pub skip: bool,
 }

@@ -252,9 +252,16 @@ impl PenetrationGuidance {
     }
 }
 
+impl PenetrationGuidance {
+    /// Whether step `step` of `total` is past the guidance start (earlier steps are not guided).
+    pub fn active(&self, step: usize, total: usize) -> bool {
+        step as f64 >= self.start * total as f64
+    }
+}
+
 impl Guidance for PenetrationGuidance {
     fn gradient(&self, x0_hat: &Tensor, step: usize, total: usize, _t: usize) -> Result<Option<Tensor>> {
-        if (step as f64) < self.start * total as f64 || self.parts().is_empty() {
+        if !self.active(step, total) || self.parts().is_empty() {
             return Ok(None);
         }
         Ok(self.loss_gradient(x0_hat)?.map(|g| g * self.scale).transpose()?)
