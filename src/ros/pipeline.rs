@@ -178,19 +178,26 @@ impl Pipeline {
     /// The penetration guidance of the database's `instance` with this pipeline's parameters
     /// (None without a database or when the instance has no grids).
     pub fn guidance_for(&self, instance: &str) -> Result<Option<PenetrationGuidance>> {
-        let (Some(db), p) = (&self.db, &self.params) else { return Ok(None) };
-        let grids = db.grids(instance)?;
+        let Some(db) = &self.db else { return Ok(None) };
+        let meshes = if self.params.guidance_exact { db.meshes(instance)? } else { Vec::new() };
+        Ok(self.guidance_from(db.grids(instance)?, &meshes))
+    }
+
+    /// The penetration guidance of an instance's `grids` (and part `meshes`, used for exact
+    /// queries when `guidance_exact` is set); None without grids.
+    fn guidance_from(&self, grids: Vec<SdfGrid>, meshes: &[Mesh]) -> Option<PenetrationGuidance> {
         if grids.is_empty() {
-            return Ok(None);
+            return None;
         }
+        let p = &self.params;
         let exact = match p.guidance_exact {
-            true => db.meshes(instance)?.iter().map(ExactPart::new).collect::<std::result::Result<Vec<_>, String>>().unwrap_or_else(|e| {
+            true => meshes.iter().map(ExactPart::new).collect::<std::result::Result<Vec<_>, String>>().unwrap_or_else(|e| {
                 tracing::warn!("exact guidance unavailable ({e}); using the grids");
                 Vec::new()
             }),
             false => Vec::new(),
         };
-        Ok(Some(PenetrationGuidance::for_model(&self.model, self.hand32.clone(), grids, exact, p.guidance_scale, p.guidance_start)))
+        Some(PenetrationGuidance::for_model(&self.model, self.hand32.clone(), grids, exact, p.guidance_scale, p.guidance_start))
     }
 
     /// Answers one request; `dropped` is the node's count of superseded images so far.
@@ -213,10 +220,8 @@ impl Pipeline {
             (Some(db), Some(hit)) => (db.grids(&hit.entry.instance)?, db.meshes(&hit.entry.instance)?),
             _ => (Vec::new(), Vec::new()),
         };
-        let guidance = match (&hit, p.guidance) {
-            (Some(hit), true) => self.guidance_for(&hit.entry.instance)?,
-            _ => None,
-        };
+        // The grids and meshes just read serve the guidance too, rather than being read again.
+        let guidance = if p.guidance { self.guidance_from(grids.clone(), &mesh) } else { None };
         let mut req = Request::new(&self.model, &input.image, Some(wrist), task);
         req.samples = p.samples as usize;
         let kind = if p.sampler == "ddpm" { SamplerKind::Ddpm } else { SamplerKind::Ddim { steps: p.steps as usize, eta: p.eta } };
