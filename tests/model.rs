@@ -200,7 +200,7 @@ fn checkpoints_roundtrip_and_refuse_corruption_and_other_encoders() {
 fn a_fresh_denoiser_predicts_zero_and_has_the_documented_shapes() {
     use sight::denoiser::{Arch, Conditions, Denoiser, DenoiserConfig};
     let dev = Device::Cpu;
-    let cfg = DenoiserConfig { latent: 32, layers: 2, heads: 4, ff: 64, time_embed: 64, text_latent: 16, text_layers: 1, max_frames: 20, cond_drop: 0.1, skip: false };
+    let cfg = DenoiserConfig { latent: 32, layers: 2, heads: 4, ff: 64, time_embed: 64, text_latent: 16, text_layers: 1, max_frames: 20, cond_drop: 0.1, ..DenoiserConfig::small() };
     for arch in [Arch::Sight, Arch::Mdm, Arch::MotionDiffuse, Arch::ReMoDiffuse] {
         let vm = VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);

@@ -99,6 +99,44 @@ impl EfficientAttention {
     }
 }
 
+/// A depthwise convolution over frames (zero-padded, `kernel` taps per channel), then a
+/// stylization block, added residually. Not in ReMoDiffuse: its efficient attention mixes frames
+/// only through one global summary per head, so a frame cannot see its neighbours, and a smooth
+/// wrist path cannot be read off a noisy input by averaging over nearby frames.
+pub struct TemporalConv {
+    weight: Tensor,
+    bias: Tensor,
+    kernel: usize,
+    style: Stylization,
+}
+
+impl TemporalConv {
+    /// A block of width `latent` with an odd `kernel`.
+    pub fn new(latent: usize, kernel: usize, time_dim: usize, vb: VarBuilder) -> Result<Self> {
+        if kernel % 2 == 0 {
+            candle_core::bail!("the temporal kernel must be odd, got {kernel}");
+        }
+        let bound = 1.0 / (kernel as f64).sqrt();
+        let weight = vb.get_with_hints((kernel, latent), "weight", candle_nn::Init::Uniform { lo: -bound, up: bound })?;
+        let bias = vb.get_with_hints(latent, "bias", candle_nn::Init::Const(0.0))?;
+        Ok(TemporalConv { weight, bias, kernel, style: Stylization::new(latent, time_dim, vb.pp("proj_out"))? })
+    }
+
+    /// `x` `(B, T, C)` with frame mask `x_mask` `(B, T)` (absent frames contribute nothing).
+    pub fn forward(&self, x: &Tensor, x_mask: &Tensor, emb: &Tensor) -> Result<Tensor> {
+        let (b, t, c) = x.dims3()?;
+        let pad = self.kernel / 2;
+        let xm = x.broadcast_mul(&x_mask.unsqueeze(D::Minus1)?)?;
+        let zeros = Tensor::zeros((b, pad, c), x.dtype(), x.device())?;
+        let padded = Tensor::cat(&[&zeros, &xm, &zeros], 1)?;
+        let mut y = self.bias.reshape((1, 1, c))?.broadcast_as((b, t, c))?.contiguous()?;
+        for k in 0..self.kernel {
+            y = (y + padded.narrow(1, k, t)?.broadcast_mul(&self.weight.narrow(0, k, 1)?.unsqueeze(0)?)?)?;
+        }
+        x + self.style.forward(&y, emb)?
+    }
+}
+
 /// Linear -> GELU -> zero-initialised Linear, then a stylization block, added residually.
 pub struct Ffn {
     l1: Linear,
@@ -157,5 +195,45 @@ impl EncoderLayer {
         let x = (x + self.out.forward(&y)?)?;
         let y = self.ff2.forward(&super::gelu::gelu_tanh(&self.ff1.forward(&self.norm2.forward(&x)?)?)?)?;
         x + y
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    /// Max absolute difference per frame between two `(1, T, C)` tensors.
+    fn frame_diff(a: &Tensor, b: &Tensor) -> Vec<f32> {
+        (a - b).unwrap().abs().unwrap().max(D::Minus1).unwrap().squeeze(0).unwrap().to_vec1().unwrap()
+    }
+
+    #[test]
+    fn the_temporal_convolution_sees_only_its_neighbours_and_unmasked_frames() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let conv = TemporalConv::new(8, 5, 4, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+        let (x, emb) = (Tensor::randn(0f32, 1.0, (1, 20, 8), &dev).unwrap(), Tensor::randn(0f32, 1.0, (1, 4), &dev).unwrap());
+        let mask = Tensor::ones((1, 20), DType::F32, &dev).unwrap();
+        // Fresh, the branch is zero (its output layer is zero-initialised): the block is the identity.
+        assert!(frame_diff(&conv.forward(&x, &mask, &emb).unwrap(), &x).iter().all(|d| *d == 0.0));
+        for var in vm.all_vars() {
+            var.set(&Tensor::randn(0f32, 0.5, var.shape(), &dev).unwrap()).unwrap();
+        }
+        let base = conv.forward(&x, &mask, &emb).unwrap();
+        let bump = Tensor::zeros((1, 20, 8), DType::F32, &dev).unwrap().slice_assign(&[0..1, 10..11, 0..8], &Tensor::ones((1, 1, 8), DType::F32, &dev).unwrap()).unwrap();
+        let moved = frame_diff(&conv.forward(&(&x + &bump).unwrap(), &mask, &emb).unwrap(), &base);
+        for (f, d) in moved.iter().enumerate() {
+            assert_eq!(*d > 0.0, (8..=12).contains(&f), "frame {f} moved by {d}");
+        }
+        // A masked frame reaches no other frame.
+        let masked = mask.slice_assign(&[0..1, 10..11], &Tensor::zeros((1, 1), DType::F32, &dev).unwrap()).unwrap();
+        let base = conv.forward(&x, &masked, &emb).unwrap();
+        let moved = frame_diff(&conv.forward(&(&x + &bump).unwrap(), &masked, &emb).unwrap(), &base);
+        for (f, d) in moved.iter().enumerate() {
+            assert_eq!(*d > 0.0, f == 10, "frame {f} moved by {d}");
+        }
+        assert!(TemporalConv::new(8, 4, 4, VarBuilder::from_varmap(&vm, DType::F32, &dev)).is_err(), "an even kernel has no centre");
     }
 }

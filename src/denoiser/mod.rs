@@ -17,7 +17,7 @@ pub mod layers;
 
 use candle_core::{D, DType, Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder, linear};
-use layers::{EfficientAttention, EncoderLayer, Ffn, zero_linear};
+use layers::{EfficientAttention, EncoderLayer, Ffn, TemporalConv, zero_linear};
 use serde::{Deserialize, Serialize};
 
 /// The network family of a model.
@@ -60,7 +60,7 @@ pub const RETRIEVED_TOKENS: usize = 12;
 /// The layers between the motion embedding and the output layer.
 enum Body {
     /// Efficient attention over [condition; motion] + FFN per layer (SIGHT, ReMoDiffuse).
-    Decoder { attn: Vec<EfficientAttention>, ffn: Vec<Ffn> },
+    Decoder { attn: Vec<EfficientAttention>, conv: Vec<TemporalConv>, ffn: Vec<Ffn> },
     /// MDM: the embedding becomes one token in front of the motion; softmax encoder layers.
     Encoder { token: Linear, layers: Vec<EncoderLayer> },
     /// MotionDiffuse: self-attention over the motion, cross-attention to the condition, FFN.
@@ -93,18 +93,37 @@ pub struct DenoiserConfig {
     /// the output alone ([`crate::diffusion::Schedule::x0_from_skip`]); false in the paper.
     #[serde(default)]
     pub skip: bool,
+    /// Which values get the skip: all, or only the trajectory (each wrist and object part; the
+    /// fingers keep the plain x0 output).
+    #[serde(default)]
+    pub skip_values: SkipValues,
+    /// Taps of a depthwise convolution over frames added to each decoder layer (0: none, the
+    /// paper; [`layers::TemporalConv`]).
+    #[serde(default)]
+    pub temporal_kernel: usize,
+}
+
+/// The values [`DenoiserConfig::skip`] applies to.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SkipValues {
+    /// Every value.
+    #[default]
+    All,
+    /// Each hand's wrist slot and every object-part slot.
+    Trajectory,
 }
 
 impl DenoiserConfig {
     /// The paper's sizes (ReMoDiffuse's public config): latent 512, 4 layers, 8 heads, ff 1024,
     /// timestep embedding 2048, text latent 256.
     pub fn paper() -> Self {
-        DenoiserConfig { latent: 512, layers: 4, heads: 8, ff: 1024, time_embed: 2048, text_latent: 256, text_layers: 2, max_frames: 196, cond_drop: 0.1, skip: false }
+        DenoiserConfig { latent: 512, layers: 4, heads: 8, ff: 1024, time_embed: 2048, text_latent: 256, text_layers: 2, max_frames: 196, cond_drop: 0.1, skip: false, skip_values: SkipValues::All, temporal_kernel: 0 }
     }
 
     /// A small configuration that trains on 2 CPU cores in minutes.
     pub fn small() -> Self {
-        DenoiserConfig { latent: 128, layers: 4, heads: 4, ff: 256, time_embed: 256, text_latent: 64, text_layers: 2, max_frames: 196, cond_drop: 0.1, skip: false }
+        DenoiserConfig { latent: 128, layers: 4, heads: 4, ff: 256, time_embed: 256, text_latent: 64, text_layers: 2, max_frames: 196, cond_drop: 0.1, skip: false, skip_values: SkipValues::All, temporal_kernel: 0 }
     }
 }
 
@@ -168,7 +187,11 @@ impl Denoiser {
         let body = match arch {
             Arch::Sight | Arch::ReMoDiffuse => {
                 let (attn, ffn) = decoder("sa")?;
-                Body::Decoder { attn, ffn }
+                let conv = match cfg.temporal_kernel {
+                    0 => Vec::new(),
+                    k => (0..cfg.layers).map(|i| TemporalConv::new(c, k, e, vb.pp(format!("decoder.{i}.conv")))).collect::<Result<_>>()?,
+                };
+                Body::Decoder { attn, conv, ffn }
             }
             Arch::Mdm => Body::Encoder {
                 token: linear(e, c, vb.pp("cond_token"))?,
@@ -249,9 +272,12 @@ impl Denoiser {
         let emb = (te + &cond.2)?;
         let mut h = self.joint_embed.forward(x)?.broadcast_add(&self.pos.narrow(0, 0, f)?.unsqueeze(0)?)?;
         match &self.body {
-            Body::Decoder { attn, ffn } => {
-                for (a, ff) in attn.iter().zip(ffn) {
+            Body::Decoder { attn, conv, ffn } => {
+                for (i, (a, ff)) in attn.iter().zip(ffn).enumerate() {
                     h = a.forward(&h, frame_mask, &cond.0, &cond.1, &emb)?;
+                    if let Some(cv) = conv.get(i) {
+                        h = cv.forward(&h, frame_mask, &emb)?;
+                    }
                     h = ff.forward(&h, &emb)?;
                 }
             }

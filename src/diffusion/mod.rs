@@ -95,13 +95,19 @@ impl Schedule {
     /// `c_out = s sqrt(1 - ab) / sqrt(s^2 ab + 1 - ab)`. `c_skip x_t` is the best linear guess of
     /// x0 from x_t for data of that spread, so near t = 0 the network need not copy its input
     /// through its latent, and values that barely vary get no noise leaked into them. With `s` = 1
-    /// (or empty) this is the v-parameterisation of Salimans & Ho, 2022.
-    pub fn x0_from_skip(&self, x: &Tensor, t: &[usize], spread: &[f32], out: &Tensor) -> Result<Tensor> {
+    /// (or empty) this is the v-parameterisation of Salimans & Ho, 2022. Where `only` (if not
+    /// empty) is false, x0 is the output alone.
+    pub fn x0_from_skip(&self, x: &Tensor, t: &[usize], spread: &[f32], only: &[bool], out: &Tensor) -> Result<Tensor> {
         let (b, _, feats) = x.dims3()?;
         let (mut skip, mut scale) = (Vec::with_capacity(b * feats), Vec::with_capacity(b * feats));
         for &ti in t {
             let ab = self.alphas_cumprod[ti];
             for i in 0..feats {
+                if !only.get(i).copied().unwrap_or(true) {
+                    skip.push(0.0);
+                    scale.push(1.0);
+                    continue;
+                }
                 let s2 = spread.get(i).map_or(1.0, |&s| (s as f64) * (s as f64));
                 let d = s2 * ab + 1.0 - ab;
                 skip.push((s2 * ab.sqrt() / d) as f32);
@@ -216,11 +222,11 @@ mod tests {
         // The output that gives x0 back exactly is -v = sqrt(1 - ab) x0 - sqrt(ab) noise.
         let coef = |f: fn(f64) -> f64| Tensor::from_vec(ts.iter().map(|&t| f(s.alphas_cumprod[t]) as f32).collect::<Vec<_>>(), (2, 1, 1), &Device::Cpu).unwrap();
         let minus_v = (x0.broadcast_mul(&coef(|ab| (1.0 - ab).sqrt())).unwrap() - noise.broadcast_mul(&coef(f64::sqrt)).unwrap()).unwrap();
-        let back = s.x0_from_skip(&xt, &ts, &[], &minus_v).unwrap();
+        let back = s.x0_from_skip(&xt, &ts, &[], &[], &minus_v).unwrap();
         let err = (back - &x0).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(err < 1e-4, "{err}");
         // Near t = 0 a zero output already returns x_t, which is almost x0.
-        let near = s.x0_from_skip(&xt, &ts, &[], &xt.zeros_like().unwrap()).unwrap().narrow(0, 0, 1).unwrap();
+        let near = s.x0_from_skip(&xt, &ts, &[], &[], &xt.zeros_like().unwrap()).unwrap().narrow(0, 0, 1).unwrap();
         let err = (near - x0.narrow(0, 0, 1).unwrap()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(err < 0.1, "{err}");
     }
@@ -231,9 +237,20 @@ mod tests {
         let xt = Tensor::ones((1, 2, 2), DType::F32, &Device::Cpu).unwrap();
         let zero = xt.zeros_like().unwrap();
         // Feature 0 spreads like unit-variance data (v-parameterisation), feature 1 hardly at all.
-        let x0 = s.x0_from_skip(&xt, &[500], &[1.0, 1e-3], &zero).unwrap().to_vec3::<f32>().unwrap();
+        let x0 = s.x0_from_skip(&xt, &[500], &[1.0, 1e-3], &[], &zero).unwrap().to_vec3::<f32>().unwrap();
         let ab = s.alphas_cumprod[500];
         assert!((x0[0][0][0] as f64 - ab.sqrt()).abs() < 1e-5);
         assert!(x0[0][0][1].abs() < 1e-5, "{}", x0[0][0][1]);
+    }
+
+    #[test]
+    fn values_outside_the_skip_are_the_output_alone() {
+        let s = Schedule::new(&DiffusionConfig::default());
+        let xt = Tensor::ones((1, 2, 2), DType::F32, &Device::Cpu).unwrap();
+        let out = Tensor::new(&[[[0.5f32, 0.25], [0.5, 0.25]]], &Device::Cpu).unwrap();
+        let x0 = s.x0_from_skip(&xt, &[500], &[1.0, 1.0], &[true, false], &out).unwrap().to_vec3::<f32>().unwrap();
+        let ab = s.alphas_cumprod[500];
+        assert!((x0[0][0][0] as f64 - (ab.sqrt() + 0.5 * (1.0 - ab).sqrt())).abs() < 1e-5);
+        assert_eq!(x0[0][1][1], 0.25);
     }
 }

@@ -159,10 +159,20 @@ impl SightModel {
         if self.cfg.arch.predicts_noise() {
             return self.schedule.x0_from_eps(x, t, &out);
         }
-        if self.cfg.denoiser.skip {
-            return self.schedule.x0_from_skip(x, &vec![t; x.dim(0)?], &self.stats.spread, &out);
+        self.x0_from_output(x, &vec![t; x.dim(0)?], out)
+    }
+
+    /// x0 from an x0-predicting network's raw output at per-row steps `ts`: the output itself, or
+    /// with the skip connection of [`crate::denoiser::DenoiserConfig::skip`].
+    pub fn x0_from_output(&self, x: &Tensor, ts: &[usize], out: Tensor) -> candle_core::Result<Tensor> {
+        if !self.cfg.denoiser.skip {
+            return Ok(out);
         }
-        Ok(out)
+        let only = match self.cfg.denoiser.skip_values {
+            crate::denoiser::SkipValues::All => Vec::new(),
+            crate::denoiser::SkipValues::Trajectory => self.cfg.layout.trajectory_values(),
+        };
+        self.schedule.x0_from_skip(x, ts, &self.stats.spread, &only, &out)
     }
 
     /// Standardised model output `(K, F, feats)` -> motions (normalised wrist frame).

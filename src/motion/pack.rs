@@ -60,16 +60,20 @@ impl Layout {
         (p < self.object_parts).then(|| self.hands.len() * HAND_JOINTS + p)
     }
 
-    /// Per-value weights `(features,)`: `w` for the trajectory slots (each hand's wrist, every
-    /// object part), 1 for the finger joints.
-    pub fn trajectory_weights(&self, w: f32) -> Vec<f32> {
+    /// Per value `(features,)`: whether it belongs to a trajectory slot (each hand's wrist, every
+    /// object part) rather than a finger joint.
+    pub fn trajectory_values(&self) -> Vec<bool> {
         (0..self.features())
             .map(|i| {
                 let slot = i / SLOT;
-                let finger = slot < self.hands.len() * HAND_JOINTS && slot % HAND_JOINTS != 0;
-                if finger { 1.0 } else { w }
+                slot >= self.hands.len() * HAND_JOINTS || slot % HAND_JOINTS == 0
             })
             .collect()
+    }
+
+    /// Per-value weights `(features,)`: `w` for the trajectory values, 1 for the finger joints.
+    pub fn trajectory_weights(&self, w: f32) -> Vec<f32> {
+        self.trajectory_values().into_iter().map(|t| if t { w } else { 1.0 }).collect()
     }
 }
 

@@ -256,15 +256,13 @@ fn batch_loss(model: &SightModel, feats_src: &FrozenFeatures, ex: &[&Example], t
     }
     let t = Tensor::from_vec(ts.iter().map(|&t| t as f32).collect::<Vec<_>>(), b, &model.device)?;
     let frame_mask = Tensor::ones((b, f), DType::F32, &model.device)?;
-    let mut out = model.denoiser.forward(&xt, &t, &c, &frame_mask)?;
-    if model.cfg.denoiser.skip && !model.cfg.arch.predicts_noise() {
-        out = model.schedule.x0_from_skip(&xt, ts, &model.stats.spread, &out)?;
-    }
+    let out = model.denoiser.forward(&xt, &t, &c, &frame_mask)?;
     if model.cfg.arch.predicts_noise() {
         // MotionDiffuse's objective: the masked MSE of the predicted noise.
         return Ok(crate::diffusion::loss(&out, &noise, &mask, 0.0)?);
     }
-    Ok(crate::diffusion::loss(&out, &x0, &mask, model.cfg.diffusion.lambda_vel)?)
+    let x0_hat = model.x0_from_output(&xt, ts, out)?;
+    Ok(crate::diffusion::loss(&x0_hat, &x0, &mask, model.cfg.diffusion.lambda_vel)?)
 }
 
 /// Fills ReMoDiffuse's retrieval bank with the first `per_task` training motions of each task.
