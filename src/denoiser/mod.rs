@@ -5,7 +5,9 @@
 //! embedding; the image feature as one more condition token, also added to the embedding; motion
 //! frames through a linear layer plus a learned position embedding; then `layers` x (efficient
 //! attention over [condition tokens; motion tokens] + FFN, each with a stylization block); a
-//! zero-initialised output layer. The network predicts x0.
+//! zero-initialised output layer. The network predicts x0. Optionally (not in the paper; the
+//! embedded default uses it), each layer also convolves its motion tokens over frames
+//! ([`layers::TemporalConv`]).
 //!
 //! The baselines of the paper's Table 1 share the condition path and differ in the body
 //! ([`Arch`]): MDM's softmax transformer encoder over [condition token; motion tokens],
