@@ -281,6 +281,14 @@ fn retrieval_database_round_trip_finds_the_instance_and_refuses_corruption() {
         right += (hit["instance"] == s.instance.as_str()) as usize;
     }
     assert_eq!(right, train.len(), "an image that is in the database retrieves its own instance");
+    // `sight sample --db` previews the motion with the retrieved mesh and says which one.
+    let s = train[0];
+    let (u, v) = sight::train::data::crop_centre(s);
+    let png = dir.join("mesh_preview.png");
+    let o = sight(&["sample", "--checkpoint", ck.to_str().unwrap(), "--image", data.join(&s.image).to_str().unwrap(), "--task", &s.task, "--wrist", &format!("{u},{v}"), "--steps", "2", "--out", dir.join("s.json").to_str().unwrap(), "--preview", png.to_str().unwrap(), "--db", db.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stderr).contains(&format!("preview mesh: {}", s.instance)), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(image::open(&png).is_ok());
     assert_eq!(opened.index.entries.len(), ds.sequences(Some(sight::data::format::Split::Train)).count());
     // Corruption is reported with the file's name.
     let broken = dir.join("broken");

@@ -62,6 +62,10 @@ pub struct SampleArgs {
     /// Write a PNG strip of frames of the first sample.
     #[arg(long)]
     pub preview: Option<PathBuf>,
+    /// Mesh retrieval database (`sight db build`): the preview shows the retrieved object's parts
+    /// instead of boxes.
+    #[arg(long)]
+    pub db: Option<PathBuf>,
 }
 
 /// Parses "X,Y".
@@ -127,8 +131,20 @@ pub fn run(a: &SampleArgs) -> Result<()> {
         // The wrist frame has no depth: place the first-frame wrist 0.45 m in front of the camera.
         let mut shown = motions[0].clone();
         shown.translate(&nalgebra::Vector3::new(0.0, 0.0, 0.45));
-        let cube = crate::geometry::tube::slab(nalgebra::Vector3::new(-0.03, 0.0, 0.0), nalgebra::Vector3::new(0.03, 0.0, 0.0), 0.03, 0.03, nalgebra::Vector3::z(), 2);
-        let parts = vec![cube.clone(); shown.object.as_ref().map_or(0, |o| o.parts.len())];
+        let n_parts = shown.object.as_ref().map_or(0, |o| o.parts.len());
+        let parts = match &a.db {
+            Some(db) => {
+                let db = crate::retrieval::Database::open(db)?;
+                let centre = wrist.unwrap_or((img.width() as f64 / 2.0, img.height() as f64 / 2.0));
+                let hit = db.query_image(&model, &img, centre, &a.task)?;
+                eprintln!("preview mesh: {} (image score {:.2})", hit.entry.instance, hit.image_score);
+                db.meshes(&hit.entry.instance)?.into_iter().take(n_parts).collect()
+            }
+            None => {
+                let cube = crate::geometry::tube::slab(nalgebra::Vector3::new(-0.03, 0.0, 0.0), nalgebra::Vector3::new(0.03, 0.0, 0.0), 0.03, 0.03, nalgebra::Vector3::z(), 2);
+                vec![cube; n_parts]
+            }
+        };
         let k = crate::render::Intrinsics::from_fov(img.width(), img.height(), 1.05);
         let strip = crate::render::preview::strip(&shown, &parts, k, 6, &right, &left)?;
         crate::util::write_png(p, &strip)?;
