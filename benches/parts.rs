@@ -30,7 +30,7 @@ fn parts(c: &mut Criterion) {
         pipeline.model.cfg.frames = frames;
         let m = &pipeline.model;
         let case = StepCase::new(m, task).unwrap();
-        c.bench_function(&format!("denoiser step, CFG pair, F = {frames}"), |b| b.iter(|| black_box(case.step(m).unwrap())));
+        c.bench_function(&format!("denoiser step, {} row(s), F = {frames}", case.rows), |b| b.iter(|| black_box(case.step(m).unwrap())));
         c.bench_function(&format!("matmul with the step's {:.0} MFLOP, F = {frames}", 2.0 * case.macs as f64 / 1e6), |b| b.iter(|| black_box(case.matmul().unwrap())));
         // Guidance: record the predictions of a real guided request, then replay its last one.
         let (hook, _, inputs) = timed_guidance(&pipeline, &db, image, centre, task).unwrap();

@@ -110,16 +110,19 @@ fn quality(q: &QualityInputs, per_task: usize, p: &crate::ros::params::Params, s
     Ok([(rows[0].runs[0].fid, rows[0].runs[0].iv_cm3), (rows[1].runs[0].fid, rows[1].runs[0].iv_cm3)])
 }
 
-/// One denoiser step's inputs (a classifier-free-guidance pair at t = 500 for `task`, blank
-/// crop) and a plain matmul with the step's multiply-accumulates, the matmul-bound reference:
-/// what `sight bench` and `cargo bench` time.
+/// One denoiser step's inputs as a request runs it (at t = 500 for `task`, blank crop; the
+/// conditional and unconditional pair when the model's CFG scale is not 1, else the conditional
+/// row alone) and a plain matmul with the step's multiply-accumulates, the matmul-bound
+/// reference: what `sight bench` and `cargo bench` time.
 pub struct StepCase {
     x: Tensor,
     t: Tensor,
     enc: (Tensor, Tensor, Tensor),
     frame_mask: Tensor,
-    /// Multiply-accumulates of the step (both halves of the pair).
+    /// Multiply-accumulates of the step (all its rows).
     pub macs: u64,
+    /// Rows per step: 2 for a classifier-free-guidance pair, else 1.
+    pub rows: usize,
     /// The matmul's `(rows, C)` operand; the other is `(C, C)`.
     pub matmul_a: Tensor,
     matmul_b: Tensor,
@@ -131,16 +134,18 @@ impl StepCase {
         let (f, feats, s) = (m.cfg.frames, m.cfg.features(), m.cfg.crop.size as usize);
         let crop = Tensor::zeros((1, 3, s, s), DType::F32, &Device::Cpu)?;
         let enc = m.denoiser.encode_conditions(&m.conditions(&[task], &crop)?)?;
-        let macs = 2 * m.denoiser.macs(feats, f, enc.0.dim(1)?);
-        let pair = |t: &Tensor| Tensor::cat(&[t, t], 0);
+        let n = if (m.cfg.cfg_scale - 1.0).abs() > 1e-9 { 2 } else { 1 };
+        let macs = n as u64 * m.denoiser.macs(feats, f, enc.0.dim(1)?);
+        let rep = |t: &Tensor| Tensor::cat(&vec![t; n], 0);
         let c = m.denoiser.config().latent;
         let rows = ((macs as f64 / (c * c) as f64).ceil() as usize).max(1);
         Ok(StepCase {
-            x: Tensor::randn(0f32, 1.0, (2, f, feats), &Device::Cpu)?,
-            t: Tensor::full(500f32, 2, &Device::Cpu)?,
-            enc: (pair(&enc.0)?, pair(&enc.1)?, pair(&enc.2)?),
-            frame_mask: Tensor::ones((2, f), DType::F32, &Device::Cpu)?,
+            x: Tensor::randn(0f32, 1.0, (n, f, feats), &Device::Cpu)?,
+            t: Tensor::full(500f32, n, &Device::Cpu)?,
+            enc: (rep(&enc.0)?, rep(&enc.1)?, rep(&enc.2)?),
+            frame_mask: Tensor::ones((n, f), DType::F32, &Device::Cpu)?,
             macs,
+            rows: n,
             matmul_a: Tensor::randn(0f32, 1.0, (rows, c), &Device::Cpu)?,
             matmul_b: Tensor::randn(0f32, 1.0, (c, c), &Device::Cpu)?,
         })
@@ -214,6 +219,9 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     pb.finish_and_clear();
     let mut pipeline = Pipeline::load(&r.params)?;
     set_frames(&mut pipeline, a.frames)?;
+    if r.params.cfg_scale > 0.0 {
+        pipeline.model.cfg.cfg_scale = r.params.cfg_scale; // as the requests above ran
+    }
     let m = &pipeline.model;
     let crop = Tensor::zeros((1, 3, m.cfg.crop.size as usize, m.cfg.crop.size as usize), DType::F32, &Device::Cpu)?;
     let case = StepCase::new(m, &task)?;
@@ -246,7 +254,9 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         }
         pb.finish_and_clear();
     }
-    println!("Machine: {} cores; F = {frames} frames, K = 1 sample, CFG pair batched; task '{}'\n", std::thread::available_parallelism().map_or(0, |n| n.get()), task);
+    let cfg = pipeline.model.cfg.cfg_scale;
+    let rows_per_step = if case.rows == 2 { format!("CFG {cfg}: the pair batched") } else { format!("CFG {cfg}: conditional row only") };
+    println!("Machine: {} cores; F = {frames} frames, K = 1 sample, {rows_per_step}; task '{}'\n", std::thread::available_parallelism().map_or(0, |n| n.get()), task);
     if a.quality.is_some() {
         println!("| sampler | guidance | p50 (ms) | p95 (ms) | FID | IV (cm^3) |\n|---|---|---|---|---|---|");
     } else {
@@ -254,7 +264,7 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     }
     rows.iter().for_each(|r| println!("{r}"));
     println!("\n| part | median |\n|---|---|");
-    println!("| denoiser step (CFG pair) | {step_ms:.2} ms, {:.1} GFLOP/s for {:.1} MFLOP |", gflops(step_ms), 2.0 * macs as f64 / 1e6);
+    println!("| denoiser step ({} row{}) | {step_ms:.2} ms, {:.1} GFLOP/s for {:.1} MFLOP |", case.rows, if case.rows == 1 { "" } else { "s" }, gflops(step_ms), 2.0 * macs as f64 / 1e6);
     println!("| plain matmul, same FLOPs ({rows_m}x{c} by {c}x{c}) | {mm_ms:.2} ms, {:.1} GFLOP/s (step / matmul = {:.1}x) |", gflops(mm_ms), step_ms / mm_ms);
     if !ran.is_empty() {
         println!("| penetration guidance per step (DDIM-20, {} of {} steps ran, {guided} returned a gradient) | {:.2} ms |", ran.len(), calls.len(), percentile(&mut ran, 0.5));
