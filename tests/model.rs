@@ -306,3 +306,32 @@ fn retrieval_database_round_trip_finds_the_instance_and_refuses_corruption() {
     let e = format!("{:#}", sight::retrieval::Database::open(&broken).err().unwrap());
     assert!(e.contains("db.json"), "{e}");
 }
+
+#[test]
+fn the_default_model_does_what_the_task_says_for_objects_it_never_saw() {
+    // A fresh synthetic world (another seed: other instances, images and motions than the ones
+    // the default was trained on), 48 frames at 7.5 fps as the default's data.
+    let data = scratch("default-tasks").join("data");
+    let out = sight(&["synth", "--out", data.to_str().unwrap(), "--sequences", "160", "--seed", "5", "--instances", "4", "--frames", "48", "--fps", "7.5"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let model = SightModel::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default"), &PretrainedPaths::default()).unwrap();
+    let ds = sight::data::format::Dataset::open(&data).unwrap();
+    use sight::diffusion::sampler::{GuidanceTarget, SampleSettings, SamplerKind};
+    let settings = SampleSettings { kind: SamplerKind::Ddim { steps: 10, eta: 0.0 }, seed: 0, target: GuidanceTarget::PosteriorMean };
+    let rows = sight::eval::tasks::evaluate(&model, &ds, sight::data::format::Split::Test, 4, &settings, None).unwrap();
+    let report: Vec<String> = rows.iter().map(|(t, r)| format!("{t}: {:?} vs {:?}", r.generated, r.truth)).collect();
+    let report = report.join("\n");
+    let mut checked = 0;
+    for (task, r) in &rows {
+        // The quantity the task is about reaches at least 60% of the ground truth's.
+        let (got, want) = match task.split(' ').next().unwrap() {
+            "pour" | "slice" => (r.generated.tilt_deg, r.truth.tilt_deg),
+            "open" | "close" => (r.generated.hinge_deg, r.truth.hinge_deg),
+            _ => continue,
+        };
+        assert!(want > 30.0, "{task}: the ground truth moves ({want:.0} deg)\n{report}");
+        assert!(got > 0.6 * want, "{task}: {got:.0} of {want:.0} deg\n{report}");
+        checked += 1;
+    }
+    assert!(checked >= 5, "pour, slice and open/close tasks in the test split\n{report}");
+}
