@@ -129,10 +129,10 @@ impl TemporalConv {
         let xm = x.broadcast_mul(&x_mask.unsqueeze(D::Minus1)?)?;
         let zeros = Tensor::zeros((b, pad, c), x.dtype(), x.device())?;
         let padded = Tensor::cat(&[&zeros, &xm, &zeros], 1)?;
-        let mut y = self.bias.reshape((1, 1, c))?.broadcast_as((b, t, c))?.contiguous()?;
-        for k in 0..self.kernel {
-            y = (y + padded.narrow(1, k, t)?.broadcast_mul(&self.weight.narrow(0, k, 1)?.unsqueeze(0)?)?)?;
-        }
+        // The taps side by side, (B, T, K, C), then one multiply and one sum: a few large
+        // operations instead of two small ones per tap, since per-operation cost dominates here.
+        let taps: Vec<Tensor> = (0..self.kernel).map(|k| padded.narrow(1, k, t)).collect::<Result<_>>()?;
+        let y = Tensor::stack(&taps, 2)?.broadcast_mul(&self.weight.reshape((1, 1, self.kernel, c))?)?.sum(2)?.broadcast_add(&self.bias.reshape((1, 1, c))?)?;
         x + self.style.forward(&y, emb)?
     }
 }
