@@ -23,13 +23,13 @@ fn parts(c: &mut Criterion) {
     };
     let input = sight::bag::replay::first_request(&root.join("bags/demo")).expect("demo recording");
     let (image, task) = (&input.image, input.task.as_str());
-    let centre = (image.width() as f64 / 2.0, image.height() as f64 / 2.0);
+    let centre = sight::vision::image_centre(image);
     let db = sight::retrieval::Database::open(Path::new(&params.database)).expect("database");
     for frames in [48, 196] {
         let mut pipeline = Pipeline::load(&params).expect("default model");
         pipeline.model.cfg.frames = frames;
         let m = &pipeline.model;
-        let case = StepCase::new(m, task).unwrap();
+        let case = StepCase::new(m, task, pipeline.cfg_scale()).unwrap();
         c.bench_function(&format!("denoiser step, {} row(s), F = {frames}", case.rows), |b| b.iter(|| black_box(case.step(m).unwrap())));
         c.bench_function(&format!("matmul with the step's {:.0} MFLOP, F = {frames}", 2.0 * case.macs as f64 / 1e6), |b| b.iter(|| black_box(case.matmul().unwrap())));
         // Guidance: record the predictions of a real guided request, then replay its last one.

@@ -111,8 +111,8 @@ fn quality(q: &QualityInputs, per_task: usize, p: &crate::ros::params::Params, s
 }
 
 /// One denoiser step's inputs as a request runs it (at t = 500 for `task`, blank crop; the
-/// conditional and unconditional pair when the model's CFG scale is not 1, else the conditional
-/// row alone) and a plain matmul with the step's multiply-accumulates, the matmul-bound
+/// conditional and unconditional pair when the CFG scale is not 1, else the conditional row
+/// alone) and a plain matmul with the step's multiply-accumulates, the matmul-bound
 /// reference: what `sight bench` and `cargo bench` time.
 pub struct StepCase {
     x: Tensor,
@@ -129,12 +129,12 @@ pub struct StepCase {
 }
 
 impl StepCase {
-    /// The case for `m` at its configured number of frames.
-    pub fn new(m: &SightModel, task: &str) -> Result<StepCase> {
+    /// The case for `m` at its configured number of frames and CFG scale `cfg_scale`.
+    pub fn new(m: &SightModel, task: &str, cfg_scale: f64) -> Result<StepCase> {
         let (f, feats, s) = (m.cfg.frames, m.cfg.features(), m.cfg.crop.size as usize);
         let crop = Tensor::zeros((1, 3, s, s), DType::F32, &Device::Cpu)?;
         let enc = m.denoiser.encode_conditions(&m.conditions(&[task], &crop)?)?;
-        let n = if (m.cfg.cfg_scale - 1.0).abs() > 1e-9 { 2 } else { 1 };
+        let n = if crate::model::infer::uses_cfg_pair(cfg_scale) { 2 } else { 1 };
         let macs = n as u64 * m.denoiser.macs(feats, f, enc.0.dim(1)?);
         let rep = |t: &Tensor| Tensor::cat(&vec![t; n], 0);
         let c = m.denoiser.config().latent;
@@ -219,12 +219,10 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     pb.finish_and_clear();
     let mut pipeline = Pipeline::load(&r.params)?;
     set_frames(&mut pipeline, a.frames)?;
-    if r.params.cfg_scale > 0.0 {
-        pipeline.model.cfg.cfg_scale = r.params.cfg_scale; // as the requests above ran
-    }
+    let cfg = pipeline.cfg_scale(); // as the requests above ran
     let m = &pipeline.model;
     let crop = Tensor::zeros((1, 3, m.cfg.crop.size as usize, m.cfg.crop.size as usize), DType::F32, &Device::Cpu)?;
-    let case = StepCase::new(m, &task)?;
+    let case = StepCase::new(m, &task, cfg)?;
     let mut step = time_ms(50, || case.step(m).map(|_| ()))?;
     let step_ms = percentile(&mut step, 0.5);
     let mut mm = time_ms(50, || case.matmul().map(|_| ()))?;
@@ -234,7 +232,7 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     let mut text = time_ms(50, || Ok(m.text.encode(&[task.as_str()]).map(|_| ())?))?;
     let mut imgenc = time_ms(50, || Ok(m.image.encode(&crop).map(|_| ())?))?;
     let db = crate::retrieval::Database::open(std::path::Path::new(&r.params.database))?;
-    let centre = (image.width() as f64 / 2.0, image.height() as f64 / 2.0);
+    let centre = crate::vision::image_centre(&image);
     let mut query = time_ms(50, || db.query_image(m, &image, centre, &task).map(|_| ()))?;
     let (hook, calls, _) = timed_guidance(&pipeline, &db, &image, centre, &task)?;
     // Steps before the guidance start return at once; the rest pose the hand and look for contact.
@@ -254,7 +252,6 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         }
         pb.finish_and_clear();
     }
-    let cfg = pipeline.model.cfg.cfg_scale;
     let rows_per_step = if case.rows == 2 { format!("CFG {cfg}: the pair batched") } else { format!("CFG {cfg}: conditional row only") };
     println!("Machine: {} cores; F = {frames} frames, K = 1 sample, {rows_per_step}; task '{}'\n", std::thread::available_parallelism().map_or(0, |n| n.get()), task);
     if a.quality.is_some() {

@@ -64,7 +64,7 @@ pub fn run(c: &DbCommand) -> Result<()> {
             let model = SightModel::load(&ck, &PretrainedPaths::default())?;
             db.require_model(&model)?;
             let img = image::open(image).with_context(|| format!("cannot decode image {}", image.display()))?.to_rgb8();
-            let w = wrist.as_deref().map(super::sample::parse_pair).transpose()?.unwrap_or((img.width() as f64 / 2.0, img.height() as f64 / 2.0));
+            let w = wrist.as_deref().map(super::sample::parse_pair).transpose()?.unwrap_or_else(|| crate::vision::image_centre(&img));
             let start = std::time::Instant::now();
             let hit = db.query_image(&model, &img, w, task)?;
             let ms = start.elapsed().as_secs_f64() * 1e3;

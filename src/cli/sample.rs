@@ -135,7 +135,7 @@ pub fn run(a: &SampleArgs) -> Result<()> {
         let parts = match &a.db {
             Some(db) => {
                 let db = crate::retrieval::Database::open(db)?;
-                let centre = wrist.unwrap_or((img.width() as f64 / 2.0, img.height() as f64 / 2.0));
+                let centre = wrist.unwrap_or_else(|| crate::vision::image_centre(&img));
                 let hit = db.query_image(&model, &img, centre, &a.task)?;
                 eprintln!("preview mesh: {} (image score {:.2})", hit.entry.instance, hit.image_score);
                 db.meshes(&hit.entry.instance)?.into_iter().take(n_parts).collect()

@@ -332,7 +332,7 @@ fn chamfer_rows(model: &SightModel, db: &Database, ctx: &[SeqCtx], runs: usize) 
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(99);
     for c in ctx {
         let gt = verts(&c.mesh.parts);
-        let centre = (c.image.width() as f64 / 2.0, c.image.height() as f64 / 2.0);
+        let centre = crate::vision::image_centre(&c.image);
         let hit = db.query_crop(model, &c.image, centre, &whole, &c.info.task)?;
         image_cd += chamfer(&gt, &db_verts(&hit.entry.instance)?);
         let own = c.hit.as_ref().map(|h| h.entry.instance.clone()).ok_or_else(|| anyhow!("no retrieval hit"))?;

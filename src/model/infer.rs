@@ -97,7 +97,7 @@ impl SightModel {
         let mut texts: Vec<&str> = Vec::with_capacity(k);
         let (mut keep_text, mut keep_image) = (Vec::with_capacity(k), Vec::with_capacity(k));
         for (r, &n) in reqs.iter().zip(&ks) {
-            let (u, v) = r.wrist.unwrap_or((r.image.width() as f64 / 2.0, r.image.height() as f64 / 2.0));
+            let (u, v) = r.wrist.unwrap_or_else(|| crate::vision::image_centre(r.image));
             let c = crop(r.image, u, v, &self.cfg.crop).map_err(|e| anyhow!("crop: {e}"))?;
             crops.push(crate::vision::to_tensor(&c, &self.device)?.unsqueeze(0)?.repeat((n, 1, 1, 1))?);
             texts.extend(std::iter::repeat_n(r.task, n));
@@ -107,7 +107,7 @@ impl SightModel {
         let mut cond = self.conditions(&texts, &Tensor::cat(&crops, 0)?)?;
         cond.text_mask = cond.text_mask.broadcast_mul(&Tensor::from_vec(keep_text, (k, 1), &self.device)?)?;
         cond.image_mask = (cond.image_mask * Tensor::from_vec(keep_image, k, &self.device)?)?;
-        let guided = (first.cfg_scale - 1.0).abs() > 1e-9;
+        let guided = uses_cfg_pair(first.cfg_scale);
         // Conditional and unconditional halves share one batched forward pass per step.
         let enc = if guided {
             let both = crate::denoiser::Conditions {
@@ -202,6 +202,12 @@ impl SightModel {
             })
             .collect()
     }
+}
+
+/// Whether classifier-free guidance at `scale` needs the unconditional half (at 1 the
+/// conditional prediction alone is the answer).
+pub fn uses_cfg_pair(scale: f64) -> bool {
+    (scale - 1.0).abs() > 1e-9
 }
 
 /// Guidance for a batch of requests: each hook sees only its own request's rows.

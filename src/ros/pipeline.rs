@@ -200,6 +200,12 @@ impl Pipeline {
         Some(PenetrationGuidance::for_model(&self.model, self.hand32.clone(), grids, exact, p.guidance_scale, p.guidance_start))
     }
 
+    /// The classifier-free guidance scale requests run at: the `cfg_scale` parameter, or the
+    /// checkpoint's when it is 0.
+    pub fn cfg_scale(&self) -> f64 {
+        if self.params.cfg_scale > 0.0 { self.params.cfg_scale } else { self.model.cfg.cfg_scale }
+    }
+
     /// Answers one request; `dropped` is the node's count of superseded images so far.
     pub fn answer(&self, input: &Input, dropped: u64) -> Result<Output> {
         let p = &self.params;
@@ -227,9 +233,7 @@ impl Pipeline {
         let kind = if p.sampler == "ddpm" { SamplerKind::Ddpm } else { SamplerKind::Ddim { steps: p.steps as usize, eta: p.eta } };
         let target = if p.guidance_target == "mean" { GuidanceTarget::PosteriorMean } else { GuidanceTarget::PredictedX0 };
         req.settings = SampleSettings { kind, seed: p.seed.wrapping_add(input.sequence), target };
-        if p.cfg_scale > 0.0 {
-            req.cfg_scale = p.cfg_scale;
-        }
+        req.cfg_scale = self.cfg_scale();
         req.two_hands = p.two_hands;
         let mut steps = 0u32;
         let mut motions = self.model.generate(&req, guidance.as_ref().map(|g| g as &dyn Guidance), &mut |_, _| steps += 1)?;

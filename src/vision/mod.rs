@@ -27,6 +27,11 @@ impl Default for CropConfig {
 /// Grey used where the crop extends past the image border.
 const PAD: Rgb<u8> = Rgb([127, 127, 127]);
 
+/// The centre pixel `(u, v)` of `img`: where a crop goes when no wrist pixel is known.
+pub fn image_centre(img: &RgbImage) -> (f64, f64) {
+    (img.width() as f64 / 2.0, img.height() as f64 / 2.0)
+}
+
 /// A square crop of `img` centred on the wrist pixel `(u, v)` (on the image centre for a scene
 /// crop), padded with grey past the borders and resized (bilinear) to `cfg.size`. Errors on a non-finite wrist or an empty image.
 pub fn crop(img: &RgbImage, u: f64, v: f64, cfg: &CropConfig) -> Result<RgbImage, String> {
@@ -40,7 +45,7 @@ pub fn crop(img: &RgbImage, u: f64, v: f64, cfg: &CropConfig) -> Result<RgbImage
         return Err(format!("crop scale {} / size {} must be positive", cfg.scale, cfg.size));
     }
     let side = (cfg.scale * img.width().min(img.height()) as f64).max(1.0);
-    let (u, v) = if cfg.scene { (img.width() as f64 / 2.0, img.height() as f64 / 2.0) } else { (u, v) };
+    let (u, v) = if cfg.scene { image_centre(img) } else { (u, v) };
     let (x0, y0) = (u - side / 2.0, v - side / 2.0);
     let n = cfg.size;
     let step = side / n as f64;
