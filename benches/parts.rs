@@ -18,7 +18,10 @@ fn parts(c: &mut Criterion) {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let params = Params {
         checkpoint: root.join("models/default").to_string_lossy().into_owned(),
-        database: root.join("models/default/db").to_string_lossy().into_owned(),
+        database: root
+            .join("models/default/db")
+            .to_string_lossy()
+            .into_owned(),
         ..Params::default()
     };
     let input = sight::bag::replay::first_request(&root.join("bags/demo")).expect("demo recording");
@@ -30,22 +33,42 @@ fn parts(c: &mut Criterion) {
         pipeline.model.cfg.frames = frames;
         let m = &pipeline.model;
         let case = StepCase::new(m, task, pipeline.cfg_scale()).unwrap();
-        c.bench_function(&format!("denoiser step, {} row(s), F = {frames}", case.rows), |b| b.iter(|| black_box(case.step(m).unwrap())));
-        c.bench_function(&format!("matmul with the step's {:.0} MFLOP, F = {frames}", 2.0 * case.macs as f64 / 1e6), |b| b.iter(|| black_box(case.matmul().unwrap())));
+        c.bench_function(
+            &format!("denoiser step, {} row(s), F = {frames}", case.rows),
+            |b| b.iter(|| black_box(case.step(m).unwrap())),
+        );
+        c.bench_function(
+            &format!(
+                "matmul with the step's {:.0} MFLOP, F = {frames}",
+                2.0 * case.macs as f64 / 1e6
+            ),
+            |b| b.iter(|| black_box(case.matmul().unwrap())),
+        );
         // Guidance: record the predictions of a real guided request, then replay its last one.
         let (hook, _, inputs) = timed_guidance(&pipeline, &db, image, centre, task).unwrap();
         if let Some(x0) = inputs.last() {
-            c.bench_function(&format!("penetration guidance, one step, F = {frames}"), |b| b.iter(|| black_box(hook.gradient(x0, 19, 20, 0).unwrap())));
+            c.bench_function(
+                &format!("penetration guidance, one step, F = {frames}"),
+                |b| b.iter(|| black_box(hook.gradient(x0, 19, 20, 0).unwrap())),
+            );
         }
     }
     let pipeline = Pipeline::load(&params).expect("default model");
     let m = &pipeline.model;
     let s = m.cfg.crop.size as usize;
     let crop = Tensor::zeros((1, 3, s, s), DType::F32, &Device::Cpu).unwrap();
-    c.bench_function("retrieval query incl. crop and encoding", |b| b.iter(|| black_box(db.query_image(m, image, centre, task).unwrap())));
-    c.bench_function("text encoder", |b| b.iter(|| black_box(m.text.encode(&[task]).unwrap())));
-    c.bench_function("image encoder", |b| b.iter(|| black_box(m.image.encode(&crop).unwrap())));
-    c.bench_function("wrist crop", |b| b.iter(|| black_box(sight::vision::crop(image, centre.0, centre.1, &m.cfg.crop).unwrap())));
+    c.bench_function("retrieval query incl. crop and encoding", |b| {
+        b.iter(|| black_box(db.query_image(m, image, centre, task).unwrap()))
+    });
+    c.bench_function("text encoder", |b| {
+        b.iter(|| black_box(m.text.encode(&[task]).unwrap()))
+    });
+    c.bench_function("image encoder", |b| {
+        b.iter(|| black_box(m.image.encode(&crop).unwrap()))
+    });
+    c.bench_function("wrist crop", |b| {
+        b.iter(|| black_box(sight::vision::crop(image, centre.0, centre.1, &m.cfg.crop).unwrap()))
+    });
 }
 
 criterion_group! {

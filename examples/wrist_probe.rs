@@ -9,12 +9,26 @@ use candle_core::{DType, Tensor};
 use sight::data::format::{Dataset, Split};
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
-    let (Some(ck), Some(data)) = (args.get(1), args.get(2)) else { anyhow::bail!("usage: wrist_probe CHECKPOINT DATA") };
+    let (Some(ck), Some(data)) = (args.get(1), args.get(2)) else {
+        anyhow::bail!("usage: wrist_probe CHECKPOINT DATA")
+    };
     let model = sight::model::SightModel::load(std::path::Path::new(ck), &Default::default())?;
     let ds = Dataset::open(std::path::Path::new(data))?;
-    let ex = sight::train::data::prepare(&ds, Some(Split::Test), &model.cfg.layout, &model.cfg.crop, model.cfg.frames, Some(4))?;
+    let ex = sight::train::data::prepare(
+        &ds,
+        Some(Split::Test),
+        &model.cfg.layout,
+        &model.cfg.crop,
+        model.cfg.frames,
+        Some(4),
+    )?;
     let refs: Vec<&sight::train::data::Example> = ex.iter().collect();
-    let (x0, _mask, crops, texts) = sight::train::data::batch(&refs, &model.stats, model.cfg.encoders.crop_size(), &model.device)?;
+    let (x0, _mask, crops, texts) = sight::train::data::batch(
+        &refs,
+        &model.stats,
+        model.cfg.encoders.crop_size(),
+        &model.device,
+    )?;
     let texts: Vec<&str> = texts.iter().map(String::as_str).collect();
     let (b, f, _feats) = x0.dims3()?;
     let frame_mask = Tensor::ones((b, f), DType::F32, &model.device)?;
@@ -28,7 +42,12 @@ fn main() -> anyhow::Result<()> {
                 .iter()
                 .map(|&fr| {
                     let r = &v[i][fr];
-                    format!("[{:.3} {:.3} {:.3}]", r[6] * std + mean[6], r[7] * std + mean[7], r[8] * std + mean[8])
+                    format!(
+                        "[{:.3} {:.3} {:.3}]",
+                        r[6] * std + mean[6],
+                        r[7] * std + mean[7],
+                        r[8] * std + mean[8]
+                    )
                 })
                 .collect();
             println!("{name} {} {}: {}", i, texts[i], w.join(" "));
@@ -40,7 +59,10 @@ fn main() -> anyhow::Result<()> {
         let noise = Tensor::randn(0f32, 1.0, x0.shape(), &model.device)?;
         let xt = model.schedule.q_sample(&x0, &vec![t; b], &noise)?;
         let tt = Tensor::full(t as f32, b, &model.device)?;
-        show(&format!("t{t}"), &model.predict_x0(&xt, t, &tt, &enc, &frame_mask)?)?;
+        show(
+            &format!("t{t}"),
+            &model.predict_x0(&xt, t, &tt, &enc, &frame_mask)?,
+        )?;
     }
     Ok(())
 }

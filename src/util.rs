@@ -6,7 +6,10 @@ use std::path::Path;
 /// Writes `bytes` to `path` atomically: a temporary file in the same directory, fsync, then rename,
 /// so a reader never sees a half-written file and a failed write leaves the old file intact.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir)?;
     let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("out");
     // Unique per call, not just per process: two threads may write the same path at once.
@@ -29,9 +32,11 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 pub fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
     let pb = indicatif::ProgressBar::new(len);
     pb.set_style(
-        indicatif::ProgressStyle::with_template("{msg:>12} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta} {per_sec}")
-            .expect("static template")
-            .progress_chars("=> "),
+        indicatif::ProgressStyle::with_template(
+            "{msg:>12} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta} {per_sec}",
+        )
+        .expect("static template")
+        .progress_chars("=> "),
     );
     pb.set_message(what.to_string());
     pb
@@ -76,14 +81,19 @@ mod tests {
 /// Encodes `img` as PNG and writes it atomically; the error names the file.
 pub fn write_png(path: &Path, img: &image::RgbImage) -> anyhow::Result<()> {
     let mut bytes = Vec::new();
-    img.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
-        .map_err(|e| anyhow::anyhow!("cannot encode {} as PNG: {e}", path.display()))?;
+    img.write_to(
+        &mut std::io::Cursor::new(&mut bytes),
+        image::ImageFormat::Png,
+    )
+    .map_err(|e| anyhow::anyhow!("cannot encode {} as PNG: {e}", path.display()))?;
     write_atomic(path, &bytes).map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))
 }
 
 /// 64-bit FNV-1a of `bytes`, continuing from `state` (start with [`FNV_OFFSET`]).
 pub fn fnv1a(state: u64, bytes: &[u8]) -> u64 {
-    bytes.iter().fold(state, |h, b| (h ^ *b as u64).wrapping_mul(0x100_0000_01b3))
+    bytes
+        .iter()
+        .fold(state, |h, b| (h ^ *b as u64).wrapping_mul(0x100_0000_01b3))
 }
 
 /// The FNV-1a offset basis, the starting state of [`fnv1a`].
@@ -99,7 +109,10 @@ pub fn say(pb: &indicatif::ProgressBar, msg: &str) {
 }
 
 /// A safetensors file's tensors and its string metadata.
-pub type TensorFile = (std::collections::HashMap<String, candle_core::Tensor>, std::collections::BTreeMap<String, String>);
+pub type TensorFile = (
+    std::collections::HashMap<String, candle_core::Tensor>,
+    std::collections::BTreeMap<String, String>,
+);
 
 /// The one safetensors metadata key sight writes: a JSON object of sorted key-value pairs.
 /// (A single key keeps the header byte-for-byte deterministic; safetensors orders a map's keys
@@ -108,11 +121,19 @@ const META_KEY: &str = "sight";
 
 /// Writes named tensors and metadata as a safetensors file, atomically. `metadata` must hold
 /// `format`; output bytes depend only on the inputs.
-pub fn save_tensors(path: &Path, tensors: &std::collections::HashMap<String, candle_core::Tensor>, metadata: std::collections::BTreeMap<String, String>) -> anyhow::Result<()> {
+pub fn save_tensors(
+    path: &Path,
+    tensors: &std::collections::HashMap<String, candle_core::Tensor>,
+    metadata: std::collections::BTreeMap<String, String>,
+) -> anyhow::Result<()> {
     let mut sorted: Vec<(&String, &candle_core::Tensor)> = tensors.iter().collect();
     sorted.sort_by(|a, b| a.0.cmp(b.0));
-    let meta = std::collections::HashMap::from([(META_KEY.to_string(), serde_json::to_string(&metadata)?)]);
-    let bytes = safetensors::serialize(sorted, Some(meta)).map_err(|e| anyhow::anyhow!("{}: cannot serialise tensors: {e}", path.display()))?;
+    let meta = std::collections::HashMap::from([(
+        META_KEY.to_string(),
+        serde_json::to_string(&metadata)?,
+    )]);
+    let bytes = safetensors::serialize(sorted, Some(meta))
+        .map_err(|e| anyhow::anyhow!("{}: cannot serialise tensors: {e}", path.display()))?;
     write_atomic(path, &bytes).map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))
 }
 
@@ -120,24 +141,45 @@ pub fn save_tensors(path: &Path, tensors: &std::collections::HashMap<String, can
 /// Errors name the file: unreadable, truncated or corrupted, or of another format.
 pub fn load_tensors(path: &Path, format: &str) -> anyhow::Result<TensorFile> {
     use candle_core::safetensors::Load;
-    let bytes = std::fs::read(path).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
-    let st = safetensors::SafeTensors::deserialize(&bytes)
-        .map_err(|e| anyhow::anyhow!("{}: not a valid safetensors file (truncated or corrupted?): {e}", path.display()))?;
-    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    let raw = header.metadata().as_ref().and_then(|m| m.get(META_KEY).cloned());
+    let bytes =
+        std::fs::read(path).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| {
+        anyhow::anyhow!(
+            "{}: not a valid safetensors file (truncated or corrupted?): {e}",
+            path.display()
+        )
+    })?;
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let raw = header
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get(META_KEY).cloned());
     let meta: std::collections::BTreeMap<String, String> = match raw {
-        Some(j) => serde_json::from_str(&j).map_err(|e| anyhow::anyhow!("{}: malformed '{META_KEY}' metadata: {e}", path.display()))?,
-        None => anyhow::bail!("{}: no sight metadata, expected a '{format}' file", path.display()),
+        Some(j) => serde_json::from_str(&j).map_err(|e| {
+            anyhow::anyhow!("{}: malformed '{META_KEY}' metadata: {e}", path.display())
+        })?,
+        None => anyhow::bail!(
+            "{}: no sight metadata, expected a '{format}' file",
+            path.display()
+        ),
     };
     match meta.get("format") {
         Some(f) if f == format => {}
         Some(f) => anyhow::bail!("{}: a '{f}' file, expected '{format}'", path.display()),
-        None => anyhow::bail!("{}: no 'format' metadata, expected a '{format}' file", path.display()),
+        None => anyhow::bail!(
+            "{}: no 'format' metadata, expected a '{format}' file",
+            path.display()
+        ),
     }
     let mut out = std::collections::HashMap::new();
     for name in st.names() {
-        let view = st.tensor(name).map_err(|e| anyhow::anyhow!("{}: tensor '{name}': {e}", path.display()))?;
-        let t = view.load(&candle_core::Device::Cpu).map_err(|e| anyhow::anyhow!("{}: tensor '{name}': {e}", path.display()))?;
+        let view = st
+            .tensor(name)
+            .map_err(|e| anyhow::anyhow!("{}: tensor '{name}': {e}", path.display()))?;
+        let t = view
+            .load(&candle_core::Device::Cpu)
+            .map_err(|e| anyhow::anyhow!("{}: tensor '{name}': {e}", path.display()))?;
         out.insert(name.to_string(), t);
     }
     Ok((out, meta))

@@ -7,12 +7,26 @@ use serde_json::Value;
 
 fn write_pose(dir: &std::path::Path, pose: &[f64], betas: &[f64], trans: &[f64]) -> String {
     let p = dir.join("pose.json");
-    std::fs::write(&p, serde_json::json!({"pose": pose, "betas": betas, "trans": trans}).to_string()).unwrap();
+    std::fs::write(
+        &p,
+        serde_json::json!({"pose": pose, "betas": betas, "trans": trans}).to_string(),
+    )
+    .unwrap();
     p.to_str().unwrap().to_string()
 }
 
 fn rows(v: &Value) -> Vec<Vec<f64>> {
-    v.as_array().unwrap().iter().map(|r| r.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect()).collect()
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|r| {
+            r.as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .collect()
+        })
+        .collect()
 }
 
 fn test_pose() -> (Vec<f64>, Vec<f64>, Vec<f64>) {
@@ -27,8 +41,20 @@ fn builtin_hand_writes_json_and_obj() {
     let (pose, betas, trans) = test_pose();
     let pose_file = write_pose(&d, &pose, &betas, &trans);
     let (json, obj) = (d.join("out.json"), d.join("out.obj"));
-    let out = sight(&["hand", "--pose", &pose_file, "--out", json.to_str().unwrap(), "--obj", obj.to_str().unwrap()]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = sight(&[
+        "hand",
+        "--pose",
+        &pose_file,
+        "--out",
+        json.to_str().unwrap(),
+        "--obj",
+        obj.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     let verts = rows(&v["vertices"]);
     let joints = rows(&v["joints"]);
@@ -41,8 +67,14 @@ fn builtin_hand_writes_json_and_obj() {
         assert!((joints[0][k] - trans[k]).abs() < 1e-9);
     }
     let text = std::fs::read_to_string(&obj).unwrap();
-    assert_eq!(text.lines().filter(|l| l.starts_with("v ")).count(), verts.len());
-    assert_eq!(text.lines().filter(|l| l.starts_with("f ")).count(), v["faces"].as_array().unwrap().len());
+    assert_eq!(
+        text.lines().filter(|l| l.starts_with("v ")).count(),
+        verts.len()
+    );
+    assert_eq!(
+        text.lines().filter(|l| l.starts_with("f ")).count(),
+        v["faces"].as_array().unwrap().len()
+    );
     // Left hand works too and mirrors the thumb side.
     let out = sight(&["hand", "--pose", &pose_file, "--side", "left"]);
     assert!(out.status.success());
@@ -58,16 +90,43 @@ fn mano_pickles_from_python_match_a_numpy_forward_pass() {
     for protocol in ["2", "4", "5"] {
         let pkl = d.join(format!("MANO_RIGHT_p{protocol}.pkl"));
         let expected = d.join(format!("expected_p{protocol}.json"));
-        run_peer("mano_reference.py", &[pkl.to_str().unwrap(), protocol, &pose_file, expected.to_str().unwrap()]);
+        run_peer(
+            "mano_reference.py",
+            &[
+                pkl.to_str().unwrap(),
+                protocol,
+                &pose_file,
+                expected.to_str().unwrap(),
+            ],
+        );
         let out_json = d.join(format!("out_p{protocol}.json"));
-        let out = sight(&["hand", "--pose", &pose_file, "--mano", pkl.to_str().unwrap(), "--out", out_json.to_str().unwrap()]);
-        assert!(out.status.success(), "protocol {protocol}: {}", String::from_utf8_lossy(&out.stderr));
-        let got: Value = serde_json::from_str(&std::fs::read_to_string(&out_json).unwrap()).unwrap();
-        let want: Value = serde_json::from_str(&std::fs::read_to_string(&expected).unwrap()).unwrap();
+        let out = sight(&[
+            "hand",
+            "--pose",
+            &pose_file,
+            "--mano",
+            pkl.to_str().unwrap(),
+            "--out",
+            out_json.to_str().unwrap(),
+        ]);
+        assert!(
+            out.status.success(),
+            "protocol {protocol}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let got: Value =
+            serde_json::from_str(&std::fs::read_to_string(&out_json).unwrap()).unwrap();
+        let want: Value =
+            serde_json::from_str(&std::fs::read_to_string(&expected).unwrap()).unwrap();
         for key in ["vertices", "joints"] {
             let (g, w) = (rows(&got[key]), rows(&want[key]));
             assert_eq!(g.len(), w.len(), "{key}");
-            let err = g.iter().flatten().zip(w.iter().flatten()).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+            let err = g
+                .iter()
+                .flatten()
+                .zip(w.iter().flatten())
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
             assert!(err < 1e-9, "protocol {protocol} {key}: max error {err}");
         }
         assert_eq!(rows(&got["vertices"]).len(), 778);
@@ -84,10 +143,26 @@ fn bad_pose_files_and_paths_fail_clearly() {
     let broken = d.join("broken.json");
     std::fs::write(&broken, "{ not json").unwrap();
     let cases: &[(&str, &[&str], &str)] = &[
-        ("short", &["hand", "--pose", short.to_str().unwrap()], "'pose' has 3 values, expected 48"),
-        ("typo", &["hand", "--pose", typo.to_str().unwrap()], "unknown field `beta`"),
-        ("broken", &["hand", "--pose", broken.to_str().unwrap()], "not a valid pose file"),
-        ("missing", &["hand", "--pose", "/nonexistent/pose.json"], "cannot read pose file"),
+        (
+            "short",
+            &["hand", "--pose", short.to_str().unwrap()],
+            "'pose' has 3 values, expected 48",
+        ),
+        (
+            "typo",
+            &["hand", "--pose", typo.to_str().unwrap()],
+            "unknown field `beta`",
+        ),
+        (
+            "broken",
+            &["hand", "--pose", broken.to_str().unwrap()],
+            "not a valid pose file",
+        ),
+        (
+            "missing",
+            &["hand", "--pose", "/nonexistent/pose.json"],
+            "cannot read pose file",
+        ),
     ];
     for (name, args, expect) in cases {
         let out = sight(args);
@@ -97,7 +172,13 @@ fn bad_pose_files_and_paths_fail_clearly() {
         assert!(!err.contains("panicked"), "{name} panicked");
     }
     let zeros = write_pose(&d, &[0.0; 48], &[0.0; 10], &[0.0; 3]);
-    let out = sight(&["hand", "--pose", &zeros, "--mano", "/nonexistent/MANO_RIGHT.pkl"]);
+    let out = sight(&[
+        "hand",
+        "--pose",
+        &zeros,
+        "--mano",
+        "/nonexistent/MANO_RIGHT.pkl",
+    ]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("cannot read"));
 }
 
@@ -105,7 +186,9 @@ fn bad_pose_files_and_paths_fail_clearly() {
 fn help_lists_subcommands_and_demo_names_a_missing_recording() {
     let out = sight(&["--help"]);
     let text = String::from_utf8_lossy(&out.stdout);
-    for c in ["hand", "synth", "train", "sample", "node", "replay", "bag", "demo"] {
+    for c in [
+        "hand", "synth", "train", "sample", "node", "replay", "bag", "demo",
+    ] {
         assert!(text.contains(c), "{c} missing from: {text}");
     }
     let out = sight(&["demo", "--bag", "/nonexistent/bag"]);

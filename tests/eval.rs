@@ -6,7 +6,11 @@ mod common;
 use common::*;
 
 fn ok(out: &std::process::Output) {
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 #[test]
@@ -15,10 +19,27 @@ fn every_baseline_trains_samples_and_round_trips() {
     let dir = data.parent().unwrap().to_path_buf();
     let cfg = tiny_config(&dir, 1);
     let ds = sight::data::format::Dataset::open(&data).unwrap();
-    let s = ds.sequences(Some(sight::data::format::Split::Test)).next().unwrap();
-    for (arch, image) in [("mdm", false), ("motiondiffuse", true), ("remodiffuse", false)] {
+    let s = ds
+        .sequences(Some(sight::data::format::Split::Test))
+        .next()
+        .unwrap();
+    for (arch, image) in [
+        ("mdm", false),
+        ("motiondiffuse", true),
+        ("remodiffuse", false),
+    ] {
         let ck = dir.join(arch);
-        let mut args = vec!["train", "--data", data.to_str().unwrap(), "--out", ck.to_str().unwrap(), "--config", cfg.to_str().unwrap(), "--arch", arch];
+        let mut args = vec![
+            "train",
+            "--data",
+            data.to_str().unwrap(),
+            "--out",
+            ck.to_str().unwrap(),
+            "--config",
+            cfg.to_str().unwrap(),
+            "--arch",
+            arch,
+        ];
         if image {
             args.push("--image-cond");
         }
@@ -33,13 +54,35 @@ fn every_baseline_trains_samples_and_round_trips() {
         if arch == "remodiffuse" {
             // The bank holds training motions only, one entry per task seen in training.
             assert!(!m.cfg.bank.is_empty());
-            let train_ids: Vec<&str> = ds.sequences(Some(sight::data::format::Split::Train)).map(|s| s.id.as_str()).collect();
-            assert!(m.cfg.bank.iter().flat_map(|b| &b.ids).all(|id| train_ids.contains(&id.as_str())));
+            let train_ids: Vec<&str> = ds
+                .sequences(Some(sight::data::format::Split::Train))
+                .map(|s| s.id.as_str())
+                .collect();
+            assert!(
+                m.cfg
+                    .bank
+                    .iter()
+                    .flat_map(|b| &b.ids)
+                    .all(|id| train_ids.contains(&id.as_str()))
+            );
             assert_eq!(m.bank.len(), m.cfg.bank.len());
         }
         let out = dir.join(format!("{arch}.json"));
-        ok(&sight(&["sample", "--checkpoint", ck.to_str().unwrap(), "--image", data.join(&s.image).to_str().unwrap(), "--task", &s.task, "--steps", "4", "--out", out.to_str().unwrap()]));
-        let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+        ok(&sight(&[
+            "sample",
+            "--checkpoint",
+            ck.to_str().unwrap(),
+            "--image",
+            data.join(&s.image).to_str().unwrap(),
+            "--task",
+            &s.task,
+            "--steps",
+            "4",
+            "--out",
+            out.to_str().unwrap(),
+        ]));
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
         assert_eq!(json["samples"].as_array().unwrap().len(), 1, "{arch}");
     }
     // A ReMoDiffuse checkpoint without its bank tensor names the missing tensor.
@@ -47,30 +90,113 @@ fn every_baseline_trains_samples_and_round_trips() {
     let (mut tensors, meta) = sight::util::load_tensors(&weights, "sight-model").unwrap();
     tensors.remove("bank.0");
     sight::util::save_tensors(&weights, &tensors, meta).unwrap();
-    let e = format!("{:#}", sight::model::SightModel::load(&dir.join("remodiffuse"), &Default::default()).err().unwrap());
+    let e = format!(
+        "{:#}",
+        sight::model::SightModel::load(&dir.join("remodiffuse"), &Default::default())
+            .err()
+            .unwrap()
+    );
     assert!(e.contains("bank.0"), "{e}");
 }
 
 #[test]
 fn the_suite_writes_a_report_for_a_tiny_run() {
     let (data, dir, ck) = tiny_trained("suite", 1);
-    let (d, c, db, baseline, rep) = (data.to_str().unwrap(), ck.to_str().unwrap(), dir.join("db"), dir.join("mdm"), dir.join("report"));
-    ok(&sight(&["train", "--data", d, "--out", baseline.to_str().unwrap(), "--config", tiny_config(&dir, 1).to_str().unwrap(), "--arch", "mdm"]));
-    ok(&sight(&["db", "build", "--data", d, "--checkpoint", c, "--out", db.to_str().unwrap(), "--grid-cell", "0.01"]));
+    let (d, c, db, baseline, rep) = (
+        data.to_str().unwrap(),
+        ck.to_str().unwrap(),
+        dir.join("db"),
+        dir.join("mdm"),
+        dir.join("report"),
+    );
+    ok(&sight(&[
+        "train",
+        "--data",
+        d,
+        "--out",
+        baseline.to_str().unwrap(),
+        "--config",
+        tiny_config(&dir, 1).to_str().unwrap(),
+        "--arch",
+        "mdm",
+    ]));
+    ok(&sight(&[
+        "db",
+        "build",
+        "--data",
+        d,
+        "--checkpoint",
+        c,
+        "--out",
+        db.to_str().unwrap(),
+        "--grid-cell",
+        "0.01",
+    ]));
     let clf = dir.join("classifier");
-    ok(&sight(&["eval", "classifier", "--data", d, "--out", clf.to_str().unwrap(), "--epochs", "2"]));
+    ok(&sight(&[
+        "eval",
+        "classifier",
+        "--data",
+        d,
+        "--out",
+        clf.to_str().unwrap(),
+        "--epochs",
+        "2",
+    ]));
     // Without a classifier the suite says which file is missing and how to make one.
-    let e = sight(&["eval", "--checkpoint", c, "--data", d, "--classifier", dir.join("none").to_str().unwrap()]);
+    let e = sight(&[
+        "eval",
+        "--checkpoint",
+        c,
+        "--data",
+        d,
+        "--classifier",
+        dir.join("none").to_str().unwrap(),
+    ]);
     assert!(!e.status.success());
     let msg = String::from_utf8_lossy(&e.stderr);
-    assert!(msg.contains("classifier.json") && msg.contains("sight eval classifier"), "{msg}");
-    let args = ["eval", "--checkpoint", c, "--data", d, "--db", db.to_str().unwrap(), "--classifier", clf.to_str().unwrap(), "--baseline", baseline.to_str().unwrap(), "--runs", "2", "--per-task", "0", "--steps", "3", "--out", rep.to_str().unwrap()];
+    assert!(
+        msg.contains("classifier.json") && msg.contains("sight eval classifier"),
+        "{msg}"
+    );
+    let args = [
+        "eval",
+        "--checkpoint",
+        c,
+        "--data",
+        d,
+        "--db",
+        db.to_str().unwrap(),
+        "--classifier",
+        clf.to_str().unwrap(),
+        "--baseline",
+        baseline.to_str().unwrap(),
+        "--runs",
+        "2",
+        "--per-task",
+        "0",
+        "--steps",
+        "3",
+        "--out",
+        rep.to_str().unwrap(),
+    ];
     ok(&sight(&args));
     let md = std::fs::read_to_string(rep.join("report.md")).unwrap();
-    for needle in ["Table 1", "Table 3", "Table 4", "Chamfer", "Ground truth", "MDM (1 ep)", "SIGHT-Fusion (1 ep) + guidance", "Rand. mesh in category", "Object Img."] {
+    for needle in [
+        "Table 1",
+        "Table 3",
+        "Table 4",
+        "Chamfer",
+        "Ground truth",
+        "MDM (1 ep)",
+        "SIGHT-Fusion (1 ep) + guidance",
+        "Rand. mesh in category",
+        "Object Img.",
+    ] {
         assert!(md.contains(needle), "report.md lacks '{needle}':\n{md}");
     }
-    let json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(rep.join("report.json")).unwrap()).unwrap();
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(rep.join("report.json")).unwrap()).unwrap();
     let tables = json["tables"].as_array().unwrap();
     assert_eq!(tables.len(), 3);
     for t in tables {
@@ -78,7 +204,15 @@ fn the_suite_writes_a_report_for_a_tiny_run() {
             let runs = row["runs"].as_array().unwrap();
             assert_eq!(runs.len(), 2, "one score set per run");
             for r in runs {
-                for k in ["acc", "fid", "div_halves", "div_pairs", "id_cm", "iv_cm3", "cr"] {
+                for k in [
+                    "acc",
+                    "fid",
+                    "div_halves",
+                    "div_pairs",
+                    "id_cm",
+                    "iv_cm3",
+                    "cr",
+                ] {
                     let v = r[k].as_f64().unwrap_or(f64::NAN);
                     assert!(v.is_finite() && v >= -1e-9, "{k} = {v}");
                 }
@@ -99,7 +233,13 @@ fn the_suite_writes_a_report_for_a_tiny_run() {
 struct Recording(std::cell::RefCell<Vec<usize>>);
 
 impl sight::diffusion::sampler::Guidance for Recording {
-    fn gradient(&self, x0: &candle_core::Tensor, _: usize, _: usize, _: usize) -> candle_core::Result<Option<candle_core::Tensor>> {
+    fn gradient(
+        &self,
+        x0: &candle_core::Tensor,
+        _: usize,
+        _: usize,
+        _: usize,
+    ) -> candle_core::Result<Option<candle_core::Tensor>> {
         self.0.borrow_mut().push(x0.dim(0)?);
         Ok(Some((x0.ones_like()? * 0.1)?))
     }
@@ -115,29 +255,51 @@ fn batched_requests_match_a_single_one_and_each_hook_steers_only_its_own() {
     let ds = Dataset::open(&data).unwrap();
     let seqs: Vec<_> = ds.sequences(Some(Split::Train)).take(2).cloned().collect();
     let images: Vec<_> = seqs.iter().map(|s| ds.load_image(s).unwrap()).collect();
-    let settings = SampleSettings { kind: SamplerKind::Ddim { steps: 5, eta: 0.0 }, seed: 3, target: GuidanceTarget::PredictedX0 };
+    let settings = SampleSettings {
+        kind: SamplerKind::Ddim { steps: 5, eta: 0.0 },
+        seed: 3,
+        target: GuidanceTarget::PredictedX0,
+    };
     let reqs: Vec<Request> = seqs
         .iter()
         .zip(&images)
         .enumerate()
-        .map(|(i, (s, img))| Request { samples: i + 1, settings: settings.clone(), ..Request::new(&model, img, None, &s.task) })
+        .map(|(i, (s, img))| Request {
+            samples: i + 1,
+            settings: settings.clone(),
+            ..Request::new(&model, img, None, &s.task)
+        })
         .collect();
     let x = |m: &sight::motion::Motion| m.hands[0].wrist.iter().map(|p| p.x).collect::<Vec<f64>>();
     // One request batched alone is the same as generating it.
     let single = model.generate(&reqs[0], None, &mut |_, _| {}).unwrap();
-    let alone = model.generate_batch(&reqs[..1], &[None], &mut |_, _| {}).unwrap();
+    let alone = model
+        .generate_batch(&reqs[..1], &[None], &mut |_, _| {})
+        .unwrap();
     assert_eq!(x(&single[0]), x(&alone[0][0]));
     // Two requests: K = 1 and K = 2 come back as such; a hook on the second sees only its 2 rows
     // and leaves the first request's sample exactly as without it.
-    let plain = model.generate_batch(&reqs, &[None, None], &mut |_, _| {}).unwrap();
+    let plain = model
+        .generate_batch(&reqs, &[None, None], &mut |_, _| {})
+        .unwrap();
     assert_eq!((plain.len(), plain[0].len(), plain[1].len()), (2, 1, 2));
     let hook = Recording(Default::default());
-    let steered = model.generate_batch(&reqs, &[None, Some(&hook as &dyn Guidance)], &mut |_, _| {}).unwrap();
+    let steered = model
+        .generate_batch(&reqs, &[None, Some(&hook as &dyn Guidance)], &mut |_, _| {})
+        .unwrap();
     assert_eq!(*hook.0.borrow(), vec![2; 5]);
     assert_eq!(x(&plain[0][0]), x(&steered[0][0]));
     assert_ne!(x(&plain[1][0]), x(&steered[1][0]));
     // Requests with different samplers cannot share a batch.
-    let other = Request { settings: SampleSettings { kind: SamplerKind::Ddpm, ..settings.clone() }, ..reqs[1].clone() };
-    let err = model.generate_batch(&[reqs[0].clone(), other], &[None, None], &mut |_, _| {}).unwrap_err();
+    let other = Request {
+        settings: SampleSettings {
+            kind: SamplerKind::Ddpm,
+            ..settings.clone()
+        },
+        ..reqs[1].clone()
+    };
+    let err = model
+        .generate_batch(&[reqs[0].clone(), other], &[None, None], &mut |_, _| {})
+        .unwrap_err();
     assert!(err.to_string().contains("share sampler"), "{err}");
 }

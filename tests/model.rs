@@ -12,7 +12,16 @@ use sight::model::{PretrainedPaths, SightModel};
 use std::collections::HashMap;
 use std::path::Path;
 
-const VOCAB: [&str; 8] = ["<|startoftext|>", "<|endoftext|>", "pour", "kettle", "open", "laptop", "mug", "fill"];
+const VOCAB: [&str; 8] = [
+    "<|startoftext|>",
+    "<|endoftext|>",
+    "pour",
+    "kettle",
+    "open",
+    "laptop",
+    "mug",
+    "fill",
+];
 
 /// A tiny CLIP text checkpoint: HF config.json, model.safetensors with the real tensor names
 /// (`text_model.…`, written from candle-transformers' own module tree), a word-level tokenizer.json.
@@ -35,14 +44,27 @@ fn write_tiny_clip(dir: &Path, seed: u64) {
         num_attention_heads: 2,
         projection_dim: 16,
     };
-    candle_transformers::models::clip::text_model::ClipTextTransformer::new(vb.pp("text_model"), &c).unwrap();
+    candle_transformers::models::clip::text_model::ClipTextTransformer::new(
+        vb.pp("text_model"),
+        &c,
+    )
+    .unwrap();
     // Distinct weights per seed, so fingerprints differ.
     for (i, v) in vm.all_vars().iter().enumerate() {
-        v.set(&(v.as_tensor() + (seed as f64 * 0.01 + i as f64 * 1e-4)).unwrap()).unwrap();
+        v.set(&(v.as_tensor() + (seed as f64 * 0.01 + i as f64 * 1e-4)).unwrap())
+            .unwrap();
     }
     vm.save(dir.join("model.safetensors")).unwrap();
-    let vocab: HashMap<String, u32> = VOCAB.iter().enumerate().map(|(i, w)| (w.to_string(), i as u32)).collect();
-    let model = tokenizers::models::wordlevel::WordLevel::builder().vocab(vocab.into_iter().collect()).unk_token("<|endoftext|>".into()).build().unwrap();
+    let vocab: HashMap<String, u32> = VOCAB
+        .iter()
+        .enumerate()
+        .map(|(i, w)| (w.to_string(), i as u32))
+        .collect();
+    let model = tokenizers::models::wordlevel::WordLevel::builder()
+        .vocab(vocab.into_iter().collect())
+        .unk_token("<|endoftext|>".into())
+        .build()
+        .unwrap();
     let mut tok = tokenizers::Tokenizer::new(model);
     tok.with_pre_tokenizer(Some(tokenizers::pre_tokenizers::whitespace::Whitespace {}));
     tok.save(dir.join("tokenizer.json"), false).unwrap();
@@ -53,11 +75,17 @@ fn write_tiny_siglip(dir: &Path) {
     std::fs::create_dir_all(dir).unwrap();
     let vision = serde_json::json!({"hidden_size": 16, "intermediate_size": 32, "num_hidden_layers": 2, "num_attention_heads": 2,
         "num_channels": 3, "image_size": 32, "patch_size": 8, "hidden_act": "gelu_pytorch_tanh", "layer_norm_eps": 1e-6});
-    std::fs::write(dir.join("config.json"), serde_json::json!({"vision_config": vision, "text_config": {}}).to_string()).unwrap();
-    let vc: candle_transformers::models::siglip::VisionConfig = serde_json::from_value(vision).unwrap();
+    std::fs::write(
+        dir.join("config.json"),
+        serde_json::json!({"vision_config": vision, "text_config": {}}).to_string(),
+    )
+    .unwrap();
+    let vc: candle_transformers::models::siglip::VisionConfig =
+        serde_json::from_value(vision).unwrap();
     let vm = VarMap::new();
     let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
-    candle_transformers::models::siglip::VisionModel::new(&vc, true, vb.pp("vision_model")).unwrap();
+    candle_transformers::models::siglip::VisionModel::new(&vc, true, vb.pp("vision_model"))
+        .unwrap();
     vm.save(dir.join("model.safetensors")).unwrap();
 }
 
@@ -70,14 +98,20 @@ fn clip_and_siglip_load_from_files_in_the_real_layout() {
     let f = enc.encode(&["pour kettle", "open laptop now"]).unwrap();
     assert_eq!(f.tokens.dims(), &[2, 8, 16]);
     assert_eq!(f.mask.to_vec2::<f32>().unwrap()[0][..3], [1.0, 1.0, 0.0]);
-    assert!(matches!(spec, sight::encode::TextSpec::Clip { dim: 16, .. }));
+    assert!(matches!(
+        spec,
+        sight::encode::TextSpec::Clip { dim: 16, .. }
+    ));
     let sig = d.join("siglip");
     write_tiny_siglip(&sig);
     let (img, spec) = SiglipImage::load(sig.to_str().unwrap(), &Device::Cpu).unwrap();
     assert_eq!(img.input_size(), 32);
     let x = Tensor::rand(0f32, 1f32, (3, 3, 32, 32), &Device::Cpu).unwrap();
     assert_eq!(img.encode(&x).unwrap().dims(), &[3, 16]);
-    assert!(matches!(spec, sight::encode::ImageSpec::Siglip { size: 32, .. }));
+    assert!(matches!(
+        spec,
+        sight::encode::ImageSpec::Siglip { size: 32, .. }
+    ));
     // The Hugging Face cache layout: models--ORG--NAME/snapshots/<rev>, rev from refs/main.
     let cache = d.join("hub");
     let repo = cache.join("models--openai--clip-vit-base-patch32");
@@ -87,7 +121,10 @@ fn clip_and_siglip_load_from_files_in_the_real_layout() {
     std::fs::rename(&clip, repo.join("snapshots/abc123")).unwrap();
     // SAFETY: only this test reads HF_HUB_CACHE.
     unsafe { std::env::set_var("HF_HUB_CACHE", &cache) };
-    assert_eq!(resolve("openai/clip-vit-base-patch32").unwrap(), repo.join("snapshots/abc123"));
+    assert_eq!(
+        resolve("openai/clip-vit-base-patch32").unwrap(),
+        repo.join("snapshots/abc123")
+    );
     assert!(ClipText::load("openai/clip-vit-base-patch32", &Device::Cpu).is_ok());
     let e = format!("{:#}", resolve("google/not-here").err().unwrap());
     assert!(e.contains("cannot be downloaded"), "{e}");
@@ -96,7 +133,12 @@ fn clip_and_siglip_load_from_files_in_the_real_layout() {
     write_tiny_siglip(&bad);
     let w = std::fs::read(bad.join("model.safetensors")).unwrap();
     std::fs::write(bad.join("model.safetensors"), &w[..w.len() / 3]).unwrap();
-    let e = format!("{:#}", SiglipImage::load(bad.to_str().unwrap(), &Device::Cpu).err().unwrap());
+    let e = format!(
+        "{:#}",
+        SiglipImage::load(bad.to_str().unwrap(), &Device::Cpu)
+            .err()
+            .unwrap()
+    );
     assert!(e.contains("model.safetensors"), "{e}");
 }
 
@@ -108,8 +150,21 @@ fn training_writes_a_checkpoint_log_and_resumes() {
     let m = SightModel::load(&ck, &PretrainedPaths::default()).unwrap();
     assert_eq!(m.cfg.epoch, 2);
     // Resume to 3 epochs: continues from 2, appends one line.
-    let out = sight(&["train", "--data", data.to_str().unwrap(), "--out", ck.to_str().unwrap(), "--config", tiny_config(&dir, 3).to_str().unwrap(), "--resume"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = sight(&[
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        ck.to_str().unwrap(),
+        "--config",
+        tiny_config(&dir, 3).to_str().unwrap(),
+        "--resume",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let log = std::fs::read_to_string(ck.join("train_log.csv")).unwrap();
     assert_eq!(log.lines().count(), 4, "{log}");
     assert!(log.lines().last().unwrap().starts_with("3,"), "{log}");
@@ -118,14 +173,36 @@ fn training_writes_a_checkpoint_log_and_resumes() {
     // Sampling from the checkpoint writes the documented JSON and a preview; seeds reproduce.
     let img = data.join("images/syn_00000.png");
     let run = |seed: &str, out: &Path| {
-        let o = sight(&["sample", "--checkpoint", ck.to_str().unwrap(), "--image", img.to_str().unwrap(), "--task", "pour kettle", "--wrist", "32,32", "--samples", "2", "--steps", "5", "--seed", seed, "--out", out.to_str().unwrap(), "--preview", dir.join("p.png").to_str().unwrap()]);
+        let o = sight(&[
+            "sample",
+            "--checkpoint",
+            ck.to_str().unwrap(),
+            "--image",
+            img.to_str().unwrap(),
+            "--task",
+            "pour kettle",
+            "--wrist",
+            "32,32",
+            "--samples",
+            "2",
+            "--steps",
+            "5",
+            "--seed",
+            seed,
+            "--out",
+            out.to_str().unwrap(),
+            "--preview",
+            dir.join("p.png").to_str().unwrap(),
+        ]);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         std::fs::read_to_string(out).unwrap()
     };
     let a = run("1", &dir.join("a.json"));
     let b = run("1", &dir.join("b.json"));
     let c = run("2", &dir.join("c.json"));
-    let strip = |s: &str| s.split("\"sampler\"").next().unwrap().to_string() + s.split("\"samples\"").nth(1).unwrap();
+    let strip = |s: &str| {
+        s.split("\"sampler\"").next().unwrap().to_string() + s.split("\"samples\"").nth(1).unwrap()
+    };
     assert_eq!(strip(&a), strip(&b), "same seed, same trajectories");
     assert_ne!(strip(&a), strip(&c));
     let v: serde_json::Value = serde_json::from_str(&a).unwrap();
@@ -133,12 +210,34 @@ fn training_writes_a_checkpoint_log_and_resumes() {
     let f0 = &v["samples"][0]["hands"][0]["frames"][0];
     assert_eq!(f0["joints"].as_array().unwrap().len(), 21);
     assert_eq!(f0["joint_rotations"].as_array().unwrap().len(), 15);
-    assert_eq!(v["samples"][0]["hands"][0]["frames"].as_array().unwrap().len(), 16);
+    assert_eq!(
+        v["samples"][0]["hands"][0]["frames"]
+            .as_array()
+            .unwrap()
+            .len(),
+        16
+    );
     assert!(dir.join("p.png").is_file());
     // Bad input to sample fails clearly.
-    let o = sight(&["sample", "--checkpoint", ck.to_str().unwrap(), "--image", img.to_str().unwrap(), "--task", " "]);
+    let o = sight(&[
+        "sample",
+        "--checkpoint",
+        ck.to_str().unwrap(),
+        "--image",
+        img.to_str().unwrap(),
+        "--task",
+        " ",
+    ]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("task text is empty"));
-    let o = sight(&["sample", "--checkpoint", ck.to_str().unwrap(), "--image", data.join("index.json").to_str().unwrap(), "--task", "pour kettle"]);
+    let o = sight(&[
+        "sample",
+        "--checkpoint",
+        ck.to_str().unwrap(),
+        "--image",
+        data.join("index.json").to_str().unwrap(),
+        "--task",
+        "pour kettle",
+    ]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("cannot decode image"));
 }
 
@@ -147,8 +246,20 @@ fn checkpoints_roundtrip_and_refuse_corruption_and_other_encoders() {
     let data = tiny_dataset("ckpt");
     let dir = data.parent().unwrap().to_path_buf();
     let ck = dir.join("ck");
-    let out = sight(&["train", "--data", data.to_str().unwrap(), "--out", ck.to_str().unwrap(), "--config", tiny_config(&dir, 1).to_str().unwrap()]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = sight(&[
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        ck.to_str().unwrap(),
+        "--config",
+        tiny_config(&dir, 1).to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let a = SightModel::load(&ck, &PretrainedPaths::default()).unwrap();
     // Save to another place and load again: same config, same outputs.
     let ck2 = dir.join("ck2");
@@ -160,20 +271,59 @@ fn checkpoints_roundtrip_and_refuse_corruption_and_other_encoders() {
     let crops = Tensor::rand(0f32, 1f32, (1, 3, 16, 16), &Device::Cpu).unwrap();
     let t = Tensor::new(&[500f32], &Device::Cpu).unwrap();
     let fm = Tensor::ones((1, 16), DType::F32, &Device::Cpu).unwrap();
-    let ya = a.denoiser.forward(&x, &t, &a.conditions(&["pour kettle"], &crops).unwrap(), &fm).unwrap();
-    let yb = b.denoiser.forward(&x, &t, &b.conditions(&["pour kettle"], &crops).unwrap(), &fm).unwrap();
+    let ya = a
+        .denoiser
+        .forward(
+            &x,
+            &t,
+            &a.conditions(&["pour kettle"], &crops).unwrap(),
+            &fm,
+        )
+        .unwrap();
+    let yb = b
+        .denoiser
+        .forward(
+            &x,
+            &t,
+            &b.conditions(&["pour kettle"], &crops).unwrap(),
+            &fm,
+        )
+        .unwrap();
     assert_eq!(ya.dims(), &[1, 16, feats]);
-    assert_eq!(ya.flatten_all().unwrap().to_vec1::<f32>().unwrap(), yb.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+    assert_eq!(
+        ya.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        yb.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    );
     // Truncated weights.
     let w = ck2.join("model.safetensors");
     let bytes = std::fs::read(&w).unwrap();
     std::fs::write(&w, &bytes[..bytes.len() / 2]).unwrap();
-    let e = format!("{:#}", SightModel::load(&ck2, &PretrainedPaths::default()).err().unwrap());
-    assert!(e.contains("model.safetensors") && e.contains("truncated"), "{e}");
+    let e = format!(
+        "{:#}",
+        SightModel::load(&ck2, &PretrainedPaths::default())
+            .err()
+            .unwrap()
+    );
+    assert!(
+        e.contains("model.safetensors") && e.contains("truncated"),
+        "{e}"
+    );
     // Some other safetensors file.
     let other = dir.join("other.safetensors");
-    candle_core::safetensors::save(&HashMap::from([("x".to_string(), Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap())]), &other).unwrap();
-    let e = format!("{:#}", SightModel::load(&other, &PretrainedPaths::default()).err().unwrap());
+    candle_core::safetensors::save(
+        &HashMap::from([(
+            "x".to_string(),
+            Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap(),
+        )]),
+        &other,
+    )
+    .unwrap();
+    let e = format!(
+        "{:#}",
+        SightModel::load(&other, &PretrainedPaths::default())
+            .err()
+            .unwrap()
+    );
     assert!(e.contains("sight-model"), "{e}");
     // A checkpoint made with one CLIP refuses another CLIP.
     let (c1, c2, sig) = (dir.join("clip1"), dir.join("clip2"), dir.join("sig"));
@@ -183,14 +333,23 @@ fn checkpoints_roundtrip_and_refuse_corruption_and_other_encoders() {
     let mut cfg = a.cfg.clone();
     let (_, tspec) = ClipText::load(c1.to_str().unwrap(), &Device::Cpu).unwrap();
     let (_, ispec) = SiglipImage::load(sig.to_str().unwrap(), &Device::Cpu).unwrap();
-    cfg.encoders = sight::encode::EncoderSpec { text: tspec, image: ispec };
+    cfg.encoders = sight::encode::EncoderSpec {
+        text: tspec,
+        image: ispec,
+    };
     cfg.crop.size = 32;
-    let paths = PretrainedPaths { clip: Some(c1.to_str().unwrap().into()), siglip: Some(sig.to_str().unwrap().into()) };
+    let paths = PretrainedPaths {
+        clip: Some(c1.to_str().unwrap().into()),
+        siglip: Some(sig.to_str().unwrap().into()),
+    };
     let m = SightModel::new(cfg, a.stats.clone(), &paths).unwrap();
     let ck3 = dir.join("ck3");
     m.save(&ck3).unwrap();
     assert!(SightModel::load(&ck3, &paths).is_ok());
-    let wrong = PretrainedPaths { clip: Some(c2.to_str().unwrap().into()), ..paths.clone() };
+    let wrong = PretrainedPaths {
+        clip: Some(c2.to_str().unwrap().into()),
+        ..paths.clone()
+    };
     let e = format!("{:#}", SightModel::load(&ck3, &wrong).err().unwrap());
     assert!(e.contains("was trained with"), "{e}");
     let _ = VarMap::new();
@@ -200,31 +359,88 @@ fn checkpoints_roundtrip_and_refuse_corruption_and_other_encoders() {
 fn a_fresh_denoiser_predicts_zero_and_has_the_documented_shapes() {
     use sight::denoiser::{Arch, Conditions, Denoiser, DenoiserConfig};
     let dev = Device::Cpu;
-    let cfg = DenoiserConfig { latent: 32, layers: 2, heads: 4, ff: 64, time_embed: 64, text_latent: 16, text_layers: 1, max_frames: 20, cond_drop: 0.1, ..DenoiserConfig::small() };
-    for arch in [Arch::Sight, Arch::Mdm, Arch::MotionDiffuse, Arch::ReMoDiffuse] {
+    let cfg = DenoiserConfig {
+        latent: 32,
+        layers: 2,
+        heads: 4,
+        ff: 64,
+        time_embed: 64,
+        text_latent: 16,
+        text_layers: 1,
+        max_frames: 20,
+        cond_drop: 0.1,
+        ..DenoiserConfig::small()
+    };
+    for arch in [
+        Arch::Sight,
+        Arch::Mdm,
+        Arch::MotionDiffuse,
+        Arch::ReMoDiffuse,
+    ] {
         let vm = VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
         let d = Denoiser::new(&cfg, arch, 27, 8, 12, vb).unwrap();
         let c = Conditions {
             text: Tensor::rand(0f32, 1f32, (3, 4, 8), &dev).unwrap(),
-            text_mask: Tensor::new(&[[1f32, 1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]], &dev).unwrap(),
+            text_mask: Tensor::new(
+                &[
+                    [1f32, 1.0, 0.0, 0.0],
+                    [1.0, 0.0, 0.0, 0.0],
+                    [0.0, 0.0, 0.0, 0.0],
+                ],
+                &dev,
+            )
+            .unwrap(),
             image: Tensor::rand(0f32, 1f32, (3, 12), &dev).unwrap(),
             image_mask: Tensor::new(&[1f32, 0.0, 1.0], &dev).unwrap(),
-            retrieved: (arch == Arch::ReMoDiffuse).then(|| Tensor::rand(-1f32, 1f32, (3, 2, 20, 27), &dev).unwrap()),
+            retrieved: (arch == Arch::ReMoDiffuse)
+                .then(|| Tensor::rand(-1f32, 1f32, (3, 2, 20, 27), &dev).unwrap()),
         };
         let x = Tensor::rand(-1f32, 1f32, (3, 20, 27), &dev).unwrap();
         let t = Tensor::new(&[0f32, 10.0, 999.0], &dev).unwrap();
-        let y = d.forward(&x, &t, &c, &Tensor::ones((3, 20), DType::F32, &dev).unwrap()).unwrap();
+        let y = d
+            .forward(
+                &x,
+                &t,
+                &c,
+                &Tensor::ones((3, 20), DType::F32, &dev).unwrap(),
+            )
+            .unwrap();
         assert_eq!(y.dims(), &[3, 20, 27], "{arch:?}");
-        assert_eq!(y.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap(), 0.0, "{arch:?}: zero-initialised output layer");
+        assert_eq!(
+            y.abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap(),
+            0.0,
+            "{arch:?}: zero-initialised output layer"
+        );
         if arch == Arch::ReMoDiffuse {
             // Two retrieved motions of 20 frames add 2 x 10 condition tokens to 4 text + 1 image.
             assert_eq!(d.encode_conditions(&c).unwrap().0.dims(), &[3, 25, 32]);
         }
         let too_long = Tensor::rand(-1f32, 1f32, (3, 21, 27), &dev).unwrap();
-        assert!(d.forward(&too_long, &t, &c, &Tensor::ones((3, 21), DType::F32, &dev).unwrap()).is_err());
+        assert!(
+            d.forward(
+                &too_long,
+                &t,
+                &c,
+                &Tensor::ones((3, 21), DType::F32, &dev).unwrap()
+            )
+            .is_err()
+        );
     }
-    let d = Denoiser::new(&cfg, Arch::Sight, 27, 8, 12, VarBuilder::from_varmap(&VarMap::new(), DType::F32, &dev)).unwrap();
+    let d = Denoiser::new(
+        &cfg,
+        Arch::Sight,
+        27,
+        8,
+        12,
+        VarBuilder::from_varmap(&VarMap::new(), DType::F32, &dev),
+    )
+    .unwrap();
     assert!(d.macs(27, 20, 5) > 0);
 }
 
@@ -244,19 +460,57 @@ fn training_with_frozen_clip_and_siglip_caches_their_features() {
     };
     write_cfg(1);
     let ck = dir.join("ck");
-    let out = sight(&["train", "--data", data.to_str().unwrap(), "--out", ck.to_str().unwrap(), "--config", cfg.to_str().unwrap()]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let caches: Vec<_> = std::fs::read_dir(data.join("cache")).unwrap().map(|e| e.unwrap().path()).collect();
+    let out = sight(&[
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        ck.to_str().unwrap(),
+        "--config",
+        cfg.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let caches: Vec<_> = std::fs::read_dir(data.join("cache"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
     assert_eq!(caches.len(), 1, "one feature cache for this encoder pair");
     let before = std::fs::read(&caches[0]).unwrap();
     write_cfg(2);
-    let out = sight(&["train", "--data", data.to_str().unwrap(), "--out", ck.to_str().unwrap(), "--config", cfg.to_str().unwrap(), "--resume"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    assert_eq!(std::fs::read(&caches[0]).unwrap(), before, "the second run reads the cache and encodes nothing new");
-    let paths = PretrainedPaths { clip: Some(clip.to_str().unwrap().into()), siglip: Some(sig.to_str().unwrap().into()) };
+    let out = sight(&[
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        ck.to_str().unwrap(),
+        "--config",
+        cfg.to_str().unwrap(),
+        "--resume",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert_eq!(
+        std::fs::read(&caches[0]).unwrap(),
+        before,
+        "the second run reads the cache and encodes nothing new"
+    );
+    let paths = PretrainedPaths {
+        clip: Some(clip.to_str().unwrap().into()),
+        siglip: Some(sig.to_str().unwrap().into()),
+    };
     let m = SightModel::load(&ck, &paths).unwrap();
     assert_eq!(m.cfg.epoch, 2);
-    assert!(matches!(m.cfg.encoders.image, sight::encode::ImageSpec::Siglip { .. }));
+    assert!(matches!(
+        m.cfg.encoders.image,
+        sight::encode::ImageSpec::Siglip { .. }
+    ));
     // Without the encoders it was trained with, the checkpoint does not load.
     assert!(SightModel::load(&ck, &PretrainedPaths::default()).is_err());
 }
@@ -265,31 +519,94 @@ fn training_with_frozen_clip_and_siglip_caches_their_features() {
 fn retrieval_database_round_trip_finds_the_instance_and_refuses_corruption() {
     let (data, dir, ck) = tiny_trained("db", 1);
     let db = dir.join("db");
-    let out = sight(&["db", "build", "--data", data.to_str().unwrap(), "--checkpoint", ck.to_str().unwrap(), "--out", db.to_str().unwrap(), "--grid-cell", "0.01"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = sight(&[
+        "db",
+        "build",
+        "--data",
+        data.to_str().unwrap(),
+        "--checkpoint",
+        ck.to_str().unwrap(),
+        "--out",
+        db.to_str().unwrap(),
+        "--grid-cell",
+        "0.01",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     // Querying with a training image, its wrist pixel and task finds that sequence's instance.
     let ds = sight::data::format::Dataset::open(&data).unwrap();
     let opened = sight::retrieval::Database::open(&db).unwrap();
     let mut right = 0;
-    let train: Vec<_> = ds.sequences(Some(sight::data::format::Split::Train)).take(6).collect();
+    let train: Vec<_> = ds
+        .sequences(Some(sight::data::format::Split::Train))
+        .take(6)
+        .collect();
     for s in &train {
         let (u, v) = sight::train::data::crop_centre(s);
-        let o = sight(&["db", "query", "--db", db.to_str().unwrap(), "--image", data.join(&s.image).to_str().unwrap(), "--task", &s.task, "--wrist", &format!("{u},{v}")]);
+        let o = sight(&[
+            "db",
+            "query",
+            "--db",
+            db.to_str().unwrap(),
+            "--image",
+            data.join(&s.image).to_str().unwrap(),
+            "--task",
+            &s.task,
+            "--wrist",
+            &format!("{u},{v}"),
+        ]);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
         let hit: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-        assert_eq!(hit["category"], s.category.as_str(), "the task filter keeps the category");
+        assert_eq!(
+            hit["category"],
+            s.category.as_str(),
+            "the task filter keeps the category"
+        );
         right += (hit["instance"] == s.instance.as_str()) as usize;
     }
-    assert_eq!(right, train.len(), "an image that is in the database retrieves its own instance");
+    assert_eq!(
+        right,
+        train.len(),
+        "an image that is in the database retrieves its own instance"
+    );
     // `sight sample --db` previews the motion with the retrieved mesh and says which one.
     let s = train[0];
     let (u, v) = sight::train::data::crop_centre(s);
     let png = dir.join("mesh_preview.png");
-    let o = sight(&["sample", "--checkpoint", ck.to_str().unwrap(), "--image", data.join(&s.image).to_str().unwrap(), "--task", &s.task, "--wrist", &format!("{u},{v}"), "--steps", "2", "--out", dir.join("s.json").to_str().unwrap(), "--preview", png.to_str().unwrap(), "--db", db.to_str().unwrap()]);
+    let o = sight(&[
+        "sample",
+        "--checkpoint",
+        ck.to_str().unwrap(),
+        "--image",
+        data.join(&s.image).to_str().unwrap(),
+        "--task",
+        &s.task,
+        "--wrist",
+        &format!("{u},{v}"),
+        "--steps",
+        "2",
+        "--out",
+        dir.join("s.json").to_str().unwrap(),
+        "--preview",
+        png.to_str().unwrap(),
+        "--db",
+        db.to_str().unwrap(),
+    ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert!(String::from_utf8_lossy(&o.stderr).contains(&format!("preview mesh: {}", s.instance)), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains(&format!("preview mesh: {}", s.instance)),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     assert!(image::open(&png).is_ok());
-    assert_eq!(opened.index.entries.len(), ds.sequences(Some(sight::data::format::Split::Train)).count());
+    assert_eq!(
+        opened.index.entries.len(),
+        ds.sequences(Some(sight::data::format::Split::Train))
+            .count()
+    );
     // Corruption is reported with the file's name.
     let broken = dir.join("broken");
     std::fs::create_dir_all(&broken).unwrap();
@@ -299,11 +616,21 @@ fn retrieval_database_round_trip_finds_the_instance_and_refuses_corruption() {
             std::fs::copy(e.path(), broken.join(e.file_name())).unwrap();
         }
     }
-    std::fs::write(broken.join("features.safetensors"), b"\x08\x00\x00\x00\x00\x00\x00\x00{bad json").unwrap();
-    let e = format!("{:#}", sight::retrieval::Database::open(&broken).err().unwrap());
+    std::fs::write(
+        broken.join("features.safetensors"),
+        b"\x08\x00\x00\x00\x00\x00\x00\x00{bad json",
+    )
+    .unwrap();
+    let e = format!(
+        "{:#}",
+        sight::retrieval::Database::open(&broken).err().unwrap()
+    );
     assert!(e.contains("features.safetensors"), "{e}");
     std::fs::write(broken.join("db.json"), b"{\"format\": 3}").unwrap();
-    let e = format!("{:#}", sight::retrieval::Database::open(&broken).err().unwrap());
+    let e = format!(
+        "{:#}",
+        sight::retrieval::Database::open(&broken).err().unwrap()
+    );
     assert!(e.contains("db.json"), "{e}");
 }
 
@@ -312,14 +639,54 @@ fn the_default_model_does_what_the_task_says_for_objects_it_never_saw() {
     // A fresh synthetic world (another seed: other instances, images and motions than the ones
     // the default was trained on), 48 frames at 7.5 fps as the default's data.
     let data = scratch("default-tasks").join("data");
-    let out = sight(&["synth", "--out", data.to_str().unwrap(), "--sequences", "160", "--seed", "5", "--instances", "4", "--frames", "48", "--fps", "7.5"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let model = SightModel::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default"), &PretrainedPaths::default()).unwrap();
+    let out = sight(&[
+        "synth",
+        "--out",
+        data.to_str().unwrap(),
+        "--sequences",
+        "160",
+        "--seed",
+        "5",
+        "--instances",
+        "4",
+        "--frames",
+        "48",
+        "--fps",
+        "7.5",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let model = SightModel::load(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default"),
+        &PretrainedPaths::default(),
+    )
+    .unwrap();
     let ds = sight::data::format::Dataset::open(&data).unwrap();
     use sight::diffusion::sampler::{GuidanceTarget, SampleSettings, SamplerKind};
-    let settings = SampleSettings { kind: SamplerKind::Ddim { steps: 10, eta: 0.0 }, seed: 0, target: GuidanceTarget::PosteriorMean };
-    let rows = sight::eval::tasks::evaluate(&model, &ds, sight::data::format::Split::Test, 4, &settings, None).unwrap();
-    let report: Vec<String> = rows.iter().map(|(t, r)| format!("{t}: {:?} vs {:?}", r.generated, r.truth)).collect();
+    let settings = SampleSettings {
+        kind: SamplerKind::Ddim {
+            steps: 10,
+            eta: 0.0,
+        },
+        seed: 0,
+        target: GuidanceTarget::PosteriorMean,
+    };
+    let rows = sight::eval::tasks::evaluate(
+        &model,
+        &ds,
+        sight::data::format::Split::Test,
+        4,
+        &settings,
+        None,
+    )
+    .unwrap();
+    let report: Vec<String> = rows
+        .iter()
+        .map(|(t, r)| format!("{t}: {:?} vs {:?}", r.generated, r.truth))
+        .collect();
     let report = report.join("\n");
     let mut checked = 0;
     for (task, r) in &rows {
@@ -329,9 +696,18 @@ fn the_default_model_does_what_the_task_says_for_objects_it_never_saw() {
             "open" | "close" => (r.generated.hinge_deg, r.truth.hinge_deg),
             _ => continue,
         };
-        assert!(want > 30.0, "{task}: the ground truth moves ({want:.0} deg)\n{report}");
-        assert!(got > 0.6 * want, "{task}: {got:.0} of {want:.0} deg\n{report}");
+        assert!(
+            want > 30.0,
+            "{task}: the ground truth moves ({want:.0} deg)\n{report}"
+        );
+        assert!(
+            got > 0.6 * want,
+            "{task}: {got:.0} of {want:.0} deg\n{report}"
+        );
         checked += 1;
     }
-    assert!(checked >= 5, "pour, slice and open/close tasks in the test split\n{report}");
+    assert!(
+        checked >= 5,
+        "pour, slice and open/close tasks in the test split\n{report}"
+    );
 }

@@ -15,19 +15,49 @@ fn root() -> PathBuf {
 }
 
 fn fields_of<T: RosMessage>() -> (&'static str, Vec<(String, String)>) {
-    (T::NAME, T::fields().into_iter().map(|(n, t)| (n.to_string(), t)).collect())
+    (
+        T::NAME,
+        T::fields()
+            .into_iter()
+            .map(|(n, t)| (n.to_string(), t))
+            .collect(),
+    )
 }
 
 fn all_types() -> Vec<(&'static str, Vec<(String, String)>)> {
     vec![
-        fields_of::<Time>(), fields_of::<Duration>(), fields_of::<Header>(), fields_of::<StringMsg>(), fields_of::<ColorRgba>(),
-        fields_of::<Point>(), fields_of::<Vector3>(), fields_of::<Quaternion>(), fields_of::<Pose>(), fields_of::<PoseStamped>(),
-        fields_of::<PoseWithCovariance>(), fields_of::<Image>(), fields_of::<CompressedImage>(), fields_of::<Point2D>(),
-        fields_of::<Pose2D>(), fields_of::<BoundingBox2D>(), fields_of::<ObjectHypothesis>(), fields_of::<ObjectHypothesisWithPose>(),
-        fields_of::<Detection2D>(), fields_of::<Detection2DArray>(), fields_of::<UvCoordinate>(), fields_of::<MeshFile>(),
-        fields_of::<Marker>(), fields_of::<MarkerArray>(), fields_of::<KeyValue>(), fields_of::<DiagnosticStatus>(),
-        fields_of::<DiagnosticArray>(), fields_of::<HandTrajectory>(), fields_of::<ObjectTrajectory>(), fields_of::<HoiSample>(),
-        fields_of::<InferenceInfo>(), fields_of::<HoiTrajectories>(),
+        fields_of::<Time>(),
+        fields_of::<Duration>(),
+        fields_of::<Header>(),
+        fields_of::<StringMsg>(),
+        fields_of::<ColorRgba>(),
+        fields_of::<Point>(),
+        fields_of::<Vector3>(),
+        fields_of::<Quaternion>(),
+        fields_of::<Pose>(),
+        fields_of::<PoseStamped>(),
+        fields_of::<PoseWithCovariance>(),
+        fields_of::<Image>(),
+        fields_of::<CompressedImage>(),
+        fields_of::<Point2D>(),
+        fields_of::<Pose2D>(),
+        fields_of::<BoundingBox2D>(),
+        fields_of::<ObjectHypothesis>(),
+        fields_of::<ObjectHypothesisWithPose>(),
+        fields_of::<Detection2D>(),
+        fields_of::<Detection2DArray>(),
+        fields_of::<UvCoordinate>(),
+        fields_of::<MeshFile>(),
+        fields_of::<Marker>(),
+        fields_of::<MarkerArray>(),
+        fields_of::<KeyValue>(),
+        fields_of::<DiagnosticStatus>(),
+        fields_of::<DiagnosticArray>(),
+        fields_of::<HandTrajectory>(),
+        fields_of::<ObjectTrajectory>(),
+        fields_of::<HoiSample>(),
+        fields_of::<InferenceInfo>(),
+        fields_of::<HoiTrajectories>(),
     ]
 }
 
@@ -37,50 +67,124 @@ fn msg_files_match_the_rust_types() {
     // Every definition has a Rust mirror with the same fields, names, types and order.
     for (name, text) in DEFINITIONS {
         let pkg = name.split('/').next().unwrap();
-        let parsed: Vec<(String, String)> = parse_fields(pkg, text).unwrap().into_iter().map(|f| (f.name, f.ty)).collect();
-        let rust = types.iter().find(|(n, _)| n == name).unwrap_or_else(|| panic!("no Rust type for {name}"));
+        let parsed: Vec<(String, String)> = parse_fields(pkg, text)
+            .unwrap()
+            .into_iter()
+            .map(|f| (f.name, f.ty))
+            .collect();
+        let rust = types
+            .iter()
+            .find(|(n, _)| n == name)
+            .unwrap_or_else(|| panic!("no Rust type for {name}"));
         assert_eq!(&parsed, &rust.1, "{name}");
     }
     // The interface package: every .msg file on disk is a known type and listed in CMakeLists.txt.
     let pkg = root().join("msg/sight_msgs");
     let cmake = std::fs::read_to_string(pkg.join("CMakeLists.txt")).unwrap();
-    let mut files: Vec<String> = std::fs::read_dir(pkg.join("msg")).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    let mut files: Vec<String> = std::fs::read_dir(pkg.join("msg"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
     files.sort();
-    let ours: Vec<&&str> = types.iter().map(|(n, _)| n).filter(|n| n.starts_with("sight_msgs/")).collect();
+    let ours: Vec<&&str> = types
+        .iter()
+        .map(|(n, _)| n)
+        .filter(|n| n.starts_with("sight_msgs/"))
+        .collect();
     assert_eq!(files.len(), ours.len());
     for f in &files {
         let stem = f.trim_end_matches(".msg");
         let text = std::fs::read_to_string(pkg.join("msg").join(f)).unwrap();
-        let parsed: Vec<(String, String)> = parse_fields("sight_msgs", &text).unwrap().into_iter().map(|f| (f.name, f.ty)).collect();
-        let rust = types.iter().find(|(n, _)| *n == format!("sight_msgs/msg/{stem}")).unwrap_or_else(|| panic!("{f} has no Rust type"));
+        let parsed: Vec<(String, String)> = parse_fields("sight_msgs", &text)
+            .unwrap()
+            .into_iter()
+            .map(|f| (f.name, f.ty))
+            .collect();
+        let rust = types
+            .iter()
+            .find(|(n, _)| *n == format!("sight_msgs/msg/{stem}"))
+            .unwrap_or_else(|| panic!("{f} has no Rust type"));
         assert_eq!(parsed, rust.1, "{f}");
-        assert!(cmake.contains(&format!("\"msg/{f}\"")), "CMakeLists.txt does not list msg/{f}");
+        assert!(
+            cmake.contains(&format!("\"msg/{f}\"")),
+            "CMakeLists.txt does not list msg/{f}"
+        );
     }
 }
 
 fn pose(x: f64) -> Pose {
-    Pose { position: Point { x, y: -x, z: 2.0 * x }, orientation: Quaternion { x: 0.0, y: 0.6, z: 0.0, w: 0.8 } }
+    Pose {
+        position: Point {
+            x,
+            y: -x,
+            z: 2.0 * x,
+        },
+        orientation: Quaternion {
+            x: 0.0,
+            y: 0.6,
+            z: 0.0,
+            w: 0.8,
+        },
+    }
 }
 
 fn sample_trajectories() -> HoiTrajectories {
     let hand = HandTrajectory {
         side: "right".into(),
         wrist: vec![pose(0.1), pose(0.2)],
-        joint_rotations: (0..30).map(|i| Quaternion { x: i as f64 * 0.01, y: 0.0, z: 0.0, w: 1.0 }).collect(),
-        joints: (0..42).map(|i| Point { x: i as f64 * 0.001, y: 0.5, z: -0.25 }).collect(),
+        joint_rotations: (0..30)
+            .map(|i| Quaternion {
+                x: i as f64 * 0.01,
+                y: 0.0,
+                z: 0.0,
+                w: 1.0,
+            })
+            .collect(),
+        joints: (0..42)
+            .map(|i| Point {
+                x: i as f64 * 0.001,
+                y: 0.5,
+                z: -0.25,
+            })
+            .collect(),
         betas: vec![0.5; 10],
     };
     HoiTrajectories {
-        header: Header { stamp: Time { sec: 1_700_000_000, nanosec: 123 }, frame_id: "camera_color_optical_frame".into() },
+        header: Header {
+            stamp: Time {
+                sec: 1_700_000_000,
+                nanosec: 123,
+            },
+            frame_id: "camera_color_optical_frame".into(),
+        },
         task: "pour kettle".into(),
-        frame_period: Duration { sec: 0, nanosec: 133_333_333 },
+        frame_period: Duration {
+            sec: 0,
+            nanosec: 133_333_333,
+        },
         frames: 2,
         samples: vec![HoiSample {
             hands: vec![hand],
-            object: ObjectTrajectory { base: vec![pose(0.3), pose(0.4)], moving: vec![], mesh_id: "kettle_003".into(), mesh_uri: "file:///m.obj".into(), category: "kettle".into(), retrieval_score: 0.875 },
+            object: ObjectTrajectory {
+                base: vec![pose(0.3), pose(0.4)],
+                moving: vec![],
+                mesh_id: "kettle_003".into(),
+                mesh_uri: "file:///m.obj".into(),
+                category: "kettle".into(),
+                retrieval_score: 0.875,
+            },
             max_penetration: 0.0025,
         }],
-        info: InferenceInfo { sampler: "ddim".into(), steps: 20, cfg_scale: 2.5, guidance: "retrieved".into(), guidance_scale: 7.0, latency: 0.5, dropped_images: 3, anchor: "camera".into() },
+        info: InferenceInfo {
+            sampler: "ddim".into(),
+            steps: 20,
+            cfg_scale: 2.5,
+            guidance: "retrieved".into(),
+            guidance_scale: 7.0,
+            latency: 0.5,
+            dropped_images: 3,
+            anchor: "camera".into(),
+        },
     }
 }
 
@@ -90,12 +194,20 @@ fn same(a: &serde_json::Value, b: &serde_json::Value, path: &str) {
     match (a, b) {
         (Number(x), Number(y)) => {
             let (x, y) = (x.as_f64().unwrap(), y.as_f64().unwrap());
-            assert!((x - y).abs() <= 1e-6 * (1.0 + x.abs()), "{path}: {x} vs {y}");
+            assert!(
+                (x - y).abs() <= 1e-6 * (1.0 + x.abs()),
+                "{path}: {x} vs {y}"
+            );
         }
-        (Bool(x), Number(y)) | (Number(y), Bool(x)) => assert_eq!(*x as i64 as f64, y.as_f64().unwrap(), "{path}"),
+        (Bool(x), Number(y)) | (Number(y), Bool(x)) => {
+            assert_eq!(*x as i64 as f64, y.as_f64().unwrap(), "{path}")
+        }
         (Array(x), Array(y)) => {
             assert_eq!(x.len(), y.len(), "{path}: lengths");
-            x.iter().zip(y).enumerate().for_each(|(i, (p, q))| same(p, q, &format!("{path}[{i}]")));
+            x.iter()
+                .zip(y)
+                .enumerate()
+                .for_each(|(i, (p, q))| same(p, q, &format!("{path}[{i}]")));
         }
         (Object(x), Object(y)) => {
             let mut kx: Vec<_> = x.keys().collect();
@@ -103,7 +215,8 @@ fn same(a: &serde_json::Value, b: &serde_json::Value, path: &str) {
             kx.sort();
             ky.sort();
             assert_eq!(kx, ky, "{path}: fields");
-            x.iter().for_each(|(k, v)| same(v, &y[k], &format!("{path}.{k}")));
+            x.iter()
+                .for_each(|(k, v)| same(v, &y[k], &format!("{path}.{k}")));
         }
         _ => assert_eq!(a, b, "{path}"),
     }
@@ -116,31 +229,84 @@ fn rosbags_decodes_every_message_the_rust_side_writes() {
     let traj = sample_trajectories();
     let markers = sight::ros::markers::markers(&traj.header, &[], &[], &[], 3);
     let mut marker = markers.markers[0].clone();
-    marker.points = vec![Point { x: 1.0, y: 2.0, z: 3.0 }];
-    marker.colors = vec![ColorRgba { r: 0.25, g: 0.5, b: 0.75, a: 1.0 }];
+    marker.points = vec![Point {
+        x: 1.0,
+        y: 2.0,
+        z: 3.0,
+    }];
+    marker.colors = vec![ColorRgba {
+        r: 0.25,
+        g: 0.5,
+        b: 0.75,
+        a: 1.0,
+    }];
     marker.r#type = 11;
-    let markers = MarkerArray { markers: vec![markers.markers[0].clone(), marker] };
+    let markers = MarkerArray {
+        markers: vec![markers.markers[0].clone(), marker],
+    };
     let det = Detection2DArray {
         header: traj.header.clone(),
         detections: vec![Detection2D {
             header: traj.header.clone(),
-            results: vec![ObjectHypothesisWithPose { hypothesis: ObjectHypothesis { class_id: "right_hand".into(), score: 0.9 }, pose: PoseWithCovariance { pose: pose(1.0), covariance: Fixed(std::array::from_fn(|i| i as f64)) } }],
-            bbox: BoundingBox2D { center: Pose2D { position: Point2D { x: 10.5, y: 20.25 }, theta: 0.1 }, size_x: 30.0, size_y: 40.0 },
+            results: vec![ObjectHypothesisWithPose {
+                hypothesis: ObjectHypothesis {
+                    class_id: "right_hand".into(),
+                    score: 0.9,
+                },
+                pose: PoseWithCovariance {
+                    pose: pose(1.0),
+                    covariance: Fixed(std::array::from_fn(|i| i as f64)),
+                },
+            }],
+            bbox: BoundingBox2D {
+                center: Pose2D {
+                    position: Point2D { x: 10.5, y: 20.25 },
+                    theta: 0.1,
+                },
+                size_x: 30.0,
+                size_y: 40.0,
+            },
             id: "7".into(),
         }],
     };
-    let diag = DiagnosticArray { header: traj.header.clone(), status: vec![DiagnosticStatus { level: 1, name: "n".into(), message: "m".into(), hardware_id: "h".into(), values: vec![KeyValue { key: "k".into(), value: "v".into() }] }] };
-    let img = sight::ros::image::to_image(&image::RgbImage::from_fn(3, 2, |x, y| image::Rgb([x as u8, y as u8, 7])), traj.header.clone());
+    let diag = DiagnosticArray {
+        header: traj.header.clone(),
+        status: vec![DiagnosticStatus {
+            level: 1,
+            name: "n".into(),
+            message: "m".into(),
+            hardware_id: "h".into(),
+            values: vec![KeyValue {
+                key: "k".into(),
+                value: "v".into(),
+            }],
+        }],
+    };
+    let img = sight::ros::image::to_image(
+        &image::RgbImage::from_fn(3, 2, |x, y| image::Rgb([x as u8, y as u8, 7])),
+        traj.header.clone(),
+    );
     let mut w = BagWriter::create(&bag).unwrap();
     w.write("/sight/trajectories", 10, &traj).unwrap();
     w.write("/sight/markers", 11, &markers).unwrap();
     w.write("/hand_detections", 12, &det).unwrap();
     w.write("/diagnostics", 13, &diag).unwrap();
     w.write("/camera/image_raw", 14, &img).unwrap();
-    w.write("/hand/wrist_pose", 15, &PoseStamped { header: traj.header.clone(), pose: pose(0.7) }).unwrap();
+    w.write(
+        "/hand/wrist_pose",
+        15,
+        &PoseStamped {
+            header: traj.header.clone(),
+            pose: pose(0.7),
+        },
+    )
+    .unwrap();
     w.finish().unwrap();
     let out = run_peer("rosbags_peer.py", &["read", bag.to_str().unwrap()]);
-    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
     assert_eq!(lines.len(), 6);
     let expect = [
         serde_json::to_value(&traj).unwrap(),
@@ -148,21 +314,29 @@ fn rosbags_decodes_every_message_the_rust_side_writes() {
         serde_json::to_value(&det).unwrap(),
         serde_json::to_value(&diag).unwrap(),
         serde_json::to_value(&img).unwrap(),
-        serde_json::to_value(PoseStamped { header: traj.header.clone(), pose: pose(0.7) }).unwrap(),
+        serde_json::to_value(PoseStamped {
+            header: traj.header.clone(),
+            pose: pose(0.7),
+        })
+        .unwrap(),
     ];
     for (l, e) in lines.iter().zip(&expect) {
         let topic = l["topic"].as_str().unwrap();
         // Fixed arrays serialise as JSON arrays on both sides once unwrapped.
         let mut e = e.clone();
         if topic == "/hand_detections" {
-            e["detections"][0]["results"][0]["pose"]["covariance"] = serde_json::json!((0..36).map(|i| i as f64).collect::<Vec<_>>());
+            e["detections"][0]["results"][0]["pose"]["covariance"] =
+                serde_json::json!((0..36).map(|i| i as f64).collect::<Vec<_>>());
         }
         same(&l["msg"], &e, topic);
     }
     assert_eq!(lines[0]["type"], "sight_msgs/msg/HoiTrajectories");
     // And our own decoder reads back what it wrote.
     let back = read(&bag).unwrap();
-    assert_eq!(decode::<HoiTrajectories>(&back.messages[0].data, "t").unwrap(), traj);
+    assert_eq!(
+        decode::<HoiTrajectories>(&back.messages[0].data, "t").unwrap(),
+        traj
+    );
 }
 
 #[test]
@@ -173,13 +347,30 @@ fn reads_mcap_and_sqlite3_bags_written_by_rosbags() {
         run_peer("rosbags_peer.py", &["write", bag.to_str().unwrap(), fmt]);
         let b = read(&bag).unwrap();
         assert_eq!(b.storage, fmt);
-        let topics: Vec<(&str, &str, usize)> = b.topics.iter().map(|t| (t.name.as_str(), t.ty.as_str(), t.count)).collect();
-        assert_eq!(topics, vec![("/sight/task", "std_msgs/msg/String", 2), ("/camera/image_raw", "sensor_msgs/msg/Image", 1)], "{fmt}");
-        assert_eq!(b.messages.iter().map(|m| m.log_time).collect::<Vec<_>>(), vec![1000, 2000, 3000]);
+        let topics: Vec<(&str, &str, usize)> = b
+            .topics
+            .iter()
+            .map(|t| (t.name.as_str(), t.ty.as_str(), t.count))
+            .collect();
+        assert_eq!(
+            topics,
+            vec![
+                ("/sight/task", "std_msgs/msg/String", 2),
+                ("/camera/image_raw", "sensor_msgs/msg/Image", 1)
+            ],
+            "{fmt}"
+        );
+        assert_eq!(
+            b.messages.iter().map(|m| m.log_time).collect::<Vec<_>>(),
+            vec![1000, 2000, 3000]
+        );
         let task: StringMsg = decode(&b.messages[0].data, "task").unwrap();
         assert_eq!(task.data, "pour kettle");
         let img: Image = decode(&b.messages[1].data, "image").unwrap();
-        assert_eq!((img.width, img.height, img.encoding.as_str(), img.step), (3, 2, "bgr8", 12));
+        assert_eq!(
+            (img.width, img.height, img.encoding.as_str(), img.step),
+            (3, 2, "bgr8", 12)
+        );
         let rgb = sight::ros::image::from_image(&img).unwrap();
         // bgr8 pixel (x, y) = (b, g, r) = (10x + y, 100 + x, 200 + y).
         assert_eq!(rgb.get_pixel(1, 1).0, [201, 101, 11], "{fmt}");
@@ -192,13 +383,23 @@ fn corrupt_bags_give_clear_errors() {
     let dir = scratch("corrupt-bags");
     let good = dir.join("good");
     let mut w = BagWriter::create(&good).unwrap();
-    w.write("/sight/task", 1, &StringMsg { data: "pour mug".into() }).unwrap();
+    w.write(
+        "/sight/task",
+        1,
+        &StringMsg {
+            data: "pour mug".into(),
+        },
+    )
+    .unwrap();
     let mcap = w.finish().unwrap();
     let bytes = std::fs::read(&mcap).unwrap();
     let cut = dir.join("cut.mcap");
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).unwrap();
     let e = format!("{:#}", read(&cut).unwrap_err());
-    assert!(e.contains("cut.mcap") && (e.contains("MCAP") || e.contains("corrupt")), "{e}");
+    assert!(
+        e.contains("cut.mcap") && (e.contains("MCAP") || e.contains("corrupt")),
+        "{e}"
+    );
     let junk = dir.join("junk.db3");
     std::fs::write(&junk, b"this is not sqlite").unwrap();
     let e = format!("{:#}", read(&junk).unwrap_err());
@@ -207,13 +408,33 @@ fn corrupt_bags_give_clear_errors() {
     std::fs::create_dir_all(&missing).unwrap();
     std::fs::write(missing.join("metadata.yaml"), "rosbag2_bagfile_information:\n  version: 8\n  storage_identifier: mcap\n  relative_file_paths: [gone_0.mcap]\n").unwrap();
     let e = format!("{:#}", read(&missing).unwrap_err());
-    assert!(e.contains("gone_0.mcap") && e.contains("does not exist"), "{e}");
-    std::fs::write(missing.join("metadata.yaml"), "rosbag2_bagfile_information: [1, 2]\n").unwrap();
+    assert!(
+        e.contains("gone_0.mcap") && e.contains("does not exist"),
+        "{e}"
+    );
+    std::fs::write(
+        missing.join("metadata.yaml"),
+        "rosbag2_bagfile_information: [1, 2]\n",
+    )
+    .unwrap();
     let e = format!("{:#}", read(&missing).unwrap_err());
-    assert!(e.contains("metadata.yaml") && e.contains("not a rosbag2 metadata file"), "{e}");
+    assert!(
+        e.contains("metadata.yaml") && e.contains("not a rosbag2 metadata file"),
+        "{e}"
+    );
     // A message that is not the CDR of its type.
-    let e = format!("{:#}", decode::<HoiTrajectories>(&encode(&StringMsg { data: "x".into() }).unwrap(), "/sight/trajectories").unwrap_err());
-    assert!(e.contains("/sight/trajectories") && e.contains("malformed CDR"), "{e}");
+    let e = format!(
+        "{:#}",
+        decode::<HoiTrajectories>(
+            &encode(&StringMsg { data: "x".into() }).unwrap(),
+            "/sight/trajectories"
+        )
+        .unwrap_err()
+    );
+    assert!(
+        e.contains("/sight/trajectories") && e.contains("malformed CDR"),
+        "{e}"
+    );
     let e = format!("{:#}", decode::<StringMsg>(&[7, 7], "/t").unwrap_err());
     assert!(e.contains("shorter than the CDR header"), "{e}");
     // The CLI says the same and exits 1.
@@ -228,31 +449,71 @@ fn params_file_and_ros_args() {
     // The shipped file documents every parameter with its default.
     let shipped = resolve(Some(&root().join("config/sight_node.yaml")), &[]).unwrap();
     assert_eq!(shipped.params, Params::default());
-    let args: Vec<String> = ["--ros-args", "-p", "steps:=7", "-p", "guidance:=false", "-p", "sight_node:eta:=0.5", "-p", "detection_class:=right_hand", "-r", "/camera/image_raw:=/cam/left/image"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
+    let args: Vec<String> = [
+        "--ros-args",
+        "-p",
+        "steps:=7",
+        "-p",
+        "guidance:=false",
+        "-p",
+        "sight_node:eta:=0.5",
+        "-p",
+        "detection_class:=right_hand",
+        "-r",
+        "/camera/image_raw:=/cam/left/image",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
     let r = resolve(Some(&root().join("config/sight_node.yaml")), &args).unwrap();
-    assert_eq!((r.params.steps, r.params.guidance, r.params.eta, r.params.detection_class.as_str()), (7, false, 0.5, "right_hand"));
+    assert_eq!(
+        (
+            r.params.steps,
+            r.params.guidance,
+            r.params.eta,
+            r.params.detection_class.as_str()
+        ),
+        (7, false, 0.5, "right_hand")
+    );
     assert_eq!(r.topic("/camera/image_raw"), "/cam/left/image");
     assert_eq!(r.topic("/sight/task"), "/sight/task");
-    let err = |a: &[&str]| format!("{:#}", resolve(None, &a.iter().map(|s| s.to_string()).collect::<Vec<_>>()).unwrap_err());
+    let err = |a: &[&str]| {
+        format!(
+            "{:#}",
+            resolve(None, &a.iter().map(|s| s.to_string()).collect::<Vec<_>>()).unwrap_err()
+        )
+    };
     assert!(err(&["-p", "stepz:=3"]).contains("unknown parameter 'stepz'"));
     assert!(err(&["-p", "steps:=many"]).contains("parameter 'steps'"));
     assert!(err(&["-p", "sampler:=euler"]).contains("sampler 'euler'"));
     assert!(err(&["-r", "/a"]).contains("FROM:=TO"));
     let dir = scratch("params");
-    std::fs::write(dir.join("p.yaml"), "other_node:\n  ros__parameters:\n    steps: 3\n").unwrap();
+    std::fs::write(
+        dir.join("p.yaml"),
+        "other_node:\n  ros__parameters:\n    steps: 3\n",
+    )
+    .unwrap();
     let e = format!("{:#}", resolve(Some(&dir.join("p.yaml")), &[]).unwrap_err());
     assert!(e.contains("no 'sight_node'"), "{e}");
-    std::fs::write(dir.join("q.yaml"), "/**:\n  ros__parameters:\n    domain_id: 42\n").unwrap();
-    assert_eq!(resolve(Some(&dir.join("q.yaml")), &[]).unwrap().params.domain_id, 42);
+    std::fs::write(
+        dir.join("q.yaml"),
+        "/**:\n  ros__parameters:\n    domain_id: 42\n",
+    )
+    .unwrap();
+    assert_eq!(
+        resolve(Some(&dir.join("q.yaml")), &[])
+            .unwrap()
+            .params
+            .domain_id,
+        42
+    );
 }
 
 #[test]
 fn image_messages_decode_or_explain() {
     use sight::ros::image::{from_compressed, from_image};
-    let rgb = image::RgbImage::from_fn(5, 3, |x, y| image::Rgb([(x * 40) as u8, (y * 70) as u8, 9]));
+    let rgb =
+        image::RgbImage::from_fn(5, 3, |x, y| image::Rgb([(x * 40) as u8, (y * 70) as u8, 9]));
     let header = Header::default();
     let base = sight::ros::image::to_image(&rgb, header.clone());
     let with = |enc: &str, ch: usize, f: &dyn Fn([u8; 3]) -> Vec<u8>| {
@@ -264,32 +525,86 @@ fn image_messages_decode_or_explain() {
             }
             data.extend([0u8; 3]);
         }
-        Image { encoding: enc.into(), step, data, ..base.clone() }
+        Image {
+            encoding: enc.into(),
+            step,
+            data,
+            ..base.clone()
+        }
     };
     assert_eq!(from_image(&base).unwrap(), rgb);
-    assert_eq!(from_image(&with("bgr8", 3, &|p| vec![p[2], p[1], p[0]])).unwrap(), rgb);
-    assert_eq!(from_image(&with("rgba8", 4, &|p| vec![p[0], p[1], p[2], 255])).unwrap(), rgb);
-    assert_eq!(from_image(&with("bgra8", 4, &|p| vec![p[2], p[1], p[0], 255])).unwrap(), rgb);
+    assert_eq!(
+        from_image(&with("bgr8", 3, &|p| vec![p[2], p[1], p[0]])).unwrap(),
+        rgb
+    );
+    assert_eq!(
+        from_image(&with("rgba8", 4, &|p| vec![p[0], p[1], p[2], 255])).unwrap(),
+        rgb
+    );
+    assert_eq!(
+        from_image(&with("bgra8", 4, &|p| vec![p[2], p[1], p[0], 255])).unwrap(),
+        rgb
+    );
     let mono = from_image(&with("mono8", 1, &|p| vec![p[0]])).unwrap();
     assert_eq!(mono.get_pixel(2, 1).0, [80, 80, 80]);
-    let e = from_image(&Image { encoding: "yuv422".into(), ..base.clone() }).unwrap_err().to_string();
+    let e = from_image(&Image {
+        encoding: "yuv422".into(),
+        ..base.clone()
+    })
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("'yuv422' is not supported"), "{e}");
-    let e = from_image(&Image { data: vec![0; 10], ..base.clone() }).unwrap_err().to_string();
+    let e = from_image(&Image {
+        data: vec![0; 10],
+        ..base.clone()
+    })
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("10 bytes"), "{e}");
-    let e = from_image(&Image { step: 4, ..base.clone() }).unwrap_err().to_string();
+    let e = from_image(&Image {
+        step: 4,
+        ..base.clone()
+    })
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("step 4"), "{e}");
     let mut png = Vec::new();
-    image::DynamicImage::ImageRgb8(rgb.clone()).write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
-    assert_eq!(from_compressed(&CompressedImage { header: header.clone(), format: "png".into(), data: png }).unwrap(), rgb);
-    let e = from_compressed(&CompressedImage { header: header.clone(), format: "jpeg".into(), data: vec![1, 2, 3] }).unwrap_err().to_string();
+    image::DynamicImage::ImageRgb8(rgb.clone())
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .unwrap();
+    assert_eq!(
+        from_compressed(&CompressedImage {
+            header: header.clone(),
+            format: "png".into(),
+            data: png
+        })
+        .unwrap(),
+        rgb
+    );
+    let e = from_compressed(&CompressedImage {
+        header: header.clone(),
+        format: "jpeg".into(),
+        data: vec![1, 2, 3],
+    })
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("does not decode"), "{e}");
-    let e = from_compressed(&CompressedImage { header, format: "webp".into(), data: vec![] }).unwrap_err().to_string();
+    let e = from_compressed(&CompressedImage {
+        header,
+        format: "webp".into(),
+        data: vec![],
+    })
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("'webp'"), "{e}");
 }
 
 fn default_model() -> PathBuf {
     let m = root().join("models/default");
-    assert!(m.join("model.safetensors").exists(), "models/default is missing: the embedded default model must be committed");
+    assert!(
+        m.join("model.safetensors").exists(),
+        "models/default is missing: the embedded default model must be committed"
+    );
     m
 }
 
@@ -300,24 +615,52 @@ fn node_answers_an_independent_dds_implementation_on_loopback() {
     let domain = "77";
     let mut node = std::process::Command::new(env!("CARGO_BIN_EXE_sight"))
         .current_dir(root())
-        .args(["node", "--ros-args", "-p", &format!("domain_id:={domain}"), "-p", "loopback_only:=true", "-p", &format!("checkpoint:={}", model.display()), "-p", "steps:=10", "-r", "/sight/task:=/test/task"])
+        .args([
+            "node",
+            "--ros-args",
+            "-p",
+            &format!("domain_id:={domain}"),
+            "-p",
+            "loopback_only:=true",
+            "-p",
+            &format!("checkpoint:={}", model.display()),
+            "-p",
+            "steps:=10",
+            "-r",
+            "/sight/task:=/test/task",
+        ])
         .env("RUST_LOG", "warn")
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    let out = std::process::Command::new(common::python()).arg(root().join("tests/peers/dds_peer.py")).args([domain, "/test/task"]).output().unwrap();
+    let out = std::process::Command::new(common::python())
+        .arg(root().join("tests/peers/dds_peer.py"))
+        .args([domain, "/test/task"])
+        .output()
+        .unwrap();
     let alive = node.try_wait().unwrap().is_none();
     let _ = node.kill();
     let node_out = node.wait_with_output().unwrap();
     let node_err = String::from_utf8_lossy(&node_out.stderr);
-    assert!(out.status.success(), "peer failed: {}\nnode: {node_err}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "peer failed: {}\nnode: {node_err}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     assert!(alive, "the node exited during the test: {node_err}");
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let frames = v["frames"].as_u64().unwrap();
     assert_eq!(v["task"], "pour kettle");
     assert!(frames >= 2);
-    assert_eq!(v["stamp"], serde_json::json!([1700000000, 42]), "the answer carries its image's stamp");
-    assert_eq!(v["frame_id"], "sight_wrist_origin", "no wrist pose was given");
+    assert_eq!(
+        v["stamp"],
+        serde_json::json!([1700000000, 42]),
+        "the answer carries its image's stamp"
+    );
+    assert_eq!(
+        v["frame_id"], "sight_wrist_origin",
+        "no wrist pose was given"
+    );
     assert_eq!(v["info"]["anchor"], "wrist_origin");
     assert_eq!(v["sides"], serde_json::json!(["right"]));
     assert_eq!(v["wrist"].as_u64().unwrap(), frames);
@@ -327,16 +670,28 @@ fn node_answers_an_independent_dds_implementation_on_loopback() {
     assert!((v["quat_norm"].as_f64().unwrap() - 1.0).abs() < 1e-6);
     assert_eq!(v["info"]["sampler"], "ddim");
     assert_eq!(v["info"]["steps"], 10);
-    assert!(!v["mesh_id"].as_str().unwrap().is_empty(), "the default database retrieves a mesh");
+    assert!(
+        !v["mesh_id"].as_str().unwrap().is_empty(),
+        "the default database retrieves a mesh"
+    );
     // The first wrist joint of a wrist-origin answer is at the origin.
-    let j: Vec<f64> = v["first_joint"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    let j: Vec<f64> = v["first_joint"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
     assert!(j.iter().all(|c| c.abs() < 1e-6), "{j:?}");
     // The two malformed images were rejected, not fatal; the burst was mostly dropped and the
     // newest image of it answered.
     let d = &v["diagnostics"];
     let n = |k: &str| d[k].as_str().unwrap_or("0").parse::<u64>().unwrap();
     assert!(n("rejected_messages") >= 2, "{d}");
-    assert_eq!(v["last_stamp"], serde_json::json!([1700000001, 5]), "the newest image of the burst is answered");
+    assert_eq!(
+        v["last_stamp"],
+        serde_json::json!([1700000001, 5]),
+        "the newest image of the burst is answered"
+    );
     let after = v["answers_after_burst"].as_u64().unwrap();
     assert!(after <= 3, "{after} answers to a burst of 6 images");
     assert!(n("dropped_images") >= 2, "{d}");
@@ -344,38 +699,95 @@ fn node_answers_an_independent_dds_implementation_on_loopback() {
 
 fn rosbags_reads(bag: &Path) -> Vec<serde_json::Value> {
     let out = run_peer("rosbags_peer.py", &["read", bag.to_str().unwrap()]);
-    String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect()
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
 }
 
 #[test]
 fn demo_replays_the_recording_into_a_bag_rosbags_opens() {
     default_model();
     let dir = scratch("demo");
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_sight")).current_dir(root()).args(["demo", "--out", dir.to_str().unwrap(), "--ros-args", "-p", "steps:=10"]).env("RUST_LOG", "warn").output().unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_sight"))
+        .current_dir(root())
+        .args([
+            "demo",
+            "--out",
+            dir.to_str().unwrap(),
+            "--ros-args",
+            "-p",
+            "steps:=10",
+        ])
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "demo failed: {}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "demo failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let input = read(&root().join("bags/demo")).unwrap();
-    let images = input.topics.iter().find(|t| t.ty == "sensor_msgs/msg/Image").unwrap().count;
-    assert!(text.contains(&format!("{images} images: {images} answered")), "{text}");
+    let images = input
+        .topics
+        .iter()
+        .find(|t| t.ty == "sensor_msgs/msg/Image")
+        .unwrap()
+        .count;
+    assert!(
+        text.contains(&format!("{images} images: {images} answered")),
+        "{text}"
+    );
     assert!(dir.join("preview.png").exists());
     let msgs = rosbags_reads(&dir.join("bag"));
-    let answers: Vec<&serde_json::Value> = msgs.iter().filter(|m| m["type"] == "sight_msgs/msg/HoiTrajectories").collect();
+    let answers: Vec<&serde_json::Value> = msgs
+        .iter()
+        .filter(|m| m["type"] == "sight_msgs/msg/HoiTrajectories")
+        .collect();
     assert_eq!(answers.len(), images);
-    assert_eq!(msgs.iter().filter(|m| m["type"] == "visualization_msgs/msg/MarkerArray").count(), images);
-    assert_eq!(msgs.len(), input.messages.len() + 2 * images, "inputs are copied beside the answers");
-    let tasks: Vec<String> = input.messages.iter().filter(|m| m.ty == "std_msgs/msg/String").map(|m| decode::<StringMsg>(&m.data, "t").unwrap().data).collect();
+    assert_eq!(
+        msgs.iter()
+            .filter(|m| m["type"] == "visualization_msgs/msg/MarkerArray")
+            .count(),
+        images
+    );
+    assert_eq!(
+        msgs.len(),
+        input.messages.len() + 2 * images,
+        "inputs are copied beside the answers"
+    );
+    let tasks: Vec<String> = input
+        .messages
+        .iter()
+        .filter(|m| m.ty == "std_msgs/msg/String")
+        .map(|m| decode::<StringMsg>(&m.data, "t").unwrap().data)
+        .collect();
     // The schemas embedded in the MCAP alone decode it (mcap-ros2-support, as Foxglove).
-    let mcap = std::fs::read_dir(dir.join("bag")).unwrap().map(|e| e.unwrap().path()).find(|p| p.extension().is_some_and(|e| e == "mcap")).unwrap();
+    let mcap = std::fs::read_dir(dir.join("bag"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.extension().is_some_and(|e| e == "mcap"))
+        .unwrap();
     let out = run_peer("mcap_peer.py", &[mcap.to_str().unwrap()]);
     let m: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(m["counts"]["/sight/trajectories"], images);
     assert_eq!(m["counts"]["/sight/markers"], images);
     assert_eq!(m["tasks"], serde_json::json!(tasks));
     let frames = answers[0]["msg"]["frames"].as_u64().unwrap();
-    assert!(m["joints"].as_array().unwrap().iter().all(|j| j.as_u64() == Some(21 * frames)));
+    assert!(
+        m["joints"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|j| j.as_u64() == Some(21 * frames))
+    );
     for (a, t) in answers.iter().zip(&tasks) {
         assert_eq!(a["msg"]["task"], t.as_str());
-        assert_eq!(a["msg"]["info"]["anchor"], "camera", "the recording has wrist poses");
+        assert_eq!(
+            a["msg"]["info"]["anchor"], "camera",
+            "the recording has wrist poses"
+        );
         assert_eq!(a["msg"]["header"]["frame_id"], "camera_color_optical_frame");
     }
 }

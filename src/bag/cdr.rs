@@ -9,7 +9,10 @@ use serde::de::DeserializeOwned;
 /// Serialises `msg` as little-endian CDR with its encapsulation header.
 pub fn encode<T: Serialize>(msg: &T) -> Result<Vec<u8>> {
     let mut out = vec![0x00, 0x01, 0x00, 0x00];
-    out.extend(cdr_encoding::to_vec::<T, LittleEndian>(msg).map_err(|e| anyhow!("cannot serialise: {e}"))?);
+    out.extend(
+        cdr_encoding::to_vec::<T, LittleEndian>(msg)
+            .map_err(|e| anyhow!("cannot serialise: {e}"))?,
+    );
     Ok(out)
 }
 
@@ -24,5 +27,6 @@ pub fn decode<T: DeserializeOwned>(bytes: &[u8], what: &str) -> Result<T> {
         (0x00, 0x00) => cdr_encoding::from_bytes::<T, BigEndian>(body),
         (a, b) => bail!("{what}: unknown CDR encapsulation {a:#04x} {b:#04x}"),
     };
-    r.map(|(v, _)| v).map_err(|e| anyhow!("{what}: malformed CDR: {e}"))
+    r.map(|(v, _)| v)
+        .map_err(|e| anyhow!("{what}: malformed CDR: {e}"))
 }

@@ -48,23 +48,68 @@ pub fn record_synth(ds: &Dataset, count: usize, out: &Path) -> Result<Vec<String
     let mut tasks = Vec::new();
     for (i, s) in chosen.iter().enumerate() {
         let at = t0 + i as u64 * 1_000_000_000;
-        let header = Header { stamp: time(at), frame_id: CAMERA_FRAME.into() };
-        w.write(TASK_TOPIC, at, &StringMsg { data: s.task.clone() })?;
-        if let Some(px) = s.wrist_px.iter().find(|p| p.side == Side::Right).or(s.wrist_px.first()) {
+        let header = Header {
+            stamp: time(at),
+            frame_id: CAMERA_FRAME.into(),
+        };
+        w.write(
+            TASK_TOPIC,
+            at,
+            &StringMsg {
+                data: s.task.clone(),
+            },
+        )?;
+        if let Some(px) = s
+            .wrist_px
+            .iter()
+            .find(|p| p.side == Side::Right)
+            .or(s.wrist_px.first())
+        {
             let det = Detection2D {
                 header: header.clone(),
-                results: vec![ObjectHypothesisWithPose { hypothesis: ObjectHypothesis { class_id: "right_hand".into(), score: 1.0 }, ..Default::default() }],
-                bbox: BoundingBox2D { center: Pose2D { position: Point2D { x: px.u, y: px.v }, theta: 0.0 }, size_x: 48.0, size_y: 48.0 },
+                results: vec![ObjectHypothesisWithPose {
+                    hypothesis: ObjectHypothesis {
+                        class_id: "right_hand".into(),
+                        score: 1.0,
+                    },
+                    ..Default::default()
+                }],
+                bbox: BoundingBox2D {
+                    center: Pose2D {
+                        position: Point2D { x: px.u, y: px.v },
+                        theta: 0.0,
+                    },
+                    size_x: 48.0,
+                    size_y: 48.0,
+                },
                 id: String::new(),
             };
-            w.write(DETECTIONS_TOPIC, at + 1_000, &Detection2DArray { header: header.clone(), detections: vec![det] })?;
+            w.write(
+                DETECTIONS_TOPIC,
+                at + 1_000,
+                &Detection2DArray {
+                    header: header.clone(),
+                    detections: vec![det],
+                },
+            )?;
         }
         let motion = ds.load_motion(s)?;
         if let Some(h) = motion.hand(Side::Right).or(motion.hands.first()) {
-            w.write(WRIST_TOPIC, at + 2_000, &PoseStamped { header: header.clone(), pose: Pose::from(&h.wrist_pose(0)) })?;
+            w.write(
+                WRIST_TOPIC,
+                at + 2_000,
+                &PoseStamped {
+                    header: header.clone(),
+                    pose: Pose::from(&h.wrist_pose(0)),
+                },
+            )?;
         }
         let img = ds.load_image(s)?;
-        w.write(IMAGE_TOPIC, at + 3_000, &crate::ros::image::to_image(&img, header))?;
+        w.write(
+            IMAGE_TOPIC,
+            at + 3_000,
+            &crate::ros::image::to_image(&img, header),
+        )?;
         tasks.push(s.task.clone());
     }
     w.finish()?;

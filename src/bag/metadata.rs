@@ -23,8 +23,10 @@ struct Top {
 impl Metadata {
     /// Reads and checks a metadata.yaml.
     pub fn read(path: &Path) -> Result<Metadata> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?;
-        let top: Top = serde_yaml::from_str(&text).map_err(|e| anyhow!("{}: not a rosbag2 metadata file: {e}", path.display()))?;
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        let top: Top = serde_yaml::from_str(&text)
+            .map_err(|e| anyhow!("{}: not a rosbag2 metadata file: {e}", path.display()))?;
         Ok(top.rosbag2_bagfile_information)
     }
 }
@@ -84,28 +86,54 @@ struct OutTop<'a> {
 }
 
 /// The metadata.yaml text (format version 8) of a one-file MCAP bag.
-pub fn mcap_metadata(file: &str, topics: &[(String, String, usize)], start: u64, end: u64) -> Result<String> {
+pub fn mcap_metadata(
+    file: &str,
+    topics: &[(String, String, usize)],
+    start: u64,
+    end: u64,
+) -> Result<String> {
     let count = topics.iter().map(|t| t.2).sum();
     let duration = end.saturating_sub(start);
     let info = Info {
         version: 8,
         storage_identifier: "mcap",
-        duration: Nanos { nanoseconds: duration },
-        starting_time: Since { nanoseconds_since_epoch: start },
+        duration: Nanos {
+            nanoseconds: duration,
+        },
+        starting_time: Since {
+            nanoseconds_since_epoch: start,
+        },
         message_count: count,
         topics_with_message_count: topics
             .iter()
             .map(|(name, ty, n)| TopicCount {
-                topic_metadata: TopicMeta { name, r#type: ty, serialization_format: "cdr", offered_qos_profiles: "", type_description_hash: "" },
+                topic_metadata: TopicMeta {
+                    name,
+                    r#type: ty,
+                    serialization_format: "cdr",
+                    offered_qos_profiles: "",
+                    type_description_hash: "",
+                },
                 message_count: *n,
             })
             .collect(),
         compression_format: "",
         compression_mode: "",
         relative_file_paths: vec![file],
-        files: vec![FileInfo { path: file, starting_time: Since { nanoseconds_since_epoch: start }, duration: Nanos { nanoseconds: duration }, message_count: count }],
+        files: vec![FileInfo {
+            path: file,
+            starting_time: Since {
+                nanoseconds_since_epoch: start,
+            },
+            duration: Nanos {
+                nanoseconds: duration,
+            },
+            message_count: count,
+        }],
         custom_data: Default::default(),
         ros_distro: "jazzy",
     };
-    Ok(serde_yaml::to_string(&OutTop { rosbag2_bagfile_information: info })?)
+    Ok(serde_yaml::to_string(&OutTop {
+        rosbag2_bagfile_information: info,
+    })?)
 }

@@ -3,9 +3,9 @@
 
 pub mod cdr;
 pub mod demo;
-pub mod replay;
-mod metadata;
 mod mcap_io;
+mod metadata;
+pub mod replay;
 mod sqlite;
 
 pub use cdr::{decode, encode};
@@ -56,7 +56,10 @@ fn storage_of(path: &Path) -> Result<&'static str> {
     match path.extension().and_then(|e| e.to_str()) {
         Some("mcap") => Ok("mcap"),
         Some("db3") => Ok("sqlite3"),
-        _ => bail!("{}: not a bag file (expected .mcap or .db3)", path.display()),
+        _ => bail!(
+            "{}: not a bag file (expected .mcap or .db3)",
+            path.display()
+        ),
     }
 }
 
@@ -66,7 +69,11 @@ pub fn read(path: &Path) -> Result<Bag> {
         let meta_path = path.join("metadata.yaml");
         if meta_path.exists() {
             let meta = Metadata::read(&meta_path)?;
-            let files: Vec<PathBuf> = meta.relative_file_paths.iter().map(|f| path.join(f)).collect();
+            let files: Vec<PathBuf> = meta
+                .relative_file_paths
+                .iter()
+                .map(|f| path.join(f))
+                .collect();
             if files.is_empty() {
                 bail!("{}: lists no bag files", meta_path.display());
             }
@@ -78,7 +85,12 @@ pub fn read(path: &Path) -> Result<Bag> {
                 .filter(|p| storage_of(p).is_ok())
                 .collect();
             files.sort();
-            let Some(first) = files.first() else { bail!("{}: no metadata.yaml and no .mcap or .db3 file", path.display()) };
+            let Some(first) = files.first() else {
+                bail!(
+                    "{}: no metadata.yaml and no .mcap or .db3 file",
+                    path.display()
+                )
+            };
             let s = storage_of(first)?.to_string();
             (files, s)
         }
@@ -90,12 +102,18 @@ pub fn read(path: &Path) -> Result<Bag> {
     let mut messages = Vec::new();
     for f in &files {
         if !f.exists() {
-            bail!("bag file {} (listed in metadata.yaml) does not exist", f.display());
+            bail!(
+                "bag file {} (listed in metadata.yaml) does not exist",
+                f.display()
+            );
         }
         let mut m = match storage.as_str() {
             "mcap" => mcap_io::read(f)?,
             "sqlite3" => sqlite::read(f)?,
-            other => bail!("{}: storage '{other}' is not supported (mcap or sqlite3)", path.display()),
+            other => bail!(
+                "{}: storage '{other}' is not supported (mcap or sqlite3)",
+                path.display()
+            ),
         };
         messages.append(&mut m);
     }
@@ -104,8 +122,17 @@ pub fn read(path: &Path) -> Result<Bag> {
     for m in &messages {
         match topics.iter_mut().find(|t| t.name == m.topic) {
             Some(t) => t.count += 1,
-            None => topics.push(TopicInfo { name: m.topic.clone(), ty: m.ty.clone(), count: 1 }),
+            None => topics.push(TopicInfo {
+                name: m.topic.clone(),
+                ty: m.ty.clone(),
+                count: 1,
+            }),
         }
     }
-    Ok(Bag { files, storage, topics, messages })
+    Ok(Bag {
+        files,
+        storage,
+        topics,
+        messages,
+    })
 }

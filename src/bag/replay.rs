@@ -38,23 +38,43 @@ pub struct ReplaySummary {
     pub first: Option<Output>,
 }
 
-fn pick(bag: &Bag, given: &Option<String>, types: &[&str], required: bool, what: &str) -> Result<Option<String>> {
+fn pick(
+    bag: &Bag,
+    given: &Option<String>,
+    types: &[&str],
+    required: bool,
+    what: &str,
+) -> Result<Option<String>> {
     if let Some(t) = given {
-        let Some(info) = bag.topics.iter().find(|x| &x.name == t) else { bail!("the bag has no topic {t} (it has: {})", names(bag)) };
+        let Some(info) = bag.topics.iter().find(|x| &x.name == t) else {
+            bail!("the bag has no topic {t} (it has: {})", names(bag))
+        };
         if !types.contains(&info.ty.as_str()) {
             bail!("topic {t} carries {}, not {}", info.ty, types.join(" or "));
         }
         return Ok(Some(t.clone()));
     }
-    let found = bag.topics.iter().find(|x| types.contains(&x.ty.as_str())).map(|x| x.name.clone());
+    let found = bag
+        .topics
+        .iter()
+        .find(|x| types.contains(&x.ty.as_str()))
+        .map(|x| x.name.clone());
     if found.is_none() && required {
-        bail!("the bag has no {what} topic ({}); it has: {}", types.join(" or "), names(bag));
+        bail!(
+            "the bag has no {what} topic ({}); it has: {}",
+            types.join(" or "),
+            names(bag)
+        );
     }
     Ok(found)
 }
 
 fn names(bag: &Bag) -> String {
-    bag.topics.iter().map(|t| format!("{} [{}]", t.name, t.ty)).collect::<Vec<_>>().join(", ")
+    bag.topics
+        .iter()
+        .map(|t| format!("{} [{}]", t.name, t.ty))
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 const IMAGE: &str = "sensor_msgs/msg/Image";
@@ -64,35 +84,90 @@ fn image_of(m: &BagMessage) -> Result<(Header, image::RgbImage)> {
     let what = format!("{} message at {} ns", m.topic, m.log_time);
     if m.ty == COMPRESSED {
         let c: CompressedImage = decode(&m.data, &what)?;
-        Ok((c.header.clone(), crate::ros::image::from_compressed(&c).map_err(|e| anyhow::anyhow!("{what}: {e}"))?))
+        Ok((
+            c.header.clone(),
+            crate::ros::image::from_compressed(&c).map_err(|e| anyhow::anyhow!("{what}: {e}"))?,
+        ))
     } else {
         let i: Image = decode(&m.data, &what)?;
-        Ok((i.header.clone(), crate::ros::image::from_image(&i).map_err(|e| anyhow::anyhow!("{what}: {e}"))?))
+        Ok((
+            i.header.clone(),
+            crate::ros::image::from_image(&i).map_err(|e| anyhow::anyhow!("{what}: {e}"))?,
+        ))
     }
 }
 
 /// The request of a recording's first image and task (what `sight bench` and `cargo bench` time).
 pub fn first_request(bag: &Path) -> Result<Input> {
     let rec = super::read(bag)?;
-    let img_msg = rec.messages.iter().find(|m| m.ty == IMAGE).ok_or_else(|| anyhow::anyhow!("{} has no {IMAGE}", bag.display()))?;
-    let task_msg = rec.messages.iter().find(|m| m.ty == "std_msgs/msg/String").ok_or_else(|| anyhow::anyhow!("{} has no task", bag.display()))?;
+    let img_msg = rec
+        .messages
+        .iter()
+        .find(|m| m.ty == IMAGE)
+        .ok_or_else(|| anyhow::anyhow!("{} has no {IMAGE}", bag.display()))?;
+    let task_msg = rec
+        .messages
+        .iter()
+        .find(|m| m.ty == "std_msgs/msg/String")
+        .ok_or_else(|| anyhow::anyhow!("{} has no task", bag.display()))?;
     let (header, image) = image_of(img_msg)?;
     let task: StringMsg = decode(&task_msg.data, "task")?;
-    Ok(Input { image, header, task: task.data, wrist_px: None, wrist_position: None, received: Instant::now(), sequence: 0 })
+    Ok(Input {
+        image,
+        header,
+        task: task.data,
+        wrist_px: None,
+        wrist_position: None,
+        received: Instant::now(),
+        sequence: 0,
+    })
 }
 
 /// Replays `bag` through `pipeline`, answering every `every`-th image, into the MCAP bag `out`
 /// (answers on `trajectories_topic` and `markers_topic`, stamped with their image's log time).
-pub fn replay(bag: &Bag, pipeline: &Pipeline, topics: &ReplayTopics, every: usize, out: &Path, trajectories_topic: &str, markers_topic: &str) -> Result<ReplaySummary> {
-    let image_topic = pick(bag, &topics.image, &[IMAGE, COMPRESSED], true, "image")?.unwrap_or_default();
-    let task_topic = pick(bag, &topics.task, &["std_msgs/msg/String"], true, "task")?.unwrap_or_default();
-    let det_topic = pick(bag, &topics.detections, &["vision_msgs/msg/Detection2DArray"], false, "detections")?;
-    let wrist_topic = pick(bag, &topics.wrist, &["geometry_msgs/msg/PoseStamped"], false, "wrist pose")?;
+pub fn replay(
+    bag: &Bag,
+    pipeline: &Pipeline,
+    topics: &ReplayTopics,
+    every: usize,
+    out: &Path,
+    trajectories_topic: &str,
+    markers_topic: &str,
+) -> Result<ReplaySummary> {
+    let image_topic =
+        pick(bag, &topics.image, &[IMAGE, COMPRESSED], true, "image")?.unwrap_or_default();
+    let task_topic =
+        pick(bag, &topics.task, &["std_msgs/msg/String"], true, "task")?.unwrap_or_default();
+    let det_topic = pick(
+        bag,
+        &topics.detections,
+        &["vision_msgs/msg/Detection2DArray"],
+        false,
+        "detections",
+    )?;
+    let wrist_topic = pick(
+        bag,
+        &topics.wrist,
+        &["geometry_msgs/msg/PoseStamped"],
+        false,
+        "wrist pose",
+    )?;
     let every = every.max(1);
     let mut w = BagWriter::create(out)?;
-    let mut s = ReplaySummary { images: bag.messages.iter().filter(|m| m.topic == image_topic).count(), ..Default::default() };
+    let mut s = ReplaySummary {
+        images: bag
+            .messages
+            .iter()
+            .filter(|m| m.topic == image_topic)
+            .count(),
+        ..Default::default()
+    };
     let pb = crate::util::progress(s.images as u64, "replay");
-    let (mut task, mut det, mut wrist): (Option<String>, Option<Detection2DArray>, Option<PoseStamped>) = (None, None, None);
+    let (mut task, mut det, mut wrist): (
+        Option<String>,
+        Option<Detection2DArray>,
+        Option<PoseStamped>,
+    ) = (None, None, None);
     let mut seen = 0usize;
     for m in &bag.messages {
         if crate::ros::defs::definition(&m.ty).is_some() {
@@ -106,9 +181,13 @@ pub fn replay(bag: &Bag, pipeline: &Pipeline, topics: &ReplayTopics, every: usiz
                 Err(e) => tracing::warn!("{e:#}"),
             }
         } else if Some(&m.topic) == det_topic.as_ref() {
-            det = decode(&m.data, &what).map_err(|e| tracing::warn!("{e:#}")).ok();
+            det = decode(&m.data, &what)
+                .map_err(|e| tracing::warn!("{e:#}"))
+                .ok();
         } else if Some(&m.topic) == wrist_topic.as_ref() {
-            wrist = decode(&m.data, &what).map_err(|e| tracing::warn!("{e:#}")).ok();
+            wrist = decode(&m.data, &what)
+                .map_err(|e| tracing::warn!("{e:#}"))
+                .ok();
         } else if m.topic == image_topic {
             seen += 1;
             pb.inc(1);
@@ -130,7 +209,14 @@ pub fn replay(bag: &Bag, pipeline: &Pipeline, topics: &ReplayTopics, every: usiz
                 }
             };
             // As the node: the best detection of the configured class, else the image centre.
-            let wrist_px = match det.as_ref().map(|d| wrist_from_detections(d, &pipeline.params().detection_class, image.width(), image.height())) {
+            let wrist_px = match det.as_ref().map(|d| {
+                wrist_from_detections(
+                    d,
+                    &pipeline.params().detection_class,
+                    image.width(),
+                    image.height(),
+                )
+            }) {
                 Some(Ok(px)) => px,
                 Some(Err(e)) => {
                     tracing::warn!("{what}: {e}; cropping at the image centre");
@@ -138,8 +224,18 @@ pub fn replay(bag: &Bag, pipeline: &Pipeline, topics: &ReplayTopics, every: usiz
                 }
                 None => None,
             };
-            let wrist_position = wrist.as_ref().map(|p| nalgebra::Vector3::new(p.pose.position.x, p.pose.position.y, p.pose.position.z));
-            let input = Input { image, header, task: t.clone(), wrist_px, wrist_position, received: Instant::now(), sequence: seen as u64 };
+            let wrist_position = wrist.as_ref().map(|p| {
+                nalgebra::Vector3::new(p.pose.position.x, p.pose.position.y, p.pose.position.z)
+            });
+            let input = Input {
+                image,
+                header,
+                task: t.clone(),
+                wrist_px,
+                wrist_position,
+                received: Instant::now(),
+                sequence: seen as u64,
+            };
             match pipeline.answer(&input, 0) {
                 Ok(o) => {
                     s.latencies.push(o.trajectories.info.latency as f64);

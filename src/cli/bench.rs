@@ -62,7 +62,11 @@ fn time_ms(n: usize, mut f: impl FnMut() -> Result<()>) -> Result<Vec<f64>> {
 fn peak_mb() -> Option<f64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
     let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
-    line.split_whitespace().nth(1)?.parse::<f64>().ok().map(|kb| kb / 1024.0)
+    line.split_whitespace()
+        .nth(1)?
+        .parse::<f64>()
+        .ok()
+        .map(|kb| kb / 1024.0)
 }
 
 /// What `--quality` evaluates with, read once for every sampler setting.
@@ -74,7 +78,11 @@ struct QualityInputs {
 }
 
 impl QualityInputs {
-    fn load(a: &BenchArgs, p: &crate::ros::params::Params, data: &std::path::Path) -> Result<QualityInputs> {
+    fn load(
+        a: &BenchArgs,
+        p: &crate::ros::params::Params,
+        data: &std::path::Path,
+    ) -> Result<QualityInputs> {
         Ok(QualityInputs {
             model: SightModel::load(std::path::Path::new(&p.checkpoint), &Default::default())?,
             ds: crate::data::format::Dataset::open(data)?,
@@ -86,13 +94,29 @@ impl QualityInputs {
 
 /// FID and IV of one sampler setting, unguided and guided, on the test split: the evaluation
 /// suite with the pipeline's guidance settings, all sequences in one batch.
-fn quality(q: &QualityInputs, per_task: usize, p: &crate::ros::params::Params, sampler: &str, steps: u32) -> Result<[(f64, f64); 2]> {
+fn quality(
+    q: &QualityInputs,
+    per_task: usize,
+    p: &crate::ros::params::Params,
+    sampler: &str,
+    steps: u32,
+) -> Result<[(f64, f64); 2]> {
     use crate::eval::guidance::MeshSource;
     use crate::eval::suite::{Method, SuiteConfig, Table};
     let mut settings = super::sample::settings(sampler, steps as usize, 0.0, 0)?;
-    settings.target = if p.guidance_target == "mean" { GuidanceTarget::PosteriorMean } else { GuidanceTarget::PredictedX0 };
-    let methods = vec![Method::new("unguided", 0, MeshSource::None), Method::new("guided", 0, MeshSource::Retrieved)];
-    let tables = [Table { title: "quality".into(), methods }];
+    settings.target = if p.guidance_target == "mean" {
+        GuidanceTarget::PosteriorMean
+    } else {
+        GuidanceTarget::PredictedX0
+    };
+    let methods = vec![
+        Method::new("unguided", 0, MeshSource::None),
+        Method::new("guided", 0, MeshSource::Retrieved),
+    ];
+    let tables = [Table {
+        title: "quality".into(),
+        methods,
+    }];
     let cfg = SuiteConfig {
         split: crate::data::format::Split::Test,
         per_task,
@@ -105,9 +129,19 @@ fn quality(q: &QualityInputs, per_task: usize, p: &crate::ros::params::Params, s
         batch: usize::MAX,
         example_tasks: Vec::new(),
     };
-    let rep = crate::eval::suite::run(&[&q.model], &q.ds, Some(&q.db), &q.classifier, &tables, &cfg)?;
+    let rep = crate::eval::suite::run(
+        &[&q.model],
+        &q.ds,
+        Some(&q.db),
+        &q.classifier,
+        &tables,
+        &cfg,
+    )?;
     let rows = &rep.tables[0].1;
-    Ok([(rows[0].runs[0].fid, rows[0].runs[0].iv_cm3), (rows[1].runs[0].fid, rows[1].runs[0].iv_cm3)])
+    Ok([
+        (rows[0].runs[0].fid, rows[0].runs[0].iv_cm3),
+        (rows[1].runs[0].fid, rows[1].runs[0].iv_cm3),
+    ])
 }
 
 /// One denoiser step's inputs as a request runs it (at t = 500 for `task`, blank crop; the
@@ -133,8 +167,14 @@ impl StepCase {
     pub fn new(m: &SightModel, task: &str, cfg_scale: f64) -> Result<StepCase> {
         let (f, feats, s) = (m.cfg.frames, m.cfg.features(), m.cfg.crop.size as usize);
         let crop = Tensor::zeros((1, 3, s, s), DType::F32, &Device::Cpu)?;
-        let enc = m.denoiser.encode_conditions(&m.conditions(&[task], &crop)?)?;
-        let n = if crate::model::infer::uses_cfg_pair(cfg_scale) { 2 } else { 1 };
+        let enc = m
+            .denoiser
+            .encode_conditions(&m.conditions(&[task], &crop)?)?;
+        let n = if crate::model::infer::uses_cfg_pair(cfg_scale) {
+            2
+        } else {
+            1
+        };
         let macs = n as u64 * m.denoiser.macs(feats, f, enc.0.dim(1)?);
         let rep = |t: &Tensor| Tensor::cat(&vec![t; n], 0);
         let c = m.denoiser.config().latent;
@@ -153,7 +193,8 @@ impl StepCase {
 
     /// One denoiser step.
     pub fn step(&self, m: &SightModel) -> Result<Tensor> {
-        Ok(m.denoiser.forward_encoded(&self.x, &self.t, &self.enc, &self.frame_mask)?)
+        Ok(m.denoiser
+            .forward_encoded(&self.x, &self.t, &self.enc, &self.frame_mask)?)
     }
 
     /// The matmul of the same multiply-accumulates.
@@ -165,13 +206,31 @@ impl StepCase {
 /// Penetration guidance timed inside one guided DDIM-20 request for `task` on `image` (crop at
 /// `centre`, mesh retrieved from `db`): the hook, each call's (step, ms, returned a gradient),
 /// and the predictions of the calls that returned one.
-pub fn timed_guidance(pipeline: &Pipeline, db: &crate::retrieval::Database, image: &image::RgbImage, centre: (f64, f64), task: &str) -> Result<(PenetrationGuidance, Vec<(usize, f64, bool)>, Vec<Tensor>)> {
+pub fn timed_guidance(
+    pipeline: &Pipeline,
+    db: &crate::retrieval::Database,
+    image: &image::RgbImage,
+    centre: (f64, f64),
+    task: &str,
+) -> Result<(PenetrationGuidance, Vec<(usize, f64, bool)>, Vec<Tensor>)> {
     let m = &pipeline.model;
     let hit = db.query_image(m, image, centre, task)?;
-    let hook = pipeline.guidance_for(&hit.entry.instance)?.ok_or_else(|| anyhow!("instance {} has no signed-distance grids", hit.entry.instance))?;
+    let hook = pipeline.guidance_for(&hit.entry.instance)?.ok_or_else(|| {
+        anyhow!(
+            "instance {} has no signed-distance grids",
+            hit.entry.instance
+        )
+    })?;
     let timed = crate::guidance::Timed::new(&hook);
     let mut req = crate::model::infer::Request::new(m, image, Some(centre), task);
-    req.settings = SampleSettings { kind: SamplerKind::Ddim { steps: 20, eta: 0.0 }, seed: 0, target: GuidanceTarget::PredictedX0 };
+    req.settings = SampleSettings {
+        kind: SamplerKind::Ddim {
+            steps: 20,
+            eta: 0.0,
+        },
+        seed: 0,
+        target: GuidanceTarget::PredictedX0,
+    };
     m.generate(&req, Some(&timed), &mut |_, _| {})?;
     let (calls, inputs) = (timed.calls.into_inner(), timed.inputs.into_inner());
     Ok((hook, calls, inputs))
@@ -198,7 +257,15 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     let input = crate::bag::replay::first_request(&a.bag)?;
     let (image, task) = (input.image.clone(), input.task.clone());
     let mut rows = Vec::new();
-    let settings: Vec<(&str, &str, u32)> = [("DDPM-1000", "ddpm", 1000), ("DDIM-50", "ddim", 50), ("DDIM-20", "ddim", 20), ("DDIM-10", "ddim", 10)].into_iter().filter(|s| !(a.no_ddpm && s.1 == "ddpm")).collect();
+    let settings: Vec<(&str, &str, u32)> = [
+        ("DDPM-1000", "ddpm", 1000),
+        ("DDIM-50", "ddim", 50),
+        ("DDIM-20", "ddim", 20),
+        ("DDIM-10", "ddim", 10),
+    ]
+    .into_iter()
+    .filter(|s| !(a.no_ddpm && s.1 == "ddpm"))
+    .collect();
     let mut frames = 0;
     let pb = crate::util::progress((settings.len() * 2) as u64, "bench");
     for (label, sampler, steps) in &settings {
@@ -210,9 +277,30 @@ pub fn run(a: &BenchArgs) -> Result<()> {
             let mut pipeline = Pipeline::load(&p)?;
             set_frames(&mut pipeline, a.frames)?;
             frames = pipeline.model.cfg.frames;
-            crate::util::say(&pb, &format!("bench: {label}, guidance {}", if guidance { "on" } else { "off" }));
-            let mut t = time_ms(a.requests, || pipeline.answer(&Input { received: Instant::now(), ..input.clone() }, 0).map(|_| ()))?;
-            rows.push(format!("| {label} | {} | {:.0} | {:.0} |", if guidance { "retrieved mesh" } else { "none" }, percentile(&mut t, 0.5), percentile(&mut t, 0.95)));
+            crate::util::say(
+                &pb,
+                &format!(
+                    "bench: {label}, guidance {}",
+                    if guidance { "on" } else { "off" }
+                ),
+            );
+            let mut t = time_ms(a.requests, || {
+                pipeline
+                    .answer(
+                        &Input {
+                            received: Instant::now(),
+                            ..input.clone()
+                        },
+                        0,
+                    )
+                    .map(|_| ())
+            })?;
+            rows.push(format!(
+                "| {label} | {} | {:.0} | {:.0} |",
+                if guidance { "retrieved mesh" } else { "none" },
+                percentile(&mut t, 0.5),
+                percentile(&mut t, 0.95)
+            ));
             pb.inc(1);
         }
     }
@@ -221,7 +309,11 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     set_frames(&mut pipeline, a.frames)?;
     let cfg = pipeline.cfg_scale(); // as the requests above ran
     let m = &pipeline.model;
-    let crop = Tensor::zeros((1, 3, m.cfg.crop.size as usize, m.cfg.crop.size as usize), DType::F32, &Device::Cpu)?;
+    let crop = Tensor::zeros(
+        (1, 3, m.cfg.crop.size as usize, m.cfg.crop.size as usize),
+        DType::F32,
+        &Device::Cpu,
+    )?;
     let case = StepCase::new(m, &task, cfg)?;
     let mut step = time_ms(50, || case.step(m).map(|_| ()))?;
     let step_ms = percentile(&mut step, 0.5);
@@ -236,7 +328,11 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     let mut query = time_ms(50, || db.query_image(m, &image, centre, &task).map(|_| ()))?;
     let (hook, calls, _) = timed_guidance(&pipeline, &db, &image, centre, &task)?;
     // Steps before the guidance start return at once; the rest pose the hand and look for contact.
-    let mut ran: Vec<f64> = calls.iter().filter(|c| hook.active(c.0, calls.len())).map(|c| c.1).collect();
+    let mut ran: Vec<f64> = calls
+        .iter()
+        .filter(|c| hook.active(c.0, calls.len()))
+        .map(|c| c.1)
+        .collect();
     let guided = calls.iter().filter(|c| c.2).count();
     // Read before --quality, whose batched evaluation would set the high-water mark instead.
     let peak = peak_mb();
@@ -244,31 +340,66 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         let q = QualityInputs::load(a, &r.params, data)?;
         let pb = crate::util::progress(settings.len() as u64, "quality");
         for (i, (label, sampler, steps)) in settings.iter().enumerate() {
-            crate::util::say(&pb, &format!("bench: {label}, quality on {}", data.display()));
-            for (row, (fid, iv)) in rows[2 * i..2 * i + 2].iter_mut().zip(quality(&q, a.per_task, &r.params, sampler, *steps)?) {
+            crate::util::say(
+                &pb,
+                &format!("bench: {label}, quality on {}", data.display()),
+            );
+            for (row, (fid, iv)) in rows[2 * i..2 * i + 2]
+                .iter_mut()
+                .zip(quality(&q, a.per_task, &r.params, sampler, *steps)?)
+            {
                 row.push_str(&format!(" {fid:.2} | {iv:.2} |"));
             }
             pb.inc(1);
         }
         pb.finish_and_clear();
     }
-    let rows_per_step = if case.rows == 2 { format!("CFG {cfg}: the pair batched") } else { format!("CFG {cfg}: conditional row only") };
-    println!("Machine: {} cores; F = {frames} frames, K = 1 sample, {rows_per_step}; task '{}'\n", std::thread::available_parallelism().map_or(0, |n| n.get()), task);
+    let rows_per_step = if case.rows == 2 {
+        format!("CFG {cfg}: the pair batched")
+    } else {
+        format!("CFG {cfg}: conditional row only")
+    };
+    println!(
+        "Machine: {} cores; F = {frames} frames, K = 1 sample, {rows_per_step}; task '{}'\n",
+        std::thread::available_parallelism().map_or(0, |n| n.get()),
+        task
+    );
     if a.quality.is_some() {
-        println!("| sampler | guidance | p50 (ms) | p95 (ms) | FID | IV (cm^3) |\n|---|---|---|---|---|---|");
+        println!(
+            "| sampler | guidance | p50 (ms) | p95 (ms) | FID | IV (cm^3) |\n|---|---|---|---|---|---|"
+        );
     } else {
         println!("| sampler | guidance | p50 (ms) | p95 (ms) |\n|---|---|---|---|");
     }
     rows.iter().for_each(|r| println!("{r}"));
     println!("\n| part | median |\n|---|---|");
-    println!("| denoiser step ({} row{}) | {step_ms:.2} ms, {:.1} GFLOP/s for {:.1} MFLOP |", case.rows, if case.rows == 1 { "" } else { "s" }, gflops(step_ms), 2.0 * macs as f64 / 1e6);
-    println!("| plain matmul, same FLOPs ({rows_m}x{c} by {c}x{c}) | {mm_ms:.2} ms, {:.1} GFLOP/s (step / matmul = {:.1}x) |", gflops(mm_ms), step_ms / mm_ms);
+    println!(
+        "| denoiser step ({} row{}) | {step_ms:.2} ms, {:.1} GFLOP/s for {:.1} MFLOP |",
+        case.rows,
+        if case.rows == 1 { "" } else { "s" },
+        gflops(step_ms),
+        2.0 * macs as f64 / 1e6
+    );
+    println!(
+        "| plain matmul, same FLOPs ({rows_m}x{c} by {c}x{c}) | {mm_ms:.2} ms, {:.1} GFLOP/s (step / matmul = {:.1}x) |",
+        gflops(mm_ms),
+        step_ms / mm_ms
+    );
     if !ran.is_empty() {
-        println!("| penetration guidance per step (DDIM-20, {} of {} steps ran, {guided} returned a gradient) | {:.2} ms |", ran.len(), calls.len(), percentile(&mut ran, 0.5));
+        println!(
+            "| penetration guidance per step (DDIM-20, {} of {} steps ran, {guided} returned a gradient) | {:.2} ms |",
+            ran.len(),
+            calls.len(),
+            percentile(&mut ran, 0.5)
+        );
     }
     println!("| text encoder | {:.3} ms |", percentile(&mut text, 0.5));
     println!("| image encoder | {:.3} ms |", percentile(&mut imgenc, 0.5));
-    println!("| retrieval query incl. encoding ({} entries) | {:.2} ms |", db.index.entries.len(), percentile(&mut query, 0.5));
+    println!(
+        "| retrieval query incl. encoding ({} entries) | {:.2} ms |",
+        db.index.entries.len(),
+        percentile(&mut query, 0.5)
+    );
     if let Some(mb) = peak {
         println!("| peak resident memory (pipeline only, before --quality) | {mb:.0} MB |");
     }

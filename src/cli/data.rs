@@ -46,17 +46,45 @@ pub fn run(c: &DataCommand) -> Result<()> {
                 pb.inc(1);
             }
             pb.finish_and_clear();
-            println!("{}: {} sequences and {} meshes, all readable and consistent", dir.display(), ds.index.sequences.len(), ds.index.meshes.len());
+            println!(
+                "{}: {} sequences and {} meshes, all readable and consistent",
+                dir.display(),
+                ds.index.sequences.len(),
+                ds.index.meshes.len()
+            );
             Ok(())
         }
-        DataCommand::Preview { data, id, out, frames } => {
+        DataCommand::Preview {
+            data,
+            id,
+            out,
+            frames,
+        } => {
             let ds = Dataset::open(data)?;
-            let seq = ds.index.sequences.iter().find(|s| &s.id == id).ok_or_else(|| anyhow!("{}: no sequence '{id}'", data.display()))?;
+            let seq = ds
+                .index
+                .sequences
+                .iter()
+                .find(|s| &s.id == id)
+                .ok_or_else(|| anyhow!("{}: no sequence '{id}'", data.display()))?;
             let motion = ds.load_motion(seq)?;
             let mesh = ds.load_mesh(&seq.mesh)?;
-            let img = crate::render::preview::strip(&motion, &mesh.parts, seq.intrinsics, *frames, &builtin(Side::Right), &builtin(Side::Left))?;
+            let img = crate::render::preview::strip(
+                &motion,
+                &mesh.parts,
+                seq.intrinsics,
+                *frames,
+                &builtin(Side::Right),
+                &builtin(Side::Left),
+            )?;
             crate::util::write_png(out, &img)?;
-            println!("{}: '{}', {} frames -> {}", seq.id, seq.task, motion.frames(), out.display());
+            println!(
+                "{}: '{}', {} frames -> {}",
+                seq.id,
+                seq.task,
+                motion.frames(),
+                out.display()
+            );
             Ok(())
         }
     }

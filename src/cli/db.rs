@@ -50,21 +50,48 @@ pub enum DbCommand {
 /// Runs `sight db`.
 pub fn run(c: &DbCommand) -> Result<()> {
     match c {
-        DbCommand::Build { data, checkpoint, out, grid_cell, text_threshold } => {
+        DbCommand::Build {
+            data,
+            checkpoint,
+            out,
+            grid_cell,
+            text_threshold,
+        } => {
             let ds = Dataset::open(data)?;
             let model = SightModel::load(checkpoint, &PretrainedPaths::default())?;
             let start = std::time::Instant::now();
-            let db = crate::retrieval::build(&ds, &model, checkpoint, out, *grid_cell, *text_threshold)?;
-            println!("{}: {} entries, {} meshes, in {:.1} s", out.display(), db.index.entries.len(), db.index.meshes.len(), start.elapsed().as_secs_f64());
+            let db =
+                crate::retrieval::build(&ds, &model, checkpoint, out, *grid_cell, *text_threshold)?;
+            println!(
+                "{}: {} entries, {} meshes, in {:.1} s",
+                out.display(),
+                db.index.entries.len(),
+                db.index.meshes.len(),
+                start.elapsed().as_secs_f64()
+            );
             Ok(())
         }
-        DbCommand::Query { db, image, task, wrist, checkpoint } => {
+        DbCommand::Query {
+            db,
+            image,
+            task,
+            wrist,
+            checkpoint,
+        } => {
             let db = Database::open(db)?;
-            let ck = checkpoint.clone().unwrap_or_else(|| PathBuf::from(&db.index.checkpoint));
+            let ck = checkpoint
+                .clone()
+                .unwrap_or_else(|| PathBuf::from(&db.index.checkpoint));
             let model = SightModel::load(&ck, &PretrainedPaths::default())?;
             db.require_model(&model)?;
-            let img = image::open(image).with_context(|| format!("cannot decode image {}", image.display()))?.to_rgb8();
-            let w = wrist.as_deref().map(super::sample::parse_pair).transpose()?.unwrap_or_else(|| crate::vision::image_centre(&img));
+            let img = image::open(image)
+                .with_context(|| format!("cannot decode image {}", image.display()))?
+                .to_rgb8();
+            let w = wrist
+                .as_deref()
+                .map(super::sample::parse_pair)
+                .transpose()?
+                .unwrap_or_else(|| crate::vision::image_centre(&img));
             let start = std::time::Instant::now();
             let hit = db.query_image(&model, &img, w, task)?;
             let ms = start.elapsed().as_secs_f64() * 1e3;

@@ -34,9 +34,16 @@ pub struct DemoArgs {
 
 /// One line per answer: what came back.
 fn describe(t: &HoiTrajectories) -> String {
-    let Some(s) = t.samples.first() else { return format!("'{}': no samples", t.task) };
+    let Some(s) = t.samples.first() else {
+        return format!("'{}': no samples", t.task);
+    };
     // The task statistics of the evaluation, on the object poses the message carries.
-    let part = |poses: &[Pose]| poses.iter().map(nalgebra::Isometry3::from).collect::<Vec<_>>();
+    let part = |poses: &[Pose]| {
+        poses
+            .iter()
+            .map(nalgebra::Isometry3::from)
+            .collect::<Vec<_>>()
+    };
     let mut parts = vec![part(&s.object.base)];
     if !s.object.moving.is_empty() {
         parts.push(part(&s.object.moving));
@@ -44,11 +51,26 @@ fn describe(t: &HoiTrajectories) -> String {
     let articulated = parts.len() > 1;
     let st = match s.object.base.is_empty() {
         true => crate::eval::tasks::TaskStats::default(),
-        false => crate::eval::tasks::stats(&crate::motion::Motion { fps: 0.0, hands: vec![], object: Some(crate::motion::ObjectTrack { parts }) }),
+        false => crate::eval::tasks::stats(&crate::motion::Motion {
+            fps: 0.0,
+            hands: vec![],
+            object: Some(crate::motion::ObjectTrack { parts }),
+        }),
     };
     let (tilt, travel) = (st.tilt_deg, st.travel_cm / 100.0);
-    let hinge = if articulated { format!(", hinge sweeps {:.0} deg", st.hinge_deg) } else { String::new() };
-    let mesh = if s.object.mesh_id.is_empty() { "no mesh".to_string() } else { format!("{} ({}, score {:.2})", s.object.mesh_id, s.object.category, s.object.retrieval_score) };
+    let hinge = if articulated {
+        format!(", hinge sweeps {:.0} deg", st.hinge_deg)
+    } else {
+        String::new()
+    };
+    let mesh = if s.object.mesh_id.is_empty() {
+        "no mesh".to_string()
+    } else {
+        format!(
+            "{} ({}, score {:.2})",
+            s.object.mesh_id, s.object.category, s.object.retrieval_score
+        )
+    };
     format!(
         "'{}': {} frames in {}; object tilts {tilt:.0} deg, travels {:.1} cm{hinge}; mesh {mesh}; penetration {:.1} mm; {:.2} s",
         t.task,
@@ -63,7 +85,10 @@ fn describe(t: &HoiTrajectories) -> String {
 /// Runs `sight demo`.
 pub fn run(a: &DemoArgs) -> Result<()> {
     if !a.bag.exists() {
-        bail!("no recording at {} (run from the repository root, or pass --bag)", a.bag.display());
+        bail!(
+            "no recording at {} (run from the repository root, or pass --bag)",
+            a.bag.display()
+        );
     }
     let r = a.params.resolve()?;
     let bag = crate::bag::read(&a.bag)?;
@@ -72,19 +97,36 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     }
     let pipeline = Pipeline::load(&r.params)?;
     let out_bag = a.out.join("bag");
-    let s = replay(&bag, &pipeline, &ReplayTopics::default(), 1, &out_bag, &r.topic(&r.params.trajectories_topic), &r.topic(&r.params.markers_topic))?;
+    let s = replay(
+        &bag,
+        &pipeline,
+        &ReplayTopics::default(),
+        1,
+        &out_bag,
+        &r.topic(&r.params.trajectories_topic),
+        &r.topic(&r.params.markers_topic),
+    )?;
     let preview = a.out.join("preview.png");
     if let Some(first) = &s.first {
         println!("{}", describe(&first.trajectories));
         let right = crate::hand::builtin::builtin(Side::Right);
         let left = crate::hand::builtin::builtin(Side::Left);
         let k = crate::render::Intrinsics::from_fov(320, 240, 1.05);
-        let strip = crate::render::preview::strip(&first.motions[0], &first.mesh, k, 6, &right, &left)?;
+        let strip =
+            crate::render::preview::strip(&first.motions[0], &first.mesh, k, 6, &right, &left)?;
         crate::util::write_png(&preview, &strip)?;
     }
     let out = crate::bag::read(&out_bag)?;
-    for m in out.messages.iter().filter(|m| m.ty == "sight_msgs/msg/HoiTrajectories").skip(1) {
-        println!("{}", describe(&decode::<HoiTrajectories>(&m.data, &m.topic)?));
+    for m in out
+        .messages
+        .iter()
+        .filter(|m| m.ty == "sight_msgs/msg/HoiTrajectories")
+        .skip(1)
+    {
+        println!(
+            "{}",
+            describe(&decode::<HoiTrajectories>(&m.data, &m.topic)?)
+        );
     }
     print_summary(&s, &out_bag);
     println!("preview: {}", preview.display());
@@ -108,23 +150,43 @@ fn live(r: &crate::ros::params::Resolved, bag: &crate::bag::Bag) -> Result<()> {
     };
     let ctx = context(p.domain_id, p.loopback_only)?;
     let mut player = ctx
-        .new_node(ros2_client::NodeName::new("/", "sight_demo_player").map_err(|e| anyhow!("{e:?}"))?, ros2_client::NodeOptions::new().enable_rosout(false))
+        .new_node(
+            ros2_client::NodeName::new("/", "sight_demo_player").map_err(|e| anyhow!("{e:?}"))?,
+            ros2_client::NodeOptions::new().enable_rosout(false),
+        )
         .map_err(|e| anyhow!("cannot create the player node: {e:?}"))?;
     let img_pub = advertise::<Image>(&mut player, &r.topic(&p.image_topic), sensor_qos())?;
     let task_pub = advertise::<StringMsg>(&mut player, &r.topic(&p.task_topic), reliable_qos())?;
-    let det_pub = advertise::<Detection2DArray>(&mut player, &r.topic(&p.detections_topic), reliable_qos())?;
-    let wrist_pub = advertise::<PoseStamped>(&mut player, &r.topic(&p.wrist_pose_topic), reliable_qos())?;
-    let answers = subscribe::<HoiTrajectories>(&mut player, &r.topic(&p.trajectories_topic), reliable_qos())?;
-    println!("live demo on DDS domain {}{}: publishing {} images", p.domain_id, if p.loopback_only { " (loopback)" } else { "" }, bag.messages.iter().filter(|m| m.ty == "sensor_msgs/msg/Image").count());
+    let det_pub =
+        advertise::<Detection2DArray>(&mut player, &r.topic(&p.detections_topic), reliable_qos())?;
+    let wrist_pub =
+        advertise::<PoseStamped>(&mut player, &r.topic(&p.wrist_pose_topic), reliable_qos())?;
+    let answers =
+        subscribe::<HoiTrajectories>(&mut player, &r.topic(&p.trajectories_topic), reliable_qos())?;
+    println!(
+        "live demo on DDS domain {}{}: publishing {} images",
+        p.domain_id,
+        if p.loopback_only { " (loopback)" } else { "" },
+        bag.messages
+            .iter()
+            .filter(|m| m.ty == "sensor_msgs/msg/Image")
+            .count()
+    );
     std::thread::sleep(Duration::from_secs(2)); // discovery
     let mut answered = 0usize;
     let mut images = 0usize;
     let result = (|| -> Result<()> {
         for m in &bag.messages {
             match m.ty.as_str() {
-                "std_msgs/msg/String" => task_pub.publish(typed(m)?).map_err(|e| anyhow!("{e:?}"))?,
-                "vision_msgs/msg/Detection2DArray" => det_pub.publish(typed(m)?).map_err(|e| anyhow!("{e:?}"))?,
-                "geometry_msgs/msg/PoseStamped" => wrist_pub.publish(typed(m)?).map_err(|e| anyhow!("{e:?}"))?,
+                "std_msgs/msg/String" => {
+                    task_pub.publish(typed(m)?).map_err(|e| anyhow!("{e:?}"))?
+                }
+                "vision_msgs/msg/Detection2DArray" => {
+                    det_pub.publish(typed(m)?).map_err(|e| anyhow!("{e:?}"))?
+                }
+                "geometry_msgs/msg/PoseStamped" => {
+                    wrist_pub.publish(typed(m)?).map_err(|e| anyhow!("{e:?}"))?
+                }
                 "sensor_msgs/msg/Image" => {
                     images += 1;
                     let img: Image = typed(m)?;
@@ -161,9 +223,13 @@ fn live(r: &crate::ros::params::Resolved, bag: &crate::bag::Bag) -> Result<()> {
         Ok(())
     })();
     stop.store(true, Ordering::Relaxed);
-    let counters = node_thread.join().map_err(|_| anyhow!("the node thread panicked"))??;
+    let counters = node_thread
+        .join()
+        .map_err(|_| anyhow!("the node thread panicked"))??;
     result?;
-    println!("{images} images published, {answered} answers received over DDS; node counters: {counters:?}");
+    println!(
+        "{images} images published, {answered} answers received over DDS; node counters: {counters:?}"
+    );
     if answered == 0 {
         bail!("no answer came back over DDS");
     }

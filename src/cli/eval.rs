@@ -204,47 +204,102 @@ fn label_of(m: &SightModel) -> String {
 fn run_suite(a: &SuiteArgs) -> Result<()> {
     use crate::eval::guidance::MeshSource;
     use crate::eval::suite::{Method, SuiteConfig, Table};
-    let (Some(checkpoint), Some(data)) = (&a.checkpoint, &a.data) else { bail!("sight eval needs --checkpoint and --data (or a subcommand)") };
+    let (Some(checkpoint), Some(data)) = (&a.checkpoint, &a.data) else {
+        bail!("sight eval needs --checkpoint and --data (or a subcommand)")
+    };
     let split = parse_split(&a.split)?;
     let main = SightModel::load(checkpoint, &PretrainedPaths::default())?;
     let ds = Dataset::open(data)?;
-    let db = a.db.as_deref().map(crate::retrieval::Database::open).transpose()?;
+    let db =
+        a.db.as_deref()
+            .map(crate::retrieval::Database::open)
+            .transpose()?;
     if let Some(d) = &db {
         d.require_model(&main)?;
     }
     let classifier = crate::eval::classifier::Classifier::load(&a.classifier)?;
-    let baselines: Vec<SightModel> = a.baselines.iter().map(|p| SightModel::load(p, &PretrainedPaths::default())).collect::<Result<_>>()?;
-    let scene = a.scene_checkpoint.as_deref().map(|p| SightModel::load(p, &PretrainedPaths::default())).transpose()?;
+    let baselines: Vec<SightModel> = a
+        .baselines
+        .iter()
+        .map(|p| SightModel::load(p, &PretrainedPaths::default()))
+        .collect::<Result<_>>()?;
+    let scene = a
+        .scene_checkpoint
+        .as_deref()
+        .map(|p| SightModel::load(p, &PretrainedPaths::default()))
+        .transpose()?;
     if let Some(s) = &scene {
         if !s.cfg.crop.scene {
-            bail!("--scene-checkpoint {}: that model was trained on wrist crops, not scene crops", a.scene_checkpoint.as_ref().expect("given").display());
+            bail!(
+                "--scene-checkpoint {}: that model was trained on wrist crops, not scene crops",
+                a.scene_checkpoint.as_ref().expect("given").display()
+            );
         }
     }
     let mut models: Vec<&SightModel> = vec![&main];
     models.extend(baselines.iter());
     models.extend(scene.iter());
     let ours = label_of(&main);
-    let guided = if db.is_some() { MeshSource::Retrieved } else { MeshSource::None };
-    let mut t1: Vec<Method> = baselines.iter().enumerate().map(|(i, b)| Method::new(label_of(b), i + 1, MeshSource::None)).collect();
-    t1.push(Method::new(if db.is_some() { format!("{ours} + guidance") } else { ours.clone() }, 0, guided));
-    let mut tables = vec![Table { title: "Table 1: baselines (synthetic benchmark)".into(), methods: t1 }];
-    let text_only = Method { drop_image: true, ..Method::new("Text", 0, MeshSource::None) };
-    let image_only = Method { drop_text: true, ..Method::new("Object Img.", 0, MeshSource::None) };
+    let guided = if db.is_some() {
+        MeshSource::Retrieved
+    } else {
+        MeshSource::None
+    };
+    let mut t1: Vec<Method> = baselines
+        .iter()
+        .enumerate()
+        .map(|(i, b)| Method::new(label_of(b), i + 1, MeshSource::None))
+        .collect();
+    t1.push(Method::new(
+        if db.is_some() {
+            format!("{ours} + guidance")
+        } else {
+            ours.clone()
+        },
+        0,
+        guided,
+    ));
+    let mut tables = vec![Table {
+        title: "Table 1: baselines (synthetic benchmark)".into(),
+        methods: t1,
+    }];
+    let text_only = Method {
+        drop_image: true,
+        ..Method::new("Text", 0, MeshSource::None)
+    };
+    let image_only = Method {
+        drop_text: true,
+        ..Method::new("Object Img.", 0, MeshSource::None)
+    };
     let mut t3 = vec![text_only];
     if let Some(s) = &scene {
         let i = models.len() - 1;
         let ep = s.cfg.epoch;
-        t3.push(Method { drop_text: true, ..Method::new(format!("Scene Img. ({ep} ep)"), i, MeshSource::None) });
+        t3.push(Method {
+            drop_text: true,
+            ..Method::new(format!("Scene Img. ({ep} ep)"), i, MeshSource::None)
+        });
         t3.push(image_only);
-        t3.push(Method::new(format!("Text + Scene Img. ({ep} ep)"), i, MeshSource::None));
+        t3.push(Method::new(
+            format!("Text + Scene Img. ({ep} ep)"),
+            i,
+            MeshSource::None,
+        ));
     } else {
         t3.push(image_only);
     }
     t3.push(Method::new("Text + Object Img.", 0, MeshSource::None));
     if db.is_some() {
-        t3.push(Method::new("Text + Object Img. + Guidance (ours)", 0, MeshSource::Retrieved));
+        t3.push(Method::new(
+            "Text + Object Img. + Guidance (ours)",
+            0,
+            MeshSource::Retrieved,
+        ));
     }
-    tables.push(Table { title: T3.into(), methods: t3 });
+    tables.push(Table {
+        title: T3.into(),
+        methods: t3,
+    });
     if db.is_some() {
         tables.push(Table {
             title: "Table 4: guidance mesh".into(),
@@ -259,10 +314,34 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
     let mut settings = super::sample::settings(&a.sampler, a.steps, 0.0, a.seed)?;
     // As the node's default: guidance moves the predicted x0 (on the posterior mean it barely acts).
     settings.target = crate::diffusion::sampler::GuidanceTarget::PredictedX0;
-    let sampler = if a.sampler == "ddpm" { "DDPM-1000".to_string() } else { format!("DDIM-{}", a.steps) };
-    let cfg = SuiteConfig { split, per_task: a.per_task, runs: a.runs.max(1), settings, sampler, scale: a.scale, start: 0.1, voxel: 0.005, batch: a.batch, example_tasks: a.examples.split(',').map(|t| t.trim().to_string()).filter(|t| !t.is_empty()).collect() };
+    let sampler = if a.sampler == "ddpm" {
+        "DDPM-1000".to_string()
+    } else {
+        format!("DDIM-{}", a.steps)
+    };
+    let cfg = SuiteConfig {
+        split,
+        per_task: a.per_task,
+        runs: a.runs.max(1),
+        settings,
+        sampler,
+        scale: a.scale,
+        start: 0.1,
+        voxel: 0.005,
+        batch: a.batch,
+        example_tasks: a
+            .examples
+            .split(',')
+            .map(|t| t.trim().to_string())
+            .filter(|t| !t.is_empty())
+            .collect(),
+    };
     let rep = crate::eval::suite::run(&models, &ds, db.as_ref(), &classifier, &tables, &cfg)?;
-    let machine = format!("{} CPU threads, {}", std::thread::available_parallelism().map_or(0, |n| n.get()), std::env::consts::ARCH);
+    let machine = format!(
+        "{} CPU threads, {}",
+        std::thread::available_parallelism().map_or(0, |n| n.get()),
+        std::env::consts::ARCH
+    );
     let header = format!(
         "# sight evaluation report
 
@@ -291,7 +370,9 @@ fn parse_split(s: &str) -> Result<Split> {
 
 /// Runs `sight eval`.
 pub fn run(a: &EvalArgs) -> Result<()> {
-    let Some(c) = &a.command else { return run_suite(&a.suite) };
+    let Some(c) = &a.command else {
+        return run_suite(&a.suite);
+    };
     match c {
         EvalCommand::Guidance(a) => run_guidance(a),
         EvalCommand::Classifier {

@@ -42,8 +42,9 @@ struct PoseFile {
 
 /// OpenPose names of the 21 output joints.
 const OPENPOSE_NAMES: [&str; 21] = [
-    "wrist", "thumb1", "thumb2", "thumb3", "thumb4", "index1", "index2", "index3", "index4", "middle1", "middle2",
-    "middle3", "middle4", "ring1", "ring2", "ring3", "ring4", "pinky1", "pinky2", "pinky3", "pinky4",
+    "wrist", "thumb1", "thumb2", "thumb3", "thumb4", "index1", "index2", "index3", "index4",
+    "middle1", "middle2", "middle3", "middle4", "ring1", "ring2", "ring3", "ring4", "pinky1",
+    "pinky2", "pinky3", "pinky4",
 ];
 
 /// What `sight hand` writes.
@@ -62,10 +63,17 @@ struct HandJson {
 fn vector(name: &str, v: Option<Vec<f64>>, len: usize, path: &std::path::Path) -> Result<Vec<f64>> {
     let v = v.unwrap_or_else(|| vec![0.0; len]);
     if v.len() != len {
-        bail!("{}: field '{name}' has {} values, expected {len}", path.display(), v.len());
+        bail!(
+            "{}: field '{name}' has {} values, expected {len}",
+            path.display(),
+            v.len()
+        );
     }
     if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-        bail!("{}: field '{name}'[{i}] is not a finite number", path.display());
+        bail!(
+            "{}: field '{name}'[{i}] is not a finite number",
+            path.display()
+        );
     }
     Ok(v)
 }
@@ -77,8 +85,10 @@ fn rows(t: &Tensor) -> Result<Vec<[f64; 3]>> {
 
 /// Runs `sight hand`.
 pub fn run(a: &HandArgs) -> Result<()> {
-    let text = std::fs::read_to_string(&a.pose).with_context(|| format!("cannot read pose file {}", a.pose.display()))?;
-    let pf: PoseFile = serde_json::from_str(&text).with_context(|| format!("{}: not a valid pose file", a.pose.display()))?;
+    let text = std::fs::read_to_string(&a.pose)
+        .with_context(|| format!("cannot read pose file {}", a.pose.display()))?;
+    let pf: PoseFile = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not a valid pose file", a.pose.display()))?;
     let pose = vector("pose", Some(pf.pose), 48, &a.pose)?;
     let betas = vector("betas", pf.betas, BETAS, &a.pose)?;
     let trans = vector("trans", pf.trans, 3, &a.pose)?;
@@ -108,11 +118,13 @@ pub fn run(a: &HandArgs) -> Result<()> {
         for f in &json.faces {
             writeln!(s, "f {} {} {}", f[0] + 1, f[1] + 1, f[2] + 1)?;
         }
-        crate::util::write_atomic(obj, s.as_bytes()).with_context(|| format!("cannot write {}", obj.display()))?;
+        crate::util::write_atomic(obj, s.as_bytes())
+            .with_context(|| format!("cannot write {}", obj.display()))?;
     }
     let text = serde_json::to_string(&json)?;
     match &a.out {
-        Some(p) => crate::util::write_atomic(p, text.as_bytes()).with_context(|| format!("cannot write {}", p.display()))?,
+        Some(p) => crate::util::write_atomic(p, text.as_bytes())
+            .with_context(|| format!("cannot write {}", p.display()))?,
         None if a.obj.is_none() => println!("{text}"),
         None => {}
     }

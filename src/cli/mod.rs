@@ -87,7 +87,16 @@ fn init_logging() {
     // rustdds reports routine discovery hiccups (peers without usable locators) as warnings, many
     // a second: keep them out unless RUST_LOG asks for rustdds explicitly.
     let spec = std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into());
-    let spec = if spec.contains("rustdds") { spec } else { format!("{spec},rustdds=off") };
-    let filter = tracing_subscriber::EnvFilter::try_new(&spec).unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,rustdds=off"));
-    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).try_init();
+    let spec = if spec.contains("rustdds") {
+        spec
+    } else {
+        format!("{spec},rustdds=off")
+    };
+    let filter = tracing_subscriber::EnvFilter::try_new(&spec)
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,rustdds=off"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .try_init();
 }

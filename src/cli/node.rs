@@ -22,7 +22,10 @@ pub struct ParamArgs {
 impl ParamArgs {
     /// The resolved parameters.
     pub fn resolve(&self) -> Result<Resolved> {
-        resolve(self.params_file.as_deref(), self.ros_args.as_deref().unwrap_or(&[]))
+        resolve(
+            self.params_file.as_deref(),
+            self.ros_args.as_deref().unwrap_or(&[]),
+        )
     }
 }
 
@@ -69,7 +72,14 @@ pub fn print_summary(s: &ReplaySummary, out: &std::path::Path) {
     let mut l = s.latencies.clone();
     l.sort_by(f64::total_cmp);
     let median = l.get(l.len() / 2).copied().unwrap_or(0.0);
-    println!("{} images: {} answered, {} skipped, {} failed; median latency {median:.2} s; wrote {}", s.images, s.answered, s.skipped, s.failures.len(), out.display());
+    println!(
+        "{} images: {} answered, {} skipped, {} failed; median latency {median:.2} s; wrote {}",
+        s.images,
+        s.answered,
+        s.skipped,
+        s.failures.len(),
+        out.display()
+    );
     for f in &s.failures {
         println!("  failed: {f}");
     }
@@ -80,8 +90,20 @@ pub fn run_replay(a: &ReplayArgs) -> Result<()> {
     let r = a.params.resolve()?;
     let bag = crate::bag::read(&a.bag)?;
     let pipeline = Pipeline::load(&r.params)?;
-    let topics = ReplayTopics { image: a.image_topic.clone(), task: a.task_topic.clone(), ..Default::default() };
-    let s = replay(&bag, &pipeline, &topics, a.every, &a.out, &r.topic(&r.params.trajectories_topic), &r.topic(&r.params.markers_topic))?;
+    let topics = ReplayTopics {
+        image: a.image_topic.clone(),
+        task: a.task_topic.clone(),
+        ..Default::default()
+    };
+    let s = replay(
+        &bag,
+        &pipeline,
+        &topics,
+        a.every,
+        &a.out,
+        &r.topic(&r.params.trajectories_topic),
+        &r.topic(&r.params.markers_topic),
+    )?;
     print_summary(&s, &a.out);
     if s.answered == 0 {
         anyhow::bail!("no image of {} was answered", a.bag.display());
@@ -116,7 +138,12 @@ pub fn run_bag(c: &BagCommand) -> Result<()> {
     match c {
         BagCommand::Info { bag } => {
             let b = crate::bag::read(bag)?;
-            println!("storage {}; {} messages in {} file(s)", b.storage, b.messages.len(), b.files.len());
+            println!(
+                "storage {}; {} messages in {} file(s)",
+                b.storage,
+                b.messages.len(),
+                b.files.len()
+            );
             for t in &b.topics {
                 println!("  {:<32} {:<40} {}", t.name, t.ty, t.count);
             }
@@ -125,7 +152,12 @@ pub fn run_bag(c: &BagCommand) -> Result<()> {
         BagCommand::RecordSynth { data, out, count } => {
             let ds = crate::data::format::Dataset::open(data)?;
             let tasks = crate::bag::demo::record_synth(&ds, *count, out)?;
-            println!("recorded {} sequences ({}) to {}", tasks.len(), tasks.join(", "), out.display());
+            println!(
+                "recorded {} sequences ({}) to {}",
+                tasks.len(),
+                tasks.join(", "),
+                out.display()
+            );
             Ok(())
         }
     }

@@ -71,7 +71,11 @@ pub struct SampleArgs {
 /// Parses "X,Y".
 pub fn parse_pair(s: &str) -> Result<(f64, f64)> {
     let v: Vec<&str> = s.split(',').collect();
-    let p = |x: &str| x.trim().parse::<f64>().map_err(|_| anyhow!("'{s}' is not X,Y"));
+    let p = |x: &str| {
+        x.trim()
+            .parse::<f64>()
+            .map_err(|_| anyhow!("'{s}' is not X,Y"))
+    };
     match v.as_slice() {
         [a, b] => {
             let (a, b) = (p(a)?, p(b)?);
@@ -91,16 +95,31 @@ pub fn settings(sampler: &str, steps: usize, eta: f64, seed: u64) -> Result<Samp
         "ddim" => SamplerKind::Ddim { steps, eta },
         other => bail!("unknown sampler '{other}' (ddpm or ddim)"),
     };
-    Ok(SampleSettings { kind, seed, target: GuidanceTarget::PosteriorMean })
+    Ok(SampleSettings {
+        kind,
+        seed,
+        target: GuidanceTarget::PosteriorMean,
+    })
 }
 
 /// Runs `sight sample`.
 pub fn run(a: &SampleArgs) -> Result<()> {
     if !a.checkpoint.exists() {
-        bail!("no checkpoint at {}: pass --checkpoint, or train the default model as models/README.md says", a.checkpoint.display());
+        bail!(
+            "no checkpoint at {}: pass --checkpoint, or train the default model as models/README.md says",
+            a.checkpoint.display()
+        );
     }
-    let model = SightModel::load(&a.checkpoint, &PretrainedPaths { clip: a.clip.clone(), siglip: a.siglip.clone() })?;
-    let img = image::open(&a.image).with_context(|| format!("cannot decode image {}", a.image.display()))?.to_rgb8();
+    let model = SightModel::load(
+        &a.checkpoint,
+        &PretrainedPaths {
+            clip: a.clip.clone(),
+            siglip: a.siglip.clone(),
+        },
+    )?;
+    let img = image::open(&a.image)
+        .with_context(|| format!("cannot decode image {}", a.image.display()))?
+        .to_rgb8();
     let wrist = a.wrist.as_deref().map(parse_pair).transpose()?;
     let mut req = Request::new(&model, &img, wrist, &a.task);
     req.samples = a.samples;
@@ -121,10 +140,12 @@ pub fn run(a: &SampleArgs) -> Result<()> {
     let right = load_hand(a.mano.as_deref(), Side::Right)?;
     let left = crate::hand::builtin::builtin(Side::Left);
     let sampler = serde_json::json!({"kind": a.sampler, "steps": total, "eta": a.eta, "seed": a.seed, "cfg_scale": req.cfg_scale, "seconds": secs});
-    let json = crate::model::output::to_json(&motions, &a.task, WRIST_FRAME, sampler, &right, &left)?;
+    let json =
+        crate::model::output::to_json(&motions, &a.task, WRIST_FRAME, sampler, &right, &left)?;
     let text = serde_json::to_string(&json)?;
     match &a.out {
-        Some(p) => crate::util::write_atomic(p, text.as_bytes()).with_context(|| format!("cannot write {}", p.display()))?,
+        Some(p) => crate::util::write_atomic(p, text.as_bytes())
+            .with_context(|| format!("cannot write {}", p.display()))?,
         None => println!("{text}"),
     }
     if let Some(p) = &a.preview {
@@ -137,11 +158,24 @@ pub fn run(a: &SampleArgs) -> Result<()> {
                 let db = crate::retrieval::Database::open(db)?;
                 let centre = wrist.unwrap_or_else(|| crate::vision::image_centre(&img));
                 let hit = db.query_image(&model, &img, centre, &a.task)?;
-                eprintln!("preview mesh: {} (image score {:.2})", hit.entry.instance, hit.image_score);
-                db.meshes(&hit.entry.instance)?.into_iter().take(n_parts).collect()
+                eprintln!(
+                    "preview mesh: {} (image score {:.2})",
+                    hit.entry.instance, hit.image_score
+                );
+                db.meshes(&hit.entry.instance)?
+                    .into_iter()
+                    .take(n_parts)
+                    .collect()
             }
             None => {
-                let cube = crate::geometry::tube::slab(nalgebra::Vector3::new(-0.03, 0.0, 0.0), nalgebra::Vector3::new(0.03, 0.0, 0.0), 0.03, 0.03, nalgebra::Vector3::z(), 2);
+                let cube = crate::geometry::tube::slab(
+                    nalgebra::Vector3::new(-0.03, 0.0, 0.0),
+                    nalgebra::Vector3::new(0.03, 0.0, 0.0),
+                    0.03,
+                    0.03,
+                    nalgebra::Vector3::z(),
+                    2,
+                );
                 vec![cube; n_parts]
             }
         };
@@ -149,6 +183,12 @@ pub fn run(a: &SampleArgs) -> Result<()> {
         let strip = crate::render::preview::strip(&shown, &parts, k, 6, &right, &left)?;
         crate::util::write_png(p, &strip)?;
     }
-    eprintln!("{} sample(s) of '{}' in {:.2} s ({} steps)", motions.len(), a.task, secs, total);
+    eprintln!(
+        "{} sample(s) of '{}' in {:.2} s ({} steps)",
+        motions.len(),
+        a.task,
+        secs,
+        total
+    );
     Ok(())
 }

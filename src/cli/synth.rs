@@ -42,14 +42,24 @@ pub struct SynthArgs {
 
 /// Runs `sight synth`.
 pub fn run(a: &SynthArgs) -> Result<()> {
-    let mut cfg = SynthConfig { sequences: a.sequences, seed: a.seed, frames: a.frames, fps: a.fps, image_size: a.image_size, instances: a.instances, ..SynthConfig::default() };
+    let mut cfg = SynthConfig {
+        sequences: a.sequences,
+        seed: a.seed,
+        frames: a.frames,
+        fps: a.fps,
+        image_size: a.image_size,
+        instances: a.instances,
+        ..SynthConfig::default()
+    };
     if let Some(t) = a.threads {
         cfg.threads = t;
     }
     cfg.mano = a.mano.clone().map(|r| (r, a.mano_left.clone()));
     let start = std::time::Instant::now();
     let ds = generate(&a.out, &cfg)?;
-    let train = ds.sequences(Some(crate::data::format::Split::Train)).count();
+    let train = ds
+        .sequences(Some(crate::data::format::Split::Train))
+        .count();
     println!(
         "wrote {} sequences ({} train, {} test) and {} object instances to {} in {:.1} s; contact sheet: {}",
         ds.index.sequences.len(),

@@ -44,8 +44,10 @@ pub struct TrainArgs {
 pub fn run(a: &TrainArgs) -> Result<()> {
     let mut tc: TrainConfig = match &a.config {
         Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?;
-            serde_json::from_str(&text).with_context(|| format!("{}: invalid training config", p.display()))?
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read {}", p.display()))?;
+            serde_json::from_str(&text)
+                .with_context(|| format!("{}: invalid training config", p.display()))?
         }
         None => TrainConfig::default(),
     };
@@ -75,7 +77,8 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             last.step,
             last.seconds / 60.0,
             last.train.0,
-            last.val.map_or(String::new(), |v| format!(", validation loss {:.4}", v.0)),
+            last.val
+                .map_or(String::new(), |v| format!(", validation loss {:.4}", v.0)),
             a.out.display()
         );
     }

@@ -148,7 +148,10 @@ pub struct Dataset {
 
 fn check_rel(root: &Path, rel: &str, what: &str) -> Result<()> {
     let p = Path::new(rel);
-    if p.is_absolute() || p.components().any(|c| matches!(c, std::path::Component::ParentDir)) {
+    if p.is_absolute()
+        || p.components()
+            .any(|c| matches!(c, std::path::Component::ParentDir))
+    {
         bail!("{what}: path '{rel}' must be relative to the dataset directory, without '..'");
     }
     if !root.join(p).is_file() {
@@ -162,32 +165,49 @@ impl Dataset {
     /// consistent fields, and that every referenced file exists. Errors name the field.
     pub fn open(root: &Path) -> Result<Dataset> {
         let path = root.join("index.json");
-        let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read dataset index {}", path.display()))?;
-        let index: Index = serde_json::from_str(&text).map_err(|e| anyhow!("{}: invalid index: {e}", path.display()))?;
-        let ds = Dataset { root: root.to_path_buf(), index };
-        ds.validate_index().map_err(|e| anyhow!("{}: {e}", path.display()))?;
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("cannot read dataset index {}", path.display()))?;
+        let index: Index = serde_json::from_str(&text)
+            .map_err(|e| anyhow!("{}: invalid index: {e}", path.display()))?;
+        let ds = Dataset {
+            root: root.to_path_buf(),
+            index,
+        };
+        ds.validate_index()
+            .map_err(|e| anyhow!("{}: {e}", path.display()))?;
         Ok(ds)
     }
 
     fn validate_index(&self) -> Result<()> {
         let ix = &self.index;
         if ix.format != INDEX_FORMAT {
-            bail!("field 'format' is '{}', expected '{INDEX_FORMAT}'", ix.format);
+            bail!(
+                "field 'format' is '{}', expected '{INDEX_FORMAT}'",
+                ix.format
+            );
         }
         if ix.version != INDEX_VERSION {
-            bail!("field 'version' is {}, this build reads version {INDEX_VERSION}", ix.version);
+            bail!(
+                "field 'version' is {}, this build reads version {INDEX_VERSION}",
+                ix.version
+            );
         }
         for (key, m) in &ix.meshes {
             let what = format!("mesh '{key}'");
             if m.parts.is_empty() || m.parts.len() > 2 {
-                bail!("{what}: field 'parts' has {} entries, expected 1 or 2", m.parts.len());
+                bail!(
+                    "{what}: field 'parts' has {} entries, expected 1 or 2",
+                    m.parts.len()
+                );
             }
             if (m.parts.len() == 2) != m.hinge.is_some() {
                 bail!("{what}: an articulated mesh needs exactly two parts and a hinge");
             }
             if let Some(h) = &m.hinge {
                 let n = Vector3::from(h.axis).norm();
-                if !((n - 1.0).abs() < 1e-3 && h.point.iter().chain(&h.range).all(|x| x.is_finite())) {
+                if !((n - 1.0).abs() < 1e-3
+                    && h.point.iter().chain(&h.range).all(|x| x.is_finite()))
+                {
                     bail!("{what}: field 'hinge' needs a unit axis and finite point and range");
                 }
             }
@@ -207,29 +227,49 @@ impl Dataset {
             if s.task.trim().is_empty() {
                 bail!("{what}: field 'task' is empty");
             }
-            if s.hands.is_empty() || s.hands.len() > 2 || (s.hands.len() == 2 && s.hands[0] == s.hands[1]) {
+            if s.hands.is_empty()
+                || s.hands.len() > 2
+                || (s.hands.len() == 2 && s.hands[0] == s.hands[1])
+            {
                 bail!("{what}: field 'hands' must list one or two distinct hands");
             }
             if s.frames == 0 || !(s.fps.is_finite() && s.fps > 0.0) {
                 bail!("{what}: fields 'frames' and 'fps' must be positive");
             }
             let k = &s.intrinsics;
-            if k.width == 0 || k.height == 0 || ![k.fx, k.fy, k.cx, k.cy].iter().all(|x| x.is_finite()) || k.fx <= 0.0 || k.fy <= 0.0 {
+            if k.width == 0
+                || k.height == 0
+                || ![k.fx, k.fy, k.cx, k.cy].iter().all(|x| x.is_finite())
+                || k.fx <= 0.0
+                || k.fy <= 0.0
+            {
                 bail!("{what}: field 'intrinsics' is invalid");
             }
             let sides: Vec<Side> = s.wrist_px.iter().map(|w| w.side).collect();
             if sides.len() != s.hands.len() || s.hands.iter().any(|h| !sides.contains(h)) {
                 bail!("{what}: field 'wrist_px' must give one pixel per hand");
             }
-            if s.wrist_px.iter().any(|w| !(w.u.is_finite() && w.v.is_finite())) {
+            if s.wrist_px
+                .iter()
+                .any(|w| !(w.u.is_finite() && w.v.is_finite()))
+            {
                 bail!("{what}: field 'wrist_px' is not finite");
             }
-            let mesh = ix.meshes.get(&s.mesh).ok_or_else(|| anyhow!("{what}: field 'mesh' names unknown mesh '{}'", s.mesh))?;
+            let mesh = ix
+                .meshes
+                .get(&s.mesh)
+                .ok_or_else(|| anyhow!("{what}: field 'mesh' names unknown mesh '{}'", s.mesh))?;
             if mesh.hinge.is_some() != s.articulated {
-                bail!("{what}: field 'articulated' disagrees with mesh '{}'", s.mesh);
+                bail!(
+                    "{what}: field 'articulated' disagrees with mesh '{}'",
+                    s.mesh
+                );
             }
             if mesh.instance != s.instance || mesh.category != s.category {
-                bail!("{what}: fields 'category'/'instance' disagree with mesh '{}'", s.mesh);
+                bail!(
+                    "{what}: fields 'category'/'instance' disagree with mesh '{}'",
+                    s.mesh
+                );
             }
             check_rel(&self.root, &s.motion, &what)?;
             check_rel(&self.root, &s.image, &what)?;
@@ -239,7 +279,10 @@ impl Dataset {
 
     /// Sequences of one split, or all.
     pub fn sequences(&self, split: Option<Split>) -> impl Iterator<Item = &SequenceInfo> {
-        self.index.sequences.iter().filter(move |s| split.is_none_or(|x| s.split == x))
+        self.index
+            .sequences
+            .iter()
+            .filter(move |s| split.is_none_or(|x| s.split == x))
     }
 
     /// Loads and validates a sequence's motion.
@@ -251,20 +294,36 @@ impl Dataset {
     /// Loads a sequence's image and checks its size against the intrinsics.
     pub fn load_image(&self, s: &SequenceInfo) -> Result<image::RgbImage> {
         let p = self.root.join(&s.image);
-        let img = image::open(&p).map_err(|e| anyhow!("image {}: cannot decode: {e}", p.display()))?.to_rgb8();
+        let img = image::open(&p)
+            .map_err(|e| anyhow!("image {}: cannot decode: {e}", p.display()))?
+            .to_rgb8();
         if img.width() != s.intrinsics.width || img.height() != s.intrinsics.height {
-            bail!("image {}: {}x{} pixels, but the index says {}x{}", p.display(), img.width(), img.height(), s.intrinsics.width, s.intrinsics.height);
+            bail!(
+                "image {}: {}x{} pixels, but the index says {}x{}",
+                p.display(),
+                img.width(),
+                img.height(),
+                s.intrinsics.width,
+                s.intrinsics.height
+            );
         }
         Ok(img)
     }
 
     /// Loads an object's part meshes.
     pub fn load_mesh(&self, key: &str) -> Result<ObjectMesh> {
-        let info = self.index.meshes.get(key).ok_or_else(|| anyhow!("unknown mesh '{key}'"))?.clone();
+        let info = self
+            .index
+            .meshes
+            .get(key)
+            .ok_or_else(|| anyhow!("unknown mesh '{key}'"))?
+            .clone();
         let parts = info
             .parts
             .iter()
-            .map(|p| crate::geometry::mesh::Mesh::read_obj(&self.root.join(p)).map_err(|e| anyhow!(e)))
+            .map(|p| {
+                crate::geometry::mesh::Mesh::read_obj(&self.root.join(p)).map_err(|e| anyhow!(e))
+            })
             .collect::<Result<Vec<_>>>()?;
         Ok(ObjectMesh { info, parts })
     }
@@ -284,35 +343,69 @@ impl Dataset {
     /// Writes the index atomically.
     pub fn write_index(root: &Path, index: &Index) -> Result<()> {
         let text = serde_json::to_string_pretty(index)?;
-        crate::util::write_atomic(&root.join("index.json"), text.as_bytes()).with_context(|| format!("cannot write {}", root.join("index.json").display()))
+        crate::util::write_atomic(&root.join("index.json"), text.as_bytes())
+            .with_context(|| format!("cannot write {}", root.join("index.json").display()))
     }
 }
 
 fn quat_rows(rots: impl Iterator<Item = Rotation3<f64>>) -> Vec<f32> {
-    rots.flat_map(|r| crate::motion::rotation::quat_xyzw(&UnitQuaternion::from_rotation_matrix(&r)).map(|x| x as f32)).collect()
+    rots.flat_map(|r| {
+        crate::motion::rotation::quat_xyzw(&UnitQuaternion::from_rotation_matrix(&r))
+            .map(|x| x as f32)
+    })
+    .collect()
 }
 
 /// Writes a motion as safetensors (f32): per hand `hand.<side>.rotations` `(F, 16, 4)` local joint
 /// quaternions (x, y, z, w), `hand.<side>.wrist` `(F, 3)`, `hand.<side>.betas` `(10)`; per object part
 /// `object.part<N>.rotation` `(F, 4)` and `object.part<N>.translation` `(F, 3)`.
 pub fn write_motion(path: &Path, m: &Motion) -> Result<()> {
-    m.validate().map_err(|e| anyhow!("motion for {}: {e}", path.display()))?;
+    m.validate()
+        .map_err(|e| anyhow!("motion for {}: {e}", path.display()))?;
     let f = m.frames();
     let dev = Device::Cpu;
     let mut t: HashMap<String, Tensor> = HashMap::new();
     for h in &m.hands {
         let rot = quat_rows(h.rotations.iter().flat_map(|r| r.iter().copied()));
-        t.insert(format!("hand.{}.rotations", h.side), Tensor::from_vec(rot, (f, HAND_JOINTS, 4), &dev)?);
-        let w: Vec<f32> = h.wrist.iter().flat_map(|w| [w.x as f32, w.y as f32, w.z as f32]).collect();
-        t.insert(format!("hand.{}.wrist", h.side), Tensor::from_vec(w, (f, 3), &dev)?);
-        t.insert(format!("hand.{}.betas", h.side), Tensor::from_vec(h.betas.map(|b| b as f32).to_vec(), BETAS, &dev)?);
+        t.insert(
+            format!("hand.{}.rotations", h.side),
+            Tensor::from_vec(rot, (f, HAND_JOINTS, 4), &dev)?,
+        );
+        let w: Vec<f32> = h
+            .wrist
+            .iter()
+            .flat_map(|w| [w.x as f32, w.y as f32, w.z as f32])
+            .collect();
+        t.insert(
+            format!("hand.{}.wrist", h.side),
+            Tensor::from_vec(w, (f, 3), &dev)?,
+        );
+        t.insert(
+            format!("hand.{}.betas", h.side),
+            Tensor::from_vec(h.betas.map(|b| b as f32).to_vec(), BETAS, &dev)?,
+        );
     }
     if let Some(o) = &m.object {
         for (i, part) in o.parts.iter().enumerate() {
             let r = quat_rows(part.iter().map(|p| p.rotation.to_rotation_matrix()));
-            t.insert(format!("object.part{i}.rotation"), Tensor::from_vec(r, (f, 4), &dev)?);
-            let tr: Vec<f32> = part.iter().flat_map(|p| p.translation.vector.iter().map(|x| *x as f32).collect::<Vec<_>>()).collect();
-            t.insert(format!("object.part{i}.translation"), Tensor::from_vec(tr, (f, 3), &dev)?);
+            t.insert(
+                format!("object.part{i}.rotation"),
+                Tensor::from_vec(r, (f, 4), &dev)?,
+            );
+            let tr: Vec<f32> = part
+                .iter()
+                .flat_map(|p| {
+                    p.translation
+                        .vector
+                        .iter()
+                        .map(|x| *x as f32)
+                        .collect::<Vec<_>>()
+                })
+                .collect();
+            t.insert(
+                format!("object.part{i}.translation"),
+                Tensor::from_vec(tr, (f, 3), &dev)?,
+            );
         }
     }
     let meta = BTreeMap::from([
@@ -324,12 +417,25 @@ pub fn write_motion(path: &Path, m: &Motion) -> Result<()> {
     crate::util::save_tensors(path, &t, meta)
 }
 
-fn tensor_rows(t: &HashMap<String, Tensor>, name: &str, shape: &[usize], what: &str) -> Result<Vec<f64>> {
-    let x = t.get(name).ok_or_else(|| anyhow!("{what}: missing tensor '{name}'"))?;
+fn tensor_rows(
+    t: &HashMap<String, Tensor>,
+    name: &str,
+    shape: &[usize],
+    what: &str,
+) -> Result<Vec<f64>> {
+    let x = t
+        .get(name)
+        .ok_or_else(|| anyhow!("{what}: missing tensor '{name}'"))?;
     if x.dims() != shape {
-        bail!("{what}: tensor '{name}' has shape {:?}, expected {shape:?}", x.dims());
+        bail!(
+            "{what}: tensor '{name}' has shape {:?}, expected {shape:?}",
+            x.dims()
+        );
     }
-    let v: Vec<f64> = x.to_dtype(candle_core::DType::F64)?.flatten_all()?.to_vec1()?;
+    let v: Vec<f64> = x
+        .to_dtype(candle_core::DType::F64)?
+        .flatten_all()?
+        .to_vec1()?;
     if let Some(i) = v.iter().position(|x| !x.is_finite()) {
         bail!("{what}: tensor '{name}' has a non-finite value at flat index {i}");
     }
@@ -365,7 +471,15 @@ pub fn read_motion(path: &Path, s: &SequenceInfo, parts: usize) -> Result<Motion
         }
         let mut b = [0.0; BETAS];
         b.copy_from_slice(&betas);
-        hands.push(HandTrack { side, rotations, wrist: wrist.chunks_exact(3).map(|c| Vector3::new(c[0], c[1], c[2])).collect(), betas: b });
+        hands.push(HandTrack {
+            side,
+            rotations,
+            wrist: wrist
+                .chunks_exact(3)
+                .map(|c| Vector3::new(c[0], c[1], c[2]))
+                .collect(),
+            betas: b,
+        });
     }
     let mut tracks = Vec::new();
     for i in 0..parts {
@@ -376,12 +490,22 @@ pub fn read_motion(path: &Path, s: &SequenceInfo, parts: usize) -> Result<Motion
         for fr in 0..f {
             let rot = rotation_of(&r[fr * 4..fr * 4 + 4], &rname, &what)?;
             let tv = Vector3::new(tr[fr * 3], tr[fr * 3 + 1], tr[fr * 3 + 2]);
-            poses.push(Isometry3::from_parts(Translation3::from(tv), UnitQuaternion::from_rotation_matrix(&rot)));
+            poses.push(Isometry3::from_parts(
+                Translation3::from(tv),
+                UnitQuaternion::from_rotation_matrix(&rot),
+            ));
         }
         tracks.push(poses);
     }
-    if let Some(extra) = t.keys().find(|k| k.starts_with("object.part") && !(0..parts).any(|i| k.starts_with(&format!("object.part{i}.")))) {
+    if let Some(extra) = t.keys().find(|k| {
+        k.starts_with("object.part")
+            && !(0..parts).any(|i| k.starts_with(&format!("object.part{i}.")))
+    }) {
         bail!("{what}: tensor '{extra}' is for a part the mesh does not have");
     }
-    Ok(Motion { fps: s.fps, hands, object: (!tracks.is_empty()).then_some(ObjectTrack { parts: tracks }) })
+    Ok(Motion {
+        fps: s.fps,
+        hands,
+        object: (!tracks.is_empty()).then_some(ObjectTrack { parts: tracks }),
+    })
 }

@@ -38,9 +38,18 @@ fn gelu_grad(x: f32) -> f32 {
 }
 
 /// Applies `f` to a contiguous f32 tensor's values (generic, so `f` inlines and the loop vectorises).
-fn map(storage: &CpuStorage, layout: &Layout, f: impl Fn(f32) -> f32, name: &str) -> Result<(CpuStorage, Shape)> {
-    let CpuStorage::F32(v) = storage else { bail!("{name}: only f32 is supported") };
-    let Some((start, end)) = layout.contiguous_offsets() else { bail!("{name}: the input must be contiguous") };
+fn map(
+    storage: &CpuStorage,
+    layout: &Layout,
+    f: impl Fn(f32) -> f32,
+    name: &str,
+) -> Result<(CpuStorage, Shape)> {
+    let CpuStorage::F32(v) = storage else {
+        bail!("{name}: only f32 is supported")
+    };
+    let Some((start, end)) = layout.contiguous_offsets() else {
+        bail!("{name}: the input must be contiguous")
+    };
     let out: Vec<f32> = v[start..end].iter().map(|&x| f(x)).collect();
     Ok((CpuStorage::F32(out), layout.shape().clone()))
 }
@@ -65,7 +74,9 @@ impl CustomOp1 for Gelu {
         map(storage, layout, gelu, self.name())
     }
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some((grad_res * arg.contiguous()?.apply_op1_no_bwd(&GeluGrad)?)?))
+        Ok(Some(
+            (grad_res * arg.contiguous()?.apply_op1_no_bwd(&GeluGrad)?)?,
+        ))
     }
 }
 
@@ -84,15 +95,38 @@ mod tests {
 
     #[test]
     fn matches_candles_gelu_and_its_gradient() {
-        let x = Var::from_tensor(&(Tensor::randn(0f32, 3.0, (64, 50), &Device::Cpu).unwrap())).unwrap();
-        let edges = Tensor::new(&[-20f32, -8.0, -1e-3, 0.0, 1e-3, 8.0, 20.0], &Device::Cpu).unwrap();
-        let worst = |a: &Tensor, b: &Tensor| (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        let x =
+            Var::from_tensor(&(Tensor::randn(0f32, 3.0, (64, 50), &Device::Cpu).unwrap())).unwrap();
+        let edges =
+            Tensor::new(&[-20f32, -8.0, -1e-3, 0.0, 1e-3, 8.0, 20.0], &Device::Cpu).unwrap();
+        let worst = |a: &Tensor, b: &Tensor| {
+            (a - b)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
         assert!(worst(&gelu_tanh(&edges).unwrap(), &edges.gelu().unwrap()) < 1e-6);
-        let (ours, theirs) = (gelu_tanh(x.as_tensor()).unwrap(), x.as_tensor().gelu().unwrap());
-        assert!(worst(&ours, &theirs) < 1e-5, "forward differs by {}", worst(&ours, &theirs));
+        let (ours, theirs) = (
+            gelu_tanh(x.as_tensor()).unwrap(),
+            x.as_tensor().gelu().unwrap(),
+        );
+        assert!(
+            worst(&ours, &theirs) < 1e-5,
+            "forward differs by {}",
+            worst(&ours, &theirs)
+        );
         let g1 = ours.sqr().unwrap().sum_all().unwrap().backward().unwrap();
         let g2 = theirs.sqr().unwrap().sum_all().unwrap().backward().unwrap();
-        let (a, b) = (g1.get(x.as_tensor()).unwrap(), g2.get(x.as_tensor()).unwrap());
+        let (a, b) = (
+            g1.get(x.as_tensor()).unwrap(),
+            g2.get(x.as_tensor()).unwrap(),
+        );
         assert!(worst(a, b) < 1e-4, "gradient differs by {}", worst(a, b));
     }
 }

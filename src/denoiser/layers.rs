@@ -24,16 +24,27 @@ pub struct Stylization {
 impl Stylization {
     /// A block for width `latent` conditioned on an embedding of width `time_dim`.
     pub fn new(latent: usize, time_dim: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Stylization { emb: linear(time_dim, 2 * latent, vb.pp("emb_layers"))?, norm: layer_norm(latent, 1e-5, vb.pp("norm"))?, out: zero_linear(latent, latent, vb.pp("out_layers"))? })
+        Ok(Stylization {
+            emb: linear(time_dim, 2 * latent, vb.pp("emb_layers"))?,
+            norm: layer_norm(latent, 1e-5, vb.pp("norm"))?,
+            out: zero_linear(latent, latent, vb.pp("out_layers"))?,
+        })
     }
 
     /// `y` `(B, T, C)`, `emb` `(B, E)` -> `(B, T, C)`.
     pub fn forward(&self, y: &Tensor, emb: &Tensor) -> Result<Tensor> {
-        let e = self.emb.forward(&candle_nn::ops::silu(emb)?)?.unsqueeze(1)?; // (B, 1, 2C)
+        let e = self
+            .emb
+            .forward(&candle_nn::ops::silu(emb)?)?
+            .unsqueeze(1)?; // (B, 1, 2C)
         let c = y.dim(D::Minus1)?;
         let scale = e.narrow(D::Minus1, 0, c)?;
         let shift = e.narrow(D::Minus1, c, c)?;
-        let h = self.norm.forward(y)?.broadcast_mul(&(scale + 1.0)?)?.broadcast_add(&shift)?;
+        let h = self
+            .norm
+            .forward(y)?
+            .broadcast_mul(&(scale + 1.0)?)?
+            .broadcast_add(&shift)?;
         self.out.forward(&candle_nn::ops::silu(&h)?)
     }
 }
@@ -65,7 +76,14 @@ impl EfficientAttention {
 
     /// `x` `(B, T, C)` motion tokens with mask `x_mask` `(B, T)`; `cond` `(B, N, C)` with mask
     /// `cond_mask` `(B, N)` (0 = absent); `emb` `(B, E)`. Returns `x` plus the attention branch.
-    pub fn forward(&self, x: &Tensor, x_mask: &Tensor, cond: &Tensor, cond_mask: &Tensor, emb: &Tensor) -> Result<Tensor> {
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        x_mask: &Tensor,
+        cond: &Tensor,
+        cond_mask: &Tensor,
+        emb: &Tensor,
+    ) -> Result<Tensor> {
         let xn = self.norm.forward(x)?;
         let kv_in = Tensor::cat(&[self.cond_norm.forward(cond)?, xn.clone()], 1)?; // (B, N+T, C)
         let mask = Tensor::cat(&[cond_mask, x_mask], 1)?.unsqueeze(D::Minus1)?; // (B, N+T, 1)
@@ -73,20 +91,47 @@ impl EfficientAttention {
     }
 
     /// Cross-attention only (MotionDiffuse): motion queries over the condition tokens alone.
-    pub fn cross(&self, x: &Tensor, cond: &Tensor, cond_mask: &Tensor, emb: &Tensor) -> Result<Tensor> {
+    pub fn cross(
+        &self,
+        x: &Tensor,
+        cond: &Tensor,
+        cond_mask: &Tensor,
+        emb: &Tensor,
+    ) -> Result<Tensor> {
         let xn = self.norm.forward(x)?;
-        self.attend(x, &xn, &self.cond_norm.forward(cond)?, &cond_mask.unsqueeze(D::Minus1)?, emb)
+        self.attend(
+            x,
+            &xn,
+            &self.cond_norm.forward(cond)?,
+            &cond_mask.unsqueeze(D::Minus1)?,
+            emb,
+        )
     }
 
-    fn attend(&self, x: &Tensor, xn: &Tensor, kv_in: &Tensor, mask: &Tensor, emb: &Tensor) -> Result<Tensor> {
+    fn attend(
+        &self,
+        x: &Tensor,
+        xn: &Tensor,
+        kv_in: &Tensor,
+        mask: &Tensor,
+        emb: &Tensor,
+    ) -> Result<Tensor> {
         let (b, t, c) = x.dims3()?;
         let h = self.heads;
         let dh = c / h;
         let n = kv_in.dim(1)?;
         let q = self.query.forward(xn)?.reshape((b, t, h, dh))?;
         // Absent tokens: key += -1e6 before the softmax over the sequence, value *= 0.
-        let k = self.key.forward(kv_in)?.broadcast_add(&((mask.clone() - 1.0)? * 1e6)?)?.reshape((b, n, h, dh))?;
-        let v = self.value.forward(kv_in)?.broadcast_mul(mask)?.reshape((b, n, h, dh))?;
+        let k = self
+            .key
+            .forward(kv_in)?
+            .broadcast_add(&((mask.clone() - 1.0)? * 1e6)?)?
+            .reshape((b, n, h, dh))?;
+        let v = self
+            .value
+            .forward(kv_in)?
+            .broadcast_mul(mask)?
+            .reshape((b, n, h, dh))?;
         let q = candle_nn::ops::softmax_last_dim(&q)?; // over the head's features
         let k = candle_nn::ops::softmax(&k, 1)?; // over the sequence
         // attention = k^T v per head: (B, H, dh, dh); y = q attention: (B, H, T, dh).
@@ -94,7 +139,11 @@ impl EfficientAttention {
         let v = v.permute((0, 2, 1, 3))?.contiguous()?; // (B, H, N, dh)
         let attn = k.matmul(&v)?;
         let q = q.permute((0, 2, 1, 3))?.contiguous()?; // (B, H, T, dh)
-        let y = q.matmul(&attn)?.permute((0, 2, 1, 3))?.contiguous()?.reshape((b, t, c))?;
+        let y = q
+            .matmul(&attn)?
+            .permute((0, 2, 1, 3))?
+            .contiguous()?
+            .reshape((b, t, c))?;
         x + self.style.forward(&y, emb)?
     }
 }
@@ -117,9 +166,21 @@ impl TemporalConv {
             candle_core::bail!("the temporal kernel must be odd, got {kernel}");
         }
         let bound = 1.0 / (kernel as f64).sqrt();
-        let weight = vb.get_with_hints((kernel, latent), "weight", candle_nn::Init::Uniform { lo: -bound, up: bound })?;
+        let weight = vb.get_with_hints(
+            (kernel, latent),
+            "weight",
+            candle_nn::Init::Uniform {
+                lo: -bound,
+                up: bound,
+            },
+        )?;
         let bias = vb.get_with_hints(latent, "bias", candle_nn::Init::Const(0.0))?;
-        Ok(TemporalConv { weight, bias, kernel, style: Stylization::new(latent, time_dim, vb.pp("proj_out"))? })
+        Ok(TemporalConv {
+            weight,
+            bias,
+            kernel,
+            style: Stylization::new(latent, time_dim, vb.pp("proj_out"))?,
+        })
     }
 
     /// `x` `(B, T, C)` with frame mask `x_mask` `(B, T)` (absent frames contribute nothing).
@@ -131,8 +192,13 @@ impl TemporalConv {
         let padded = Tensor::cat(&[&zeros, &xm, &zeros], 1)?;
         // The taps side by side, (B, T, K, C), then one multiply and one sum: a few large
         // operations instead of two small ones per tap, since per-operation cost dominates here.
-        let taps: Vec<Tensor> = (0..self.kernel).map(|k| padded.narrow(1, k, t)).collect::<Result<_>>()?;
-        let y = Tensor::stack(&taps, 2)?.broadcast_mul(&self.weight.reshape((1, 1, self.kernel, c))?)?.sum(2)?.broadcast_add(&self.bias.reshape((1, 1, c))?)?;
+        let taps: Vec<Tensor> = (0..self.kernel)
+            .map(|k| padded.narrow(1, k, t))
+            .collect::<Result<_>>()?;
+        let y = Tensor::stack(&taps, 2)?
+            .broadcast_mul(&self.weight.reshape((1, 1, self.kernel, c))?)?
+            .sum(2)?
+            .broadcast_add(&self.bias.reshape((1, 1, c))?)?;
         x + self.style.forward(&y, emb)?
     }
 }
@@ -147,12 +213,18 @@ pub struct Ffn {
 impl Ffn {
     /// An FFN of width `latent` with hidden width `ff`.
     pub fn new(latent: usize, ff: usize, time_dim: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Ffn { l1: linear(latent, ff, vb.pp("linear1"))?, l2: zero_linear(ff, latent, vb.pp("linear2"))?, style: Stylization::new(latent, time_dim, vb.pp("proj_out"))? })
+        Ok(Ffn {
+            l1: linear(latent, ff, vb.pp("linear1"))?,
+            l2: zero_linear(ff, latent, vb.pp("linear2"))?,
+            style: Stylization::new(latent, time_dim, vb.pp("proj_out"))?,
+        })
     }
 
     /// `x` `(B, T, C)` -> `x` plus the FFN branch.
     pub fn forward(&self, x: &Tensor, emb: &Tensor) -> Result<Tensor> {
-        let y = self.l2.forward(&super::gelu::gelu_tanh(&self.l1.forward(x)?)?)?;
+        let y = self
+            .l2
+            .forward(&super::gelu::gelu_tanh(&self.l1.forward(x)?)?)?;
         x + self.style.forward(&y, emb)?
     }
 }
@@ -186,14 +258,28 @@ impl EncoderLayer {
     pub fn forward(&self, x: &Tensor, mask: &Tensor) -> Result<Tensor> {
         let (b, l, c) = x.dims3()?;
         let (h, dh) = (self.heads, c / self.heads);
-        let qkv = self.qkv.forward(&self.norm1.forward(x)?)?.reshape((b, l, 3, h, dh))?.permute((2, 0, 3, 1, 4))?; // (3, B, H, L, dh)
-        let (q, k, v) = (qkv.get(0)?.contiguous()?, qkv.get(1)?.contiguous()?, qkv.get(2)?.contiguous()?);
+        let qkv = self
+            .qkv
+            .forward(&self.norm1.forward(x)?)?
+            .reshape((b, l, 3, h, dh))?
+            .permute((2, 0, 3, 1, 4))?; // (3, B, H, L, dh)
+        let (q, k, v) = (
+            qkv.get(0)?.contiguous()?,
+            qkv.get(1)?.contiguous()?,
+            qkv.get(2)?.contiguous()?,
+        );
         let scores = (q.matmul(&k.transpose(2, 3)?.contiguous()?)? / (dh as f64).sqrt())?;
         let bias = ((mask.clone() - 1.0)? * 1e9)?.reshape((b, 1, 1, l))?;
         let att = candle_nn::ops::softmax_last_dim(&scores.broadcast_add(&bias)?)?;
-        let y = att.matmul(&v)?.permute((0, 2, 1, 3))?.contiguous()?.reshape((b, l, c))?;
+        let y = att
+            .matmul(&v)?
+            .permute((0, 2, 1, 3))?
+            .contiguous()?
+            .reshape((b, l, c))?;
         let x = (x + self.out.forward(&y)?)?;
-        let y = self.ff2.forward(&super::gelu::gelu_tanh(&self.ff1.forward(&self.norm2.forward(&x)?)?)?)?;
+        let y = self.ff2.forward(&super::gelu::gelu_tanh(
+            &self.ff1.forward(&self.norm2.forward(&x)?)?,
+        )?)?;
         x + y
     }
 }
@@ -206,34 +292,72 @@ mod tests {
 
     /// Max absolute difference per frame between two `(1, T, C)` tensors.
     fn frame_diff(a: &Tensor, b: &Tensor) -> Vec<f32> {
-        (a - b).unwrap().abs().unwrap().max(D::Minus1).unwrap().squeeze(0).unwrap().to_vec1().unwrap()
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max(D::Minus1)
+            .unwrap()
+            .squeeze(0)
+            .unwrap()
+            .to_vec1()
+            .unwrap()
     }
 
     #[test]
     fn the_temporal_convolution_sees_only_its_neighbours_and_unmasked_frames() {
         let dev = Device::Cpu;
         let vm = VarMap::new();
-        let conv = TemporalConv::new(8, 5, 4, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
-        let (x, emb) = (Tensor::randn(0f32, 1.0, (1, 20, 8), &dev).unwrap(), Tensor::randn(0f32, 1.0, (1, 4), &dev).unwrap());
+        let conv =
+            TemporalConv::new(8, 5, 4, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+        let (x, emb) = (
+            Tensor::randn(0f32, 1.0, (1, 20, 8), &dev).unwrap(),
+            Tensor::randn(0f32, 1.0, (1, 4), &dev).unwrap(),
+        );
         let mask = Tensor::ones((1, 20), DType::F32, &dev).unwrap();
         // Fresh, the branch is zero (its output layer is zero-initialised): the block is the identity.
-        assert!(frame_diff(&conv.forward(&x, &mask, &emb).unwrap(), &x).iter().all(|d| *d == 0.0));
+        assert!(
+            frame_diff(&conv.forward(&x, &mask, &emb).unwrap(), &x)
+                .iter()
+                .all(|d| *d == 0.0)
+        );
         for var in vm.all_vars() {
-            var.set(&Tensor::randn(0f32, 0.5, var.shape(), &dev).unwrap()).unwrap();
+            var.set(&Tensor::randn(0f32, 0.5, var.shape(), &dev).unwrap())
+                .unwrap();
         }
         let base = conv.forward(&x, &mask, &emb).unwrap();
-        let bump = Tensor::zeros((1, 20, 8), DType::F32, &dev).unwrap().slice_assign(&[0..1, 10..11, 0..8], &Tensor::ones((1, 1, 8), DType::F32, &dev).unwrap()).unwrap();
-        let moved = frame_diff(&conv.forward(&(&x + &bump).unwrap(), &mask, &emb).unwrap(), &base);
+        let bump = Tensor::zeros((1, 20, 8), DType::F32, &dev)
+            .unwrap()
+            .slice_assign(
+                &[0..1, 10..11, 0..8],
+                &Tensor::ones((1, 1, 8), DType::F32, &dev).unwrap(),
+            )
+            .unwrap();
+        let moved = frame_diff(
+            &conv.forward(&(&x + &bump).unwrap(), &mask, &emb).unwrap(),
+            &base,
+        );
         for (f, d) in moved.iter().enumerate() {
             assert_eq!(*d > 0.0, (8..=12).contains(&f), "frame {f} moved by {d}");
         }
         // A masked frame reaches no other frame.
-        let masked = mask.slice_assign(&[0..1, 10..11], &Tensor::zeros((1, 1), DType::F32, &dev).unwrap()).unwrap();
+        let masked = mask
+            .slice_assign(
+                &[0..1, 10..11],
+                &Tensor::zeros((1, 1), DType::F32, &dev).unwrap(),
+            )
+            .unwrap();
         let base = conv.forward(&x, &masked, &emb).unwrap();
-        let moved = frame_diff(&conv.forward(&(&x + &bump).unwrap(), &masked, &emb).unwrap(), &base);
+        let moved = frame_diff(
+            &conv.forward(&(&x + &bump).unwrap(), &masked, &emb).unwrap(),
+            &base,
+        );
         for (f, d) in moved.iter().enumerate() {
             assert_eq!(*d > 0.0, f == 10, "frame {f} moved by {d}");
         }
-        assert!(TemporalConv::new(8, 4, 4, VarBuilder::from_varmap(&vm, DType::F32, &dev)).is_err(), "an even kernel has no centre");
+        assert!(
+            TemporalConv::new(8, 4, 4, VarBuilder::from_varmap(&vm, DType::F32, &dev)).is_err(),
+            "an even kernel has no centre"
+        );
     }
 }

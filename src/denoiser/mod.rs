@@ -23,7 +23,20 @@ use layers::{EfficientAttention, EncoderLayer, Ffn, TemporalConv, zero_linear};
 use serde::{Deserialize, Serialize};
 
 /// The network family of a model.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    Hash,
+    PartialOrd,
+    Ord,
+    Serialize,
+    Deserialize,
+    clap::ValueEnum,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Arch {
     /// SIGHT-Fusion: the ReMoDiffuse-style decoder over text and crop-image condition tokens.
@@ -62,11 +75,22 @@ pub const RETRIEVED_TOKENS: usize = 12;
 /// The layers between the motion embedding and the output layer.
 enum Body {
     /// Efficient attention over [condition; motion] + FFN per layer (SIGHT, ReMoDiffuse).
-    Decoder { attn: Vec<EfficientAttention>, conv: Vec<TemporalConv>, ffn: Vec<Ffn> },
+    Decoder {
+        attn: Vec<EfficientAttention>,
+        conv: Vec<TemporalConv>,
+        ffn: Vec<Ffn>,
+    },
     /// MDM: the embedding becomes one token in front of the motion; softmax encoder layers.
-    Encoder { token: Linear, layers: Vec<EncoderLayer> },
+    Encoder {
+        token: Linear,
+        layers: Vec<EncoderLayer>,
+    },
     /// MotionDiffuse: self-attention over the motion, cross-attention to the condition, FFN.
-    SelfCross { sa: Vec<EfficientAttention>, ca: Vec<EfficientAttention>, ffn: Vec<Ffn> },
+    SelfCross {
+        sa: Vec<EfficientAttention>,
+        ca: Vec<EfficientAttention>,
+        ffn: Vec<Ffn>,
+    },
 }
 
 /// Sizes of the denoiser.
@@ -120,12 +144,38 @@ impl DenoiserConfig {
     /// The paper's sizes (ReMoDiffuse's public config): latent 512, 4 layers, 8 heads, ff 1024,
     /// timestep embedding 2048, text latent 256.
     pub fn paper() -> Self {
-        DenoiserConfig { latent: 512, layers: 4, heads: 8, ff: 1024, time_embed: 2048, text_latent: 256, text_layers: 2, max_frames: 196, cond_drop: 0.1, skip: false, skip_values: SkipValues::All, temporal_kernel: 0 }
+        DenoiserConfig {
+            latent: 512,
+            layers: 4,
+            heads: 8,
+            ff: 1024,
+            time_embed: 2048,
+            text_latent: 256,
+            text_layers: 2,
+            max_frames: 196,
+            cond_drop: 0.1,
+            skip: false,
+            skip_values: SkipValues::All,
+            temporal_kernel: 0,
+        }
     }
 
     /// A small configuration that trains on 2 CPU cores in minutes.
     pub fn small() -> Self {
-        DenoiserConfig { latent: 128, layers: 4, heads: 4, ff: 256, time_embed: 256, text_latent: 64, text_layers: 2, max_frames: 196, cond_drop: 0.1, skip: false, skip_values: SkipValues::All, temporal_kernel: 0 }
+        DenoiserConfig {
+            latent: 128,
+            layers: 4,
+            heads: 4,
+            ff: 256,
+            time_embed: 256,
+            text_latent: 64,
+            text_layers: 2,
+            max_frames: 196,
+            cond_drop: 0.1,
+            skip: false,
+            skip_values: SkipValues::All,
+            temporal_kernel: 0,
+        }
     }
 }
 
@@ -146,9 +196,14 @@ pub struct Conditions {
 /// Sinusoidal embedding `(B, dim)` of timesteps `(B,)`.
 pub fn timestep_embedding(t: &Tensor, dim: usize) -> Result<Tensor> {
     let half = dim / 2;
-    let freqs: Vec<f32> = (0..half).map(|i| (-(10000f64.ln()) * i as f64 / half as f64).exp() as f32).collect();
+    let freqs: Vec<f32> = (0..half)
+        .map(|i| (-(10000f64.ln()) * i as f64 / half as f64).exp() as f32)
+        .collect();
     let freqs = Tensor::from_vec(freqs, (1, half), t.device())?;
-    let args = t.to_dtype(DType::F32)?.unsqueeze(1)?.broadcast_mul(&freqs)?;
+    let args = t
+        .to_dtype(DType::F32)?
+        .unsqueeze(1)?
+        .broadcast_mul(&freqs)?;
     Tensor::cat(&[args.cos()?, args.sin()?], 1)
 }
 
@@ -174,16 +229,48 @@ pub struct Denoiser {
 impl Denoiser {
     /// Builds the network of family `arch` for `feats` values per frame, text tokens of width
     /// `text_dim` and image features of width `image_dim`, with parameters under `vb`.
-    pub fn new(cfg: &DenoiserConfig, arch: Arch, feats: usize, text_dim: usize, image_dim: usize, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        cfg: &DenoiserConfig,
+        arch: Arch,
+        feats: usize,
+        text_dim: usize,
+        image_dim: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let (c, e) = (cfg.latent, cfg.time_embed);
         let text_layers = (0..cfg.text_layers)
-            .map(|i| EncoderLayer::new(cfg.text_latent, 4.min(cfg.text_latent / 16).max(1), cfg.text_latent * 2, vb.pp(format!("text_encoder.{i}"))))
+            .map(|i| {
+                EncoderLayer::new(
+                    cfg.text_latent,
+                    4.min(cfg.text_latent / 16).max(1),
+                    cfg.text_latent * 2,
+                    vb.pp(format!("text_encoder.{i}")),
+                )
+            })
             .collect::<Result<_>>()?;
-        let pos = vb.get_with_hints((cfg.max_frames, c), "sequence_embedding", candle_nn::Init::Randn { mean: 0.0, stdev: 1.0 })?;
+        let pos = vb.get_with_hints(
+            (cfg.max_frames, c),
+            "sequence_embedding",
+            candle_nn::Init::Randn {
+                mean: 0.0,
+                stdev: 1.0,
+            },
+        )?;
         let decoder = |name: &str| -> Result<(Vec<EfficientAttention>, Vec<Ffn>)> {
             Ok((
-                (0..cfg.layers).map(|i| EfficientAttention::new(c, cfg.heads, e, vb.pp(format!("decoder.{i}.{name}")))).collect::<Result<_>>()?,
-                (0..cfg.layers).map(|i| Ffn::new(c, cfg.ff, e, vb.pp(format!("decoder.{i}.ffn")))).collect::<Result<_>>()?,
+                (0..cfg.layers)
+                    .map(|i| {
+                        EfficientAttention::new(
+                            c,
+                            cfg.heads,
+                            e,
+                            vb.pp(format!("decoder.{i}.{name}")),
+                        )
+                    })
+                    .collect::<Result<_>>()?,
+                (0..cfg.layers)
+                    .map(|i| Ffn::new(c, cfg.ff, e, vb.pp(format!("decoder.{i}.ffn"))))
+                    .collect::<Result<_>>()?,
             ))
         };
         let body = match arch {
@@ -191,17 +278,25 @@ impl Denoiser {
                 let (attn, ffn) = decoder("sa")?;
                 let conv = match cfg.temporal_kernel {
                     0 => Vec::new(),
-                    k => (0..cfg.layers).map(|i| TemporalConv::new(c, k, e, vb.pp(format!("decoder.{i}.conv")))).collect::<Result<_>>()?,
+                    k => (0..cfg.layers)
+                        .map(|i| TemporalConv::new(c, k, e, vb.pp(format!("decoder.{i}.conv"))))
+                        .collect::<Result<_>>()?,
                 };
                 Body::Decoder { attn, conv, ffn }
             }
             Arch::Mdm => Body::Encoder {
                 token: linear(e, c, vb.pp("cond_token"))?,
-                layers: (0..cfg.layers).map(|i| EncoderLayer::new(c, cfg.heads, cfg.ff, vb.pp(format!("encoder.{i}")))).collect::<Result<_>>()?,
+                layers: (0..cfg.layers)
+                    .map(|i| EncoderLayer::new(c, cfg.heads, cfg.ff, vb.pp(format!("encoder.{i}"))))
+                    .collect::<Result<_>>()?,
             },
             Arch::MotionDiffuse => {
                 let (sa, ffn) = decoder("sa")?;
-                let ca = (0..cfg.layers).map(|i| EfficientAttention::new(c, cfg.heads, e, vb.pp(format!("decoder.{i}.ca")))).collect::<Result<_>>()?;
+                let ca = (0..cfg.layers)
+                    .map(|i| {
+                        EfficientAttention::new(c, cfg.heads, e, vb.pp(format!("decoder.{i}.ca")))
+                    })
+                    .collect::<Result<_>>()?;
                 Body::SelfCross { sa, ca, ffn }
             }
         };
@@ -218,7 +313,11 @@ impl Denoiser {
             image_emb: linear(image_dim, e, vb.pp("image_emb"))?,
             joint_embed: linear(feats, c, vb.pp("joint_embed"))?,
             pos,
-            retrieved_embed: if arch == Arch::ReMoDiffuse { Some(linear(feats, c, vb.pp("retrieved_embed"))?) } else { None },
+            retrieved_embed: if arch == Arch::ReMoDiffuse {
+                Some(linear(feats, c, vb.pp("retrieved_embed"))?)
+            } else {
+                None
+            },
             body,
             out: zero_linear(c, feats, vb.pp("out"))?,
         })
@@ -246,8 +345,12 @@ impl Denoiser {
         let pooled = t.broadcast_mul(&m)?.sum(1)?.broadcast_div(&count)?; // masked mean
         let has_text = c.text_mask.max(D::Minus1)?.unsqueeze(1)?;
         let im = c.image_mask.unsqueeze(1)?;
-        let emb = (self.text_emb.forward(&pooled)?.broadcast_mul(&has_text)? + self.image_emb.forward(&c.image)?.broadcast_mul(&im)?)?;
-        let mut tokens = vec![self.text_tokens.forward(&t)?, self.image_token.forward(&c.image)?.unsqueeze(1)?];
+        let emb = (self.text_emb.forward(&pooled)?.broadcast_mul(&has_text)?
+            + self.image_emb.forward(&c.image)?.broadcast_mul(&im)?)?;
+        let mut tokens = vec![
+            self.text_tokens.forward(&t)?,
+            self.image_token.forward(&c.image)?.unsqueeze(1)?,
+        ];
         let mut mask = vec![c.text_mask.clone(), c.image_mask.unsqueeze(1)?];
         if let (Some(r), Some(embed)) = (&c.retrieved, &self.retrieved_embed) {
             let (b, n, f, _) = r.dims4()?;
@@ -256,7 +359,11 @@ impl Denoiser {
             let keep = Tensor::new(idx.as_slice(), r.device())?;
             let sub = r.index_select(&keep, 2)?; // (B, R, F', feats)
             let pos = self.pos.index_select(&keep, 0)?; // (F', C)
-            let tok = embed.forward(&sub)?.broadcast_add(&pos)?.reshape((b, n * idx.len(), self.cfg.latent))?;
+            let tok = embed.forward(&sub)?.broadcast_add(&pos)?.reshape((
+                b,
+                n * idx.len(),
+                self.cfg.latent,
+            ))?;
             mask.push(has_text.broadcast_as((b, n * idx.len()))?.contiguous()?);
             tokens.push(tok);
         }
@@ -265,14 +372,30 @@ impl Denoiser {
 
     /// Predicts x0 `(B, F, feats)` from noisy `x` `(B, F, feats)` at timesteps `t` `(B,)`, with
     /// encoded conditions from [`Denoiser::encode_conditions`] and a frame mask `(B, F)`.
-    pub fn forward_encoded(&self, x: &Tensor, t: &Tensor, cond: &(Tensor, Tensor, Tensor), frame_mask: &Tensor) -> Result<Tensor> {
+    pub fn forward_encoded(
+        &self,
+        x: &Tensor,
+        t: &Tensor,
+        cond: &(Tensor, Tensor, Tensor),
+        frame_mask: &Tensor,
+    ) -> Result<Tensor> {
         let (_, f, _) = x.dims3()?;
         if f > self.cfg.max_frames {
-            candle_core::bail!("{f} frames exceed the model's {} frames", self.cfg.max_frames);
+            candle_core::bail!(
+                "{f} frames exceed the model's {} frames",
+                self.cfg.max_frames
+            );
         }
-        let te = self.time2.forward(&candle_nn::ops::silu(&self.time1.forward(&timestep_embedding(t, self.cfg.latent)?)?)?)?;
+        let te = self.time2.forward(&candle_nn::ops::silu(
+            &self
+                .time1
+                .forward(&timestep_embedding(t, self.cfg.latent)?)?,
+        )?)?;
         let emb = (te + &cond.2)?;
-        let mut h = self.joint_embed.forward(x)?.broadcast_add(&self.pos.narrow(0, 0, f)?.unsqueeze(0)?)?;
+        let mut h = self
+            .joint_embed
+            .forward(x)?
+            .broadcast_add(&self.pos.narrow(0, 0, f)?.unsqueeze(0)?)?;
         match &self.body {
             Body::Decoder { attn, conv, ffn } => {
                 for (i, (a, ff)) in attn.iter().zip(ffn).enumerate() {
@@ -286,7 +409,8 @@ impl Denoiser {
             Body::Encoder { token, layers } => {
                 let tok = token.forward(&emb)?.unsqueeze(1)?;
                 let mut z = Tensor::cat(&[&tok, &h], 1)?;
-                let mask = Tensor::cat(&[&frame_mask.narrow(1, 0, 1)?.ones_like()?, frame_mask], 1)?;
+                let mask =
+                    Tensor::cat(&[&frame_mask.narrow(1, 0, 1)?.ones_like()?, frame_mask], 1)?;
                 for l in layers {
                     z = l.forward(&z, &mask)?;
                 }
@@ -307,7 +431,13 @@ impl Denoiser {
     }
 
     /// [`Denoiser::encode_conditions`] then [`Denoiser::forward_encoded`].
-    pub fn forward(&self, x: &Tensor, t: &Tensor, c: &Conditions, frame_mask: &Tensor) -> Result<Tensor> {
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        t: &Tensor,
+        c: &Conditions,
+        frame_mask: &Tensor,
+    ) -> Result<Tensor> {
         let enc = self.encode_conditions(c)?;
         self.forward_encoded(x, t, &enc, frame_mask)
     }
@@ -315,7 +445,11 @@ impl Denoiser {
     /// Multiply-accumulate count of one forward pass for one sample of `frames` frames with `n_cond`
     /// condition tokens (linear layers and attention products; element-wise ops left out).
     pub fn macs(&self, feats: usize, frames: usize, n_cond: usize) -> u64 {
-        let (c, e, h) = (self.cfg.latent as u64, self.cfg.time_embed as u64, self.cfg.heads as u64);
+        let (c, e, h) = (
+            self.cfg.latent as u64,
+            self.cfg.time_embed as u64,
+            self.cfg.heads as u64,
+        );
         let (f, n, ff) = (frames as u64, n_cond as u64, self.cfg.ff as u64);
         let dh = c / h;
         let per_layer = f * c * c // query

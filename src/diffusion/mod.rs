@@ -37,7 +37,14 @@ pub struct DiffusionConfig {
 
 impl Default for DiffusionConfig {
     fn default() -> Self {
-        DiffusionConfig { steps: 1000, beta_start: 1e-4, beta_end: 0.02, variance: Variance::Small, lambda_vel: 1.0, trajectory_weight: 1.0 }
+        DiffusionConfig {
+            steps: 1000,
+            beta_start: 1e-4,
+            beta_end: 0.02,
+            variance: Variance::Small,
+            lambda_vel: 1.0,
+            trajectory_weight: 1.0,
+        }
     }
 }
 
@@ -58,14 +65,26 @@ impl Schedule {
         let t = cfg.steps.max(1);
         let s = 1000.0 / t as f64;
         let (b0, b1) = (cfg.beta_start * s, cfg.beta_end * s);
-        let betas: Vec<f64> = (0..t).map(|i| if t == 1 { b0 } else { b0 + (b1 - b0) * i as f64 / (t - 1) as f64 }).collect();
+        let betas: Vec<f64> = (0..t)
+            .map(|i| {
+                if t == 1 {
+                    b0
+                } else {
+                    b0 + (b1 - b0) * i as f64 / (t - 1) as f64
+                }
+            })
+            .collect();
         let mut ac = Vec::with_capacity(t);
         let mut p = 1.0;
         for b in &betas {
             p *= 1.0 - b;
             ac.push(p);
         }
-        Schedule { betas, alphas_cumprod: ac, cfg: cfg.clone() }
+        Schedule {
+            betas,
+            alphas_cumprod: ac,
+            cfg: cfg.clone(),
+        }
     }
 
     /// T.
@@ -75,14 +94,24 @@ impl Schedule {
 
     /// alpha_bar at step t, with alpha_bar(-1) = 1.
     pub fn ab(&self, t: isize) -> f64 {
-        if t < 0 { 1.0 } else { self.alphas_cumprod[t as usize] }
+        if t < 0 {
+            1.0
+        } else {
+            self.alphas_cumprod[t as usize]
+        }
     }
 
     /// `x_t = sqrt(ab_t) x0 + sqrt(1 - ab_t) noise`, per batch element timesteps `t`.
     pub fn q_sample(&self, x0: &Tensor, t: &[usize], noise: &Tensor) -> Result<Tensor> {
         let b = x0.dim(0)?;
-        let a: Vec<f32> = t.iter().map(|&i| self.alphas_cumprod[i].sqrt() as f32).collect();
-        let s: Vec<f32> = t.iter().map(|&i| (1.0 - self.alphas_cumprod[i]).sqrt() as f32).collect();
+        let a: Vec<f32> = t
+            .iter()
+            .map(|&i| self.alphas_cumprod[i].sqrt() as f32)
+            .collect();
+        let s: Vec<f32> = t
+            .iter()
+            .map(|&i| (1.0 - self.alphas_cumprod[i]).sqrt() as f32)
+            .collect();
         let shape = [b, 1, 1];
         let a = Tensor::from_vec(a, &shape[..x0.rank()], x0.device())?;
         let s = Tensor::from_vec(s, &shape[..x0.rank()], x0.device())?;
@@ -97,7 +126,14 @@ impl Schedule {
     /// through its latent, and values that barely vary get no noise leaked into them. With `s` = 1
     /// (or empty) this is the v-parameterisation of Salimans & Ho, 2022. Where `only` (if not
     /// empty) is false, x0 is the output alone.
-    pub fn x0_from_skip(&self, x: &Tensor, t: &[usize], spread: &[f32], only: &[bool], out: &Tensor) -> Result<Tensor> {
+    pub fn x0_from_skip(
+        &self,
+        x: &Tensor,
+        t: &[usize],
+        spread: &[f32],
+        only: &[bool],
+        out: &Tensor,
+    ) -> Result<Tensor> {
         let (b, _, feats) = x.dims3()?;
         let (mut skip, mut scale) = (Vec::with_capacity(b * feats), Vec::with_capacity(b * feats));
         for &ti in t {
@@ -131,7 +167,12 @@ impl Schedule {
 /// shape (1 = counted: a real frame and a feature of a present hand or part):
 /// `L_rec` = masked mean of `(x0_hat - x0)^2`; `L_vel` = masked mean of the squared difference of
 /// frame-to-frame changes, over pairs of frames both counted. Returns `(total, L_rec, L_vel)`.
-pub fn loss(x0_hat: &Tensor, x0: &Tensor, mask: &Tensor, lambda_vel: f64) -> Result<(Tensor, Tensor, Tensor)> {
+pub fn loss(
+    x0_hat: &Tensor,
+    x0: &Tensor,
+    mask: &Tensor,
+    lambda_vel: f64,
+) -> Result<(Tensor, Tensor, Tensor)> {
     let f = x0.dim(1)?;
     let masked_mean = |d: &Tensor, m: &Tensor| -> Result<Tensor> {
         let n = m.sum_all()?.clamp(1.0, f64::MAX)?;
@@ -141,7 +182,9 @@ pub fn loss(x0_hat: &Tensor, x0: &Tensor, mask: &Tensor, lambda_vel: f64) -> Res
     let vel = if f > 1 {
         let dv = |x: &Tensor| -> Result<Tensor> { x.narrow(1, 1, f - 1)? - x.narrow(1, 0, f - 1)? };
         // The smaller weight of the two frames (for 0/1 masks: both counted).
-        let m = mask.narrow(1, 1, f - 1)?.minimum(&mask.narrow(1, 0, f - 1)?)?;
+        let m = mask
+            .narrow(1, 1, f - 1)?
+            .minimum(&mask.narrow(1, 0, f - 1)?)?;
         masked_mean(&(dv(x0_hat)? - dv(x0)?)?, &m)?
     } else {
         rec.zeros_like()?
@@ -163,7 +206,14 @@ mod tests {
         for t in [0, 500, 999] {
             let xt = s.q_sample(&x0, &[t], &noise).unwrap();
             let back = s.x0_from_eps(&xt, t, &noise).unwrap();
-            let err = (back - &x0).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            let err = (back - &x0)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
             assert!(err < 1e-2, "t = {t}: {err}");
         }
     }
@@ -175,8 +225,14 @@ mod tests {
         assert!((s.betas[0] - 1e-4).abs() < 1e-12 && (s.betas[999] - 0.02).abs() < 1e-12);
         assert!((s.ab(0) - (1.0 - 1e-4)).abs() < 1e-12);
         assert!(s.ab(999) < 1e-4, "nearly pure noise at T");
-        let s100 = Schedule::new(&DiffusionConfig { steps: 100, ..Default::default() });
-        assert!((s100.betas[99] - 0.2).abs() < 1e-12, "betas scale with 1000 / T");
+        let s100 = Schedule::new(&DiffusionConfig {
+            steps: 100,
+            ..Default::default()
+        });
+        assert!(
+            (s100.betas[99] - 0.2).abs() < 1e-12,
+            "betas scale with 1000 / T"
+        );
     }
 
     #[test]
@@ -220,14 +276,43 @@ mod tests {
         let ts = [3, 700];
         let xt = s.q_sample(&x0, &ts, &noise).unwrap();
         // The output that gives x0 back exactly is -v = sqrt(1 - ab) x0 - sqrt(ab) noise.
-        let coef = |f: fn(f64) -> f64| Tensor::from_vec(ts.iter().map(|&t| f(s.alphas_cumprod[t]) as f32).collect::<Vec<_>>(), (2, 1, 1), &Device::Cpu).unwrap();
-        let minus_v = (x0.broadcast_mul(&coef(|ab| (1.0 - ab).sqrt())).unwrap() - noise.broadcast_mul(&coef(f64::sqrt)).unwrap()).unwrap();
+        let coef = |f: fn(f64) -> f64| {
+            Tensor::from_vec(
+                ts.iter()
+                    .map(|&t| f(s.alphas_cumprod[t]) as f32)
+                    .collect::<Vec<_>>(),
+                (2, 1, 1),
+                &Device::Cpu,
+            )
+            .unwrap()
+        };
+        let minus_v = (x0.broadcast_mul(&coef(|ab| (1.0 - ab).sqrt())).unwrap()
+            - noise.broadcast_mul(&coef(f64::sqrt)).unwrap())
+        .unwrap();
         let back = s.x0_from_skip(&xt, &ts, &[], &[], &minus_v).unwrap();
-        let err = (back - &x0).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let err = (back - &x0)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(err < 1e-4, "{err}");
         // Near t = 0 a zero output already returns x_t, which is almost x0.
-        let near = s.x0_from_skip(&xt, &ts, &[], &[], &xt.zeros_like().unwrap()).unwrap().narrow(0, 0, 1).unwrap();
-        let err = (near - x0.narrow(0, 0, 1).unwrap()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let near = s
+            .x0_from_skip(&xt, &ts, &[], &[], &xt.zeros_like().unwrap())
+            .unwrap()
+            .narrow(0, 0, 1)
+            .unwrap();
+        let err = (near - x0.narrow(0, 0, 1).unwrap())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(err < 0.1, "{err}");
     }
 
@@ -237,7 +322,11 @@ mod tests {
         let xt = Tensor::ones((1, 2, 2), DType::F32, &Device::Cpu).unwrap();
         let zero = xt.zeros_like().unwrap();
         // Feature 0 spreads like unit-variance data (v-parameterisation), feature 1 hardly at all.
-        let x0 = s.x0_from_skip(&xt, &[500], &[1.0, 1e-3], &[], &zero).unwrap().to_vec3::<f32>().unwrap();
+        let x0 = s
+            .x0_from_skip(&xt, &[500], &[1.0, 1e-3], &[], &zero)
+            .unwrap()
+            .to_vec3::<f32>()
+            .unwrap();
         let ab = s.alphas_cumprod[500];
         assert!((x0[0][0][0] as f64 - ab.sqrt()).abs() < 1e-5);
         assert!(x0[0][0][1].abs() < 1e-5, "{}", x0[0][0][1]);
@@ -248,7 +337,11 @@ mod tests {
         let s = Schedule::new(&DiffusionConfig::default());
         let xt = Tensor::ones((1, 2, 2), DType::F32, &Device::Cpu).unwrap();
         let out = Tensor::new(&[[[0.5f32, 0.25], [0.5, 0.25]]], &Device::Cpu).unwrap();
-        let x0 = s.x0_from_skip(&xt, &[500], &[1.0, 1.0], &[true, false], &out).unwrap().to_vec3::<f32>().unwrap();
+        let x0 = s
+            .x0_from_skip(&xt, &[500], &[1.0, 1.0], &[true, false], &out)
+            .unwrap()
+            .to_vec3::<f32>()
+            .unwrap();
         let ab = s.alphas_cumprod[500];
         assert!((x0[0][0][0] as f64 - (ab.sqrt() + 0.5 * (1.0 - ab).sqrt())).abs() < 1e-5);
         assert_eq!(x0[0][1][1], 0.25);

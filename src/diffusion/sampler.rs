@@ -39,7 +39,13 @@ pub trait Guidance {
     /// The gradient (already scaled) of the loss to lower with respect to the current prediction
     /// `x0_hat` `(B, F, feats)`, at denoising step `step` of `total` (0 = first, noisiest), diffusion
     /// timestep `t`; None to skip this step.
-    fn gradient(&self, x0_hat: &Tensor, step: usize, total: usize, t: usize) -> Result<Option<Tensor>>;
+    fn gradient(
+        &self,
+        x0_hat: &Tensor,
+        step: usize,
+        total: usize,
+        t: usize,
+    ) -> Result<Option<Tensor>>;
 }
 
 /// Settings of one sampling run.
@@ -117,23 +123,40 @@ pub fn sample(
                 let c2 = (1.0 - ab_prev) * alpha.sqrt() / (1.0 - ab);
                 let var = match schedule.cfg.variance {
                     Variance::Small => post_var,
-                    Variance::Large => if prev < 0 { schedule.betas[1.min(schedule.steps() - 1)] } else { beta },
+                    Variance::Large => {
+                        if prev < 0 {
+                            schedule.betas[1.min(schedule.steps() - 1)]
+                        } else {
+                            beta
+                        }
+                    }
                 };
                 let mut mean = ((&x0 * c1)? + (&x * c2)?)?;
                 if let (Some(g), GuidanceTarget::PosteriorMean) = (&grad, settings.target) {
                     mean = (mean - (g * var)?)?;
                 }
-                if prev >= 0 { (mean + (randn(&mut rng, shape, device)? * var.sqrt())?)? } else { mean }
+                if prev >= 0 {
+                    (mean + (randn(&mut rng, shape, device)? * var.sqrt())?)?
+                } else {
+                    mean
+                }
             }
             SamplerKind::Ddim { .. } => {
                 let eps = ((&x - (&x0 * ab.sqrt())?)? / (1.0 - ab).sqrt())?;
-                let sigma = eta * ((1.0 - ab_prev) / (1.0 - ab) * (1.0 - ab / ab_prev)).max(0.0).sqrt();
+                let sigma = eta
+                    * ((1.0 - ab_prev) / (1.0 - ab) * (1.0 - ab / ab_prev))
+                        .max(0.0)
+                        .sqrt();
                 let dir = (1.0 - ab_prev - sigma * sigma).max(0.0).sqrt();
                 let mut mean = ((&x0 * ab_prev.sqrt())? + (eps * dir)?)?;
                 if let (Some(g), GuidanceTarget::PosteriorMean) = (&grad, settings.target) {
                     mean = (mean - (g * post_var)?)?;
                 }
-                if prev >= 0 && sigma > 0.0 { (mean + (randn(&mut rng, shape, device)? * sigma)?)? } else { mean }
+                if prev >= 0 && sigma > 0.0 {
+                    (mean + (randn(&mut rng, shape, device)? * sigma)?)?
+                } else {
+                    mean
+                }
             }
         };
         x = next.detach();
@@ -148,22 +171,55 @@ mod tests {
     use crate::diffusion::{DiffusionConfig, Schedule};
 
     fn toy() -> Schedule {
-        Schedule::new(&DiffusionConfig { steps: 100, ..Default::default() })
+        Schedule::new(&DiffusionConfig {
+            steps: 100,
+            ..Default::default()
+        })
     }
 
     #[test]
     fn an_exact_x0_model_recovers_its_target_and_runs_are_seeded() {
         let s = toy();
         let target = Tensor::new(&[[[0.5f32, -1.0], [2.0, 0.0]]], &Device::Cpu).unwrap();
-        for kind in [SamplerKind::Ddpm, SamplerKind::Ddim { steps: 10, eta: 0.0 }, SamplerKind::Ddim { steps: 20, eta: 1.0 }] {
-            let settings = SampleSettings { kind, seed: 3, target: GuidanceTarget::PosteriorMean };
+        for kind in [
+            SamplerKind::Ddpm,
+            SamplerKind::Ddim {
+                steps: 10,
+                eta: 0.0,
+            },
+            SamplerKind::Ddim {
+                steps: 20,
+                eta: 1.0,
+            },
+        ] {
+            let settings = SampleSettings {
+                kind,
+                seed: 3,
+                target: GuidanceTarget::PosteriorMean,
+            };
             let mut calls = 0;
             let mut model = |_x: &Tensor, _t: usize| -> Result<Tensor> {
                 calls += 1;
                 Ok(target.clone())
             };
-            let out = sample(&s, &[1, 2, 2], &Device::Cpu, &settings, &mut model, None, &mut |_, _| {}).unwrap();
-            let err = (out - &target).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+            let out = sample(
+                &s,
+                &[1, 2, 2],
+                &Device::Cpu,
+                &settings,
+                &mut model,
+                None,
+                &mut |_, _| {},
+            )
+            .unwrap();
+            let err = (out - &target)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
             assert!(err < 1e-3, "{kind:?}: {err}");
             let expected = match kind {
                 SamplerKind::Ddpm => 100,
@@ -177,10 +233,30 @@ mod tests {
     fn same_seed_same_sample_other_seed_other_sample() {
         let s = toy();
         let run = |seed: u64| {
-            let settings = SampleSettings { kind: SamplerKind::Ddim { steps: 10, eta: 1.0 }, seed, target: GuidanceTarget::PosteriorMean };
+            let settings = SampleSettings {
+                kind: SamplerKind::Ddim {
+                    steps: 10,
+                    eta: 1.0,
+                },
+                seed,
+                target: GuidanceTarget::PosteriorMean,
+            };
             // A model that shrinks its input: output depends on the noise.
             let mut model = |x: &Tensor, _t: usize| -> Result<Tensor> { x * 0.5 };
-            sample(&s, &[2, 3, 4], &Device::Cpu, &settings, &mut model, None, &mut |_, _| {}).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()
+            sample(
+                &s,
+                &[2, 3, 4],
+                &Device::Cpu,
+                &settings,
+                &mut model,
+                None,
+                &mut |_, _| {},
+            )
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
         };
         assert_eq!(run(1), run(1));
         assert_ne!(run(1), run(2));
@@ -198,15 +274,45 @@ mod tests {
     fn guidance_moves_samples_toward_lower_loss() {
         let s = toy();
         for target in [GuidanceTarget::PosteriorMean, GuidanceTarget::PredictedX0] {
-            let settings = SampleSettings { kind: SamplerKind::Ddim { steps: 20, eta: 0.0 }, seed: 0, target };
+            let settings = SampleSettings {
+                kind: SamplerKind::Ddim {
+                    steps: 20,
+                    eta: 0.0,
+                },
+                seed: 0,
+                target,
+            };
             // The prediction depends on x_t, as a trained model's does, so a nudge to the posterior
             // mean carries into later predictions.
             let mut model = |x: &Tensor, _t: usize| -> Result<Tensor> { x * 0.5 };
-            let plain = sample(&s, &[1, 4, 2], &Device::Cpu, &settings, &mut model, None, &mut |_, _| {}).unwrap();
+            let plain = sample(
+                &s,
+                &[1, 4, 2],
+                &Device::Cpu,
+                &settings,
+                &mut model,
+                None,
+                &mut |_, _| {},
+            )
+            .unwrap();
             let g = TowardOne(0.5);
-            let guided = sample(&s, &[1, 4, 2], &Device::Cpu, &settings, &mut model, Some(&g), &mut |_, _| {}).unwrap();
+            let guided = sample(
+                &s,
+                &[1, 4, 2],
+                &Device::Cpu,
+                &settings,
+                &mut model,
+                Some(&g),
+                &mut |_, _| {},
+            )
+            .unwrap();
             let mean = |t: &Tensor| t.mean_all().unwrap().to_scalar::<f32>().unwrap();
-            assert!(mean(&guided) > mean(&plain) + 0.05, "{target:?}: {} vs {}", mean(&guided), mean(&plain));
+            assert!(
+                mean(&guided) > mean(&plain) + 0.05,
+                "{target:?}: {} vs {}",
+                mean(&guided),
+                mean(&plain)
+            );
         }
     }
 }

@@ -13,7 +13,10 @@ const UNK: u32 = 1;
 
 /// Splits a task text into lower-case words.
 pub fn words(text: &str) -> Vec<String> {
-    text.split(|c: char| !c.is_alphanumeric()).filter(|w| !w.is_empty()).map(|w| w.to_lowercase()).collect()
+    text.split(|c: char| !c.is_alphanumeric())
+        .filter(|w| !w.is_empty())
+        .map(|w| w.to_lowercase())
+        .collect()
 }
 
 /// The sorted, de-duplicated words of a set of task texts.
@@ -36,9 +39,19 @@ pub struct BuiltinText {
 impl BuiltinText {
     /// Creates the encoder; its table lives under `vb` (`text.embedding`).
     pub fn new(vocab: &[String], dim: usize, max_tokens: usize, vb: VarBuilder) -> Result<Self> {
-        let ids = vocab.iter().enumerate().map(|(i, w)| (w.clone(), i as u32 + 2)).collect();
+        let ids = vocab
+            .iter()
+            .enumerate()
+            .map(|(i, w)| (w.clone(), i as u32 + 2))
+            .collect();
         let emb = candle_nn::embedding(vocab.len() + 2, dim, vb.pp("embedding"))?;
-        Ok(BuiltinText { ids, emb, max_tokens, dim, device: vb.device().clone() })
+        Ok(BuiltinText {
+            ids,
+            emb,
+            max_tokens,
+            dim,
+            device: vb.device().clone(),
+        })
     }
 
     /// Token ids `(B, L)` and mask `(B, L)` of a batch.
@@ -61,14 +74,20 @@ impl BuiltinText {
                 }
             }
         }
-        Ok((Tensor::from_vec(ids, (texts.len(), l), &self.device)?, Tensor::from_vec(mask, (texts.len(), l), &self.device)?))
+        Ok((
+            Tensor::from_vec(ids, (texts.len(), l), &self.device)?,
+            Tensor::from_vec(mask, (texts.len(), l), &self.device)?,
+        ))
     }
 }
 
 impl TextEncoder for BuiltinText {
     fn encode(&self, texts: &[&str]) -> Result<TextFeatures> {
         let (ids, mask) = self.tokenize(texts)?;
-        Ok(TextFeatures { tokens: self.emb.forward(&ids)?, mask })
+        Ok(TextFeatures {
+            tokens: self.emb.forward(&ids)?,
+            mask,
+        })
     }
     fn dim(&self) -> usize {
         self.dim
@@ -89,15 +108,30 @@ impl BuiltinImage {
 
     /// Creates the encoder under `vb` (`image.conv{0..3}`, `image.out`).
     pub fn new(size: u32, dim: usize, vb: VarBuilder) -> Result<Self> {
-        let cfg = Conv2dConfig { padding: 1, stride: 2, ..Default::default() };
+        let cfg = Conv2dConfig {
+            padding: 1,
+            stride: 2,
+            ..Default::default()
+        };
         let mut convs = Vec::new();
         let mut c_in = 3;
         for (i, &c) in Self::CHANNELS.iter().enumerate() {
-            convs.push(candle_nn::conv2d(c_in, c, 3, cfg, vb.pp(format!("conv{i}")))?);
+            convs.push(candle_nn::conv2d(
+                c_in,
+                c,
+                3,
+                cfg,
+                vb.pp(format!("conv{i}")),
+            )?);
             c_in = c;
         }
         let out = candle_nn::linear(c_in, dim, vb.pp("out"))?;
-        Ok(BuiltinImage { convs, out, dim, size })
+        Ok(BuiltinImage {
+            convs,
+            out,
+            dim,
+            size,
+        })
     }
 }
 

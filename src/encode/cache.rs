@@ -26,7 +26,10 @@ impl FeatureCache {
         let entries = match crate::util::load_tensors(path, CACHE_FORMAT) {
             Ok((t, meta)) if meta.get("key").map(String::as_str) == Some(key) => t,
             Ok(_) => {
-                tracing::info!("feature cache {} was made for other encoders; rebuilding", path.display());
+                tracing::info!(
+                    "feature cache {} was made for other encoders; rebuilding",
+                    path.display()
+                );
                 HashMap::new()
             }
             Err(e) if path.exists() => {
@@ -35,7 +38,12 @@ impl FeatureCache {
             }
             Err(_) => HashMap::new(),
         };
-        FeatureCache { path: path.to_path_buf(), key: key.to_string(), entries, dirty: false }
+        FeatureCache {
+            path: path.to_path_buf(),
+            key: key.to_string(),
+            entries,
+            dirty: false,
+        }
     }
 
     /// A cached feature.
@@ -62,7 +70,10 @@ impl FeatureCache {
     /// Writes the cache if it changed.
     pub fn save(&mut self) -> Result<()> {
         if self.dirty {
-            let meta = BTreeMap::from([("format".to_string(), CACHE_FORMAT.to_string()), ("key".to_string(), self.key.clone())]);
+            let meta = BTreeMap::from([
+                ("format".to_string(), CACHE_FORMAT.to_string()),
+                ("key".to_string(), self.key.clone()),
+            ]);
             crate::util::save_tensors(&self.path, &self.entries, meta)?;
             self.dirty = false;
         }
@@ -77,14 +88,24 @@ mod tests {
 
     #[test]
     fn cache_roundtrip_and_key_mismatch() {
-        let p = std::env::temp_dir().join(format!("sight-cache-{}.safetensors", std::process::id()));
+        let p =
+            std::env::temp_dir().join(format!("sight-cache-{}.safetensors", std::process::id()));
         let mut c = FeatureCache::open(&p, "enc-a");
         assert!(c.is_empty());
-        c.insert("image:x".into(), Tensor::new(&[1f32, 2.0], &Device::Cpu).unwrap());
+        c.insert(
+            "image:x".into(),
+            Tensor::new(&[1f32, 2.0], &Device::Cpu).unwrap(),
+        );
         c.save().unwrap();
         let c2 = FeatureCache::open(&p, "enc-a");
-        assert_eq!(c2.get("image:x").unwrap().to_vec1::<f32>().unwrap(), vec![1.0, 2.0]);
-        assert!(FeatureCache::open(&p, "enc-b").is_empty(), "another encoder does not reuse the features");
+        assert_eq!(
+            c2.get("image:x").unwrap().to_vec1::<f32>().unwrap(),
+            vec![1.0, 2.0]
+        );
+        assert!(
+            FeatureCache::open(&p, "enc-b").is_empty(),
+            "another encoder does not reuse the features"
+        );
         std::fs::write(&p, b"garbage").unwrap();
         assert!(FeatureCache::open(&p, "enc-a").is_empty());
         std::fs::remove_file(&p).unwrap();

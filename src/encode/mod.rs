@@ -124,7 +124,13 @@ impl EncoderSpec {
     /// Errors unless `other` (what the user supplied) is the same encoder pair as `self` (what the
     /// checkpoint was trained with).
     pub fn require_same(&self, other: &EncoderSpec) -> std::result::Result<(), String> {
-        let describe = |s: &EncoderSpec| format!("{} text + {} image", text_name(&s.text), image_name(&s.image));
+        let describe = |s: &EncoderSpec| {
+            format!(
+                "{} text + {} image",
+                text_name(&s.text),
+                image_name(&s.image)
+            )
+        };
         if self != other {
             return Err(format!(
                 "the checkpoint was trained with {} but {} was supplied; use the encoders it was trained with",
@@ -139,13 +145,17 @@ impl EncoderSpec {
 fn text_name(t: &TextSpec) -> String {
     match t {
         TextSpec::Builtin { .. } => "built-in".into(),
-        TextSpec::Clip { name, fingerprint, .. } => format!("{name} ({fingerprint})"),
+        TextSpec::Clip {
+            name, fingerprint, ..
+        } => format!("{name} ({fingerprint})"),
     }
 }
 
 fn image_name(t: &ImageSpec) -> String {
     match t {
         ImageSpec::Builtin { .. } => "built-in".into(),
-        ImageSpec::Siglip { name, fingerprint, .. } => format!("{name} ({fingerprint})"),
+        ImageSpec::Siglip {
+            name, fingerprint, ..
+        } => format!("{name} ({fingerprint})"),
     }
 }

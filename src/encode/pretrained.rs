@@ -11,7 +11,9 @@ use super::{ImageEncoder, ImageSpec, TextEncoder, TextFeatures, TextSpec};
 use anyhow::{Context, Result, anyhow, bail};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{Module, VarBuilder};
-use candle_transformers::models::clip::text_model::{Activation, ClipTextConfig, ClipTextTransformer};
+use candle_transformers::models::clip::text_model::{
+    Activation, ClipTextConfig, ClipTextTransformer,
+};
 use candle_transformers::models::siglip;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
@@ -28,7 +30,9 @@ fn hub_cache() -> Option<PathBuf> {
     if let Ok(p) = std::env::var("HF_HOME") {
         return Some(PathBuf::from(p).join("hub"));
     }
-    std::env::var("HOME").ok().map(|h| PathBuf::from(h).join(".cache/huggingface/hub"))
+    std::env::var("HOME")
+        .ok()
+        .map(|h| PathBuf::from(h).join(".cache/huggingface/hub"))
 }
 
 /// Finds a model directory from a path or a hub name (see the module doc).
@@ -37,10 +41,14 @@ pub fn resolve(spec: &str) -> Result<PathBuf> {
     if p.is_dir() {
         return Ok(p.to_path_buf());
     }
-    let cache = hub_cache().ok_or_else(|| anyhow!("'{spec}' is not a directory and no Hugging Face cache location is known"))?;
+    let cache = hub_cache().ok_or_else(|| {
+        anyhow!("'{spec}' is not a directory and no Hugging Face cache location is known")
+    })?;
     let repo = cache.join(format!("models--{}", spec.replace('/', "--")));
     let snapshots = repo.join("snapshots");
-    let rev = std::fs::read_to_string(repo.join("refs/main")).ok().map(|s| s.trim().to_string());
+    let rev = std::fs::read_to_string(repo.join("refs/main"))
+        .ok()
+        .map(|s| s.trim().to_string());
     let dir = match rev {
         Some(r) if snapshots.join(&r).is_dir() => snapshots.join(r),
         _ => std::fs::read_dir(&snapshots)
@@ -54,7 +62,8 @@ pub fn resolve(spec: &str) -> Result<PathBuf> {
 /// A short fingerprint of a weights file: its size and an FNV-1a hash of its first and last MiB.
 pub fn fingerprint(path: &Path) -> Result<String> {
     use std::io::{Read, Seek, SeekFrom};
-    let mut f = std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let mut f =
+        std::fs::File::open(path).with_context(|| format!("cannot open {}", path.display()))?;
     let len = f.metadata()?.len();
     let mut h = crate::util::FNV_OFFSET;
     let mut buf = vec![0u8; 1 << 20];
@@ -68,7 +77,8 @@ pub fn fingerprint(path: &Path) -> Result<String> {
 
 fn read_config(dir: &Path) -> Result<serde_json::Value> {
     let p = dir.join("config.json");
-    let text = std::fs::read_to_string(&p).with_context(|| format!("cannot read {}", p.display()))?;
+    let text =
+        std::fs::read_to_string(&p).with_context(|| format!("cannot read {}", p.display()))?;
     serde_json::from_str(&text).map_err(|e| anyhow!("{}: invalid JSON: {e}", p.display()))
 }
 
@@ -78,7 +88,8 @@ fn weights(dir: &Path, device: &Device) -> Result<(VarBuilder<'static>, PathBuf)
         bail!("{}: no model.safetensors", dir.display());
     }
     // Reading the file rather than mapping it keeps a truncated file a clean error.
-    let tensors = candle_core::safetensors::load(&p, device).map_err(|e| anyhow!("{}: not a readable safetensors file: {e}", p.display()))?;
+    let tensors = candle_core::safetensors::load(&p, device)
+        .map_err(|e| anyhow!("{}: not a readable safetensors file: {e}", p.display()))?;
     Ok((VarBuilder::from_tensors(tensors, DType::F32, device), p))
 }
 
@@ -114,10 +125,13 @@ impl ClipText {
         let what = format!("CLIP text model {}", dir.display());
         let cfg = read_config(&dir)?;
         let section = cfg.get("text_config").cloned().unwrap_or(cfg);
-        let hc: HfClipText = serde_json::from_value(section).map_err(|e| anyhow!("{what}: config.json: {e}"))?;
+        let hc: HfClipText =
+            serde_json::from_value(section).map_err(|e| anyhow!("{what}: config.json: {e}"))?;
         if let Some(a) = &hc.hidden_act {
             if a != "quick_gelu" {
-                bail!("{what}: config.json: hidden_act '{a}' is not supported (CLIP uses quick_gelu)");
+                bail!(
+                    "{what}: config.json: hidden_act '{a}' is not supported (CLIP uses quick_gelu)"
+                );
             }
         }
         let c = ClipTextConfig {
@@ -132,13 +146,35 @@ impl ClipText {
             projection_dim: hc.projection_dim.unwrap_or(hc.hidden_size),
         };
         let (vb, wpath) = weights(&dir, device)?;
-        let model = ClipTextTransformer::new(vb.pp("text_model"), &c).map_err(|e| anyhow!("{what}: weights do not match the config: {e}"))?;
+        let model = ClipTextTransformer::new(vb.pp("text_model"), &c)
+            .map_err(|e| anyhow!("{what}: weights do not match the config: {e}"))?;
         let tpath = dir.join("tokenizer.json");
-        let tokenizer = tokenizers::Tokenizer::from_file(&tpath).map_err(|e| anyhow!("{}: not a readable tokenizer: {e}", tpath.display()))?;
-        let pad_id = tokenizer.token_to_id("<|endoftext|>").ok_or_else(|| anyhow!("{}: no <|endoftext|> token", tpath.display()))?;
-        let name = if Path::new(spec).is_dir() { CLIP_NAME.to_string() } else { spec.to_string() };
-        let spec = TextSpec::Clip { name, dim: hc.hidden_size, fingerprint: fingerprint(&wpath)? };
-        Ok((ClipText { model, tokenizer, max_len: c.max_position_embeddings, pad_id, dim: hc.hidden_size, device: device.clone() }, spec))
+        let tokenizer = tokenizers::Tokenizer::from_file(&tpath)
+            .map_err(|e| anyhow!("{}: not a readable tokenizer: {e}", tpath.display()))?;
+        let pad_id = tokenizer
+            .token_to_id("<|endoftext|>")
+            .ok_or_else(|| anyhow!("{}: no <|endoftext|> token", tpath.display()))?;
+        let name = if Path::new(spec).is_dir() {
+            CLIP_NAME.to_string()
+        } else {
+            spec.to_string()
+        };
+        let spec = TextSpec::Clip {
+            name,
+            dim: hc.hidden_size,
+            fingerprint: fingerprint(&wpath)?,
+        };
+        Ok((
+            ClipText {
+                model,
+                tokenizer,
+                max_len: c.max_position_embeddings,
+                pad_id,
+                dim: hc.hidden_size,
+                device: device.clone(),
+            },
+            spec,
+        ))
     }
 }
 
@@ -149,7 +185,10 @@ impl TextEncoder for ClipText {
         let mut mask = Vec::with_capacity(texts.len() * l);
         let mut last = 0;
         for t in texts {
-            let enc = self.tokenizer.encode(*t, true).map_err(|e| candle_core::Error::Msg(format!("tokenizer: {e}")))?;
+            let enc = self
+                .tokenizer
+                .encode(*t, true)
+                .map_err(|e| candle_core::Error::Msg(format!("tokenizer: {e}")))?;
             let mut toks: Vec<u32> = enc.get_ids().to_vec();
             toks.truncate(l);
             last = last.max(toks.len());
@@ -159,7 +198,10 @@ impl TextEncoder for ClipText {
         }
         let ids = Tensor::from_vec(ids, (texts.len(), l), &self.device)?;
         let tokens = self.model.forward_with_mask(&ids, last.saturating_sub(1))?;
-        Ok(TextFeatures { tokens, mask: Tensor::from_vec(mask, (texts.len(), l), &self.device)? })
+        Ok(TextFeatures {
+            tokens,
+            mask: Tensor::from_vec(mask, (texts.len(), l), &self.device)?,
+        })
     }
     fn dim(&self) -> usize {
         self.dim
@@ -180,13 +222,31 @@ impl SiglipImage {
         let what = format!("SigLIP vision model {}", dir.display());
         let cfg = read_config(&dir)?;
         let section = cfg.get("vision_config").cloned().unwrap_or(cfg);
-        let vc: siglip::VisionConfig = serde_json::from_value(section).map_err(|e| anyhow!("{what}: config.json: {e}"))?;
+        let vc: siglip::VisionConfig =
+            serde_json::from_value(section).map_err(|e| anyhow!("{what}: config.json: {e}"))?;
         let (vb, wpath) = weights(&dir, device)?;
-        let model = siglip::VisionModel::new(&vc, true, vb.pp("vision_model")).map_err(|e| anyhow!("{what}: weights do not match the config: {e}"))?;
-        let name = if Path::new(spec).is_dir() { SIGLIP_NAME.to_string() } else { spec.to_string() };
+        let model = siglip::VisionModel::new(&vc, true, vb.pp("vision_model"))
+            .map_err(|e| anyhow!("{what}: weights do not match the config: {e}"))?;
+        let name = if Path::new(spec).is_dir() {
+            SIGLIP_NAME.to_string()
+        } else {
+            spec.to_string()
+        };
         let size = vc.image_size as u32;
-        let spec = ImageSpec::Siglip { name, dim: vc.hidden_size, size, fingerprint: fingerprint(&wpath)? };
-        Ok((SiglipImage { model, size, dim: vc.hidden_size }, spec))
+        let spec = ImageSpec::Siglip {
+            name,
+            dim: vc.hidden_size,
+            size,
+            fingerprint: fingerprint(&wpath)?,
+        };
+        Ok((
+            SiglipImage {
+                model,
+                size,
+                dim: vc.hidden_size,
+            },
+            spec,
+        ))
     }
 }
 

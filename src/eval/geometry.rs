@@ -44,14 +44,19 @@ impl ObjectGeometry {
             for a in 0..n.x {
                 for b in 0..n.y {
                     for c in 0..n.z {
-                        let p = lo + V3::new(a as f64 + 0.5, b as f64 + 0.5, c as f64 + 0.5) * voxel;
+                        let p =
+                            lo + V3::new(a as f64 + 0.5, b as f64 + 0.5, c as f64 + 0.5) * voxel;
                         if solid.contains(&p) {
                             voxels.push(p);
                         }
                     }
                 }
             }
-            out.push(PartGeometry { solid, tree, voxels });
+            out.push(PartGeometry {
+                solid,
+                tree,
+                voxels,
+            });
         }
         Ok(ObjectGeometry { parts: out })
     }
@@ -65,7 +70,14 @@ pub fn chamfer(a: &[V3], b: &[V3]) -> f64 {
         for (k, v) in to.iter().enumerate() {
             tree.add(&[v.x, v.y, v.z], k as u64);
         }
-        from.iter().map(|p| tree.nearest_one::<SquaredEuclidean>(&[p.x, p.y, p.z]).distance.sqrt()).sum::<f64>() / from.len().max(1) as f64
+        from.iter()
+            .map(|p| {
+                tree.nearest_one::<SquaredEuclidean>(&[p.x, p.y, p.z])
+                    .distance
+                    .sqrt()
+            })
+            .sum::<f64>()
+            / from.len().max(1) as f64
     };
     if a.is_empty() || b.is_empty() {
         return f64::NAN;
@@ -89,7 +101,13 @@ pub struct SequenceGeometry {
 /// Metrics of one sequence: `hands[f]` the posed hand meshes of frame f, `poses[p][f]` the pose of
 /// object part p at frame f (part frame -> the hands' frame), `voxel` the IV voxel side (as given
 /// to [`ObjectGeometry::new`]), `tau` the contact distance, metres.
-pub fn sequence(hands: &[Vec<Mesh>], poses: &[Vec<Isometry3<f64>>], obj: &ObjectGeometry, voxel: f64, tau: f64) -> Result<SequenceGeometry> {
+pub fn sequence(
+    hands: &[Vec<Mesh>],
+    poses: &[Vec<Isometry3<f64>>],
+    obj: &ObjectGeometry,
+    voxel: f64,
+    tau: f64,
+) -> Result<SequenceGeometry> {
     let mut r = SequenceGeometry::default();
     let mut contact_sum = 0.0;
     for (f, frame_hands) in hands.iter().enumerate() {
@@ -99,13 +117,21 @@ pub fn sequence(hands: &[Vec<Mesh>], poses: &[Vec<Isometry3<f64>>], obj: &Object
                 n += 1;
                 let mut near = false;
                 for (p, part) in obj.parts.iter().enumerate() {
-                    let local = poses[p][f].inverse_transform_point(&Point3::from(*v)).coords;
+                    let local = poses[p][f]
+                        .inverse_transform_point(&Point3::from(*v))
+                        .coords;
                     let d = part.solid.depth(&local);
                     if d > r.max_depth {
                         r.max_depth = d;
                         r.max_frame = f;
                     }
-                    if !near && part.tree.nearest_one::<SquaredEuclidean>(&[local.x, local.y, local.z]).distance <= tau * tau {
+                    if !near
+                        && part
+                            .tree
+                            .nearest_one::<SquaredEuclidean>(&[local.x, local.y, local.z])
+                            .distance
+                            <= tau * tau
+                    {
                         near = true;
                     }
                 }
@@ -114,7 +140,11 @@ pub fn sequence(hands: &[Vec<Mesh>], poses: &[Vec<Isometry3<f64>>], obj: &Object
         }
         contact_sum += if n > 0 { close as f64 / n as f64 } else { 0.0 };
     }
-    r.contact = if hands.is_empty() { 0.0 } else { contact_sum / hands.len() as f64 };
+    r.contact = if hands.is_empty() {
+        0.0
+    } else {
+        contact_sum / hands.len() as f64
+    };
     if r.max_depth > 0.0 {
         let f = r.max_frame;
         // Posed hands fold at flexed joints, which breaks pseudo-normal inside tests; the winding
@@ -125,7 +155,8 @@ pub fn sequence(hands: &[Vec<Mesh>], poses: &[Vec<Isometry3<f64>>], obj: &Object
             for v in &part.voxels {
                 let w = poses[p][f].transform_point(&Point3::from(*v)).coords;
                 let inside = hands[f].iter().zip(&bounds).any(|(h, (lo, hi))| {
-                    (0..3).all(|k| w[k] >= lo[k] && w[k] <= hi[k]) && crate::geometry::inside::winding_number(h, &w) > 0.5
+                    (0..3).all(|k| w[k] >= lo[k] && w[k] <= hi[k])
+                        && crate::geometry::inside::winding_number(h, &w) > 0.5
                 });
                 count += inside as usize;
             }
@@ -166,7 +197,14 @@ mod tests {
 
     /// A closed box mesh from `lo` to `hi` (x extent via the tube axis).
     fn cube(c: V3, half: f64) -> Mesh {
-        slab(c - V3::x() * half, c + V3::x() * half, half, half, V3::z(), 4)
+        slab(
+            c - V3::x() * half,
+            c + V3::x() * half,
+            half,
+            half,
+            V3::z(),
+            4,
+        )
     }
 
     #[test]
@@ -177,19 +215,34 @@ mod tests {
         let id = vec![vec![Isometry3::identity(); 3]];
         // Frame 0 far away, frame 1 just outside the face y = +0.05, frame 2 sunk 1 cm into it.
         // (Slabs round their ends along x, so the flat faces used here are the y faces.)
-        let hands = vec![vec![cube(V3::new(0.5, 0.0, 0.0), 0.01)], vec![cube(V3::new(0.0, 0.0605, 0.0), 0.01)], vec![cube(V3::new(0.0, 0.05, 0.0), 0.01)]];
+        let hands = vec![
+            vec![cube(V3::new(0.5, 0.0, 0.0), 0.01)],
+            vec![cube(V3::new(0.0, 0.0605, 0.0), 0.01)],
+            vec![cube(V3::new(0.0, 0.05, 0.0), 0.01)],
+        ];
         let s = sequence(&hands, &id, &geom, 0.005, 0.005).unwrap();
         assert_eq!(s.max_frame, 2);
         // Half the small cube is inside: its deepest vertices are 1 cm in, and about
         // 2.6 x 2 x 1 cm^3 of it (its ends are rounded caps along x) is inside.
         assert!((s.max_depth - 0.01).abs() < 0.001, "depth {}", s.max_depth);
-        assert!((s.volume * 1e6 - 5.0).abs() < 1.5, "volume {} cm^3", s.volume * 1e6);
+        assert!(
+            (s.volume * 1e6 - 5.0).abs() < 1.5,
+            "volume {} cm^3",
+            s.volume * 1e6
+        );
         assert!(s.contact > 0.0 && s.contact < 1.0);
         let m = aggregate(&[s, SequenceGeometry::default()]);
         assert!((m.id_cm - s.max_depth * 100.0).abs() < 1e-12);
         assert!((m.iv_cm3 - s.volume * 1e6 / 2.0).abs() < 1e-9);
         // No penetration at all: zero depth and volume.
-        let s = sequence(&hands[..1], &[vec![Isometry3::identity()]], &geom, 0.005, 0.005).unwrap();
+        let s = sequence(
+            &hands[..1],
+            &[vec![Isometry3::identity()]],
+            &geom,
+            0.005,
+            0.005,
+        )
+        .unwrap();
         assert_eq!((s.max_depth, s.volume, s.contact), (0.0, 0.0, 0.0));
     }
 }

@@ -5,8 +5,8 @@
 
 use super::geometry::{GeometryMetrics, ObjectGeometry, SequenceGeometry, aggregate, sequence};
 use crate::data::format::{Dataset, ObjectMesh, SequenceInfo, Split};
-use crate::geometry::mesh::Mesh;
 use crate::diffusion::sampler::{Guidance, SampleSettings};
+use crate::geometry::mesh::Mesh;
 use crate::guidance::penetration::{ExactPart, PenetrationGuidance};
 use crate::guidance::sdf::SdfGrid;
 use crate::hand::HandModel;
@@ -35,7 +35,12 @@ pub enum MeshSource {
 
 impl MeshSource {
     /// All four, in table order.
-    pub const ALL: [MeshSource; 4] = [MeshSource::None, MeshSource::Random, MeshSource::Retrieved, MeshSource::Truth];
+    pub const ALL: [MeshSource; 4] = [
+        MeshSource::None,
+        MeshSource::Random,
+        MeshSource::Retrieved,
+        MeshSource::Truth,
+    ];
 
     /// Row label.
     pub fn label(self) -> &'static str {
@@ -95,52 +100,124 @@ pub struct GuidanceBuilder<'a> {
 impl<'a> GuidanceBuilder<'a> {
     /// A builder with the guidance `scale`, the fraction of steps before it `start`s, and the
     /// `exact` inside tests or the database's grids.
-    pub fn new(model: &'a SightModel, db: &'a Database, scale: f64, start: f64, exact: bool) -> Result<GuidanceBuilder<'a>> {
+    pub fn new(
+        model: &'a SightModel,
+        db: &'a Database,
+        scale: f64,
+        start: f64,
+        exact: bool,
+    ) -> Result<GuidanceBuilder<'a>> {
         let mut by_cat: HashMap<String, Vec<String>> = HashMap::new();
         for (k, m) in &db.index.meshes {
-            by_cat.entry(m.category.clone()).or_default().push(k.clone());
+            by_cat
+                .entry(m.category.clone())
+                .or_default()
+                .push(k.clone());
         }
         let hand32 = crate::hand::builtin::builtin(Side::Right).to(DType::F32, &Device::Cpu)?;
-        Ok(GuidanceBuilder { model, db, hand32, by_cat, rng: rand_chacha::ChaCha8Rng::seed_from_u64(7), gt_grids: HashMap::new(), scale, start, exact })
+        Ok(GuidanceBuilder {
+            model,
+            db,
+            hand32,
+            by_cat,
+            rng: rand_chacha::ChaCha8Rng::seed_from_u64(7),
+            gt_grids: HashMap::new(),
+            scale,
+            start,
+            exact,
+        })
     }
 
     /// The guidance from `src` for sequence `s` whose ground-truth mesh is `gt` and for which the
     /// database retrieved instance `retrieved` (None for no guidance or an empty category).
-    pub fn build(&mut self, src: MeshSource, s: &SequenceInfo, gt: &ObjectMesh, retrieved: &str) -> Result<Option<PenetrationGuidance>> {
+    pub fn build(
+        &mut self,
+        src: MeshSource,
+        s: &SequenceInfo,
+        gt: &ObjectMesh,
+        retrieved: &str,
+    ) -> Result<Option<PenetrationGuidance>> {
         let exact = self.exact;
         let (grids, meshes): (Vec<SdfGrid>, Vec<Mesh>) = match src {
             MeshSource::None => return Ok(None),
-            MeshSource::Retrieved => (self.db.grids(retrieved)?, if exact { self.db.meshes(retrieved)? } else { vec![] }),
+            MeshSource::Retrieved => (
+                self.db.grids(retrieved)?,
+                if exact {
+                    self.db.meshes(retrieved)?
+                } else {
+                    vec![]
+                },
+            ),
             MeshSource::Random => {
-                let pool = self.by_cat.get(s.category.as_str()).cloned().unwrap_or_default();
+                let pool = self
+                    .by_cat
+                    .get(s.category.as_str())
+                    .cloned()
+                    .unwrap_or_default();
                 if pool.is_empty() {
                     return Ok(None);
                 }
                 let pick = &pool[self.rng.random_range(0..pool.len())];
-                (self.db.grids(pick)?, if exact { self.db.meshes(pick)? } else { vec![] })
+                (
+                    self.db.grids(pick)?,
+                    if exact { self.db.meshes(pick)? } else { vec![] },
+                )
             }
             MeshSource::Truth => {
                 if !self.gt_grids.contains_key(&s.mesh) {
-                    let g = gt.parts.iter().map(|p| SdfGrid::build(p, self.db.index.grid_cell, 0.02)).collect::<Result<Vec<_>>>()?;
+                    let g = gt
+                        .parts
+                        .iter()
+                        .map(|p| SdfGrid::build(p, self.db.index.grid_cell, 0.02))
+                        .collect::<Result<Vec<_>>>()?;
                     self.gt_grids.insert(s.mesh.clone(), g);
                 }
-                (self.gt_grids[&s.mesh].clone(), if exact { gt.parts.clone() } else { vec![] })
+                (
+                    self.gt_grids[&s.mesh].clone(),
+                    if exact { gt.parts.clone() } else { vec![] },
+                )
             }
         };
-        let exact = meshes.iter().map(ExactPart::new).collect::<std::result::Result<Vec<_>, String>>().map_err(|e| anyhow::anyhow!(e))?;
-        Ok(Some(PenetrationGuidance::for_model(self.model, self.hand32.clone(), grids, exact, self.scale, self.start)))
+        let exact = meshes
+            .iter()
+            .map(ExactPart::new)
+            .collect::<std::result::Result<Vec<_>, String>>()
+            .map_err(|e| anyhow::anyhow!(e))?;
+        Ok(Some(PenetrationGuidance::for_model(
+            self.model,
+            self.hand32.clone(),
+            grids,
+            exact,
+            self.scale,
+            self.start,
+        )))
     }
 }
 
 /// ID / IV / CR of a motion against the ground-truth object geometry.
-pub fn metrics_of(m: &Motion, geom: &ObjectGeometry, right: &HandModel, left: &HandModel, voxel: f64) -> Result<SequenceGeometry> {
+pub fn metrics_of(
+    m: &Motion,
+    geom: &ObjectGeometry,
+    right: &HandModel,
+    left: &HandModel,
+    voxel: f64,
+) -> Result<SequenceGeometry> {
     let hands = crate::render::preview::hand_meshes(m, None, right, left)?;
-    let poses = m.object.as_ref().map(|o| o.parts.clone()).unwrap_or_default();
+    let poses = m
+        .object
+        .as_ref()
+        .map(|o| o.parts.clone())
+        .unwrap_or_default();
     sequence(&hands, &poses, geom, voxel, 0.005)
 }
 
 /// Runs the ablation on the test split.
-pub fn run(model: &SightModel, ds: &Dataset, db: &Database, cfg: &AblationConfig) -> Result<Ablation> {
+pub fn run(
+    model: &SightModel,
+    ds: &Dataset,
+    db: &Database,
+    cfg: &AblationConfig,
+) -> Result<Ablation> {
     let right = crate::hand::builtin::builtin(Side::Right);
     let left = crate::hand::builtin::builtin(Side::Left);
     let chosen = super::pick_per_task(ds, Split::Test, cfg.per_task);
@@ -154,7 +231,13 @@ pub fn run(model: &SightModel, ds: &Dataset, db: &Database, cfg: &AblationConfig
     for (i, s) in seqs.iter().enumerate() {
         let gt_mesh = ds.load_mesh(&s.mesh)?;
         let geom = ObjectGeometry::new(&gt_mesh.parts, cfg.voxel)?;
-        truth.push(metrics_of(&ds.load_motion(s)?, &geom, &right, &left, cfg.voxel)?);
+        truth.push(metrics_of(
+            &ds.load_motion(s)?,
+            &geom,
+            &right,
+            &left,
+            cfg.voxel,
+        )?);
         let img = ds.load_image(s)?;
         let wrist = crop_centre(s);
         let hit = db.query_image(model, &img, wrist, &s.task)?;
@@ -163,11 +246,18 @@ pub fn run(model: &SightModel, ds: &Dataset, db: &Database, cfg: &AblationConfig
         for src in MeshSource::ALL {
             let guidance = builder.build(src, s, &gt_mesh, &hit.entry.instance)?;
             let mut req = Request::new(model, &img, Some(wrist), &s.task);
-            req.settings = SampleSettings { seed: cfg.settings.seed + i as u64, ..cfg.settings.clone() };
+            req.settings = SampleSettings {
+                seed: cfg.settings.seed + i as u64,
+                ..cfg.settings.clone()
+            };
             req.articulated = Some(s.articulated);
             let start = std::time::Instant::now();
             let mut steps = 0usize;
-            let m = model.generate(&req, guidance.as_ref().map(|g| g as &dyn Guidance), &mut |_, _| steps += 1)?;
+            let m = model.generate(
+                &req,
+                guidance.as_ref().map(|g| g as &dyn Guidance),
+                &mut |_, _| steps += 1,
+            )?;
             let secs = start.elapsed().as_secs_f64();
             if guidance.is_some() {
                 t_guided += secs;
@@ -176,7 +266,9 @@ pub fn run(model: &SightModel, ds: &Dataset, db: &Database, cfg: &AblationConfig
                 t_plain += secs;
                 n_plain += steps;
             }
-            per.entry(src).or_default().push(metrics_of(&m[0], &geom, &right, &left, cfg.voxel)?);
+            per.entry(src)
+                .or_default()
+                .push(metrics_of(&m[0], &geom, &right, &left, cfg.voxel)?);
             pb.inc(1);
         }
     }
@@ -186,16 +278,28 @@ pub fn run(model: &SightModel, ds: &Dataset, db: &Database, cfg: &AblationConfig
         rows: per.iter().map(|(k, v)| (*k, aggregate(v))).collect(),
         truth: aggregate(&truth),
         retrieval: (cat_ok as f64 / n, inst_ok as f64 / n),
-        step_seconds: (t_plain / n_plain.max(1) as f64, t_guided / n_guided.max(1) as f64),
+        step_seconds: (
+            t_plain / n_plain.max(1) as f64,
+            t_guided / n_guided.max(1) as f64,
+        ),
     })
 }
 
 /// The ablation as a Markdown table.
 pub fn markdown(a: &Ablation) -> String {
     let mut s = String::from("| guidance mesh | ID (cm) | IV (cm^3) | CR |\n|---|---|---|---|\n");
-    s += &format!("| ground-truth motion | {:.3} | {:.3} | {:.3} |\n", a.truth.id_cm, a.truth.iv_cm3, a.truth.cr);
+    s += &format!(
+        "| ground-truth motion | {:.3} | {:.3} | {:.3} |\n",
+        a.truth.id_cm, a.truth.iv_cm3, a.truth.cr
+    );
     for (k, m) in &a.rows {
-        s += &format!("| {} | {:.3} | {:.3} | {:.3} |\n", k.label(), m.id_cm, m.iv_cm3, m.cr);
+        s += &format!(
+            "| {} | {:.3} | {:.3} | {:.3} |\n",
+            k.label(),
+            m.id_cm,
+            m.iv_cm3,
+            m.cr
+        );
     }
     s += &format!(
         "\nretrieval: right category {:.0}%, right instance {:.0}% of {} queries; denoising step {:.1} ms unguided, {:.1} ms guided ({:.2}x)\n",

@@ -34,10 +34,17 @@ pub fn markdown(rep: &Report, header: &str) -> String {
     s += &format!(
         "\n{} sequences per run, {} runs, sampler {}; guidance on the predicted x0, scale {} from {:.0}% of the steps. Each cell: mean ± 95% confidence half-width (1.96 std / sqrt(runs)).\n\
          DIV (halves) is the paper's wording, the FID between two random halves of the samples; DIV (pairs) is action2motion's, the mean feature distance over 200 random pairs; for both, closer to the ground truth is better. The ground truth's FID compares its test motions with as many train motions.\n",
-        rep.sequences, rep.config.runs, rep.config.sampler, rep.config.scale, rep.config.start * 100.0
+        rep.sequences,
+        rep.config.runs,
+        rep.config.sampler,
+        rep.config.scale,
+        rep.config.start * 100.0
     );
     for (t, rows) in &rep.tables {
-        s += &format!("\n### {}\n\n| Method | ACC ↑ | DIV (halves) → | DIV (pairs) → | FID ↓ | ID (cm) ↓ | IV (cm³) ↓ | CR → |\n|---|---|---|---|---|---|---|---|\n", t.title);
+        s += &format!(
+            "\n### {}\n\n| Method | ACC ↑ | DIV (halves) → | DIV (pairs) → | FID ↓ | ID (cm) ↓ | IV (cm³) ↓ | CR → |\n|---|---|---|---|---|---|---|---|\n",
+            t.title
+        );
         s += &row(&rep.truth);
         for r in rows {
             s += &row(r);
@@ -53,7 +60,18 @@ pub fn markdown(rep: &Report, header: &str) -> String {
     s
 }
 
-const PALETTE: [[u8; 3]; 10] = [[90, 90, 90], [31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189], [140, 86, 75], [227, 119, 194], [188, 189, 34], [23, 190, 207]];
+const PALETTE: [[u8; 3]; 10] = [
+    [90, 90, 90],
+    [31, 119, 180],
+    [255, 127, 14],
+    [44, 160, 44],
+    [214, 39, 40],
+    [148, 103, 189],
+    [140, 86, 75],
+    [227, 119, 194],
+    [188, 189, 34],
+    [23, 190, 207],
+];
 
 /// A grouped bar chart of values in [0, 1]: one group per label, one bar per series.
 pub fn bar_chart(title: &str, groups: &[String], series: &[(String, Vec<f64>)]) -> RgbImage {
@@ -62,14 +80,25 @@ pub fn bar_chart(title: &str, groups: &[String], series: &[(String, Vec<f64>)]) 
     let legend_h = 14 * series.len() as u32 + 6;
     let w = left + group_w * groups.len() as u32 + 20;
     let h = top + plot_h + 110 + legend_h;
-    let mut img = RgbImage::from_pixel(w.max(300).max(12 + 8 * title.chars().count() as u32), h, Rgb([255, 255, 255]));
+    let mut img = RgbImage::from_pixel(
+        w.max(300).max(12 + 8 * title.chars().count() as u32),
+        h,
+        Rgb([255, 255, 255]),
+    );
     draw_text(&mut img, 6, 8, title, 1, Rgb([0, 0, 0]));
     for k in 0..=4 {
         let y = top + plot_h - plot_h * k / 4;
         for x in left..left + group_w * groups.len() as u32 {
             img.put_pixel(x, y, Rgb([215, 215, 215]));
         }
-        draw_text(&mut img, 4, y as i64 - 4, &format!("{:.2}", k as f64 / 4.0), 1, Rgb([60, 60, 60]));
+        draw_text(
+            &mut img,
+            4,
+            y as i64 - 4,
+            &format!("{:.2}", k as f64 / 4.0),
+            1,
+            Rgb([60, 60, 60]),
+        );
     }
     for (g, name) in groups.iter().enumerate() {
         let x0 = left + g as u32 * group_w + gap / 2;
@@ -85,7 +114,14 @@ pub fn bar_chart(title: &str, groups: &[String], series: &[(String, Vec<f64>)]) 
         }
         // Vertical label: one character per line, at most 12.
         for (k, ch) in name.chars().take(12).enumerate() {
-            draw_text(&mut img, (x0 + group_w / 2 - 8) as i64, (top + plot_h + 6 + 8 * k as u32) as i64, &ch.to_string(), 1, Rgb([0, 0, 0]));
+            draw_text(
+                &mut img,
+                (x0 + group_w / 2 - 8) as i64,
+                (top + plot_h + 6 + 8 * k as u32) as i64,
+                &ch.to_string(),
+                1,
+                Rgb([0, 0, 0]),
+            );
         }
     }
     for (si, (label, _)) in series.iter().enumerate() {
@@ -96,13 +132,27 @@ pub fn bar_chart(title: &str, groups: &[String], series: &[(String, Vec<f64>)]) 
                 img.put_pixel(x, yy, Rgb(c));
             }
         }
-        draw_text(&mut img, (left + 16) as i64, y as i64, label, 1, Rgb([0, 0, 0]));
+        draw_text(
+            &mut img,
+            (left + 16) as i64,
+            y as i64,
+            label,
+            1,
+            Rgb([0, 0, 0]),
+        );
     }
     img
 }
 
 fn per_action_series(r: &MethodResult, tasks: &[String]) -> Vec<f64> {
-    tasks.iter().map(|t| r.per_action_acc.get(t).map_or(0.0, |v| v.iter().sum::<f64>() / v.len().max(1) as f64)).collect()
+    tasks
+        .iter()
+        .map(|t| {
+            r.per_action_acc
+                .get(t)
+                .map_or(0.0, |v| v.iter().sum::<f64>() / v.len().max(1) as f64)
+        })
+        .collect()
 }
 
 /// Renders the example sequences: per sequence a row of frames for the ground truth and for each
@@ -111,14 +161,28 @@ fn per_action_series(r: &MethodResult, tasks: &[String]) -> Vec<f64> {
 pub fn trajectories(rep: &Report, ds: &Dataset) -> Result<RgbImage> {
     let right = crate::hand::builtin::builtin(Side::Right);
     let left = crate::hand::builtin::builtin(Side::Left);
-    let Some((_, rows)) = rep.tables.first() else { return Ok(RgbImage::new(1, 1)) };
+    let Some((_, rows)) = rep.tables.first() else {
+        return Ok(RgbImage::new(1, 1));
+    };
     let mut tiles = Vec::new();
     let frames = 4;
     for (e, id) in rep.examples.iter().enumerate() {
-        let info = ds.index.sequences.iter().find(|s| &s.id == id).with_context(|| format!("example sequence '{id}'"))?;
+        let info = ds
+            .index
+            .sequences
+            .iter()
+            .find(|s| &s.id == id)
+            .with_context(|| format!("example sequence '{id}'"))?;
         let mesh = ds.load_mesh(&info.mesh)?;
         let i = info.intrinsics;
-        let k = crate::render::Intrinsics { fx: i.fx / 2.0, fy: i.fy / 2.0, cx: i.cx / 2.0, cy: i.cy / 2.0, width: i.width / 2, height: i.height / 2 };
+        let k = crate::render::Intrinsics {
+            fx: i.fx / 2.0,
+            fy: i.fy / 2.0,
+            cx: i.cx / 2.0,
+            cy: i.cy / 2.0,
+            width: i.width / 2,
+            height: i.height / 2,
+        };
         let gt = &rep.truth.examples[e];
         let origin = crate::motion::normalize::normalize(gt).origin;
         let mut shown = vec![(gt.clone(), format!("{}: ground truth", info.task))];
@@ -139,12 +203,28 @@ pub fn trajectories(rep: &Report, ds: &Dataset) -> Result<RgbImage> {
 pub fn write(rep: &Report, ds: &Dataset, dir: &Path, header: &str) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     crate::util::write_atomic(&dir.join("report.md"), markdown(rep, header).as_bytes())?;
-    crate::util::write_atomic(&dir.join("report.json"), serde_json::to_string_pretty(rep)?.as_bytes())?;
+    crate::util::write_atomic(
+        &dir.join("report.json"),
+        serde_json::to_string_pretty(rep)?.as_bytes(),
+    )?;
     let tasks: Vec<String> = rep.truth.per_action_acc.keys().cloned().collect();
     if let Some((t, rows)) = rep.tables.first() {
-        let mut series = vec![(rep.truth.label.clone(), per_action_series(&rep.truth, &tasks))];
-        series.extend(rows.iter().map(|r| (r.label.clone(), per_action_series(r, &tasks))));
-        crate::util::write_png(&dir.join("per_action.png"), &bar_chart(&format!("Action accuracy per task ({})", t.title), &tasks, &series))?;
+        let mut series = vec![(
+            rep.truth.label.clone(),
+            per_action_series(&rep.truth, &tasks),
+        )];
+        series.extend(
+            rows.iter()
+                .map(|r| (r.label.clone(), per_action_series(r, &tasks))),
+        );
+        crate::util::write_png(
+            &dir.join("per_action.png"),
+            &bar_chart(
+                &format!("Action accuracy per task ({})", t.title),
+                &tasks,
+                &series,
+            ),
+        )?;
     }
     crate::util::write_png(&dir.join("trajectories.png"), &trajectories(rep, ds)?)?;
     Ok(())

@@ -47,7 +47,13 @@ fn ser_source<S: serde::Serializer>(m: &MeshSource, s: S) -> std::result::Result
 impl Method {
     /// A method with every condition and the given guidance.
     pub fn new(label: impl Into<String>, model: usize, guide: MeshSource) -> Method {
-        Method { label: label.into(), model, drop_text: false, drop_image: false, guide }
+        Method {
+            label: label.into(),
+            model,
+            drop_text: false,
+            drop_image: false,
+            guide,
+        }
     }
 
     fn key(&self) -> (usize, bool, bool, MeshSource) {
@@ -174,10 +180,26 @@ struct SeqCtx<'a> {
     class: usize,
 }
 
-fn scores_of(classifier: &Classifier, motions: &[Motion], labels: &[usize], truth_feats: &[Vec<f64>], geo: &GeometryMetrics, rng: &mut impl Rng) -> Result<(Scores, Vec<usize>)> {
+fn scores_of(
+    classifier: &Classifier,
+    motions: &[Motion],
+    labels: &[usize],
+    truth_feats: &[Vec<f64>],
+    geo: &GeometryMetrics,
+    rng: &mut impl Rng,
+) -> Result<(Scores, Vec<usize>)> {
     let (feats, preds) = classifier.features(motions)?;
-    let acc = preds.iter().zip(labels).filter(|(a, b)| a == b).count() as f64 / labels.len().max(1) as f64;
-    let s = Scores { acc, fid: fid(&feats, truth_feats), div_halves: div_halves(&feats, rng), div_pairs: div_pairs(&feats, 200, rng), id_cm: geo.id_cm, iv_cm3: geo.iv_cm3, cr: geo.cr };
+    let acc = preds.iter().zip(labels).filter(|(a, b)| a == b).count() as f64
+        / labels.len().max(1) as f64;
+    let s = Scores {
+        acc,
+        fid: fid(&feats, truth_feats),
+        div_halves: div_halves(&feats, rng),
+        div_pairs: div_pairs(&feats, 200, rng),
+        id_cm: geo.id_cm,
+        iv_cm3: geo.iv_cm3,
+        cr: geo.cr,
+    };
     Ok((s, preds))
 }
 
@@ -189,32 +211,61 @@ fn per_action(acc: &mut BTreeMap<String, Vec<f64>>, ctx: &[SeqCtx], preds: &[usi
         e.1 += 1;
     }
     for (t, (ok, n)) in hits {
-        acc.entry(t.to_string()).or_default().push(ok as f64 / n as f64);
+        acc.entry(t.to_string())
+            .or_default()
+            .push(ok as f64 / n as f64);
     }
 }
 
 /// Runs the suite over `tables` with `models`, on the test split of `ds`. `db` is needed for
 /// guided methods and the Chamfer table. Shows one progress bar over all samples.
-pub fn run(models: &[&SightModel], ds: &Dataset, db: Option<&Database>, classifier: &Classifier, tables: &[Table], cfg: &SuiteConfig) -> Result<Report> {
+pub fn run(
+    models: &[&SightModel],
+    ds: &Dataset,
+    db: Option<&Database>,
+    classifier: &Classifier,
+    tables: &[Table],
+    cfg: &SuiteConfig,
+) -> Result<Report> {
     let start = std::time::Instant::now();
     let right = crate::hand::builtin::builtin(Side::Right);
     let left = crate::hand::builtin::builtin(Side::Left);
     let mut unique: Vec<Method> = Vec::new();
     for m in tables.iter().flat_map(|t| &t.methods) {
         if m.model >= models.len() {
-            bail!("method '{}' refers to model {} of {}", m.label, m.model, models.len());
+            bail!(
+                "method '{}' refers to model {} of {}",
+                m.label,
+                m.model,
+                models.len()
+            );
         }
         if m.guide != MeshSource::None && db.is_none() {
-            bail!("method '{}' is guided: give a retrieval database (--db)", m.label);
+            bail!(
+                "method '{}' is guided: give a retrieval database (--db)",
+                m.label
+            );
         }
         if !unique.iter().any(|u| u.key() == m.key()) {
             unique.push(m.clone());
         }
     }
-    let chosen = super::pick_per_task(ds, cfg.split, if cfg.per_task == 0 { usize::MAX } else { cfg.per_task });
+    let chosen = super::pick_per_task(
+        ds,
+        cfg.split,
+        if cfg.per_task == 0 {
+            usize::MAX
+        } else {
+            cfg.per_task
+        },
+    );
     let seqs: Vec<&SequenceInfo> = chosen.values().flatten().copied().collect();
     if seqs.len() < 4 {
-        bail!("{}: only {} sequences in the split; FID and DIV need at least 4", ds.root.display(), seqs.len());
+        bail!(
+            "{}: only {} sequences in the split; FID and DIV need at least 4",
+            ds.root.display(),
+            seqs.len()
+        );
     }
     let pb = crate::util::progress(seqs.len() as u64, "prepare");
     let mut ctx = Vec::with_capacity(seqs.len());
@@ -228,13 +279,29 @@ pub fn run(models: &[&SightModel], ds: &Dataset, db: Option<&Database>, classifi
             Some(d) => Some(d.query_image(models[0], &image, crop_centre(s), &s.task)?),
             None => None,
         };
-        let class = classifier.class_of(&s.task).ok_or_else(|| anyhow!("the classifier does not know task '{}'", s.task))?;
-        ctx.push(SeqCtx { info: s, truth, image, mesh, geom, truth_geom, hit, class });
+        let class = classifier
+            .class_of(&s.task)
+            .ok_or_else(|| anyhow!("the classifier does not know task '{}'", s.task))?;
+        ctx.push(SeqCtx {
+            info: s,
+            truth,
+            image,
+            mesh,
+            geom,
+            truth_geom,
+            hit,
+            class,
+        });
         pb.inc(1);
     }
     pb.finish_and_clear();
     // Example sequences for the figure: the first of each example task.
-    let mut examples: Vec<usize> = cfg.example_tasks.iter().filter_map(|t| chosen.get(t)).map(|v| seqs.iter().position(|s| s.id == v[0].id).expect("chosen")).collect();
+    let mut examples: Vec<usize> = cfg
+        .example_tasks
+        .iter()
+        .filter_map(|t| chosen.get(t))
+        .map(|v| seqs.iter().position(|s| s.id == v[0].id).expect("chosen"))
+        .collect();
     if examples.is_empty() {
         examples.push(0);
     }
@@ -242,13 +309,25 @@ pub fn run(models: &[&SightModel], ds: &Dataset, db: Option<&Database>, classifi
     let truth_motions: Vec<Motion> = ctx.iter().map(|c| c.truth.clone()).collect();
     let (truth_feats, truth_preds) = classifier.features(&truth_motions)?;
     // Ground-truth row. Its FID compares test motions with as many train motions.
-    let train_motions: Vec<Motion> = ds.sequences(Some(Split::Train)).take(ctx.len()).map(|s| ds.load_motion(s)).collect::<Result<_>>()?;
+    let train_motions: Vec<Motion> = ds
+        .sequences(Some(Split::Train))
+        .take(ctx.len())
+        .map(|s| ds.load_motion(s))
+        .collect::<Result<_>>()?;
     let (train_feats, _) = classifier.features(&train_motions)?;
     let truth_geo = aggregate(&ctx.iter().map(|c| c.truth_geom).collect::<Vec<_>>());
-    let mut truth = MethodResult { label: "Ground truth".into(), ..Default::default() };
+    let mut truth = MethodResult {
+        label: "Ground truth".into(),
+        ..Default::default()
+    };
     for r in 0..cfg.runs {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1000 + r as u64);
-        let acc = truth_preds.iter().zip(&labels).filter(|(a, b)| a == b).count() as f64 / labels.len() as f64;
+        let acc = truth_preds
+            .iter()
+            .zip(&labels)
+            .filter(|(a, b)| a == b)
+            .count() as f64
+            / labels.len() as f64;
         truth.runs.push(Scores {
             acc,
             fid: fid(&truth_feats, &train_feats),
@@ -266,27 +345,44 @@ pub fn run(models: &[&SightModel], ds: &Dataset, db: Option<&Database>, classifi
     let mut results: Vec<MethodResult> = Vec::new();
     for m in &unique {
         let model = models[m.model];
-        let mut res = MethodResult { label: m.label.clone(), ..Default::default() };
-        let mut builder = db.map(|d| GuidanceBuilder::new(model, d, cfg.scale, cfg.start, false)).transpose()?;
+        let mut res = MethodResult {
+            label: m.label.clone(),
+            ..Default::default()
+        };
+        let mut builder = db
+            .map(|d| GuidanceBuilder::new(model, d, cfg.scale, cfg.start, false))
+            .transpose()?;
         for r in 0..cfg.runs {
-            let (mut motions, mut geos) = (Vec::with_capacity(ctx.len()), Vec::with_capacity(ctx.len()));
+            let (mut motions, mut geos) =
+                (Vec::with_capacity(ctx.len()), Vec::with_capacity(ctx.len()));
             for (ci, chunk) in ctx.chunks(cfg.batch.max(1)).enumerate() {
                 let mut hooks = Vec::with_capacity(chunk.len());
                 let mut reqs = Vec::with_capacity(chunk.len());
                 for c in chunk {
                     hooks.push(match (&mut builder, &c.hit) {
-                        (Some(b), Some(h)) => b.build(m.guide, c.info, &c.mesh, &h.entry.instance)?,
+                        (Some(b), Some(h)) => {
+                            b.build(m.guide, c.info, &c.mesh, &h.entry.instance)?
+                        }
                         _ => None,
                     });
-                    let mut req = Request::new(model, &c.image, Some(crop_centre(c.info)), &c.info.task);
-                    req.settings = SampleSettings { seed: cfg.settings.seed + (r * 100_003 + ci) as u64, ..cfg.settings.clone() };
+                    let mut req =
+                        Request::new(model, &c.image, Some(crop_centre(c.info)), &c.info.task);
+                    req.settings = SampleSettings {
+                        seed: cfg.settings.seed + (r * 100_003 + ci) as u64,
+                        ..cfg.settings.clone()
+                    };
                     req.articulated = Some(c.info.articulated);
                     req.drop_text = m.drop_text;
                     req.drop_image = m.drop_image;
                     reqs.push(req);
                 }
-                let hook_refs: Vec<Option<&dyn Guidance>> = hooks.iter().map(|g| g.as_ref().map(|g| g as &dyn Guidance)).collect();
-                let samples = model.generate_batch(&reqs, &hook_refs, &mut |i, n| pb.set_message(format!("{} run {}: step {}/{n}", m.label, r + 1, i + 1)))?;
+                let hook_refs: Vec<Option<&dyn Guidance>> = hooks
+                    .iter()
+                    .map(|g| g.as_ref().map(|g| g as &dyn Guidance))
+                    .collect();
+                let samples = model.generate_batch(&reqs, &hook_refs, &mut |i, n| {
+                    pb.set_message(format!("{} run {}: step {}/{n}", m.label, r + 1, i + 1))
+                })?;
                 for (c, mut sample) in chunk.iter().zip(samples) {
                     let motion = sample.remove(0);
                     geos.push(metrics_of(&motion, &c.geom, &right, &left, cfg.voxel)?);
@@ -295,7 +391,14 @@ pub fn run(models: &[&SightModel], ds: &Dataset, db: Option<&Database>, classifi
                 }
             }
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1000 + r as u64);
-            let (scores, preds) = scores_of(classifier, &motions, &labels, &truth_feats, &aggregate(&geos), &mut rng)?;
+            let (scores, preds) = scores_of(
+                classifier,
+                &motions,
+                &labels,
+                &truth_feats,
+                &aggregate(&geos),
+                &mut rng,
+            )?;
             res.runs.push(scores);
             per_action(&mut res.per_action_acc, &ctx, &preds);
             if r == 0 {
@@ -312,20 +415,53 @@ pub fn run(models: &[&SightModel], ds: &Dataset, db: Option<&Database>, classifi
     let tables = tables
         .iter()
         .map(|t| {
-            let rows = t.methods.iter().map(|m| MethodResult { label: m.label.clone(), ..results[unique.iter().position(|u| u.key() == m.key()).expect("unique")].clone() }).collect();
+            let rows = t
+                .methods
+                .iter()
+                .map(|m| MethodResult {
+                    label: m.label.clone(),
+                    ..results[unique
+                        .iter()
+                        .position(|u| u.key() == m.key())
+                        .expect("unique")]
+                    .clone()
+                })
+                .collect();
             (t.clone(), rows)
         })
         .collect();
-    Ok(Report { config: cfg.clone(), sequences: ctx.len(), truth, tables, chamfer, examples: examples.iter().map(|&i| ctx[i].info.id.clone()).collect(), seconds: start.elapsed().as_secs_f64() })
+    Ok(Report {
+        config: cfg.clone(),
+        sequences: ctx.len(),
+        truth,
+        tables,
+        chamfer,
+        examples: examples.iter().map(|&i| ctx[i].info.id.clone()).collect(),
+        seconds: start.elapsed().as_secs_f64(),
+    })
 }
 
 /// Chamfer distance (cm) between the ground-truth mesh and the mesh retrieved by a random pick
 /// (a new one per run), a whole-image query (image centre, crop side = the shorter image side)
 /// and the object crop at the wrist (what the pipeline uses). Vertices of all parts, part frames.
-fn chamfer_rows(model: &SightModel, db: &Database, ctx: &[SeqCtx], runs: usize) -> Result<Vec<ChamferRow>> {
-    let verts = |parts: &[crate::geometry::mesh::Mesh]| -> Vec<nalgebra::Vector3<f64>> { parts.iter().flat_map(|p| p.vertices.iter().copied()).collect() };
+fn chamfer_rows(
+    model: &SightModel,
+    db: &Database,
+    ctx: &[SeqCtx],
+    runs: usize,
+) -> Result<Vec<ChamferRow>> {
+    let verts = |parts: &[crate::geometry::mesh::Mesh]| -> Vec<nalgebra::Vector3<f64>> {
+        parts
+            .iter()
+            .flat_map(|p| p.vertices.iter().copied())
+            .collect()
+    };
     let instances: Vec<&String> = db.index.meshes.keys().collect();
-    let whole = crate::vision::CropConfig { scale: 1.0, scene: true, ..model.cfg.crop };
+    let whole = crate::vision::CropConfig {
+        scale: 1.0,
+        scene: true,
+        ..model.cfg.crop
+    };
     let (mut image_cd, mut crop_cd) = (0.0, 0.0);
     let mut random_cd = vec![0.0; runs.max(1)];
     let db_verts = |k: &str| -> Result<Vec<nalgebra::Vector3<f64>>> { Ok(verts(&db.meshes(k)?)) };
@@ -335,17 +471,36 @@ fn chamfer_rows(model: &SightModel, db: &Database, ctx: &[SeqCtx], runs: usize) 
         let centre = crate::vision::image_centre(&c.image);
         let hit = db.query_crop(model, &c.image, centre, &whole, &c.info.task)?;
         image_cd += chamfer(&gt, &db_verts(&hit.entry.instance)?);
-        let own = c.hit.as_ref().map(|h| h.entry.instance.clone()).ok_or_else(|| anyhow!("no retrieval hit"))?;
+        let own = c
+            .hit
+            .as_ref()
+            .map(|h| h.entry.instance.clone())
+            .ok_or_else(|| anyhow!("no retrieval hit"))?;
         crop_cd += chamfer(&gt, &db_verts(&own)?);
         for r in random_cd.iter_mut() {
-            *r += chamfer(&gt, &db_verts(instances[rng.random_range(0..instances.len())])?);
+            *r += chamfer(
+                &gt,
+                &db_verts(instances[rng.random_range(0..instances.len())])?,
+            );
         }
     }
     let n = ctx.len() as f64 * 0.01; // mean, in cm
     let (rm, rc) = mean_ci(&random_cd.iter().map(|x| x / n).collect::<Vec<_>>());
     Ok(vec![
-        ChamferRow { query: "Random".into(), mean_cm: rm, ci_cm: rc },
-        ChamferRow { query: "Whole image".into(), mean_cm: image_cd / n, ci_cm: 0.0 },
-        ChamferRow { query: "Object crop (ours)".into(), mean_cm: crop_cd / n, ci_cm: 0.0 },
+        ChamferRow {
+            query: "Random".into(),
+            mean_cm: rm,
+            ci_cm: rc,
+        },
+        ChamferRow {
+            query: "Whole image".into(),
+            mean_cm: image_cd / n,
+            ci_cm: 0.0,
+        },
+        ChamferRow {
+            query: "Object crop (ours)".into(),
+            mean_cm: crop_cd / n,
+            ci_cm: 0.0,
+        },
     ])
 }

@@ -24,18 +24,35 @@ pub struct TaskStats {
 
 /// Computes [`TaskStats`] of a motion (frame-independent: everything is relative to frame 0).
 pub fn stats(m: &Motion) -> TaskStats {
-    let Some(o) = &m.object else { return TaskStats::default() };
+    let Some(o) = &m.object else {
+        return TaskStats::default();
+    };
     let base = &o.parts[0];
-    let tilt = base.iter().map(|p| p.rotation.angle_to(&base[0].rotation)).fold(0.0, f64::max);
-    let travel = base.iter().map(|p| (p.translation.vector - base[0].translation.vector).norm()).fold(0.0, f64::max);
+    let tilt = base
+        .iter()
+        .map(|p| p.rotation.angle_to(&base[0].rotation))
+        .fold(0.0, f64::max);
+    let travel = base
+        .iter()
+        .map(|p| (p.translation.vector - base[0].translation.vector).norm())
+        .fold(0.0, f64::max);
     let hinge = match o.parts.get(1) {
         Some(moving) => {
-            let angles: Vec<f64> = base.iter().zip(moving).map(|(b, mv)| b.rotation.angle_to(&mv.rotation)).collect();
-            angles.iter().cloned().fold(f64::MIN, f64::max) - angles.iter().cloned().fold(f64::MAX, f64::min)
+            let angles: Vec<f64> = base
+                .iter()
+                .zip(moving)
+                .map(|(b, mv)| b.rotation.angle_to(&mv.rotation))
+                .collect();
+            angles.iter().cloned().fold(f64::MIN, f64::max)
+                - angles.iter().cloned().fold(f64::MAX, f64::min)
         }
         None => 0.0,
     };
-    TaskStats { tilt_deg: tilt.to_degrees(), hinge_deg: hinge.to_degrees(), travel_cm: travel * 100.0 }
+    TaskStats {
+        tilt_deg: tilt.to_degrees(),
+        hinge_deg: hinge.to_degrees(),
+        travel_cm: travel * 100.0,
+    }
 }
 
 /// Mean statistics of one task.
@@ -58,18 +75,31 @@ fn add(a: &mut TaskStats, b: &TaskStats, w: f64) {
 /// For up to `per_task` sequences of each task in `split`, samples one motion from the sequence's
 /// image and task (with `cfg_scale`, default the model's) and compares statistics with the ground
 /// truth. Reports progress per sequence.
-pub fn evaluate(model: &SightModel, ds: &Dataset, split: Split, per_task: usize, settings: &SampleSettings, cfg_scale: Option<f64>) -> Result<BTreeMap<String, TaskRow>> {
+pub fn evaluate(
+    model: &SightModel,
+    ds: &Dataset,
+    split: Split,
+    per_task: usize,
+    settings: &SampleSettings,
+    cfg_scale: Option<f64>,
+) -> Result<BTreeMap<String, TaskRow>> {
     let chosen = super::pick_per_task(ds, split, per_task);
     let total: usize = chosen.values().map(Vec::len).sum();
     let pb = crate::util::progress(total as u64, "eval tasks");
     let mut rows = BTreeMap::new();
     for (task, seqs) in &chosen {
-        let mut row = TaskRow { n: seqs.len(), ..Default::default() };
+        let mut row = TaskRow {
+            n: seqs.len(),
+            ..Default::default()
+        };
         for (i, s) in seqs.iter().enumerate() {
             let gt = ds.load_motion(s)?;
             let img = ds.load_image(s)?;
             let mut req = Request::new(model, &img, Some(crop_centre(s)), task);
-            req.settings = SampleSettings { seed: settings.seed + i as u64, ..settings.clone() };
+            req.settings = SampleSettings {
+                seed: settings.seed + i as u64,
+                ..settings.clone()
+            };
             req.articulated = Some(s.articulated);
             if let Some(c) = cfg_scale {
                 req.cfg_scale = c;
@@ -88,11 +118,19 @@ pub fn evaluate(model: &SightModel, ds: &Dataset, split: Split, per_task: usize,
 
 /// The rows as a Markdown table.
 pub fn markdown(rows: &BTreeMap<String, TaskRow>) -> String {
-    let mut s = String::from("| task | n | tilt GT (deg) | tilt gen | hinge GT (deg) | hinge gen | travel GT (cm) | travel gen |\n|---|---|---|---|---|---|---|---|\n");
+    let mut s = String::from(
+        "| task | n | tilt GT (deg) | tilt gen | hinge GT (deg) | hinge gen | travel GT (cm) | travel gen |\n|---|---|---|---|---|---|---|---|\n",
+    );
     for (t, r) in rows {
         s += &format!(
             "| {t} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} |\n",
-            r.n, r.truth.tilt_deg, r.generated.tilt_deg, r.truth.hinge_deg, r.generated.hinge_deg, r.truth.travel_cm, r.generated.travel_cm
+            r.n,
+            r.truth.tilt_deg,
+            r.generated.tilt_deg,
+            r.truth.hinge_deg,
+            r.generated.hinge_deg,
+            r.truth.travel_cm,
+            r.generated.travel_cm
         );
     }
     s
@@ -107,9 +145,26 @@ mod tests {
     #[test]
     fn stats_of_a_constructed_motion() {
         // Base tilts to 90 degrees about x and lifts 10 cm; the moving part sweeps 30 degrees.
-        let base: Vec<Isometry3<f64>> = (0..=10).map(|i| Isometry3::new(Vector3::new(0.0, 0.0, 0.01 * i as f64), Vector3::x() * (i as f64 * 9f64).to_radians())).collect();
-        let moving: Vec<Isometry3<f64>> = base.iter().enumerate().map(|(i, b)| b * Isometry3::rotation(Vector3::z() * (i as f64 * 3f64).to_radians())).collect();
-        let m = Motion { fps: 30.0, hands: vec![], object: Some(ObjectTrack { parts: vec![base, moving] }) };
+        let base: Vec<Isometry3<f64>> = (0..=10)
+            .map(|i| {
+                Isometry3::new(
+                    Vector3::new(0.0, 0.0, 0.01 * i as f64),
+                    Vector3::x() * (i as f64 * 9f64).to_radians(),
+                )
+            })
+            .collect();
+        let moving: Vec<Isometry3<f64>> = base
+            .iter()
+            .enumerate()
+            .map(|(i, b)| b * Isometry3::rotation(Vector3::z() * (i as f64 * 3f64).to_radians()))
+            .collect();
+        let m = Motion {
+            fps: 30.0,
+            hands: vec![],
+            object: Some(ObjectTrack {
+                parts: vec![base, moving],
+            }),
+        };
         let s = stats(&m);
         assert!((s.tilt_deg - 90.0).abs() < 1e-6);
         assert!((s.travel_cm - 10.0).abs() < 1e-6);

@@ -37,7 +37,8 @@ impl Solid {
                 }
                 faces.push(t);
             }
-            let tm = TriMesh::with_flags(verts, faces, TriMeshFlags::ORIENTED).map_err(|e| format!("part {ci}: {e}"))?;
+            let tm = TriMesh::with_flags(verts, faces, TriMeshFlags::ORIENTED)
+                .map_err(|e| format!("part {ci}: {e}"))?;
             parts.push(tm);
         }
         Ok(Solid { parts })
@@ -46,7 +47,9 @@ impl Solid {
     /// Whether `p` is inside any part.
     pub fn contains(&self, p: &Vector3<f64>) -> bool {
         let q = v(p);
-        self.parts.iter().any(|m| m.project_local_point(q, false).is_inside)
+        self.parts
+            .iter()
+            .any(|m| m.project_local_point(q, false).is_inside)
     }
 
     /// Penetration depth of `p`, metres: the largest distance to the surface of a part containing
@@ -109,7 +112,14 @@ mod tests {
     #[test]
     fn inside_and_depth_of_a_box() {
         // 10 x 10 x 10 cm box centred at the origin (ends are rounded by small caps).
-        let m = slab(Vector3::new(-0.05, 0.0, 0.0), Vector3::new(0.05, 0.0, 0.0), 0.05, 0.05, Vector3::z(), 4);
+        let m = slab(
+            Vector3::new(-0.05, 0.0, 0.0),
+            Vector3::new(0.05, 0.0, 0.0),
+            0.05,
+            0.05,
+            Vector3::z(),
+            4,
+        );
         let s = Solid::new(&m).unwrap();
         assert!(s.contains(&Vector3::zeros()));
         assert!(!s.contains(&Vector3::new(0.0, 0.2, 0.0)));
@@ -117,7 +127,11 @@ mod tests {
         assert!((d - 0.01).abs() < 2e-3, "depth {d}");
         assert_eq!(s.depth(&Vector3::new(0.0, 0.0, 0.2)), 0.0);
         assert!((s.distance(&Vector3::new(0.0, 0.0, 0.1)) - 0.05).abs() < 2e-3);
-        assert_eq!(s.distance(&Vector3::new(0.0, 0.0, 0.04)), 0.0, "inside is distance 0");
+        assert_eq!(
+            s.distance(&Vector3::new(0.0, 0.0, 0.04)),
+            0.0,
+            "inside is distance 0"
+        );
         assert!((s.signed_distance(&Vector3::new(0.0, 0.0, 0.04)) + 0.01).abs() < 2e-3);
         assert!((winding_number(&m, &Vector3::zeros()) - 1.0).abs() < 1e-9);
         assert!(winding_number(&m, &Vector3::new(0.0, 0.2, 0.0)).abs() < 1e-9);

@@ -23,8 +23,18 @@ impl Mesh {
         let off = self.vertices.len() as u32;
         let foff = self.faces.len();
         self.vertices.extend_from_slice(&other.vertices);
-        self.faces.extend(other.faces.iter().map(|f| [f[0] + off, f[1] + off, f[2] + off]));
-        self.components.extend(other.components.iter().map(|r| r.start + foff..r.end + foff));
+        self.faces.extend(
+            other
+                .faces
+                .iter()
+                .map(|f| [f[0] + off, f[1] + off, f[2] + off]),
+        );
+        self.components.extend(
+            other
+                .components
+                .iter()
+                .map(|r| r.start + foff..r.end + foff),
+        );
     }
 
     /// The union of several meshes.
@@ -36,12 +46,22 @@ impl Mesh {
 
     /// A copy moved by `pose`.
     pub fn transformed(&self, pose: &Isometry3<f64>) -> Mesh {
-        Mesh { vertices: self.vertices.iter().map(|v| pose.transform_point(&Point3::from(*v)).coords).collect(), ..self.clone() }
+        Mesh {
+            vertices: self
+                .vertices
+                .iter()
+                .map(|v| pose.transform_point(&Point3::from(*v)).coords)
+                .collect(),
+            ..self.clone()
+        }
     }
 
     /// A copy with every vertex mapped by `f`.
     pub fn mapped(&self, f: impl Fn(&Vector3<f64>) -> Vector3<f64>) -> Mesh {
-        Mesh { vertices: self.vertices.iter().map(f).collect(), ..self.clone() }
+        Mesh {
+            vertices: self.vertices.iter().map(f).collect(),
+            ..self.clone()
+        }
     }
 
     /// Axis-aligned bounding box `(min, max)`.
@@ -69,15 +89,25 @@ impl Mesh {
     /// Checks that every part is closed and consistently oriented (each directed edge once, with its
     /// reverse once) and has positive volume; the error names the first problem found.
     pub fn check_closed(&self) -> Result<(), String> {
-        if let Some(i) = self.faces.iter().flatten().find(|&&i| i as usize >= self.vertices.len()) {
-            return Err(format!("face refers to vertex {i} but there are {} vertices", self.vertices.len()));
+        if let Some(i) = self
+            .faces
+            .iter()
+            .flatten()
+            .find(|&&i| i as usize >= self.vertices.len())
+        {
+            return Err(format!(
+                "face refers to vertex {i} but there are {} vertices",
+                self.vertices.len()
+            ));
         }
         if self.components.is_empty() && !self.faces.is_empty() {
             return Err("mesh has faces but no parts".into());
         }
         for (ci, c) in self.components.iter().enumerate() {
             if c.end > self.faces.len() || c.start >= c.end {
-                return Err(format!("part {ci} has an empty or out-of-range face range {c:?}"));
+                return Err(format!(
+                    "part {ci} has an empty or out-of-range face range {c:?}"
+                ));
             }
             let mut directed: HashMap<(u32, u32), usize> = HashMap::new();
             for f in &self.faces[c.clone()] {
@@ -87,14 +117,20 @@ impl Mesh {
             }
             for (&(a, b), &n) in &directed {
                 if n != 1 {
-                    return Err(format!("part {ci}: edge {a}-{b} is used {n} times in one direction (inconsistent orientation)"));
+                    return Err(format!(
+                        "part {ci}: edge {a}-{b} is used {n} times in one direction (inconsistent orientation)"
+                    ));
                 }
                 if !directed.contains_key(&(b, a)) {
-                    return Err(format!("part {ci}: edge {a}-{b} has no twin (the surface has a hole)"));
+                    return Err(format!(
+                        "part {ci}: edge {a}-{b} has no twin (the surface has a hole)"
+                    ));
                 }
             }
             if self.signed_volume_of(c.clone()) <= 0.0 {
-                return Err(format!("part {ci} has non-positive volume (faces point inward)"));
+                return Err(format!(
+                    "part {ci} has non-positive volume (faces point inward)"
+                ));
             }
         }
         Ok(())
@@ -125,8 +161,14 @@ impl Mesh {
     /// it: indices in range, coordinates finite.
     pub fn read_obj(path: &Path) -> Result<Mesh, String> {
         let what = format!("mesh {}", path.display());
-        let opts = tobj::LoadOptions { triangulate: true, single_index: false, ignore_points: true, ignore_lines: true };
-        let (models, _) = tobj::load_obj(path, &opts).map_err(|e| format!("{what}: not a readable OBJ file: {e}"))?;
+        let opts = tobj::LoadOptions {
+            triangulate: true,
+            single_index: false,
+            ignore_points: true,
+            ignore_lines: true,
+        };
+        let (models, _) = tobj::load_obj(path, &opts)
+            .map_err(|e| format!("{what}: not a readable OBJ file: {e}"))?;
         if models.is_empty() {
             return Err(format!("{what}: no geometry"));
         }
@@ -135,15 +177,36 @@ impl Mesh {
         for m in &models {
             let p = &m.mesh.positions;
             if p.len() % 3 != 0 || p.iter().any(|x| !x.is_finite()) {
-                return Err(format!("{what}: group '{}' has malformed or non-finite vertex coordinates", m.name));
+                return Err(format!(
+                    "{what}: group '{}' has malformed or non-finite vertex coordinates",
+                    m.name
+                ));
             }
             let part = Mesh {
-                vertices: p.chunks_exact(3).map(|c| Vector3::new(c[0] as f64, c[1] as f64, c[2] as f64)).collect(),
-                faces: m.mesh.indices.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+                vertices: p
+                    .chunks_exact(3)
+                    .map(|c| Vector3::new(c[0] as f64, c[1] as f64, c[2] as f64))
+                    .collect(),
+                faces: m
+                    .mesh
+                    .indices
+                    .chunks_exact(3)
+                    .map(|c| [c[0], c[1], c[2]])
+                    .collect(),
                 components: vec![0..m.mesh.indices.len() / 3],
             };
-            if let Some(i) = part.faces.iter().flatten().find(|&&i| i as usize >= part.vertices.len()) {
-                return Err(format!("{what}: group '{}' refers to vertex {} of {}", m.name, i + 1, part.vertices.len()));
+            if let Some(i) = part
+                .faces
+                .iter()
+                .flatten()
+                .find(|&&i| i as usize >= part.vertices.len())
+            {
+                return Err(format!(
+                    "{what}: group '{}' refers to vertex {} of {}",
+                    m.name,
+                    i + 1,
+                    part.vertices.len()
+                ));
             }
             if !part.faces.is_empty() {
                 mesh.append(&part);
@@ -163,14 +226,28 @@ mod tests {
 
     #[test]
     fn primitives_are_closed_and_obj_roundtrips() {
-        let cup = lathe(&[(0.03, 0.0), (0.035, 0.05), (0.04, 0.1)], 16, (0.01, 0.005));
-        let plate = slab(Vector3::zeros(), Vector3::new(0.2, 0.0, 0.0), 0.05, 0.01, Vector3::z(), 4);
+        let cup = lathe(
+            &[(0.03, 0.0), (0.035, 0.05), (0.04, 0.1)],
+            16,
+            (0.01, 0.005),
+        );
+        let plate = slab(
+            Vector3::zeros(),
+            Vector3::new(0.2, 0.0, 0.0),
+            0.05,
+            0.01,
+            Vector3::z(),
+            4,
+        );
         let both = Mesh::merged(&[cup.clone(), plate]);
         both.check_closed().unwrap();
         assert_eq!(both.components.len(), 2);
         let v = both.signed_volume_of(0..cup.faces.len());
         let cylinder = std::f64::consts::PI * 0.035f64.powi(2) * 0.1;
-        assert!((v - cylinder).abs() / cylinder < 0.25, "lathe volume {v} vs cylinder {cylinder}");
+        assert!(
+            (v - cylinder).abs() / cylinder < 0.25,
+            "lathe volume {v} vs cylinder {cylinder}"
+        );
         let p = std::env::temp_dir().join(format!("sight-mesh-{}.obj", std::process::id()));
         both.write_obj(&p).unwrap();
         let back = Mesh::read_obj(&p).unwrap();
@@ -179,8 +256,14 @@ mod tests {
         back.check_closed().unwrap();
         // tobj re-indexes vertices per group, so compare geometry rather than order.
         let vol = |m: &Mesh| m.signed_volume_of(0..m.faces.len());
-        assert!((vol(&back) - vol(&both)).abs() < 1e-4 * vol(&both), "OBJ keeps micrometres");
-        assert!((back.bounds().0 - both.bounds().0).norm() < 1e-6 && (back.bounds().1 - both.bounds().1).norm() < 1e-6);
+        assert!(
+            (vol(&back) - vol(&both)).abs() < 1e-4 * vol(&both),
+            "OBJ keeps micrometres"
+        );
+        assert!(
+            (back.bounds().0 - both.bounds().0).norm() < 1e-6
+                && (back.bounds().1 - both.bounds().1).norm() < 1e-6
+        );
         // A broken file names itself and the problem.
         std::fs::write(&p, "v 0 0 0\nv 1 0 0\nf 1 2 9\n").unwrap();
         let e = Mesh::read_obj(&p).unwrap_err();

@@ -102,18 +102,42 @@ pub fn tube(spec: &TubeSpec) -> Tube {
     for &phi in &cap {
         let k = phi.cos();
         let off = spec.caps.0 * phi.sin();
-        rings.push(Ring { c: st[0].c - t0 * off, e1, e2, a: st[0].a * k, b: st[0].b * k, s: -off, axis: st[0].c });
+        rings.push(Ring {
+            c: st[0].c - t0 * off,
+            e1,
+            e2,
+            a: st[0].a * k,
+            b: st[0].b * k,
+            s: -off,
+            axis: st[0].c,
+        });
     }
     let first_station_ring = rings.len();
     for (i, s) in st.iter().enumerate() {
         let (e1, e2) = frame(tangent(i));
-        rings.push(Ring { c: s.c, e1, e2, a: s.a, b: s.b, s: arc_at[i], axis: s.c });
+        rings.push(Ring {
+            c: s.c,
+            e1,
+            e2,
+            a: s.a,
+            b: s.b,
+            s: arc_at[i],
+            axis: s.c,
+        });
     }
     let (e1, e2) = frame(tl);
     for &phi in cap.iter().rev() {
         let k = phi.cos();
         let off = spec.caps.1 * phi.sin();
-        rings.push(Ring { c: st[last].c + tl * off, e1, e2, a: st[last].a * k, b: st[last].b * k, s: arc_at[last] + off, axis: st[last].c });
+        rings.push(Ring {
+            c: st[last].c + tl * off,
+            e1,
+            e2,
+            a: st[last].a * k,
+            b: st[last].b * k,
+            s: arc_at[last] + off,
+            axis: st[last].c,
+        });
     }
     let n = spec.ring;
     let mut mesh = Mesh::default();
@@ -122,7 +146,8 @@ pub fn tube(spec: &TubeSpec) -> Tube {
     for r in &rings {
         for k in 0..n {
             let (u, v) = section(TAU * k as f64 / n as f64);
-            mesh.vertices.push(r.c + r.e1 * (r.a * u) + r.e2 * (r.b * v));
+            mesh.vertices
+                .push(r.c + r.e1 * (r.a * u) + r.e2 * (r.b * v));
             arc.push(r.s);
             axis.push(r.axis);
         }
@@ -138,34 +163,72 @@ pub fn tube(spec: &TubeSpec) -> Tube {
     let idx = |ri: usize, k: usize| (ri * n + k % n) as u32;
     for ri in 0..rings.len() - 1 {
         for k in 0..n {
-            mesh.faces.push([idx(ri, k), idx(ri, k + 1), idx(ri + 1, k)]);
-            mesh.faces.push([idx(ri, k + 1), idx(ri + 1, k + 1), idx(ri + 1, k)]);
+            mesh.faces
+                .push([idx(ri, k), idx(ri, k + 1), idx(ri + 1, k)]);
+            mesh.faces
+                .push([idx(ri, k + 1), idx(ri + 1, k + 1), idx(ri + 1, k)]);
         }
     }
     let lr = rings.len() - 1;
     for k in 0..n {
-        mesh.faces.push([idx(0, k), start_pole as u32, idx(0, k + 1)]);
-        mesh.faces.push([idx(lr, k), idx(lr, k + 1), end_pole as u32]);
+        mesh.faces
+            .push([idx(0, k), start_pole as u32, idx(0, k + 1)]);
+        mesh.faces
+            .push([idx(lr, k), idx(lr, k + 1), end_pole as u32]);
     }
     mesh.components = vec![0..mesh.faces.len()];
-    let station_rings = (0..st.len()).map(|i| (first_station_ring + i) * n..(first_station_ring + i + 1) * n).collect();
-    Tube { mesh, arc, axis, station_rings, end_pole, end_tangent: tl }
+    let station_rings = (0..st.len())
+        .map(|i| (first_station_ring + i) * n..(first_station_ring + i + 1) * n)
+        .collect();
+    Tube {
+        mesh,
+        arc,
+        axis,
+        station_rings,
+        end_pole,
+        end_tangent: tl,
+    }
 }
 
 /// A solid of revolution about +z: `profile` is `(radius, z)` from bottom to top, with rounded
 /// ends. The profile is lifted by the bottom cap's length so the lowest point is at the first z
 /// (an object modelled from z = 0 rests on the table); the top cap adds its length above.
 pub fn lathe(profile: &[(f64, f64)], ring: usize, caps: (f64, f64)) -> Mesh {
-    let stations = profile.iter().map(|&(r, z)| Station { c: V3::new(0.0, 0.0, z + caps.0), a: r, b: r }).collect();
-    tube(&TubeSpec { stations, ring, exponent: 2.0, caps, up: V3::y() }).mesh
+    let stations = profile
+        .iter()
+        .map(|&(r, z)| Station {
+            c: V3::new(0.0, 0.0, z + caps.0),
+            a: r,
+            b: r,
+        })
+        .collect();
+    tube(&TubeSpec {
+        stations,
+        ring,
+        exponent: 2.0,
+        caps,
+        up: V3::y(),
+    })
+    .mesh
 }
 
 /// A box-like solid from `from` to `to` (centres of the end faces) with the given half-extents
 /// (`a` across, `b` along `up`), squarish cross-section and slightly rounded ends.
 pub fn slab(from: V3, to: V3, a: f64, b: f64, up: V3, segments: usize) -> Mesh {
     let stations = (0..=segments)
-        .map(|i| Station { c: from.lerp(&to, i as f64 / segments as f64), a, b })
+        .map(|i| Station {
+            c: from.lerp(&to, i as f64 / segments as f64),
+            a,
+            b,
+        })
         .collect();
     let cap = b.min(a) * 0.3;
-    tube(&TubeSpec { stations, ring: 16, exponent: 8.0, caps: (cap, cap), up }).mesh
+    tube(&TubeSpec {
+        stations,
+        ring: 16,
+        exponent: 8.0,
+        caps: (cap, cap),
+        up,
+    })
+    .mesh
 }

@@ -22,15 +22,27 @@ pub struct Timed<'a> {
 impl<'a> Timed<'a> {
     /// Wraps `inner`.
     pub fn new(inner: &'a dyn Guidance) -> Self {
-        Timed { inner, calls: RefCell::new(Vec::new()), inputs: RefCell::new(Vec::new()) }
+        Timed {
+            inner,
+            calls: RefCell::new(Vec::new()),
+            inputs: RefCell::new(Vec::new()),
+        }
     }
 }
 
 impl Guidance for Timed<'_> {
-    fn gradient(&self, x0_hat: &Tensor, step: usize, total: usize, t: usize) -> Result<Option<Tensor>> {
+    fn gradient(
+        &self,
+        x0_hat: &Tensor,
+        step: usize,
+        total: usize,
+        t: usize,
+    ) -> Result<Option<Tensor>> {
         let start = std::time::Instant::now();
         let g = self.inner.gradient(x0_hat, step, total, t)?;
-        self.calls.borrow_mut().push((step, start.elapsed().as_secs_f64() * 1e3, g.is_some()));
+        self.calls
+            .borrow_mut()
+            .push((step, start.elapsed().as_secs_f64() * 1e3, g.is_some()));
         if g.is_some() {
             self.inputs.borrow_mut().push(x0_hat.clone());
         }

@@ -9,16 +9,16 @@
 
 use super::fast::FastHand;
 use super::sdf::SdfGrid;
+use crate::diffusion::sampler::Guidance;
 use crate::geometry::inside::Solid;
 use crate::geometry::mesh::Mesh;
-use kiddo::{KdTree, SquaredEuclidean};
-use crate::diffusion::sampler::Guidance;
 use crate::hand::HandModel;
 use crate::motion::normalize::NormStats;
 use crate::motion::pack::{Layout, SLOT};
 use crate::motion::rotation::rot6d_to_matrix;
 use crate::motion::{BETAS, HAND_JOINTS, Side};
 use candle_core::{DType, Result, Tensor, Var};
+use kiddo::{KdTree, SquaredEuclidean};
 use nalgebra::Vector3;
 
 /// Answers, for a point in a part's frame, whether it is inside the part and which mesh vertex is
@@ -30,7 +30,11 @@ pub trait Inside {
 
 impl Inside for SdfGrid {
     fn inside_nearest(&self, p: &Vector3<f64>) -> Option<Vector3<f64>> {
-        if self.signed_distance(p) < 0.0 { self.nearest_vertex(p) } else { None }
+        if self.signed_distance(p) < 0.0 {
+            self.nearest_vertex(p)
+        } else {
+            None
+        }
     }
 }
 
@@ -50,7 +54,11 @@ impl ExactPart {
         for (i, v) in mesh.vertices.iter().enumerate() {
             tree.add(&[v.x, v.y, v.z], i as u64);
         }
-        Ok(ExactPart { solid, tree, vertices: mesh.vertices.clone() })
+        Ok(ExactPart {
+            solid,
+            tree,
+            vertices: mesh.vertices.clone(),
+        })
     }
 }
 
@@ -80,7 +88,10 @@ pub fn penetration_loss(points: &Tensor, grid: &dyn Inside) -> Result<(Tensor, u
     let dev = points.device();
     let mask = Tensor::from_vec(mask, (n, 1), dev)?.to_dtype(points.dtype())?;
     let near = Tensor::from_vec(near, (n, 3), dev)?.to_dtype(points.dtype())?;
-    Ok(((points - near)?.sqr()?.broadcast_mul(&mask)?.sum_all()?, hits.len()))
+    Ok((
+        (points - near)?.sqr()?.broadcast_mul(&mask)?.sum_all()?,
+        hits.len(),
+    ))
 }
 
 /// The points (flat x, y, z values) inside the part, with their nearest mesh vertices.
@@ -124,8 +135,24 @@ pub struct PenetrationGuidance {
 
 impl PenetrationGuidance {
     /// Guidance for samples of `model`, with `hand` (f32) posed by the model's shape coefficients.
-    pub fn for_model(model: &crate::model::SightModel, hand: HandModel, grids: Vec<SdfGrid>, exact: Vec<ExactPart>, scale: f64, start: f64) -> Self {
-        PenetrationGuidance { stats: model.stats.clone(), layout: model.cfg.layout.clone(), hand, betas: model.cfg.betas, grids, exact, scale, start }
+    pub fn for_model(
+        model: &crate::model::SightModel,
+        hand: HandModel,
+        grids: Vec<SdfGrid>,
+        exact: Vec<ExactPart>,
+        scale: f64,
+        start: f64,
+    ) -> Self {
+        PenetrationGuidance {
+            stats: model.stats.clone(),
+            layout: model.cfg.layout.clone(),
+            hand,
+            betas: model.cfg.betas,
+            grids,
+            exact,
+            scale,
+            start,
+        }
     }
 
     /// The inside queries per part: the exact ones when given, else the grids.
@@ -141,14 +168,19 @@ impl PenetrationGuidance {
         let n = rows.dim(0)?;
         let j = self.layout.joints();
         let raw = self.stats.invert_tensor(rows)?.reshape((n, j, SLOT))?;
-        let hs = self.layout.hand_slot(Side::Right).ok_or_else(|| candle_core::Error::Msg("layout has no right hand".into()))?;
+        let hs = self
+            .layout
+            .hand_slot(Side::Right)
+            .ok_or_else(|| candle_core::Error::Msg("layout has no right hand".into()))?;
         let hand = raw.narrow(1, hs, HAND_JOINTS)?;
         let rot = rot6d_to_matrix(&hand.narrow(2, 0, 6)?.contiguous()?)?; // (N, 16, 3, 3)
         let wrist = raw.narrow(1, hs, 1)?.narrow(2, 6, 3)?.squeeze(1)?; // (N, 3)
         let r_w = rot.narrow(1, 0, 1)?.squeeze(1)?; // global wrist rotation (N, 3, 3)
         let mut parts = Vec::new();
         for p in 0..self.parts().len() {
-            let Some(s) = self.layout.part_slot(p) else { break };
+            let Some(s) = self.layout.part_slot(p) else {
+                break;
+            };
             let slot = raw.narrow(1, s, 1)?.squeeze(1)?; // (N, 9)
             let r_rel = rot6d_to_matrix(&slot.narrow(1, 0, 6)?.contiguous()?)?;
             let t_rel = slot.narrow(1, 6, 3)?;
@@ -164,7 +196,11 @@ impl PenetrationGuidance {
     /// the wrist joint at the decoded wrist position.
     fn hand_inputs(&self, d: &Decoded) -> Result<(Tensor, Tensor)> {
         let n = d.rot.dim(0)?;
-        let betas = Tensor::from_vec(self.betas.map(|b| b as f32).to_vec(), (1, BETAS), d.rot.device())?;
+        let betas = Tensor::from_vec(
+            self.betas.map(|b| b as f32).to_vec(),
+            (1, BETAS),
+            d.rot.device(),
+        )?;
         let j0 = self.hand.rest_joints(&betas)?.narrow(1, 0, 1)?.squeeze(1)?; // (1, 3)
         Ok((betas.repeat((n, 1))?, d.wrist.broadcast_sub(&j0)?))
     }
@@ -196,7 +232,11 @@ impl PenetrationGuidance {
         let (k, f, feats) = x.dims3()?;
         let rows = x.detach().reshape((k * f, feats))?;
         let d = self.decode(&rows)?;
-        let betas = Tensor::from_vec(self.betas.map(|b| b as f32).to_vec(), (1, BETAS), x.device())?;
+        let betas = Tensor::from_vec(
+            self.betas.map(|b| b as f32).to_vec(),
+            (1, BETAS),
+            x.device(),
+        )?;
         let verts = FastHand::new(&self.hand, &betas)?.pose(&d.rot, &d.wrist)?;
         let nv = verts.first().map_or(0, Vec::len);
         let mut hits: Vec<(usize, usize, usize, [f32; 3])> = Vec::new(); // (row, vertex, part, nearest)
@@ -209,10 +249,18 @@ impl PenetrationGuidance {
                 let (m, o) = (&r[row * 9..row * 9 + 9], &t[row * 3..row * 3 + 3]);
                 for v in vs {
                     let q = [v[0] - o[0], v[1] - o[1], v[2] - o[2]];
-                    local.extend([m[0] * q[0] + m[3] * q[1] + m[6] * q[2], m[1] * q[0] + m[4] * q[1] + m[7] * q[2], m[2] * q[0] + m[5] * q[1] + m[8] * q[2]]);
+                    local.extend([
+                        m[0] * q[0] + m[3] * q[1] + m[6] * q[2],
+                        m[1] * q[0] + m[4] * q[1] + m[7] * q[2],
+                        m[2] * q[0] + m[5] * q[1] + m[8] * q[2],
+                    ]);
                 }
             }
-            hits.extend(inside_points(&local, grid).into_iter().map(|(i, q)| (i / nv, i % nv, pi, q)));
+            hits.extend(
+                inside_points(&local, grid)
+                    .into_iter()
+                    .map(|(i, q)| (i / nv, i % nv, pi, q)),
+            );
         }
         if hits.is_empty() {
             return Ok(None);
@@ -228,7 +276,8 @@ impl PenetrationGuidance {
         let mut mask = vec![vec![0f32; nr * nu]; d.parts.len()];
         let mut near = vec![vec![0f32; nr * nu * 3]; d.parts.len()];
         for (r, v, p, q) in &hits {
-            let i = sel_rows.binary_search(&(*r as u32)).expect("selected") * nu + sel_verts.binary_search(&(*v as u32)).expect("selected");
+            let i = sel_rows.binary_search(&(*r as u32)).expect("selected") * nu
+                + sel_verts.binary_search(&(*v as u32)).expect("selected");
             mask[*p][i] = 1.0;
             near[*p][i * 3..i * 3 + 3].copy_from_slice(q);
         }
@@ -237,16 +286,22 @@ impl PenetrationGuidance {
         let sub = Var::from_tensor(&rows.index_select(&row_ids, 0)?)?;
         let ds = self.decode(sub.as_tensor())?;
         let (betas, trans) = self.hand_inputs(&ds)?;
-        let v = self.hand.forward_vertices(&ds.rot, &betas, &trans, &vert_ids)?; // (R, U, 3)
+        let v = self
+            .hand
+            .forward_vertices(&ds.rot, &betas, &trans, &vert_ids)?; // (R, U, 3)
         let mut total = Tensor::zeros((), x.dtype(), dev)?;
         for (p, (r_o, t_o)) in ds.parts.iter().enumerate() {
             let local = v.broadcast_sub(&t_o.unsqueeze(1)?)?.matmul(r_o)?;
-            let m = Tensor::from_vec(std::mem::take(&mut mask[p]), (nr, nu, 1), dev)?.to_dtype(x.dtype())?;
-            let q = Tensor::from_vec(std::mem::take(&mut near[p]), (nr, nu, 3), dev)?.to_dtype(x.dtype())?;
+            let m = Tensor::from_vec(std::mem::take(&mut mask[p]), (nr, nu, 1), dev)?
+                .to_dtype(x.dtype())?;
+            let q = Tensor::from_vec(std::mem::take(&mut near[p]), (nr, nu, 3), dev)?
+                .to_dtype(x.dtype())?;
             total = (total + (local - q)?.sqr()?.broadcast_mul(&m)?.sum_all()?)?;
         }
         let g = total.backward()?;
-        let Some(g) = g.get(sub.as_tensor()) else { return Ok(None) };
+        let Some(g) = g.get(sub.as_tensor()) else {
+            return Ok(None);
+        };
         let full = Tensor::zeros((k * f, feats), x.dtype(), dev)?.index_add(&row_ids, g, 0)?;
         Ok(Some(full.reshape((k, f, feats))?))
     }
@@ -260,11 +315,20 @@ impl PenetrationGuidance {
 }
 
 impl Guidance for PenetrationGuidance {
-    fn gradient(&self, x0_hat: &Tensor, step: usize, total: usize, _t: usize) -> Result<Option<Tensor>> {
+    fn gradient(
+        &self,
+        x0_hat: &Tensor,
+        step: usize,
+        total: usize,
+        _t: usize,
+    ) -> Result<Option<Tensor>> {
         if !self.active(step, total) || self.parts().is_empty() {
             return Ok(None);
         }
-        Ok(self.loss_gradient(x0_hat)?.map(|g| g * self.scale).transpose()?)
+        Ok(self
+            .loss_gradient(x0_hat)?
+            .map(|g| g * self.scale)
+            .transpose()?)
     }
 }
 
@@ -277,7 +341,14 @@ mod tests {
 
     fn cube() -> crate::geometry::mesh::Mesh {
         // 10 cm cube centred at the origin (its ends along x are rounded caps).
-        slab(Vector3::new(-0.05, 0.0, 0.0), Vector3::new(0.05, 0.0, 0.0), 0.05, 0.05, Vector3::z(), 4)
+        slab(
+            Vector3::new(-0.05, 0.0, 0.0),
+            Vector3::new(0.05, 0.0, 0.0),
+            0.05,
+            0.05,
+            Vector3::z(),
+            4,
+        )
     }
 
     #[test]
@@ -288,17 +359,46 @@ mod tests {
         let p_in = grid.origin + Vector3::new(30.0, 30.0, 35.0) * grid.cell;
         assert!(grid.signed_distance(&p_in) < 0.0);
         let p_out = Vector3::new(0.0, 0.0, 0.2);
-        let pts = Var::from_tensor(&Tensor::new(&[[p_in.x as f32, p_in.y as f32, p_in.z as f32], [p_out.x as f32, p_out.y as f32, p_out.z as f32]], &Device::Cpu).unwrap()).unwrap();
+        let pts = Var::from_tensor(
+            &Tensor::new(
+                &[
+                    [p_in.x as f32, p_in.y as f32, p_in.z as f32],
+                    [p_out.x as f32, p_out.y as f32, p_out.z as f32],
+                ],
+                &Device::Cpu,
+            )
+            .unwrap(),
+        )
+        .unwrap();
         let (l, inside) = penetration_loss(pts.as_tensor(), &grid).unwrap();
         assert_eq!(inside, 1);
         let q = grid.nearest_vertex(&p_in).unwrap();
         let expect = (p_in - q).norm_squared();
-        assert!((l.to_scalar::<f32>().unwrap() as f64 - expect).abs() < 1e-7, "L = |v - nearest vertex|^2");
-        let best = mesh.vertices.iter().map(|v| (v - p_in).norm()).fold(f64::INFINITY, f64::min);
-        assert!((p_in - q).norm() <= best + 1e-12, "the grid point's nearest vertex is the true nearest");
-        let g: Vec<Vec<f32>> = l.backward().unwrap().get(pts.as_tensor()).unwrap().to_vec2().unwrap();
+        assert!(
+            (l.to_scalar::<f32>().unwrap() as f64 - expect).abs() < 1e-7,
+            "L = |v - nearest vertex|^2"
+        );
+        let best = mesh
+            .vertices
+            .iter()
+            .map(|v| (v - p_in).norm())
+            .fold(f64::INFINITY, f64::min);
+        assert!(
+            (p_in - q).norm() <= best + 1e-12,
+            "the grid point's nearest vertex is the true nearest"
+        );
+        let g: Vec<Vec<f32>> = l
+            .backward()
+            .unwrap()
+            .get(pts.as_tensor())
+            .unwrap()
+            .to_vec2()
+            .unwrap();
         for k in 0..3 {
-            assert!((g[0][k] as f64 - 2.0 * (p_in[k] - q[k])).abs() < 1e-5, "dL/dv = 2 (v - p)");
+            assert!(
+                (g[0][k] as f64 - 2.0 * (p_in[k] - q[k])).abs() < 1e-5,
+                "dL/dv = 2 (v - p)"
+            );
             assert_eq!(g[1][k], 0.0, "outside points do not pull");
         }
     }
@@ -307,9 +407,24 @@ mod tests {
     fn guidance_steps_push_a_penetrating_hand_out() {
         let layout = Layout::full();
         let feats = layout.features();
-        let stats = NormStats { mean: vec![0.0; feats], std: vec![1.0; feats], spread: Vec::new() };
-        let hand = crate::hand::builtin::builtin(Side::Right).to(DType::F32, &Device::Cpu).unwrap();
-        let g = PenetrationGuidance { stats, layout: layout.clone(), hand, betas: [0.0; BETAS], grids: vec![SdfGrid::build(&cube(), 0.004, 0.02).unwrap()], exact: vec![], scale: 1.0, start: 0.0 };
+        let stats = NormStats {
+            mean: vec![0.0; feats],
+            std: vec![1.0; feats],
+            spread: Vec::new(),
+        };
+        let hand = crate::hand::builtin::builtin(Side::Right)
+            .to(DType::F32, &Device::Cpu)
+            .unwrap();
+        let g = PenetrationGuidance {
+            stats,
+            layout: layout.clone(),
+            hand,
+            betas: [0.0; BETAS],
+            grids: vec![SdfGrid::build(&cube(), 0.004, 0.02).unwrap()],
+            exact: vec![],
+            scale: 1.0,
+            start: 0.0,
+        };
         // Two frames: every rotation the identity, wrist at the origin; the cube 6 cm along the
         // palm direction (+y) and 5 cm toward the fingers, so the palm sinks about 1.5 cm into it.
         let mut x = vec![0f32; 2 * feats];
@@ -327,11 +442,35 @@ mod tests {
         let x0 = x.clone();
         // The fast gradient (penetrating rows and vertices only) is the full autograd gradient.
         let v = Var::from_tensor(&x).unwrap();
-        let full = g.loss(v.as_tensor()).unwrap().0.backward().unwrap().get(v.as_tensor()).unwrap().clone();
+        let full = g
+            .loss(v.as_tensor())
+            .unwrap()
+            .0
+            .backward()
+            .unwrap()
+            .get(v.as_tensor())
+            .unwrap()
+            .clone();
         let fast = g.loss_gradient(&x).unwrap().unwrap();
-        let diff = (&full - &fast).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-        let size = full.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
-        assert!(size > 0.0 && diff <= 1e-5 * size.max(1.0), "fast gradient differs by {diff} (max {size})");
+        let diff = (&full - &fast)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        let size = full
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(
+            size > 0.0 && diff <= 1e-5 * size.max(1.0),
+            "fast gradient differs by {diff} (max {size})"
+        );
         let (l0, n0) = g.loss(&x).unwrap();
         assert!(n0 > 20, "the hand starts inside the cube ({n0} vertices)");
         for _ in 0..150 {
@@ -340,18 +479,31 @@ mod tests {
             }
         }
         let (l1, n1) = g.loss(&x).unwrap();
-        let (a, b) = (l0.to_scalar::<f32>().unwrap(), l1.to_scalar::<f32>().unwrap());
+        let (a, b) = (
+            l0.to_scalar::<f32>().unwrap(),
+            l1.to_scalar::<f32>().unwrap(),
+        );
         eprintln!("L_pen {a} -> {b}, inside {n0} -> {n1}");
         assert!(n1 * 5 < n0, "{n0} -> {n1} vertices inside");
         assert!(b < a * 0.1, "L_pen {a} -> {b}");
         // The exact path finds about the same penetration as the grid (they differ within a cell).
         let (_, n_grid) = g.loss(&x0).unwrap();
-        let exact = PenetrationGuidance { exact: vec![ExactPart::new(&cube()).unwrap()], grids: vec![], ..g };
+        let exact = PenetrationGuidance {
+            exact: vec![ExactPart::new(&cube()).unwrap()],
+            grids: vec![],
+            ..g
+        };
         let (_, n_exact) = exact.loss(&x0).unwrap();
-        assert!(n_exact > 20 && (n_exact as f64 - n_grid as f64).abs() <= 0.2 * n_grid as f64, "exact {n_exact} vs grid {n_grid}");
+        assert!(
+            n_exact > 20 && (n_exact as f64 - n_grid as f64).abs() <= 0.2 * n_grid as f64,
+            "exact {n_exact} vs grid {n_grid}"
+        );
         assert!(exact.loss_gradient(&x0).unwrap().is_some());
         // Before the start fraction, no gradient.
-        let late = PenetrationGuidance { start: 0.5, ..exact };
+        let late = PenetrationGuidance {
+            start: 0.5,
+            ..exact
+        };
         assert!(late.gradient(&x, 0, 10, 0).unwrap().is_none());
     }
 }

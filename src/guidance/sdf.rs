@@ -47,7 +47,9 @@ impl SdfGrid {
         let dims = [0, 1, 2].map(|k| (size[k] / cell).ceil() as usize + 1);
         let n = dims[0] * dims[1] * dims[2];
         if n > 20_000_000 {
-            return Err(anyhow!("grid of {dims:?} points is too large; use larger cells"));
+            return Err(anyhow!(
+                "grid of {dims:?} points is too large; use larger cells"
+            ));
         }
         let mut distance = Vec::with_capacity(n);
         let mut nearest = Vec::with_capacity(n);
@@ -56,11 +58,19 @@ impl SdfGrid {
                 for i in 0..dims[0] {
                     let p = origin + V3::new(i as f64, j as f64, k as f64) * cell;
                     distance.push(solid.signed_distance(&p) as f32);
-                    nearest.push(tree.nearest_one::<SquaredEuclidean>(&[p.x, p.y, p.z]).item as u32);
+                    nearest
+                        .push(tree.nearest_one::<SquaredEuclidean>(&[p.x, p.y, p.z]).item as u32);
                 }
             }
         }
-        Ok(SdfGrid { origin, cell, dims, distance, nearest, vertices: mesh.vertices.clone() })
+        Ok(SdfGrid {
+            origin,
+            cell,
+            dims,
+            distance,
+            nearest,
+            vertices: mesh.vertices.clone(),
+        })
     }
 
     fn index(&self, i: usize, j: usize, k: usize) -> usize {
@@ -80,7 +90,9 @@ impl SdfGrid {
         for dz in 0..2 {
             for dy in 0..2 {
                 for dx in 0..2 {
-                    let w = (if dx == 1 { f[0] } else { 1.0 - f[0] }) * (if dy == 1 { f[1] } else { 1.0 - f[1] }) * (if dz == 1 { f[2] } else { 1.0 - f[2] });
+                    let w = (if dx == 1 { f[0] } else { 1.0 - f[0] })
+                        * (if dy == 1 { f[1] } else { 1.0 - f[1] })
+                        * (if dz == 1 { f[2] } else { 1.0 - f[2] });
                     acc += w * self.distance[self.index(b[0] + dx, b[1] + dy, b[2] + dz)] as f64;
                 }
             }
@@ -108,14 +120,22 @@ mod tests {
 
     #[test]
     fn grid_and_exact_test_agree_away_from_the_surface() {
-        let mesh = lathe(&[(0.04, 0.0), (0.05, 0.05), (0.03, 0.12)], 24, (0.01, 0.005));
+        let mesh = lathe(
+            &[(0.04, 0.0), (0.05, 0.05), (0.03, 0.12)],
+            24,
+            (0.01, 0.005),
+        );
         let cell = 0.004;
         let grid = SdfGrid::build(&mesh, cell, 0.01).unwrap();
         let solid = Solid::new(&mesh).unwrap();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         let (mut checked, mut inside) = (0, 0);
         for _ in 0..4000 {
-            let p = V3::new(rng.random_range(-0.07..0.07), rng.random_range(-0.07..0.07), rng.random_range(-0.02..0.15));
+            let p = V3::new(
+                rng.random_range(-0.07..0.07),
+                rng.random_range(-0.07..0.07),
+                rng.random_range(-0.02..0.15),
+            );
             let exact_in = solid.contains(&p);
             let d = solid.signed_distance(&p).abs();
             if d < cell * 3f64.sqrt() {
@@ -123,13 +143,28 @@ mod tests {
             }
             checked += 1;
             inside += exact_in as usize;
-            assert_eq!(grid.signed_distance(&p) < 0.0, exact_in, "disagreement at {p:?} ({d} m from the surface)");
+            assert_eq!(
+                grid.signed_distance(&p) < 0.0,
+                exact_in,
+                "disagreement at {p:?} ({d} m from the surface)"
+            );
         }
-        assert!(checked > 2000 && inside > 200, "{checked} checked, {inside} inside");
+        assert!(
+            checked > 2000 && inside > 200,
+            "{checked} checked, {inside} inside"
+        );
         // The nearest vertex is a mesh vertex close to the true nearest one.
         let p = V3::new(0.0, 0.0, 0.06);
         let q = grid.nearest_vertex(&p).unwrap();
-        let best = mesh.vertices.iter().map(|v| (v - p).norm()).fold(f64::INFINITY, f64::min);
-        assert!((q - p).norm() <= best + cell, "{} vs {best}", (q - p).norm());
+        let best = mesh
+            .vertices
+            .iter()
+            .map(|v| (v - p).norm())
+            .fold(f64::INFINITY, f64::min);
+        assert!(
+            (q - p).norm() <= best + cell,
+            "{} vs {best}",
+            (q - p).norm()
+        );
     }
 }

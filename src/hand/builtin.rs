@@ -70,13 +70,24 @@ impl Builder {
         for (i, p) in t.mesh.vertices.iter().enumerate() {
             let (s, axis) = (t.arc[i], t.axis[i]);
             self.weights.push(skin(&part.bones, s));
-            let length = if is_palm { V3::zeros() } else { t.end_tangent * (s - s_first_bone).max(0.0) * 0.06 };
-            let radial = if is_palm { V3::new(0.0, p.y - axis.y, 0.0) } else { (p - axis) * 0.08 };
+            let length = if is_palm {
+                V3::zeros()
+            } else {
+                t.end_tangent * (s - s_first_bone).max(0.0) * 0.06
+            };
+            let radial = if is_palm {
+                V3::new(0.0, p.y - axis.y, 0.0)
+            } else {
+                (p - axis) * 0.08
+            };
             let width = part.width_shift.unwrap_or(V3::new(0.0, 0.0, p.z * 0.06));
             self.shape.push([p * 0.03, length, radial, width]);
         }
         for &(si, joint) in &part.joint_rings {
-            self.regress.push((joint, t.station_rings[si].clone().map(|k| base + k).collect()));
+            self.regress.push((
+                joint,
+                t.station_rings[si].clone().map(|k| base + k).collect(),
+            ));
         }
         if part.tip {
             self.tips.push(base + t.end_pole);
@@ -102,7 +113,11 @@ fn finger_part(f: &Finger) -> Part {
     let end = dip + f.dir * f.lengths[2];
     let r = f.radii;
     let flat = 0.88; // fingers are a little flatter than wide
-    let st = |c: V3, rad: f64| Station { c, a: rad, b: rad * flat };
+    let st = |c: V3, rad: f64| Station {
+        c,
+        a: rad,
+        b: rad * flat,
+    };
     let stations = vec![
         st(back, r[0] * 1.05),
         st(f.mcp, r[0]),
@@ -115,8 +130,19 @@ fn finger_part(f: &Finger) -> Part {
     ];
     let l0 = 0.014;
     Part {
-        tube: TubeSpec { stations, ring: 12, exponent: 2.0, caps: (r[0] * 0.6, r[3] * 0.95), up: V3::y() },
-        bones: vec![(0.0, 0), (l0, f.joints[0]), (l0 + f.lengths[0], f.joints[1]), (l0 + f.lengths[0] + f.lengths[1], f.joints[2])],
+        tube: TubeSpec {
+            stations,
+            ring: 12,
+            exponent: 2.0,
+            caps: (r[0] * 0.6, r[3] * 0.95),
+            up: V3::y(),
+        },
+        bones: vec![
+            (0.0, 0),
+            (l0, f.joints[0]),
+            (l0 + f.lengths[0], f.joints[1]),
+            (l0 + f.lengths[0] + f.lengths[1], f.joints[2]),
+        ],
         joint_rings: vec![(1, f.joints[0]), (3, f.joints[1]), (5, f.joints[2])],
         width_shift: Some(V3::new(0.0, 0.0, f.mcp.z * 0.06)),
         tip: true,
@@ -131,7 +157,13 @@ fn right_hand() -> Builder {
     let half_h = [0.0115, 0.012, 0.013, 0.0135, 0.013, 0.012, 0.011];
     let palm = Part {
         tube: TubeSpec {
-            stations: (0..xs.len()).map(|i| Station { c: V3::new(xs[i], 0.0, 0.0), a: half_w[i], b: half_h[i] }).collect(),
+            stations: (0..xs.len())
+                .map(|i| Station {
+                    c: V3::new(xs[i], 0.0, 0.0),
+                    a: half_w[i],
+                    b: half_h[i],
+                })
+                .collect(),
             ring: 20,
             exponent: 3.0,
             caps: (0.008, 0.008),
@@ -153,10 +185,34 @@ fn right_hand() -> Builder {
         radii: [0.0120, 0.0108, 0.0098, 0.0090],
     };
     let fingers = [
-        Finger { joints: [1, 2, 3], mcp: V3::new(0.090, 0.0, 0.027), dir: splay(6.0), lengths: [0.040, 0.024, 0.017], radii: [0.0098, 0.0090, 0.0082, 0.0074] },
-        Finger { joints: [4, 5, 6], mcp: V3::new(0.093, 0.0, 0.008), dir: splay(1.0), lengths: [0.044, 0.028, 0.019], radii: [0.0100, 0.0092, 0.0084, 0.0076] },
-        Finger { joints: [10, 11, 12], mcp: V3::new(0.089, 0.0, -0.011), dir: splay(-4.0), lengths: [0.041, 0.027, 0.018], radii: [0.0094, 0.0087, 0.0080, 0.0072] },
-        Finger { joints: [7, 8, 9], mcp: V3::new(0.081, 0.0, -0.029), dir: splay(-10.0), lengths: [0.032, 0.020, 0.016], radii: [0.0085, 0.0078, 0.0072, 0.0066] },
+        Finger {
+            joints: [1, 2, 3],
+            mcp: V3::new(0.090, 0.0, 0.027),
+            dir: splay(6.0),
+            lengths: [0.040, 0.024, 0.017],
+            radii: [0.0098, 0.0090, 0.0082, 0.0074],
+        },
+        Finger {
+            joints: [4, 5, 6],
+            mcp: V3::new(0.093, 0.0, 0.008),
+            dir: splay(1.0),
+            lengths: [0.044, 0.028, 0.019],
+            radii: [0.0100, 0.0092, 0.0084, 0.0076],
+        },
+        Finger {
+            joints: [10, 11, 12],
+            mcp: V3::new(0.089, 0.0, -0.011),
+            dir: splay(-4.0),
+            lengths: [0.041, 0.027, 0.018],
+            radii: [0.0094, 0.0087, 0.0080, 0.0072],
+        },
+        Finger {
+            joints: [7, 8, 9],
+            mcp: V3::new(0.081, 0.0, -0.029),
+            dir: splay(-10.0),
+            lengths: [0.032, 0.020, 0.016],
+            radii: [0.0085, 0.0078, 0.0072, 0.0066],
+        },
     ];
     b.add(&finger_part(&thumb));
     for f in &fingers {
@@ -185,9 +241,22 @@ pub fn builtin(side: Side) -> HandModel {
         }
     }
     let weights: Vec<f64> = b.weights.iter().flatten().copied().collect();
-    let faces = b.mesh.faces.iter().map(|f| if side == Side::Left { [f[0], f[2], f[1]] } else { *f }).collect();
+    let faces = b
+        .mesh
+        .faces
+        .iter()
+        .map(|f| {
+            if side == Side::Left {
+                [f[0], f[2], f[1]]
+            } else {
+                *f
+            }
+        })
+        .collect();
     let dev = Device::Cpu;
-    let t = |d: Vec<f64>, shape: (usize, usize)| Tensor::from_vec(d, shape, &dev).expect("built-in hand tensor shapes are consistent");
+    let t = |d: Vec<f64>, shape: (usize, usize)| {
+        Tensor::from_vec(d, shape, &dev).expect("built-in hand tensor shapes are consistent")
+    };
     let mut tips = [0; 5];
     tips.copy_from_slice(&b.tips);
     HandModel {

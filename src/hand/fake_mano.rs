@@ -55,7 +55,10 @@ impl W {
         self.op(b"K\x00tb");
         self.op(b"\x89"); // not Fortran order
         let bytes: Vec<u8> = match code {
-            "i8" => data.iter().flat_map(|x| (*x as i64).to_le_bytes()).collect(),
+            "i8" => data
+                .iter()
+                .flat_map(|x| (*x as i64).to_le_bytes())
+                .collect(),
             _ => data.iter().flat_map(|x| x.to_le_bytes()).collect(),
         };
         self.op(b"T");
@@ -148,7 +151,9 @@ pub fn fake_mano_pickle(seed: u64) -> Vec<u8> {
     kt.extend((0..HAND_JOINTS).map(|j| j as f64));
     w.short_str("kintree_table");
     w.ndarray(&[2, HAND_JOINTS], "i8", &kt);
-    let faces: Vec<f64> = (0..1538 * 3).map(|i| ((i * 7919 + seed as usize) % v) as f64).collect();
+    let faces: Vec<f64> = (0..1538 * 3)
+        .map(|i| ((i * 7919 + seed as usize) % v) as f64)
+        .collect();
     w.short_str("f");
     w.ndarray(&[1538, 3], "i8", &faces);
     let hm: Vec<f64> = (0..45).map(|_| (r.next() - 0.5) * 0.4).collect();

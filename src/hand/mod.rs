@@ -10,8 +10,8 @@
 //! [`builtin::builtin`] provides a procedural hand so that everything runs without one.
 
 pub mod builtin;
-pub mod mano;
 pub mod fake_mano;
+pub mod mano;
 pub mod pickle;
 
 use crate::motion::rotation::{axis_angle_to_matrix, eye_like};
@@ -25,12 +25,14 @@ pub const PARENTS: [usize; HAND_JOINTS] = [0, 0, 1, 2, 0, 4, 5, 0, 7, 8, 0, 10, 
 
 /// MANO joint names in MANO order.
 pub const JOINT_NAMES: [&str; HAND_JOINTS] = [
-    "wrist", "index1", "index2", "index3", "middle1", "middle2", "middle3", "pinky1", "pinky2", "pinky3", "ring1",
-    "ring2", "ring3", "thumb1", "thumb2", "thumb3",
+    "wrist", "index1", "index2", "index3", "middle1", "middle2", "middle3", "pinky1", "pinky2",
+    "pinky3", "ring1", "ring2", "ring3", "thumb1", "thumb2", "thumb3",
 ];
 
 /// The 21 OpenPose joints as indices into `[16 MANO joints, 5 tips (thumb, index, middle, ring, pinky)]`.
-pub const OPENPOSE_ORDER: [usize; 21] = [0, 13, 14, 15, 16, 1, 2, 3, 17, 4, 5, 6, 18, 10, 11, 12, 19, 7, 8, 9, 20];
+pub const OPENPOSE_ORDER: [usize; 21] = [
+    0, 13, 14, 15, 16, 1, 2, 3, 17, 4, 5, 6, 18, 10, 11, 12, 19, 7, 8, 9, 20,
+];
 
 /// Fingertip vertex ids of the official right MANO mesh (thumb, index, middle, ring, pinky).
 pub const MANO_TIPS_RIGHT: [usize; 5] = [745, 317, 444, 556, 673];
@@ -114,7 +116,11 @@ impl HandModel {
     /// A short human-readable description, for logs.
     pub fn describe(&self) -> String {
         match &self.source {
-            HandSource::BuiltIn => format!("built-in {} hand ({} vertices, an approximation of MANO)", self.side, self.num_vertices()),
+            HandSource::BuiltIn => format!(
+                "built-in {} hand ({} vertices, an approximation of MANO)",
+                self.side,
+                self.num_vertices()
+            ),
             HandSource::Mano(p) => format!("MANO {} hand from {}", self.side, p.display()),
         }
     }
@@ -130,12 +136,18 @@ impl HandModel {
     /// Rest-pose MANO joints `(B, 16, 3)` for `betas` `(B, 10)`. Joint 0 is the wrist: a hand posed with
     /// translation `trans` has its wrist at `rest_joints[0] + trans`.
     pub fn rest_joints(&self, betas: &Tensor) -> Result<Tensor> {
-        self.j_regressor.broadcast_matmul(&self.shaped_vertices(betas)?)
+        self.j_regressor
+            .broadcast_matmul(&self.shaped_vertices(betas)?)
     }
 
     /// Forward pass from axis-angle pose `(B, 48)` (global rotation, then 15 finger joints), as MANO's
     /// `pose` parameter; `hands_mean` is added to the fingers unless `flat_hand_mean`.
-    pub fn forward_axis_angle(&self, pose: &Tensor, betas: &Tensor, trans: &Tensor) -> Result<HandOutput> {
+    pub fn forward_axis_angle(
+        &self,
+        pose: &Tensor,
+        betas: &Tensor,
+        trans: &Tensor,
+    ) -> Result<HandOutput> {
         let b = pose.dim(0)?;
         let pose = if self.flat_hand_mean {
             pose.clone()
@@ -163,13 +175,23 @@ impl HandModel {
         let all = Tensor::cat(&[&mano_joints, &tips], 1)?;
         let order = Tensor::new(&OPENPOSE_ORDER.map(|x| x as u32), rot.device())?;
         let joints21 = all.index_select(&order, 1)?;
-        Ok(HandOutput { vertices, joints: joints21, mano_joints })
+        Ok(HandOutput {
+            vertices,
+            joints: joints21,
+            mano_joints,
+        })
     }
 
     /// The posed positions `(B, N, 3)` of only the vertices `ids` (N indices), as [`HandModel::forward`]
     /// computes them: the same chain, skinning just those rows (guidance differentiates only the
     /// vertices that penetrate).
-    pub fn forward_vertices(&self, rot: &Tensor, betas: &Tensor, trans: &Tensor, ids: &Tensor) -> Result<Tensor> {
+    pub fn forward_vertices(
+        &self,
+        rot: &Tensor,
+        betas: &Tensor,
+        trans: &Tensor,
+        ids: &Tensor,
+    ) -> Result<Tensor> {
         let v_shaped = self.shaped_vertices(betas)?;
         let joints = self.j_regressor.broadcast_matmul(&v_shaped)?;
         let v_posed = self.pose_blend(rot, v_shaped.index_select(ids, 1)?, Some(ids))?;
@@ -180,10 +202,15 @@ impl HandModel {
     /// Adds the pose blend shapes (MANO's (R - I) of the 15 finger joints) to shaped vertices
     /// `(B, N, 3)`, which are the vertices `ids` when given.
     fn pose_blend(&self, rot: &Tensor, v_shaped: Tensor, ids: Option<&Tensor>) -> Result<Tensor> {
-        let Some(pd) = &self.posedirs else { return Ok(v_shaped) };
+        let Some(pd) = &self.posedirs else {
+            return Ok(v_shaped);
+        };
         let (b, n) = (rot.dim(0)?, v_shaped.dim(1)?);
         let pd = match ids {
-            Some(ids) => pd.reshape(((HAND_JOINTS - 1) * 9, self.num_vertices(), 3))?.index_select(ids, 1)?.reshape(((HAND_JOINTS - 1) * 9, n * 3))?,
+            Some(ids) => pd
+                .reshape(((HAND_JOINTS - 1) * 9, self.num_vertices(), 3))?
+                .index_select(ids, 1)?
+                .reshape(((HAND_JOINTS - 1) * 9, n * 3))?,
             None => pd.clone(),
         };
         let fingers = rot.narrow(1, 1, HAND_JOINTS - 1)?;
@@ -215,7 +242,10 @@ impl HandModel {
         let g_pos = Tensor::stack(&g_pos, 1)?.contiguous()?; // (B, 16, 3)
         let moved_rest = g_rot.matmul(&joints.unsqueeze(3)?)?.squeeze(3)?;
         let a_t = (&g_pos - moved_rest)?;
-        Ok((Tensor::cat(&[g_rot.reshape((b, HAND_JOINTS, 9))?, a_t], 2)?, g_pos))
+        Ok((
+            Tensor::cat(&[g_rot.reshape((b, HAND_JOINTS, 9))?, a_t], 2)?,
+            g_pos,
+        ))
     }
 
     /// Checks the shapes and index ranges of every field; `what` names the source in errors.
@@ -223,12 +253,18 @@ impl HandModel {
         let v = self.num_vertices();
         let expect = |name: &str, t: &Tensor, dims: &[usize]| -> std::result::Result<(), String> {
             if t.dims() != dims {
-                return Err(format!("{what}: field '{name}' has shape {:?}, expected {dims:?}", t.dims()));
+                return Err(format!(
+                    "{what}: field '{name}' has shape {:?}, expected {dims:?}",
+                    t.dims()
+                ));
             }
             Ok(())
         };
         if self.v_template.rank() != 2 || self.v_template.dim(1).ok() != Some(3) || v == 0 {
-            return Err(format!("{what}: field 'v_template' has shape {:?}, expected (V, 3)", self.v_template.dims()));
+            return Err(format!(
+                "{what}: field 'v_template' has shape {:?}, expected (V, 3)",
+                self.v_template.dims()
+            ));
         }
         expect("shapedirs", &self.shapedirs, &[BETAS, v * 3])?;
         if let Some(p) = &self.posedirs {
@@ -237,18 +273,30 @@ impl HandModel {
         expect("J_regressor", &self.j_regressor, &[HAND_JOINTS, v])?;
         expect("weights", &self.weights, &[v, HAND_JOINTS])?;
         if let Some(f) = self.faces.iter().flatten().find(|&&i| i as usize >= v) {
-            return Err(format!("{what}: field 'f' refers to vertex {f} but there are {v} vertices"));
+            return Err(format!(
+                "{what}: field 'f' refers to vertex {f} but there are {v} vertices"
+            ));
         }
         if let Some(t) = self.tips.iter().find(|&&t| t >= v) {
-            return Err(format!("{what}: fingertip vertex {t} is out of range for {v} vertices"));
+            return Err(format!(
+                "{what}: fingertip vertex {t} is out of range for {v} vertices"
+            ));
         }
         if self.hands_mean.len() != 45 {
-            return Err(format!("{what}: field 'hands_mean' has {} values, expected 45", self.hands_mean.len()));
+            return Err(format!(
+                "{what}: field 'hands_mean' has {} values, expected 45",
+                self.hands_mean.len()
+            ));
         }
         let finite = |name: &str, t: &Tensor| -> std::result::Result<(), String> {
-            let s = t.to_dtype(DType::F64).and_then(|t| t.abs()?.sum_all()?.to_scalar::<f64>()).map_err(|e| e.to_string())?;
+            let s = t
+                .to_dtype(DType::F64)
+                .and_then(|t| t.abs()?.sum_all()?.to_scalar::<f64>())
+                .map_err(|e| e.to_string())?;
             if !s.is_finite() {
-                return Err(format!("{what}: field '{name}' contains NaN or infinite values"));
+                return Err(format!(
+                    "{what}: field '{name}' contains NaN or infinite values"
+                ));
             }
             Ok(())
         };
@@ -266,7 +314,11 @@ impl HandModel {
 impl HandModel {
     /// Poses the hand along a [`crate::motion::HandTrack`] (rotations, wrist positions, betas) at
     /// the given frames (all when None), in f64; the output is in the track's frame.
-    pub fn forward_track(&self, h: &crate::motion::HandTrack, frames: Option<&[usize]>) -> Result<HandOutput> {
+    pub fn forward_track(
+        &self,
+        h: &crate::motion::HandTrack,
+        frames: Option<&[usize]>,
+    ) -> Result<HandOutput> {
         let all: Vec<usize> = (0..h.wrist.len()).collect();
         let frames = frames.unwrap_or(&all);
         let m = self.to(DType::F64, &Device::Cpu)?;
@@ -281,7 +333,11 @@ impl HandModel {
             }
             trans.extend((0..3).map(|k| h.wrist[f][k] - j0[k]));
         }
-        m.forward(&Tensor::from_vec(rot, (b, HAND_JOINTS, 3, 3), &Device::Cpu)?, &betas.repeat((b, 1))?, &Tensor::from_vec(trans, (b, 3), &Device::Cpu)?)
+        m.forward(
+            &Tensor::from_vec(rot, (b, HAND_JOINTS, 3, 3), &Device::Cpu)?,
+            &betas.repeat((b, 1))?,
+            &Tensor::from_vec(trans, (b, 3), &Device::Cpu)?,
+        )
     }
 }
 
@@ -290,12 +346,13 @@ pub fn load_hand(mano: Option<&std::path::Path>, side: Side) -> anyhow::Result<H
     match mano {
         Some(p) => Ok(mano::load(p, side, true)?),
         None => {
-            tracing::info!("no MANO file configured: using the built-in {side} hand (an approximation of MANO)");
+            tracing::info!(
+                "no MANO file configured: using the built-in {side} hand (an approximation of MANO)"
+            );
             Ok(builtin::builtin(side))
         }
     }
 }
-
 
 /// Linear blend skinning: per-joint transforms `a` `(B, 16, 12)`, posed rest vertices `(B, N, 3)`,
 /// their weights `(N, 16)`, then the translation `(B, 3)`.
@@ -304,7 +361,9 @@ fn skin(a: &Tensor, v_posed: &Tensor, weights: &Tensor, trans: &Tensor) -> Resul
     let t = weights.broadcast_matmul(a)?; // (B, N, 12)
     let t_rot = t.narrow(2, 0, 9)?.reshape((b, n, 3, 3))?;
     let t_tr = t.narrow(2, 9, 3)?;
-    let skinned = t_rot.broadcast_mul(&v_posed.unsqueeze(2)?)?.sum(D::Minus1)?;
+    let skinned = t_rot
+        .broadcast_mul(&v_posed.unsqueeze(2)?)?
+        .sum(D::Minus1)?;
     (skinned + t_tr)?.broadcast_add(&trans.unsqueeze(1)?)
 }
 

@@ -51,7 +51,10 @@ impl Py {
     /// Looks up a string key in a dict.
     pub fn get(&self, key: &str) -> Option<&Py> {
         match self {
-            Py::Dict(items) => items.iter().find(|(k, _)| k.as_str() == Some(key)).map(|(_, v)| v),
+            Py::Dict(items) => items
+                .iter()
+                .find(|(k, _)| k.as_str() == Some(key))
+                .map(|(_, v)| v),
             _ => None,
         }
     }
@@ -87,12 +90,18 @@ pub fn decode(bytes: &[u8]) -> Result<Py, String> {
     let (_, ops) = repugnant_pickle::parse_ops::<nom::error::Error<&[u8]>>(bytes)
         .map_err(|e| format!("not a pickle stream ({})", short(&format!("{e:?}"))))?;
     if !ops.iter().any(|o| matches!(o, PickleOp::STOP)) {
-        return Err("the pickle stream ends before its STOP opcode (truncated or corrupted file)".into());
+        return Err(
+            "the pickle stream ends before its STOP opcode (truncated or corrupted file)".into(),
+        );
     }
     // FRAME (protocol 4+) only groups opcodes for buffered reading; repugnant-pickle would push it
     // onto the stack, so drop it.
-    let ops: Vec<PickleOp> = ops.into_iter().filter(|o| !matches!(o, PickleOp::FRAME(_))).collect();
-    let (stack, _memo) = repugnant_pickle::evaluate(&ops, true).map_err(|e| format!("malformed pickle: {e}"))?;
+    let ops: Vec<PickleOp> = ops
+        .into_iter()
+        .filter(|o| !matches!(o, PickleOp::FRAME(_)))
+        .collect();
+    let (stack, _memo) =
+        repugnant_pickle::evaluate(&ops, true).map_err(|e| format!("malformed pickle: {e}"))?;
     let top = stack.into_iter().last().ok_or("empty pickle stream")?;
     convert(&top, 0)
 }
@@ -111,10 +120,12 @@ fn global_name(v: &Value) -> Option<String> {
         },
         // repugnant-pickle keeps STACK_GLOBAL as a tuple of (name, module).
         Value::Global(t, args) if args.is_empty() => match t.as_ref() {
-            Value::Seq(SequenceType::Tuple, parts) if parts.len() == 2 => match (&parts[1], &parts[0]) {
-                (Value::String(m), Value::String(n)) => Some(format!("{m}.{n}")),
-                _ => None,
-            },
+            Value::Seq(SequenceType::Tuple, parts) if parts.len() == 2 => {
+                match (&parts[1], &parts[0]) {
+                    (Value::String(m), Value::String(n)) => Some(format!("{m}.{n}")),
+                    _ => None,
+                }
+            }
             _ => global_name(t),
         },
         _ => None,
@@ -166,7 +177,12 @@ fn convert(v: &Value, depth: usize) -> Result<Py, String> {
                 })?;
                 Ok((key, value))
             };
-            Py::Dict(entries.into_iter().map(entry).collect::<Result<_, String>>()?)
+            Py::Dict(
+                entries
+                    .into_iter()
+                    .map(entry)
+                    .collect::<Result<_, String>>()?,
+            )
         }
         Value::Seq(_, items) => Py::List(items.iter().map(rec).collect::<Result<_, _>>()?),
         Value::Build(target, state) => build(target, state, depth)?,
@@ -175,25 +191,53 @@ fn convert(v: &Value, depth: usize) -> Result<Py, String> {
             let args = args.first().and_then(seq_items).unwrap_or(&[]);
             reduce(&name, args, depth)?
         }
-        Value::Object(cls, _) => Py::Object { class: global_name(cls).unwrap_or_else(|| "<unknown class>".into()), state: None },
+        Value::Object(cls, _) => Py::Object {
+            class: global_name(cls).unwrap_or_else(|| "<unknown class>".into()),
+            state: None,
+        },
         Value::Raw(op) => match op.as_ref() {
-            PickleOp::GLOBAL(m, n) => Py::Object { class: format!("{m}.{n}"), state: None },
-            PickleOp::FLOAT(s) => Py::Float(s.trim().parse().map_err(|_| format!("bad float literal '{s}'"))?),
-            PickleOp::INT(s) | PickleOp::LONG(s) => {
-                Py::Int(s.trim().trim_end_matches('L').parse().map_err(|_| format!("bad int literal '{s}'"))?)
+            PickleOp::GLOBAL(m, n) => Py::Object {
+                class: format!("{m}.{n}"),
+                state: None,
+            },
+            PickleOp::FLOAT(s) => Py::Float(
+                s.trim()
+                    .parse()
+                    .map_err(|_| format!("bad float literal '{s}'"))?,
+            ),
+            PickleOp::INT(s) | PickleOp::LONG(s) => Py::Int(
+                s.trim()
+                    .trim_end_matches('L')
+                    .parse()
+                    .map_err(|_| format!("bad int literal '{s}'"))?,
+            ),
+            PickleOp::STRING(s) | PickleOp::UNICODE(s) => {
+                Py::Str(s.trim_matches(|c| c == '\'' || c == '"').to_string())
             }
-            PickleOp::STRING(s) | PickleOp::UNICODE(s) => Py::Str(s.trim_matches(|c| c == '\'' || c == '"').to_string()),
             other => return Err(format!("unsupported pickle opcode {other:?}")),
         },
         Value::RawNum(op) => match op {
-            PickleOp::FLOAT(s) => Py::Float(s.trim().parse().map_err(|_| format!("bad float literal '{s}'"))?),
-            PickleOp::INT(s) | PickleOp::LONG(s) => {
-                Py::Int(s.trim().trim_end_matches('L').parse().map_err(|_| format!("bad int literal '{s}'"))?)
-            }
+            PickleOp::FLOAT(s) => Py::Float(
+                s.trim()
+                    .parse()
+                    .map_err(|_| format!("bad float literal '{s}'"))?,
+            ),
+            PickleOp::INT(s) | PickleOp::LONG(s) => Py::Int(
+                s.trim()
+                    .trim_end_matches('L')
+                    .parse()
+                    .map_err(|_| format!("bad int literal '{s}'"))?,
+            ),
             other => return Err(format!("unsupported number {other:?}")),
         },
-        Value::Ref(id) => return Err(format!("unresolved memo reference {id} (recursive structure)")),
-        Value::PersId(_) => return Err("persistent ids (torch.save files) are not MANO pickles".into()),
+        Value::Ref(id) => {
+            return Err(format!(
+                "unresolved memo reference {id} (recursive structure)"
+            ));
+        }
+        Value::PersId(_) => {
+            return Err("persistent ids (torch.save files) are not MANO pickles".into());
+        }
         Value::App(..) => return Err("unsupported pickle construct".into()),
     })
 }
@@ -203,11 +247,23 @@ fn reduce(name: &str, args: &[Value], depth: usize) -> Result<Py, String> {
     let rec = |x: &Value| convert(x, depth + 1);
     match name {
         "numpy.core.multiarray._reconstruct" | "numpy._core.multiarray._reconstruct" => {
-            Ok(Py::Object { class: "numpy.ndarray".into(), state: None })
+            Ok(Py::Object {
+                class: "numpy.ndarray".into(),
+                state: None,
+            })
         }
         "numpy.dtype" => {
-            let descr = args.first().map(rec).transpose()?.and_then(|d| d.as_str().map(str::to_string));
-            Ok(Py::Object { class: "numpy.dtype".into(), state: Some(Box::new(Py::Str(descr.ok_or("numpy.dtype without a type code")?))) })
+            let descr = args
+                .first()
+                .map(rec)
+                .transpose()?
+                .and_then(|d| d.as_str().map(str::to_string));
+            Ok(Py::Object {
+                class: "numpy.dtype".into(),
+                state: Some(Box::new(Py::Str(
+                    descr.ok_or("numpy.dtype without a type code")?,
+                ))),
+            })
         }
         "_codecs.encode" => {
             // Python 3 writes a Python 2 byte string as encode(text, 'latin1'): one char per byte.
@@ -215,7 +271,11 @@ fn reduce(name: &str, args: &[Value], depth: usize) -> Result<Py, String> {
             match text {
                 Some(Py::Str(s)) => s
                     .chars()
-                    .map(|c| u8::try_from(c as u32).map_err(|_| "non-latin1 character in an encoded byte string".to_string()))
+                    .map(|c| {
+                        u8::try_from(c as u32).map_err(|_| {
+                            "non-latin1 character in an encoded byte string".to_string()
+                        })
+                    })
                     .collect::<Result<Vec<u8>, _>>()
                     .map(Py::Bytes),
                 _ => Err("_codecs.encode without a string".into()),
@@ -231,14 +291,20 @@ fn reduce(name: &str, args: &[Value], depth: usize) -> Result<Py, String> {
             array_from_parts(dtype, shape, fortran, buf)
         }
         "copy_reg._reconstructor" | "copyreg._reconstructor" => {
-            let class = args.first().and_then(global_name).unwrap_or_else(|| "<unknown class>".into());
+            let class = args
+                .first()
+                .and_then(global_name)
+                .unwrap_or_else(|| "<unknown class>".into());
             Ok(Py::Object { class, state: None })
         }
         "collections.OrderedDict" => Ok(Py::Dict(vec![])),
         "__builtin__.set" | "builtins.set" | "__builtin__.frozenset" | "builtins.frozenset" => {
             Ok(Py::List(args.iter().map(rec).collect::<Result<_, _>>()?))
         }
-        other => Ok(Py::Object { class: other.to_string(), state: None }),
+        other => Ok(Py::Object {
+            class: other.to_string(),
+            state: None,
+        }),
     }
 }
 
@@ -248,15 +314,28 @@ fn build(target: &Value, state: &Value, depth: usize) -> Result<Py, String> {
     let s = convert(state, depth + 1)?;
     match t {
         Py::Object { class, .. } if class == "numpy.ndarray" => ndarray_from_state(&s),
-        Py::Object { class, state: Some(descr) } if class == "numpy.dtype" => {
+        Py::Object {
+            class,
+            state: Some(descr),
+        } if class == "numpy.dtype" => {
             // State (version, byte order, ...): keep the byte order with the type code.
             let order = match &s {
-                Py::List(items) => items.get(1).and_then(|o| o.as_str()).unwrap_or("|").to_string(),
+                Py::List(items) => items
+                    .get(1)
+                    .and_then(|o| o.as_str())
+                    .unwrap_or("|")
+                    .to_string(),
                 _ => "|".into(),
             };
-            Ok(Py::Object { class, state: Some(Box::new(Py::List(vec![*descr, Py::Str(order)]))) })
+            Ok(Py::Object {
+                class,
+                state: Some(Box::new(Py::List(vec![*descr, Py::Str(order)]))),
+            })
         }
-        Py::Object { class, .. } => Ok(Py::Object { class, state: Some(Box::new(s)) }),
+        Py::Object { class, .. } => Ok(Py::Object {
+            class,
+            state: Some(Box::new(s)),
+        }),
         Py::Dict(mut d) => {
             if let Py::Dict(more) = s {
                 d.extend(more);
@@ -271,7 +350,12 @@ fn ndarray_from_state(s: &Py) -> Result<Py, String> {
     // (version, shape, dtype, is_fortran, raw data)
     let items = match s {
         Py::List(items) if items.len() == 5 => items,
-        _ => return Err(format!("numpy array state is a {}, expected a 5-tuple", s.kind())),
+        _ => {
+            return Err(format!(
+                "numpy array state is a {}, expected a 5-tuple",
+                s.kind()
+            ));
+        }
     };
     let fortran = matches!(items[3], Py::Bool(true) | Py::Int(1));
     array_from_parts(&items[2], &items[1], fortran, &items[4])
@@ -289,8 +373,14 @@ fn array_from_parts(dtype: &Py, shape: &Py, fortran: bool, raw: &Py) -> Result<P
         other => return Err(format!("array shape is a {}", other.kind())),
     };
     let (code, order) = match dtype {
-        Py::Object { class, state: Some(st) } if class == "numpy.dtype" => match st.as_ref() {
-            Py::List(v) => (v[0].as_str().unwrap_or("").to_string(), v.get(1).and_then(|o| o.as_str()).unwrap_or("|").to_string()),
+        Py::Object {
+            class,
+            state: Some(st),
+        } if class == "numpy.dtype" => match st.as_ref() {
+            Py::List(v) => (
+                v[0].as_str().unwrap_or("").to_string(),
+                v.get(1).and_then(|o| o.as_str()).unwrap_or("|").to_string(),
+            ),
             Py::Str(c) => (c.clone(), "|".to_string()),
             _ => return Err("bad numpy dtype".into()),
         },
@@ -300,7 +390,11 @@ fn array_from_parts(dtype: &Py, shape: &Py, fortran: bool, raw: &Py) -> Result<P
     let bytes: &[u8] = match raw {
         Py::Bytes(b) => b,
         Py::Str(s) => s.as_bytes(),
-        Py::List(_) => return Err(format!("numpy object arrays (dtype {code}) are not supported")),
+        Py::List(_) => {
+            return Err(format!(
+                "numpy object arrays (dtype {code}) are not supported"
+            ));
+        }
         other => return Err(format!("array data is a {}", other.kind())),
     };
     let code = code.trim_start_matches(['<', '>', '|', '=']).to_string();
@@ -314,7 +408,11 @@ fn array_from_parts(dtype: &Py, shape: &Py, fortran: bool, raw: &Py) -> Result<P
         other => return Err(format!("unsupported numpy dtype '{other}'")),
     };
     if bytes.len() != n * width {
-        return Err(format!("array of shape {shape:?} and dtype {code} needs {} bytes, found {}", n * width, bytes.len()));
+        return Err(format!(
+            "array of shape {shape:?} and dtype {code} needs {} bytes, found {}",
+            n * width,
+            bytes.len()
+        ));
     }
     let mut data = Vec::with_capacity(n);
     for c in bytes.chunks_exact(width) {
@@ -349,7 +447,13 @@ fn half_to_f64(h: u16) -> f64 {
     let m = (h & 0x3ff) as f64;
     match e {
         0 => s * m * 2f64.powi(-24),
-        31 => if m == 0.0 { s * f64::INFINITY } else { f64::NAN },
+        31 => {
+            if m == 0.0 {
+                s * f64::INFINITY
+            } else {
+                f64::NAN
+            }
+        }
         _ => s * (1.0 + m / 1024.0) * 2f64.powi(e - 15),
     }
 }
@@ -380,7 +484,14 @@ pub fn dense_matrix(v: &Py) -> Result<NdArray, String> {
     match v {
         Py::Array(a) if a.shape.len() == 2 => Ok(a.clone()),
         Py::Array(a) => Err(format!("expected a 2-D array, found shape {:?}", a.shape)),
-        Py::Object { class, state: Some(st) } if class.contains("csc_matrix") || class.contains("csr_matrix") || class.contains("csc_array") || class.contains("csr_array") => {
+        Py::Object {
+            class,
+            state: Some(st),
+        } if class.contains("csc_matrix")
+            || class.contains("csr_matrix")
+            || class.contains("csc_array")
+            || class.contains("csr_array") =>
+        {
             let get = |k: &str| -> Result<&NdArray, String> {
                 match st.get(k) {
                     Some(Py::Array(a)) => Ok(a),
@@ -397,9 +508,15 @@ pub fn dense_matrix(v: &Py) -> Result<NdArray, String> {
             };
             let (data, indices, indptr) = (get("data")?, get("indices")?, get("indptr")?);
             let csc = class.contains("csc");
-            let (outer, inner) = if csc { (shape.1, shape.0) } else { (shape.0, shape.1) };
+            let (outer, inner) = if csc {
+                (shape.1, shape.0)
+            } else {
+                (shape.0, shape.1)
+            };
             if indptr.data.len() != outer + 1 || indices.data.len() != data.data.len() {
-                return Err(format!("sparse matrix index arrays are inconsistent with shape {shape:?}"));
+                return Err(format!(
+                    "sparse matrix index arrays are inconsistent with shape {shape:?}"
+                ));
             }
             let mut dense = vec![0.0; shape.0 * shape.1];
             for o in 0..outer {
@@ -416,7 +533,10 @@ pub fn dense_matrix(v: &Py) -> Result<NdArray, String> {
                     dense[r * shape.1 + c] += data.data[k];
                 }
             }
-            Ok(NdArray { shape: vec![shape.0, shape.1], data: dense })
+            Ok(NdArray {
+                shape: vec![shape.0, shape.1],
+                data: dense,
+            })
         }
         other => Err(format!("expected a matrix, found a {}", other.kind())),
     }
@@ -426,17 +546,25 @@ pub fn dense_matrix(v: &Py) -> Result<NdArray, String> {
 pub fn array(v: &Py) -> Result<NdArray, String> {
     match v {
         Py::Array(a) => Ok(a.clone()),
-        Py::Object { class, state } if class.starts_with("chumpy") => match state.as_deref().and_then(|s| s.get("x")) {
-            Some(Py::Array(a)) => Ok(a.clone()),
-            _ => Err(format!(
-                "is a chumpy object ({class}) without a plain array inside; convert the file once with \
+        Py::Object { class, state } if class.starts_with("chumpy") => {
+            match state.as_deref().and_then(|s| s.get("x")) {
+                Some(Py::Array(a)) => Ok(a.clone()),
+                _ => Err(format!(
+                    "is a chumpy object ({class}) without a plain array inside; convert the file once with \
                  chumpy installed: python -c \"import pickle, numpy as np; d = pickle.load(open('MANO_RIGHT.pkl', 'rb'), \
                  encoding='latin1'); np.savez('MANO_RIGHT.npz', **{{k: np.array(v.todense() if hasattr(v, 'todense') else v) \
                  for k, v in d.items() if not isinstance(v, str)}})\" and pass the .npz"
-            )),
-        },
-        Py::Int(i) => Ok(NdArray { shape: vec![], data: vec![*i as f64] }),
-        Py::Float(f) => Ok(NdArray { shape: vec![], data: vec![*f] }),
+                )),
+            }
+        }
+        Py::Int(i) => Ok(NdArray {
+            shape: vec![],
+            data: vec![*i as f64],
+        }),
+        Py::Float(f) => Ok(NdArray {
+            shape: vec![],
+            data: vec![*f],
+        }),
         other => Err(format!("is a {}, expected an array", other.kind())),
     }
 }

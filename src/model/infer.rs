@@ -38,13 +38,25 @@ pub struct Request<'a> {
 
 impl<'a> Request<'a> {
     /// A request with DDIM-50, one sample, seed 0 and the model's guidance scale.
-    pub fn new(model: &SightModel, image: &'a image::RgbImage, wrist: Option<(f64, f64)>, task: &'a str) -> Request<'a> {
+    pub fn new(
+        model: &SightModel,
+        image: &'a image::RgbImage,
+        wrist: Option<(f64, f64)>,
+        task: &'a str,
+    ) -> Request<'a> {
         Request {
             image,
             wrist,
             task,
             samples: 1,
-            settings: SampleSettings { kind: SamplerKind::Ddim { steps: 50, eta: 0.0 }, seed: 0, target: GuidanceTarget::PosteriorMean },
+            settings: SampleSettings {
+                kind: SamplerKind::Ddim {
+                    steps: 50,
+                    eta: 0.0,
+                },
+                seed: 0,
+                target: GuidanceTarget::PosteriorMean,
+            },
             cfg_scale: model.cfg.cfg_scale,
             two_hands: false,
             articulated: None,
@@ -61,7 +73,9 @@ impl SightModel {
         match self.cfg.tasks.get(task) {
             Some(t) => t.articulated,
             None => {
-                tracing::warn!("task '{task}' was not in the training data; assuming a rigid object");
+                tracing::warn!(
+                    "task '{task}' was not in the training data; assuming a rigid object"
+                );
                 false
             }
         }
@@ -69,8 +83,15 @@ impl SightModel {
 
     /// Samples K motions for a request; `on_step(i, total)` reports progress. Returns motions in
     /// the normalised wrist frame (origin at the right wrist's first-frame position).
-    pub fn generate(&self, req: &Request, guidance: Option<&dyn Guidance>, on_step: &mut dyn FnMut(usize, usize)) -> Result<Vec<Motion>> {
-        Ok(self.generate_batch(std::slice::from_ref(req), &[guidance], on_step)?.remove(0))
+    pub fn generate(
+        &self,
+        req: &Request,
+        guidance: Option<&dyn Guidance>,
+        on_step: &mut dyn FnMut(usize, usize),
+    ) -> Result<Vec<Motion>> {
+        Ok(self
+            .generate_batch(std::slice::from_ref(req), &[guidance], on_step)?
+            .remove(0))
     }
 
     /// Samples several requests in one batch: every denoising step is one forward pass over all
@@ -78,17 +99,33 @@ impl SightModel {
     /// request alone would leave them waiting. The requests must share sampler, seed and guidance
     /// scale (the first request's are used; the noise of the batch is drawn from its seed, so a
     /// request's samples differ from those it gets alone). `guidance[i]` steers request i.
-    pub fn generate_batch(&self, reqs: &[Request], guidance: &[Option<&dyn Guidance>], on_step: &mut dyn FnMut(usize, usize)) -> Result<Vec<Vec<Motion>>> {
-        let Some(first) = reqs.first() else { return Ok(Vec::new()) };
+    pub fn generate_batch(
+        &self,
+        reqs: &[Request],
+        guidance: &[Option<&dyn Guidance>],
+        on_step: &mut dyn FnMut(usize, usize),
+    ) -> Result<Vec<Vec<Motion>>> {
+        let Some(first) = reqs.first() else {
+            return Ok(Vec::new());
+        };
         if guidance.len() != reqs.len() {
-            return Err(anyhow!("{} guidance hooks for {} requests", guidance.len(), reqs.len()));
+            return Err(anyhow!(
+                "{} guidance hooks for {} requests",
+                guidance.len(),
+                reqs.len()
+            ));
         }
         for r in reqs {
             if r.task.trim().is_empty() {
                 return Err(anyhow!("the task text is empty"));
             }
-            if r.settings.kind != first.settings.kind || r.settings.target != first.settings.target || (r.cfg_scale - first.cfg_scale).abs() > 1e-12 {
-                return Err(anyhow!("requests batched together must share sampler and guidance scale"));
+            if r.settings.kind != first.settings.kind
+                || r.settings.target != first.settings.target
+                || (r.cfg_scale - first.cfg_scale).abs() > 1e-12
+            {
+                return Err(anyhow!(
+                    "requests batched together must share sampler and guidance scale"
+                ));
             }
         }
         let ks: Vec<usize> = reqs.iter().map(|r| r.samples.max(1)).collect();
@@ -97,15 +134,26 @@ impl SightModel {
         let mut texts: Vec<&str> = Vec::with_capacity(k);
         let (mut keep_text, mut keep_image) = (Vec::with_capacity(k), Vec::with_capacity(k));
         for (r, &n) in reqs.iter().zip(&ks) {
-            let (u, v) = r.wrist.unwrap_or_else(|| crate::vision::image_centre(r.image));
+            let (u, v) = r
+                .wrist
+                .unwrap_or_else(|| crate::vision::image_centre(r.image));
             let c = crop(r.image, u, v, &self.cfg.crop).map_err(|e| anyhow!("crop: {e}"))?;
-            crops.push(crate::vision::to_tensor(&c, &self.device)?.unsqueeze(0)?.repeat((n, 1, 1, 1))?);
+            crops.push(
+                crate::vision::to_tensor(&c, &self.device)?
+                    .unsqueeze(0)?
+                    .repeat((n, 1, 1, 1))?,
+            );
             texts.extend(std::iter::repeat_n(r.task, n));
             keep_text.extend(std::iter::repeat_n(if r.drop_text { 0f32 } else { 1.0 }, n));
-            keep_image.extend(std::iter::repeat_n(if r.drop_image { 0f32 } else { 1.0 }, n));
+            keep_image.extend(std::iter::repeat_n(
+                if r.drop_image { 0f32 } else { 1.0 },
+                n,
+            ));
         }
         let mut cond = self.conditions(&texts, &Tensor::cat(&crops, 0)?)?;
-        cond.text_mask = cond.text_mask.broadcast_mul(&Tensor::from_vec(keep_text, (k, 1), &self.device)?)?;
+        cond.text_mask =
+            cond.text_mask
+                .broadcast_mul(&Tensor::from_vec(keep_text, (k, 1), &self.device)?)?;
         cond.image_mask = (cond.image_mask * Tensor::from_vec(keep_image, k, &self.device)?)?;
         let guided = uses_cfg_pair(first.cfg_scale);
         // Conditional and unconditional halves share one batched forward pass per step.
@@ -115,7 +163,11 @@ impl SightModel {
                 text_mask: Tensor::cat(&[&cond.text_mask, &cond.text_mask.zeros_like()?], 0)?,
                 image: Tensor::cat(&[&cond.image, &cond.image], 0)?,
                 image_mask: Tensor::cat(&[&cond.image_mask, &cond.image_mask.zeros_like()?], 0)?,
-                retrieved: cond.retrieved.as_ref().map(|r| Tensor::cat(&[r, r], 0)).transpose()?,
+                retrieved: cond
+                    .retrieved
+                    .as_ref()
+                    .map(|r| Tensor::cat(&[r, r], 0))
+                    .transpose()?,
             };
             self.denoiser.encode_conditions(&both)?
         } else {
@@ -127,7 +179,11 @@ impl SightModel {
         let scale = first.cfg_scale;
         let mut model = |x: &Tensor, t: usize| -> candle_core::Result<Tensor> {
             let tt = Tensor::full(t as f32, rows, x.device())?;
-            let xin = if guided { Tensor::cat(&[x, x], 0)? } else { x.clone() };
+            let xin = if guided {
+                Tensor::cat(&[x, x], 0)?
+            } else {
+                x.clone()
+            };
             let out = self.predict_x0(&xin, t, &tt, &enc, &frame_mask)?;
             if guided {
                 let (c, u) = (out.narrow(0, 0, k)?, out.narrow(0, k, k)?);
@@ -142,11 +198,26 @@ impl SightModel {
             _ if guidance.iter().all(Option::is_none) => None,
             _ => Some(&rows_of),
         };
-        let x = sample(&self.schedule, &[k, f, feats], &self.device, &first.settings, &mut model, hook, on_step)?;
+        let x = sample(
+            &self.schedule,
+            &[k, f, feats],
+            &self.device,
+            &first.settings,
+            &mut model,
+            hook,
+            on_step,
+        )?;
         let mut out = Vec::with_capacity(reqs.len());
         let mut at = 0;
         for (r, &n) in reqs.iter().zip(&ks) {
-            out.push(self.decode(&x.narrow(0, at, n)?, r.two_hands, r.articulated.unwrap_or_else(|| self.task_articulated(r.task)))?);
+            out.push(
+                self.decode(
+                    &x.narrow(0, at, n)?,
+                    r.two_hands,
+                    r.articulated
+                        .unwrap_or_else(|| self.task_articulated(r.task)),
+                )?,
+            );
             at += n;
         }
         Ok(out)
@@ -154,7 +225,14 @@ impl SightModel {
 
     /// The denoiser's x0 prediction for `x` at step `t` (`tt` the `(B,)` tensor of it); a
     /// noise-predicting network's output is turned into x0 with the schedule.
-    pub fn predict_x0(&self, x: &Tensor, t: usize, tt: &Tensor, enc: &(Tensor, Tensor, Tensor), frame_mask: &Tensor) -> candle_core::Result<Tensor> {
+    pub fn predict_x0(
+        &self,
+        x: &Tensor,
+        t: usize,
+        tt: &Tensor,
+        enc: &(Tensor, Tensor, Tensor),
+        frame_mask: &Tensor,
+    ) -> candle_core::Result<Tensor> {
         let out = self.denoiser.forward_encoded(x, tt, enc, frame_mask)?;
         if self.cfg.arch.predicts_noise() {
             return self.schedule.x0_from_eps(x, t, &out);
@@ -164,7 +242,12 @@ impl SightModel {
 
     /// x0 from an x0-predicting network's raw output at per-row steps `ts`: the output itself, or
     /// with the skip connection of [`crate::denoiser::DenoiserConfig::skip`].
-    pub fn x0_from_output(&self, x: &Tensor, ts: &[usize], out: Tensor) -> candle_core::Result<Tensor> {
+    pub fn x0_from_output(
+        &self,
+        x: &Tensor,
+        ts: &[usize],
+        out: Tensor,
+    ) -> candle_core::Result<Tensor> {
         if !self.cfg.denoiser.skip {
             return Ok(out);
         }
@@ -172,7 +255,8 @@ impl SightModel {
             crate::denoiser::SkipValues::All => Vec::new(),
             crate::denoiser::SkipValues::Trajectory => self.cfg.layout.trajectory_values(),
         };
-        self.schedule.x0_from_skip(x, ts, &self.stats.spread, &only, &out)
+        self.schedule
+            .x0_from_skip(x, ts, &self.stats.spread, &only, &out)
     }
 
     /// Standardised model output `(K, F, feats)` -> motions (normalised wrist frame).
@@ -185,20 +269,31 @@ impl SightModel {
         let mut present = vec![false; j];
         for (hi, side) in layout.hands.iter().enumerate() {
             if *side == Side::Right || two_hands {
-                present[hi * 16..(hi + 1) * 16].iter_mut().for_each(|p| *p = true);
+                present[hi * 16..(hi + 1) * 16]
+                    .iter_mut()
+                    .for_each(|p| *p = true);
             }
         }
         for p in 0..layout.object_parts.min(if articulated { 2 } else { 1 }) {
             present[layout.part_slot(p).expect("p < parts")] = true;
         }
         let betas = vec![self.cfg.betas; layout.hands.len()];
-        let info = UnpackInfo { present: &present, betas: &betas, fps: self.cfg.fps };
+        let info = UnpackInfo {
+            present: &present,
+            betas: &betas,
+            fps: self.cfg.fps,
+        };
         let n = f * j * SLOT;
         (0..k)
             .map(|i| {
-                let m = unpack(&data[i * n..(i + 1) * n], f, layout, &info).map_err(|e| anyhow!(e))?;
+                let m =
+                    unpack(&data[i * n..(i + 1) * n], f, layout, &info).map_err(|e| anyhow!(e))?;
                 // Decode object poses from wrist-relative back to the wrist frame.
-                Ok(denormalize(&Normalized { motion: m, origin: Vector3::zeros(), reference: Some(Side::Right) }))
+                Ok(denormalize(&Normalized {
+                    motion: m,
+                    origin: Vector3::zeros(),
+                    reference: Some(Side::Right),
+                }))
             })
             .collect()
     }
@@ -231,7 +326,13 @@ impl<'a> RowGuidance<'a> {
 }
 
 impl Guidance for RowGuidance<'_> {
-    fn gradient(&self, x0_hat: &Tensor, step: usize, total: usize, t: usize) -> candle_core::Result<Option<Tensor>> {
+    fn gradient(
+        &self,
+        x0_hat: &Tensor,
+        step: usize,
+        total: usize,
+        t: usize,
+    ) -> candle_core::Result<Option<Tensor>> {
         let mut grads = Vec::with_capacity(self.parts.len());
         let mut any = false;
         for &(at, n, hook) in &self.parts {
@@ -246,6 +347,10 @@ impl Guidance for RowGuidance<'_> {
                 None => rows.zeros_like()?,
             });
         }
-        if any { Ok(Some(Tensor::cat(&grads, 0)?)) } else { Ok(None) }
+        if any {
+            Ok(Some(Tensor::cat(&grads, 0)?))
+        } else {
+            Ok(None)
+        }
     }
 }

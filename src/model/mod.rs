@@ -160,15 +160,30 @@ pub struct SightModel {
 impl SightModel {
     /// Builds a model with freshly initialised parameters. Pretrained encoders are loaded from
     /// `pretrained` when the config asks for them, and must match the recorded fingerprints.
-    pub fn new(cfg: ModelConfig, stats: NormStats, pretrained: &PretrainedPaths) -> Result<SightModel> {
+    pub fn new(
+        cfg: ModelConfig,
+        stats: NormStats,
+        pretrained: &PretrainedPaths,
+    ) -> Result<SightModel> {
         if stats.features() != cfg.features() {
-            return Err(anyhow!("statistics have {} features but the layout has {}", stats.features(), cfg.features()));
+            return Err(anyhow!(
+                "statistics have {} features but the layout has {}",
+                stats.features(),
+                cfg.features()
+            ));
         }
         let device = Device::Cpu;
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
         let (text, text_spec): (Box<dyn TextEncoder>, TextSpec) = match &cfg.encoders.text {
-            TextSpec::Builtin { vocab, dim, max_tokens } => (Box::new(BuiltinText::new(vocab, *dim, *max_tokens, vb.pp("text"))?), cfg.encoders.text.clone()),
+            TextSpec::Builtin {
+                vocab,
+                dim,
+                max_tokens,
+            } => (
+                Box::new(BuiltinText::new(vocab, *dim, *max_tokens, vb.pp("text"))?),
+                cfg.encoders.text.clone(),
+            ),
             TextSpec::Clip { name, .. } => {
                 let src = pretrained.clip.clone().unwrap_or_else(|| name.clone());
                 let (m, spec) = ClipText::load(&src, &device)?;
@@ -176,17 +191,42 @@ impl SightModel {
             }
         };
         let (image, image_spec): (Box<dyn ImageEncoder>, ImageSpec) = match &cfg.encoders.image {
-            ImageSpec::Builtin { size, dim } => (Box::new(BuiltinImage::new(*size, *dim, vb.pp("image"))?), cfg.encoders.image.clone()),
+            ImageSpec::Builtin { size, dim } => (
+                Box::new(BuiltinImage::new(*size, *dim, vb.pp("image"))?),
+                cfg.encoders.image.clone(),
+            ),
             ImageSpec::Siglip { name, .. } => {
                 let src = pretrained.siglip.clone().unwrap_or_else(|| name.clone());
                 let (m, spec) = SiglipImage::load(&src, &device)?;
                 (Box::new(m), spec)
             }
         };
-        cfg.encoders.require_same(&EncoderSpec { text: text_spec, image: image_spec }).map_err(|e| anyhow!(e))?;
-        let denoiser = Denoiser::new(&cfg.denoiser, cfg.arch, cfg.features(), text.dim(), image.dim(), vb.pp("denoiser"))?;
+        cfg.encoders
+            .require_same(&EncoderSpec {
+                text: text_spec,
+                image: image_spec,
+            })
+            .map_err(|e| anyhow!(e))?;
+        let denoiser = Denoiser::new(
+            &cfg.denoiser,
+            cfg.arch,
+            cfg.features(),
+            text.dim(),
+            image.dim(),
+            vb.pp("denoiser"),
+        )?;
         let schedule = Schedule::new(&cfg.diffusion);
-        Ok(SightModel { cfg, varmap, denoiser, text, image, stats, schedule, device, bank: Vec::new() })
+        Ok(SightModel {
+            cfg,
+            varmap,
+            denoiser,
+            text,
+            image,
+            stats,
+            schedule,
+            device,
+            bank: Vec::new(),
+        })
     }
 
     /// Encodes task texts and crops `(B, 3, S, S)` into denoiser conditions (the image only if the
@@ -195,24 +235,41 @@ impl SightModel {
         let t = self.text.encode(texts)?;
         let image = self.image.encode(crops)?;
         let retrieved = self.retrieve(texts, &[], None)?;
-        Ok(Conditions { text: t.tokens, text_mask: t.mask, image, image_mask: self.image_mask(texts.len())?, retrieved })
+        Ok(Conditions {
+            text: t.tokens,
+            text_mask: t.mask,
+            image,
+            image_mask: self.image_mask(texts.len())?,
+            retrieved,
+        })
     }
 
     /// The image mask of a batch of `b`: ones, or zeros for a text-only model.
     pub fn image_mask(&self, b: usize) -> Result<Tensor> {
-        Ok(Tensor::full(if self.cfg.image_cond { 1f32 } else { 0f32 }, b, &self.device)?)
+        Ok(Tensor::full(
+            if self.cfg.image_cond { 1f32 } else { 0f32 },
+            b,
+            &self.device,
+        )?)
     }
 
     /// ReMoDiffuse's retrieved motions `(B, 2, F, feats)` for tasks (None for other families).
     /// The bank entry is the task's own, else the one whose text feature is closest in cosine.
     /// Training passes each example's id in `exclude` (its own motion is not retrieved) and an
     /// `rng` to draw two of the entry's motions; inference takes the first two.
-    pub fn retrieve(&self, texts: &[&str], exclude: &[&str], mut rng: Option<&mut dyn rand::RngCore>) -> Result<Option<Tensor>> {
+    pub fn retrieve(
+        &self,
+        texts: &[&str],
+        exclude: &[&str],
+        mut rng: Option<&mut dyn rand::RngCore>,
+    ) -> Result<Option<Tensor>> {
         if self.cfg.arch != Arch::ReMoDiffuse {
             return Ok(None);
         }
         if self.bank.is_empty() {
-            return Err(anyhow!("this ReMoDiffuse model has an empty retrieval bank"));
+            return Err(anyhow!(
+                "this ReMoDiffuse model has an empty retrieval bank"
+            ));
         }
         let mut rows = Vec::with_capacity(texts.len());
         for (i, task) in texts.iter().enumerate() {
@@ -221,10 +278,18 @@ impl SightModel {
                 None => self.nearest_bank_task(task)?,
             };
             let ids = &self.cfg.bank[e].ids;
-            let pool: Vec<usize> = (0..ids.len()).filter(|&k| exclude.get(i).is_none_or(|x| ids[k] != *x)).collect();
-            let pool = if pool.is_empty() { (0..ids.len()).collect() } else { pool };
+            let pool: Vec<usize> = (0..ids.len())
+                .filter(|&k| exclude.get(i).is_none_or(|x| ids[k] != *x))
+                .collect();
+            let pool = if pool.is_empty() {
+                (0..ids.len()).collect()
+            } else {
+                pool
+            };
             let pick: Vec<u32> = match rng.as_deref_mut() {
-                Some(r) => (0..2).map(|_| pool[rand::Rng::random_range(r, 0..pool.len())] as u32).collect(),
+                Some(r) => (0..2)
+                    .map(|_| pool[rand::Rng::random_range(r, 0..pool.len())] as u32)
+                    .collect(),
                 None => (0..2).map(|k| pool[k % pool.len()] as u32).collect(),
             };
             rows.push(self.bank[e].index_select(&Tensor::new(pick.as_slice(), &self.device)?, 0)?);
@@ -236,12 +301,18 @@ impl SightModel {
         let pooled = |t: &[&str]| -> Result<Tensor> {
             let f = self.text.encode(t)?;
             let m = f.mask.unsqueeze(2)?;
-            Ok(f.tokens.broadcast_mul(&m)?.sum(1)?.broadcast_div(&m.sum(1)?.clamp(1.0, f64::MAX)?)?)
+            Ok(f.tokens
+                .broadcast_mul(&m)?
+                .sum(1)?
+                .broadcast_div(&m.sum(1)?.clamp(1.0, f64::MAX)?)?)
         };
         let names: Vec<&str> = self.cfg.bank.iter().map(|b| b.task.as_str()).collect();
         let q = pooled(&[task])?;
         let k = pooled(&names)?;
-        let cos = k.matmul(&q.t()?)?.squeeze(1)?.broadcast_div(&(k.sqr()?.sum(1)?.sqrt()? * q.sqr()?.sum_all()?.sqrt()?.to_scalar::<f32>()? as f64)?.clamp(1e-12, f64::MAX)?)?;
+        let cos = k.matmul(&q.t()?)?.squeeze(1)?.broadcast_div(
+            &(k.sqr()?.sum(1)?.sqrt()? * q.sqr()?.sum_all()?.sqrt()?.to_scalar::<f32>()? as f64)?
+                .clamp(1e-12, f64::MAX)?,
+        )?;
         Ok(cos.argmax(0)?.to_scalar::<u32>()? as usize)
     }
 
@@ -253,5 +324,8 @@ impl SightModel {
 
 /// FNV-1a of bytes, as hex.
 pub fn fnv_hex(bytes: &[u8]) -> String {
-    format!("{:016x}", crate::util::fnv1a(crate::util::FNV_OFFSET, bytes))
+    format!(
+        "{:016x}",
+        crate::util::fnv1a(crate::util::FNV_OFFSET, bytes)
+    )
 }

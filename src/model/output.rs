@@ -29,7 +29,10 @@ pub struct PoseJson {
 
 impl From<&Isometry3<f64>> for PoseJson {
     fn from(p: &Isometry3<f64>) -> Self {
-        PoseJson { position: p.translation.vector.into(), orientation: quat_xyzw(&p.rotation) }
+        PoseJson {
+            position: p.translation.vector.into(),
+            orientation: quat_xyzw(&p.rotation),
+        }
     }
 }
 
@@ -95,18 +98,37 @@ pub struct TrajectoriesJson {
 }
 
 /// Posed 21 joints of every hand of `m`, per frame: `[hand][frame][joint]`.
-pub fn hand_joints(m: &Motion, right: &HandModel, left: &HandModel) -> Result<Vec<Vec<Vec<[f64; 3]>>>> {
+pub fn hand_joints(
+    m: &Motion,
+    right: &HandModel,
+    left: &HandModel,
+) -> Result<Vec<Vec<Vec<[f64; 3]>>>> {
     let mut out = Vec::new();
     for h in &m.hands {
         let model = if h.side == Side::Right { right } else { left };
-        let v: Vec<f64> = model.forward_track(h, None)?.joints.flatten_all()?.to_vec1()?;
-        out.push(v.chunks_exact(21 * 3).map(|fr| fr.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect()).collect());
+        let v: Vec<f64> = model
+            .forward_track(h, None)?
+            .joints
+            .flatten_all()?
+            .to_vec1()?;
+        out.push(
+            v.chunks_exact(21 * 3)
+                .map(|fr| fr.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
+                .collect(),
+        );
     }
     Ok(out)
 }
 
 /// Converts motions into the JSON structure.
-pub fn to_json(motions: &[Motion], task: &str, frame: &str, sampler: serde_json::Value, right: &HandModel, left: &HandModel) -> Result<TrajectoriesJson> {
+pub fn to_json(
+    motions: &[Motion],
+    task: &str,
+    frame: &str,
+    sampler: serde_json::Value,
+    right: &HandModel,
+    left: &HandModel,
+) -> Result<TrajectoriesJson> {
     let mut samples = Vec::new();
     for m in motions {
         let joints = hand_joints(m, right, left)?;
@@ -120,13 +142,22 @@ pub fn to_json(motions: &[Motion], task: &str, frame: &str, sampler: serde_json:
                 frames: (0..h.wrist.len())
                     .map(|f| HandFrameJson {
                         wrist: PoseJson::from(&h.wrist_pose(f)),
-                        joint_rotations: h.rotations[f][1..].iter().map(|r| quat_xyzw(&UnitQuaternion::from_rotation_matrix(r))).collect(),
+                        joint_rotations: h.rotations[f][1..]
+                            .iter()
+                            .map(|r| quat_xyzw(&UnitQuaternion::from_rotation_matrix(r)))
+                            .collect(),
                         joints: js[f].clone(),
                     })
                     .collect(),
             })
             .collect();
-        let object = m.object.as_ref().map(|o| ObjectJson { parts: o.parts.iter().map(|p| p.iter().map(PoseJson::from).collect()).collect() });
+        let object = m.object.as_ref().map(|o| ObjectJson {
+            parts: o
+                .parts
+                .iter()
+                .map(|p| p.iter().map(PoseJson::from).collect())
+                .collect(),
+        });
         samples.push(SampleJson { hands, object });
     }
     Ok(TrajectoriesJson {

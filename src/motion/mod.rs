@@ -72,7 +72,10 @@ pub struct HandTrack {
 impl HandTrack {
     /// The wrist's pose (global rotation and joint position) in frame `f`.
     pub fn wrist_pose(&self, f: usize) -> Isometry3<f64> {
-        Isometry3::from_parts(self.wrist[f].into(), nalgebra::UnitQuaternion::from_rotation_matrix(&self.rotations[f][0]))
+        Isometry3::from_parts(
+            self.wrist[f].into(),
+            nalgebra::UnitQuaternion::from_rotation_matrix(&self.rotations[f][0]),
+        )
     }
 }
 
@@ -103,7 +106,9 @@ impl Motion {
         }
         let shift = Isometry3::translation(t.x, t.y, t.z);
         if let Some(o) = &mut self.object {
-            o.parts.iter_mut().for_each(|p| p.iter_mut().for_each(|q| *q = shift * *q));
+            o.parts
+                .iter_mut()
+                .for_each(|p| p.iter_mut().for_each(|q| *q = shift * *q));
         }
     }
 
@@ -112,7 +117,11 @@ impl Motion {
         self.hands
             .first()
             .map(|h| h.wrist.len())
-            .or_else(|| self.object.as_ref().and_then(|o| o.parts.first().map(|p| p.len())))
+            .or_else(|| {
+                self.object
+                    .as_ref()
+                    .and_then(|o| o.parts.first().map(|p| p.len()))
+            })
             .unwrap_or(0)
     }
 
@@ -138,15 +147,24 @@ impl Motion {
             return Err("two hands of the same side".into());
         }
         if self.hands.len() > 2 {
-            return Err(format!("{} hands, at most 2 are supported", self.hands.len()));
+            return Err(format!(
+                "{} hands, at most 2 are supported",
+                self.hands.len()
+            ));
         }
         if let Some(o) = &self.object {
             if o.parts.is_empty() || o.parts.len() > 2 {
-                return Err(format!("object has {} parts, expected 1 or 2", o.parts.len()));
+                return Err(format!(
+                    "object has {} parts, expected 1 or 2",
+                    o.parts.len()
+                ));
             }
             for (i, p) in o.parts.iter().enumerate() {
                 if p.len() != f {
-                    return Err(format!("object part {i} has {} frames, expected {f}", p.len()));
+                    return Err(format!(
+                        "object part {i} has {} frames, expected {f}",
+                        p.len()
+                    ));
                 }
             }
         }

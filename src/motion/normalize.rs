@@ -32,7 +32,12 @@ pub fn normalize(m: &Motion) -> Normalized {
     let reference = reference_side(m);
     let origin = match reference.and_then(|s| m.hand(s)) {
         Some(h) if !h.wrist.is_empty() => h.wrist[0],
-        _ => m.object.as_ref().and_then(|o| o.parts.first()).and_then(|p| p.first()).map_or(Vector3::zeros(), |p| p.translation.vector),
+        _ => m
+            .object
+            .as_ref()
+            .and_then(|o| o.parts.first())
+            .and_then(|p| p.first())
+            .map_or(Vector3::zeros(), |p| p.translation.vector),
     };
     let shift = Translation3::from(-origin);
     let mut out = m.clone();
@@ -51,7 +56,11 @@ pub fn normalize(m: &Motion) -> Normalized {
             }
         }
     }
-    Normalized { motion: out, origin, reference }
+    Normalized {
+        motion: out,
+        origin,
+        reference,
+    }
 }
 
 /// Maps a normalised motion back to the frame it came from (or, for a generated one, to the frame
@@ -113,7 +122,9 @@ impl NormStats {
                     sq = vec![0.0; n];
                     count = vec![0.0; n];
                 }
-                Some(l) if *l != p.layout => return Err(format!("mixed layouts {l:?} and {:?}", p.layout)),
+                Some(l) if *l != p.layout => {
+                    return Err(format!("mixed layouts {l:?} and {:?}", p.layout));
+                }
                 _ => {}
             }
             for f in 0..p.frames {
@@ -148,9 +159,33 @@ impl NormStats {
                 weight[g] += count[i];
             }
         }
-        let scale: Vec<f32> = (0..2).map(|g| if weight[g] > 0.0 { (pooled[g] / weight[g]).sqrt().max(MIN_STD) as f32 } else { 1.0 }).collect();
-        let std: Vec<f32> = (0..sum.len()).map(|i| if count[i] == 0.0 || var[i].sqrt() < MIN_STD { 1.0 } else { scale[usize::from(i % SLOT >= 6)] }).collect();
-        let spread = (0..sum.len()).map(|i| if count[i] == 0.0 { 1.0 } else { (var[i].sqrt() / std[i] as f64).max(MIN_SPREAD) as f32 }).collect();
+        let scale: Vec<f32> = (0..2)
+            .map(|g| {
+                if weight[g] > 0.0 {
+                    (pooled[g] / weight[g]).sqrt().max(MIN_STD) as f32
+                } else {
+                    1.0
+                }
+            })
+            .collect();
+        let std: Vec<f32> = (0..sum.len())
+            .map(|i| {
+                if count[i] == 0.0 || var[i].sqrt() < MIN_STD {
+                    1.0
+                } else {
+                    scale[usize::from(i % SLOT >= 6)]
+                }
+            })
+            .collect();
+        let spread = (0..sum.len())
+            .map(|i| {
+                if count[i] == 0.0 {
+                    1.0
+                } else {
+                    (var[i].sqrt() / std[i] as f64).max(MIN_SPREAD) as f32
+                }
+            })
+            .collect();
         Ok(NormStats { mean, std, spread })
     }
 
@@ -187,8 +222,15 @@ impl NormStats {
         x.broadcast_mul(&s)?.broadcast_add(&m)
     }
 
-    fn tensors(&self, dev: &Device, dtype: candle_core::DType) -> candle_core::Result<(Tensor, Tensor)> {
-        Ok((Tensor::new(self.mean.as_slice(), dev)?.to_dtype(dtype)?, Tensor::new(self.std.as_slice(), dev)?.to_dtype(dtype)?))
+    fn tensors(
+        &self,
+        dev: &Device,
+        dtype: candle_core::DType,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        Ok((
+            Tensor::new(self.mean.as_slice(), dev)?.to_dtype(dtype)?,
+            Tensor::new(self.std.as_slice(), dev)?.to_dtype(dtype)?,
+        ))
     }
 
     /// The statistics as named tensors (`norm.mean`, `norm.std`) for a safetensors checkpoint.
@@ -196,7 +238,10 @@ impl NormStats {
         let (m, s) = self.tensors(&Device::Cpu, candle_core::DType::F32)?;
         let mut t = HashMap::from([("norm.mean".to_string(), m), ("norm.std".to_string(), s)]);
         if !self.spread.is_empty() {
-            t.insert("norm.spread".to_string(), Tensor::new(self.spread.as_slice(), &Device::Cpu)?);
+            t.insert(
+                "norm.spread".to_string(),
+                Tensor::new(self.spread.as_slice(), &Device::Cpu)?,
+            );
         }
         Ok(t)
     }
@@ -205,25 +250,45 @@ impl NormStats {
     pub fn from_named_tensors(t: &HashMap<String, Tensor>) -> Result<NormStats, String> {
         let get = |k: &str| -> Result<Vec<f32>, String> {
             let v = t.get(k).ok_or_else(|| format!("missing tensor '{k}'"))?;
-            v.to_dtype(candle_core::DType::F32).and_then(|v| v.flatten_all()?.to_vec1()).map_err(|e| format!("tensor '{k}': {e}"))
+            v.to_dtype(candle_core::DType::F32)
+                .and_then(|v| v.flatten_all()?.to_vec1())
+                .map_err(|e| format!("tensor '{k}': {e}"))
         };
         let mean = get("norm.mean")?;
         let std = get("norm.std")?;
         if mean.len() != std.len() {
-            return Err(format!("norm.mean has {} values but norm.std {}", mean.len(), std.len()));
+            return Err(format!(
+                "norm.mean has {} values but norm.std {}",
+                mean.len(),
+                std.len()
+            ));
         }
         if let Some(i) = std.iter().position(|s| !(s.is_finite() && *s > 0.0)) {
-            return Err(format!("norm.std[{i}] = {} is not a positive number", std[i]));
+            return Err(format!(
+                "norm.std[{i}] = {} is not a positive number",
+                std[i]
+            ));
         }
         if let Some(i) = mean.iter().position(|m| !m.is_finite()) {
             return Err(format!("norm.mean[{i}] is not finite"));
         }
-        let spread = if t.contains_key("norm.spread") { get("norm.spread")? } else { Vec::new() };
+        let spread = if t.contains_key("norm.spread") {
+            get("norm.spread")?
+        } else {
+            Vec::new()
+        };
         if !spread.is_empty() && spread.len() != mean.len() {
-            return Err(format!("norm.spread has {} values but norm.mean {}", spread.len(), mean.len()));
+            return Err(format!(
+                "norm.spread has {} values but norm.mean {}",
+                spread.len(),
+                mean.len()
+            ));
         }
         if let Some(i) = spread.iter().position(|s| !(s.is_finite() && *s > 0.0)) {
-            return Err(format!("norm.spread[{i}] = {} is not a positive number", spread[i]));
+            return Err(format!(
+                "norm.spread[{i}] = {} is not a positive number",
+                spread[i]
+            ));
         }
         Ok(NormStats { mean, std, spread })
     }
@@ -247,7 +312,10 @@ mod tests {
             let m = test_motion(&sides, parts, 9);
             let n = normalize(&m);
             if let Some(s) = n.reference {
-                assert!(n.motion.hand(s).unwrap().wrist[0].norm() < 1e-12, "reference wrist at origin in frame 0");
+                assert!(
+                    n.motion.hand(s).unwrap().wrist[0].norm() < 1e-12,
+                    "reference wrist at origin in frame 0"
+                );
             }
             assert_motion_close(&denormalize(&n), &m, 1e-9);
         }
@@ -281,26 +349,69 @@ mod tests {
         // Each present feature's spread is its own std in standardised units; round trip keeps it.
         assert_eq!(stats.spread.len(), stats.mean.len());
         assert!(stats.spread.iter().all(|s| *s > 0.0));
-        assert_eq!(stats.spread[SLOT + 6], MIN_SPREAD as f32, "a constant feature gets the floor");
-        assert_eq!(NormStats::from_named_tensors(&stats.to_named_tensors().unwrap()).unwrap(), stats);
+        assert_eq!(
+            stats.spread[SLOT + 6],
+            MIN_SPREAD as f32,
+            "a constant feature gets the floor"
+        );
+        assert_eq!(
+            NormStats::from_named_tensors(&stats.to_named_tensors().unwrap()).unwrap(),
+            stats
+        );
         // The varying features of one quantity share one scale.
-        let rot: Vec<f32> = (0..layout.features()).filter(|i| i % SLOT < 6 && stats.std[*i] != 1.0).map(|i| stats.std[i]).collect();
-        assert!(!rot.is_empty() && rot.iter().all(|s| *s == rot[0]), "{rot:?}");
+        let rot: Vec<f32> = (0..layout.features())
+            .filter(|i| i % SLOT < 6 && stats.std[*i] != 1.0)
+            .map(|i| stats.std[i])
+            .collect();
+        assert!(
+            !rot.is_empty() && rot.iter().all(|s| *s == rot[0]),
+            "{rot:?}"
+        );
         let mut d = a.data.clone();
         stats.apply(&mut d);
         stats.invert(&mut d);
         for (x, y) in d.iter().zip(&a.data) {
             assert!((x - y).abs() < 1e-6);
         }
-        let t = a.to_tensor(&Device::Cpu).unwrap().reshape((5, layout.features())).unwrap();
-        let back = stats.invert_tensor(&stats.apply_tensor(&t).unwrap()).unwrap();
-        let diff = (back - t).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let t = a
+            .to_tensor(&Device::Cpu)
+            .unwrap()
+            .reshape((5, layout.features()))
+            .unwrap();
+        let back = stats
+            .invert_tensor(&stats.apply_tensor(&t).unwrap())
+            .unwrap();
+        let diff = (back - t)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         assert!(diff < 1e-6);
         let named = stats.to_named_tensors().unwrap();
         assert_eq!(NormStats::from_named_tensors(&named).unwrap(), stats);
         let mut broken = named.clone();
-        broken.insert("norm.std".into(), Tensor::zeros(stats.features(), candle_core::DType::F32, &Device::Cpu).unwrap());
-        assert!(NormStats::from_named_tensors(&broken).unwrap_err().contains("norm.std[0]"));
-        assert!(NormStats::compute([&a, &pack(&test_motion(&[Side::Right], 1, 5), &Layout::of(&test_motion(&[Side::Right], 1, 5))).unwrap()]).is_err());
+        broken.insert(
+            "norm.std".into(),
+            Tensor::zeros(stats.features(), candle_core::DType::F32, &Device::Cpu).unwrap(),
+        );
+        assert!(
+            NormStats::from_named_tensors(&broken)
+                .unwrap_err()
+                .contains("norm.std[0]")
+        );
+        assert!(
+            NormStats::compute([
+                &a,
+                &pack(
+                    &test_motion(&[Side::Right], 1, 5),
+                    &Layout::of(&test_motion(&[Side::Right], 1, 5))
+                )
+                .unwrap()
+            ])
+            .is_err()
+        );
     }
 }

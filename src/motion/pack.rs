@@ -9,7 +9,7 @@
 //! absent in [`Packed::present`], so losses can mask it.
 
 use super::rotation::{rot6d_from_rotation, rotation_from_rot6d};
-use super::{HAND_JOINTS, HandTrack, Motion, ObjectTrack, Side, BETAS};
+use super::{BETAS, HAND_JOINTS, HandTrack, Motion, ObjectTrack, Side};
 use candle_core::{Device, Tensor};
 use nalgebra::{Isometry3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
@@ -37,7 +37,10 @@ impl Layout {
 
     /// Right hand, left hand, base and moving part: the layout that holds every case.
     pub fn full() -> Layout {
-        Layout { hands: vec![Side::Right, Side::Left], object_parts: 2 }
+        Layout {
+            hands: vec![Side::Right, Side::Left],
+            object_parts: 2,
+        }
     }
 
     /// J, the number of joint slots.
@@ -52,7 +55,10 @@ impl Layout {
 
     /// The first slot of the given hand.
     pub fn hand_slot(&self, side: Side) -> Option<usize> {
-        self.hands.iter().position(|s| *s == side).map(|i| i * HAND_JOINTS)
+        self.hands
+            .iter()
+            .position(|s| *s == side)
+            .map(|i| i * HAND_JOINTS)
     }
 
     /// The slot of object part `p`.
@@ -73,7 +79,10 @@ impl Layout {
 
     /// Per-value weights `(features,)`: `w` for the trajectory values, 1 for the finger joints.
     pub fn trajectory_weights(&self, w: f32) -> Vec<f32> {
-        self.trajectory_values().into_iter().map(|t| if t { w } else { 1.0 }).collect()
+        self.trajectory_values()
+            .into_iter()
+            .map(|t| if t { w } else { 1.0 })
+            .collect()
     }
 }
 
@@ -93,7 +102,11 @@ pub struct Packed {
 impl Packed {
     /// The data as a `(F, J, 9)` f32 tensor.
     pub fn to_tensor(&self, device: &Device) -> candle_core::Result<Tensor> {
-        Tensor::from_slice(&self.data, (self.frames, self.layout.joints(), SLOT), device)
+        Tensor::from_slice(
+            &self.data,
+            (self.frames, self.layout.joints(), SLOT),
+            device,
+        )
     }
 
     fn slot_mut(&mut self, f: usize, j: usize) -> &mut [f32] {
@@ -121,7 +134,10 @@ fn read_slot(src: &[f32]) -> (Rotation3<f64>, Vector3<f64>) {
     for k in 0..6 {
         v[k] = src[k] as f64;
     }
-    (rotation_from_rot6d(&v), Vector3::new(src[6] as f64, src[7] as f64, src[8] as f64))
+    (
+        rotation_from_rot6d(&v),
+        Vector3::new(src[6] as f64, src[7] as f64, src[8] as f64),
+    )
 }
 
 /// Packs `motion` into `layout`. Errors if the motion has a hand or part the layout lacks.
@@ -129,15 +145,24 @@ pub fn pack(motion: &Motion, layout: &Layout) -> Result<Packed, String> {
     motion.validate()?;
     let frames = motion.frames();
     let j = layout.joints();
-    let mut p = Packed { frames, layout: layout.clone(), data: vec![0.0; frames * j * SLOT], present: vec![false; j] };
+    let mut p = Packed {
+        frames,
+        layout: layout.clone(),
+        data: vec![0.0; frames * j * SLOT],
+        present: vec![false; j],
+    };
     for f in 0..frames {
         for s in 0..j {
             write_slot(p.slot_mut(f, s), &Rotation3::identity(), &Vector3::zeros());
         }
     }
     for h in &motion.hands {
-        let base = layout.hand_slot(h.side).ok_or_else(|| format!("layout has no slot for the {} hand", h.side))?;
-        p.present[base..base + HAND_JOINTS].iter_mut().for_each(|x| *x = true);
+        let base = layout
+            .hand_slot(h.side)
+            .ok_or_else(|| format!("layout has no slot for the {} hand", h.side))?;
+        p.present[base..base + HAND_JOINTS]
+            .iter_mut()
+            .for_each(|x| *x = true);
         for f in 0..frames {
             for k in 0..HAND_JOINTS {
                 let t = if k == 0 { h.wrist[f] } else { Vector3::zeros() };
@@ -147,10 +172,16 @@ pub fn pack(motion: &Motion, layout: &Layout) -> Result<Packed, String> {
     }
     if let Some(o) = &motion.object {
         for (pi, part) in o.parts.iter().enumerate() {
-            let s = layout.part_slot(pi).ok_or_else(|| format!("layout has no slot for object part {pi}"))?;
+            let s = layout
+                .part_slot(pi)
+                .ok_or_else(|| format!("layout has no slot for object part {pi}"))?;
             p.present[s] = true;
             for (f, pose) in part.iter().enumerate() {
-                write_slot(p.slot_mut(f, s), &pose.rotation.to_rotation_matrix(), &pose.translation.vector);
+                write_slot(
+                    p.slot_mut(f, s),
+                    &pose.rotation.to_rotation_matrix(),
+                    &pose.translation.vector,
+                );
             }
         }
     }
@@ -169,15 +200,31 @@ pub struct UnpackInfo<'a> {
 }
 
 /// Unpacks `(F, J, 9)` data back into a motion with the hands and parts marked present.
-pub fn unpack(data: &[f32], frames: usize, layout: &Layout, info: &UnpackInfo) -> Result<Motion, String> {
+pub fn unpack(
+    data: &[f32],
+    frames: usize,
+    layout: &Layout,
+    info: &UnpackInfo,
+) -> Result<Motion, String> {
     let j = layout.joints();
     if data.len() != frames * j * SLOT {
-        return Err(format!("packed data has {} values, expected {frames} x {j} x {SLOT}", data.len()));
+        return Err(format!(
+            "packed data has {} values, expected {frames} x {j} x {SLOT}",
+            data.len()
+        ));
     }
     if info.present.len() != j {
-        return Err(format!("presence mask has {} slots, expected {j}", info.present.len()));
+        return Err(format!(
+            "presence mask has {} slots, expected {j}",
+            info.present.len()
+        ));
     }
-    let p = Packed { frames, layout: layout.clone(), data: data.to_vec(), present: info.present.to_vec() };
+    let p = Packed {
+        frames,
+        layout: layout.clone(),
+        data: data.to_vec(),
+        present: info.present.to_vec(),
+    };
     let mut hands = Vec::new();
     for (hi, side) in layout.hands.iter().enumerate() {
         let base = hi * HAND_JOINTS;
@@ -198,7 +245,12 @@ pub fn unpack(data: &[f32], frames: usize, layout: &Layout, info: &UnpackInfo) -
             rotations.push(rs);
         }
         let betas = *info.betas.get(hi).unwrap_or(&[0.0; BETAS]);
-        hands.push(HandTrack { side: *side, rotations, wrist, betas });
+        hands.push(HandTrack {
+            side: *side,
+            rotations,
+            wrist,
+            betas,
+        });
     }
     let mut parts = Vec::new();
     for pi in 0..layout.object_parts {
@@ -210,13 +262,20 @@ pub fn unpack(data: &[f32], frames: usize, layout: &Layout, info: &UnpackInfo) -
             (0..frames)
                 .map(|f| {
                     let (r, t) = read_slot(p.slot(f, s));
-                    Isometry3::from_parts(Translation3::from(t), UnitQuaternion::from_rotation_matrix(&r))
+                    Isometry3::from_parts(
+                        Translation3::from(t),
+                        UnitQuaternion::from_rotation_matrix(&r),
+                    )
                 })
                 .collect(),
         );
     }
     let object = (!parts.is_empty()).then_some(ObjectTrack { parts });
-    Ok(Motion { fps: info.fps, hands, object })
+    Ok(Motion {
+        fps: info.fps,
+        hands,
+        object,
+    })
 }
 
 #[cfg(test)]
@@ -252,14 +311,20 @@ pub(crate) mod tests {
                 for _ in 0..frames {
                     let mut rs = [Rotation3::identity(); HAND_JOINTS];
                     for r in rs.iter_mut() {
-                        *r = Rotation3::from_scaled_axis(Vector3::new(next(), next(), next()) * 2.0);
+                        *r =
+                            Rotation3::from_scaled_axis(Vector3::new(next(), next(), next()) * 2.0);
                     }
                     rotations.push(rs);
                     wrist.push(Vector3::new(next(), next(), next()) * 0.5);
                 }
                 let mut betas = [0.0; BETAS];
                 betas.iter_mut().for_each(|b| *b = next());
-                HandTrack { side, rotations, wrist, betas }
+                HandTrack {
+                    side,
+                    rotations,
+                    wrist,
+                    betas,
+                }
             })
             .collect();
         let object = (parts > 0).then(|| ObjectTrack {
@@ -267,13 +332,20 @@ pub(crate) mod tests {
                 .map(|_| {
                     (0..frames)
                         .map(|_| {
-                            Isometry3::new(Vector3::new(next(), next(), next()), Vector3::new(next(), next(), next()) * 2.0)
+                            Isometry3::new(
+                                Vector3::new(next(), next(), next()),
+                                Vector3::new(next(), next(), next()) * 2.0,
+                            )
                         })
                         .collect()
                 })
                 .collect(),
         });
-        Motion { fps: 30.0, hands, object }
+        Motion {
+            fps: 30.0,
+            hands,
+            object,
+        }
     }
 
     pub fn assert_motion_close(a: &Motion, b: &Motion, tol: f64) {
@@ -281,9 +353,14 @@ pub(crate) mod tests {
         for (ha, hb) in a.hands.iter().zip(&b.hands) {
             assert_eq!(ha.side, hb.side);
             for f in 0..ha.wrist.len() {
-                assert!((ha.wrist[f] - hb.wrist[f]).abs().max() < tol, "wrist frame {f}");
+                assert!(
+                    (ha.wrist[f] - hb.wrist[f]).abs().max() < tol,
+                    "wrist frame {f}"
+                );
                 for k in 0..HAND_JOINTS {
-                    let d = (ha.rotations[f][k].matrix() - hb.rotations[f][k].matrix()).abs().max();
+                    let d = (ha.rotations[f][k].matrix() - hb.rotations[f][k].matrix())
+                        .abs()
+                        .max();
                     assert!(d < tol, "rotation frame {f} joint {k}: {d}");
                 }
             }
@@ -314,9 +391,16 @@ pub(crate) mod tests {
             for layout in [Layout::of(&m), Layout::full()] {
                 let p = pack(&m, &layout).unwrap();
                 assert_eq!(p.data.len(), 7 * layout.joints() * SLOT);
-                let betas: Vec<[f64; BETAS]> =
-                    layout.hands.iter().map(|s| m.hand(*s).map_or([0.0; BETAS], |h| h.betas)).collect();
-                let info = UnpackInfo { present: &p.present, betas: &betas, fps: 30.0 };
+                let betas: Vec<[f64; BETAS]> = layout
+                    .hands
+                    .iter()
+                    .map(|s| m.hand(*s).map_or([0.0; BETAS], |h| h.betas))
+                    .collect();
+                let info = UnpackInfo {
+                    present: &p.present,
+                    betas: &betas,
+                    fps: 30.0,
+                };
                 let back = unpack(&p.data, p.frames, &layout, &info).unwrap();
                 let mut expect = m.clone();
                 for h in &mut expect.hands {
@@ -337,14 +421,24 @@ pub(crate) mod tests {
     #[test]
     fn pack_rejects_missing_slots_and_bad_lengths() {
         let m = test_motion(&[Side::Right, Side::Left], 2, 3);
-        let small = Layout { hands: vec![Side::Right], object_parts: 2 };
+        let small = Layout {
+            hands: vec![Side::Right],
+            object_parts: 2,
+        };
         assert!(pack(&m, &small).unwrap_err().contains("left"));
-        let no_part = Layout { hands: vec![Side::Right, Side::Left], object_parts: 1 };
+        let no_part = Layout {
+            hands: vec![Side::Right, Side::Left],
+            object_parts: 1,
+        };
         assert!(pack(&m, &no_part).unwrap_err().contains("part 1"));
         let mut bad = m.clone();
         bad.hands[1].wrist.pop();
         assert!(pack(&bad, &Layout::full()).is_err());
-        let info = UnpackInfo { present: &[true; 34], betas: &[], fps: 30.0 };
+        let info = UnpackInfo {
+            present: &[true; 34],
+            betas: &[],
+            fps: 30.0,
+        };
         assert!(unpack(&[0.0; 10], 3, &Layout::full(), &info).is_err());
     }
 }

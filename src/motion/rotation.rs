@@ -30,14 +30,20 @@ fn cross_last(a: &Tensor, b: &Tensor) -> Result<Tensor> {
 }
 
 fn split3(a: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
-    Ok((a.narrow(D::Minus1, 0, 1)?, a.narrow(D::Minus1, 1, 1)?, a.narrow(D::Minus1, 2, 1)?))
+    Ok((
+        a.narrow(D::Minus1, 0, 1)?,
+        a.narrow(D::Minus1, 1, 1)?,
+        a.narrow(D::Minus1, 2, 1)?,
+    ))
 }
 
 /// A constant unit vector broadcast to the shape of `like` (last dim 3).
 fn axis_like(like: &Tensor, axis: usize) -> Result<Tensor> {
     let mut v = [0f64; 3];
     v[axis] = 1.0;
-    Tensor::new(&v, like.device())?.to_dtype(like.dtype())?.broadcast_as(like.shape())
+    Tensor::new(&v, like.device())?
+        .to_dtype(like.dtype())?
+        .broadcast_as(like.shape())
 }
 
 /// Normalises the last dim, replacing vectors shorter than [`DEGENERATE`] by `fallback`.
@@ -62,7 +68,10 @@ pub fn rot6d_to_matrix(x: &Tensor) -> Result<Tensor> {
     // Fallback for a2 parallel to b1: whichever of y or z is less aligned with b1, orthogonalised.
     let ey = axis_like(&a1, 1)?;
     let ez = axis_like(&a1, 2)?;
-    let use_y = dot_last(&b1, &ey)?.abs()?.lt(0.9)?.broadcast_as(a1.shape())?;
+    let use_y = dot_last(&b1, &ey)?
+        .abs()?
+        .lt(0.9)?
+        .broadcast_as(a1.shape())?;
     let helper = use_y.where_cond(&ey, &ez)?;
     let fallback = {
         let h = proj(&helper)?;
@@ -132,17 +141,41 @@ pub fn quaternion_to_matrix(q: &Tensor) -> Result<Tensor> {
     let z = q.narrow(D::Minus1, 2, 1)?;
     let w = q.narrow(D::Minus1, 3, 1)?;
     let two = |a: &Tensor, b: &Tensor| -> Result<Tensor> { (a * b)? * 2.0 };
-    let one_minus = |a: &Tensor, b: &Tensor| -> Result<Tensor> {
-        1.0 - ((two(a, a)? + two(b, b)?)?)
-    };
-    let r0 = Tensor::cat(&[one_minus(&y, &z)?, (two(&x, &y)? - two(&z, &w)?)?, (two(&x, &z)? + two(&y, &w)?)?], D::Minus1)?;
-    let r1 = Tensor::cat(&[(two(&x, &y)? + two(&z, &w)?)?, one_minus(&x, &z)?, (two(&y, &z)? - two(&x, &w)?)?], D::Minus1)?;
-    let r2 = Tensor::cat(&[(two(&x, &z)? - two(&y, &w)?)?, (two(&y, &z)? + two(&x, &w)?)?, one_minus(&x, &y)?], D::Minus1)?;
+    let one_minus =
+        |a: &Tensor, b: &Tensor| -> Result<Tensor> { 1.0 - ((two(a, a)? + two(b, b)?)?) };
+    let r0 = Tensor::cat(
+        &[
+            one_minus(&y, &z)?,
+            (two(&x, &y)? - two(&z, &w)?)?,
+            (two(&x, &z)? + two(&y, &w)?)?,
+        ],
+        D::Minus1,
+    )?;
+    let r1 = Tensor::cat(
+        &[
+            (two(&x, &y)? + two(&z, &w)?)?,
+            one_minus(&x, &z)?,
+            (two(&y, &z)? - two(&x, &w)?)?,
+        ],
+        D::Minus1,
+    )?;
+    let r2 = Tensor::cat(
+        &[
+            (two(&x, &z)? - two(&y, &w)?)?,
+            (two(&y, &z)? + two(&x, &w)?)?,
+            one_minus(&x, &y)?,
+        ],
+        D::Minus1,
+    )?;
     Tensor::stack(&[r0, r1, r2], D::Minus2)
 }
 
 /// Applies `f` to every 3x3 matrix of `m` `(..., 3, 3)` on the CPU, producing `width` values each.
-fn map_matrices(m: &Tensor, width: usize, f: impl Fn(&Rotation3<f64>) -> Vec<f64>) -> Result<Tensor> {
+fn map_matrices(
+    m: &Tensor,
+    width: usize,
+    f: impl Fn(&Rotation3<f64>) -> Vec<f64>,
+) -> Result<Tensor> {
     let dims = m.dims().to_vec();
     let flat: Vec<f64> = m.to_dtype(DType::F64)?.flatten_all()?.to_vec1()?;
     let mut out = Vec::with_capacity(flat.len() / 9 * width);
@@ -159,7 +192,9 @@ fn map_matrices(m: &Tensor, width: usize, f: impl Fn(&Rotation3<f64>) -> Vec<f64
 ///
 /// Batched but not differentiable (it runs on the CPU through nalgebra); it serves I/O, not the model.
 pub fn matrix_to_quaternion(m: &Tensor) -> Result<Tensor> {
-    map_matrices(m, 4, |r| quat_xyzw(&UnitQuaternion::from_rotation_matrix(r)).to_vec())
+    map_matrices(m, 4, |r| {
+        quat_xyzw(&UnitQuaternion::from_rotation_matrix(r)).to_vec()
+    })
 }
 
 /// Rotation matrix `(..., 3, 3)` -> axis-angle `(..., 3)`, angle in [0, pi].
@@ -184,26 +219,45 @@ pub fn quat_from_xyzw(q: [f64; 4]) -> UnitQuaternion<f64> {
 /// A rotation's 6D vector (first two rows).
 pub fn rot6d_from_rotation(r: &Rotation3<f64>) -> [f64; 6] {
     let m = r.matrix();
-    [m[(0, 0)], m[(0, 1)], m[(0, 2)], m[(1, 0)], m[(1, 1)], m[(1, 2)]]
+    [
+        m[(0, 0)],
+        m[(0, 1)],
+        m[(0, 2)],
+        m[(1, 0)],
+        m[(1, 1)],
+        m[(1, 2)],
+    ]
 }
 
 /// A rotation from its 6D vector, by the same Gram-Schmidt rule as [`rot6d_to_matrix`].
 pub fn rotation_from_rot6d(v: &[f64; 6]) -> Rotation3<f64> {
     let a1 = Vector3::new(v[0], v[1], v[2]);
     let a2 = Vector3::new(v[3], v[4], v[5]);
-    let b1 = if a1.norm() >= DEGENERATE { a1.normalize() } else { Vector3::x() };
+    let b1 = if a1.norm() >= DEGENERATE {
+        a1.normalize()
+    } else {
+        Vector3::x()
+    };
     let orth = |a: Vector3<f64>| a - b1 * b1.dot(&a);
     let b2 = {
         let c = orth(a2);
         if c.norm() >= DEGENERATE {
             c.normalize()
         } else {
-            let helper = if b1.dot(&Vector3::y()).abs() < 0.9 { Vector3::y() } else { Vector3::z() };
+            let helper = if b1.dot(&Vector3::y()).abs() < 0.9 {
+                Vector3::y()
+            } else {
+                Vector3::z()
+            };
             orth(helper).normalize()
         }
     };
     let b3 = b1.cross(&b2);
-    Rotation3::from_matrix_unchecked(Matrix3::from_rows(&[b1.transpose(), b2.transpose(), b3.transpose()]))
+    Rotation3::from_matrix_unchecked(Matrix3::from_rows(&[
+        b1.transpose(),
+        b2.transpose(),
+        b3.transpose(),
+    ]))
 }
 
 /// A rotation from an axis-angle vector (radians).
@@ -217,12 +271,23 @@ mod tests {
     use candle_core::Device;
 
     fn max_abs(a: &Tensor, b: &Tensor) -> f64 {
-        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f64>().unwrap()
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap()
     }
 
     fn random_aa(n: usize, scale: f64) -> Tensor {
         // A fixed pseudo-random pattern: deterministic, covers all directions and angles up to ~pi.
-        let v: Vec<f64> = (0..n * 3).map(|i| ((i as f64 * 12.9898).sin() * 43758.5453).fract() * scale).collect();
+        let v: Vec<f64> = (0..n * 3)
+            .map(|i| ((i as f64 * 12.9898).sin() * 43758.5453).fract() * scale)
+            .collect();
         Tensor::from_vec(v, (n, 3), &Device::Cpu).unwrap()
     }
 
@@ -230,7 +295,11 @@ mod tests {
         let rows: Vec<f64> = m.flatten_all().unwrap().to_vec1().unwrap();
         for c in rows.chunks_exact(9) {
             let r = Matrix3::from_row_slice(c);
-            assert!((r.determinant() - 1.0).abs() < 1e-9, "det {}", r.determinant());
+            assert!(
+                (r.determinant() - 1.0).abs() < 1e-9,
+                "det {}",
+                r.determinant()
+            );
             assert!((r * r.transpose() - Matrix3::identity()).abs().max() < 1e-9);
         }
     }
@@ -256,9 +325,17 @@ mod tests {
         assert_proper(&rot6d_to_matrix(&t).unwrap());
         assert_proper(&rot6d_to_matrix(&random_aa(64, 5.0).reshape((32, 6)).unwrap()).unwrap());
         let v = Tensor::from_vec(vec![0f64; 6], (1, 6), &Device::Cpu).unwrap();
-        let m: Vec<f64> = rot6d_to_matrix(&v).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let m: Vec<f64> = rot6d_to_matrix(&v)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
         let nal = rotation_from_rot6d(&[0.0; 6]);
-        assert!((Matrix3::from_row_slice(&m) - nal.matrix()).abs().max() < 1e-12, "candle and nalgebra agree");
+        assert!(
+            (Matrix3::from_row_slice(&m) - nal.matrix()).abs().max() < 1e-12,
+            "candle and nalgebra agree"
+        );
     }
 
     #[test]
@@ -283,14 +360,24 @@ mod tests {
 
     #[test]
     fn axis_angle_small_angles_and_gradient() {
-        let aa = Tensor::from_vec(vec![0.0, 0.0, 0.0, 1e-6, -2e-6, 3e-7], (2, 3), &Device::Cpu).unwrap();
+        let aa =
+            Tensor::from_vec(vec![0.0, 0.0, 0.0, 1e-6, -2e-6, 3e-7], (2, 3), &Device::Cpu).unwrap();
         let r = axis_angle_to_matrix(&aa).unwrap();
         assert_proper(&r);
         // Gradient at zero exists and is finite (the series branch).
         let v = candle_core::Var::from_tensor(&aa).unwrap();
-        let loss = axis_angle_to_matrix(v.as_tensor()).unwrap().sum_all().unwrap();
+        let loss = axis_angle_to_matrix(v.as_tensor())
+            .unwrap()
+            .sum_all()
+            .unwrap();
         let g = loss.backward().unwrap();
-        let grad: Vec<f64> = g.get(v.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let grad: Vec<f64> = g
+            .get(v.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
         assert!(grad.iter().all(|x| x.is_finite()));
     }
 }

@@ -33,7 +33,14 @@ impl Intrinsics {
     /// Intrinsics of a `width x height` image with the given horizontal field of view (radians).
     pub fn from_fov(width: u32, height: u32, fov_x: f64) -> Intrinsics {
         let f = width as f64 / 2.0 / (fov_x / 2.0).tan();
-        Intrinsics { fx: f, fy: f, cx: width as f64 / 2.0, cy: height as f64 / 2.0, width, height }
+        Intrinsics {
+            fx: f,
+            fy: f,
+            cx: width as f64 / 2.0,
+            cy: height as f64 / 2.0,
+            width,
+            height,
+        }
     }
 
     /// Pixel `(u, v)` of a point in the camera optical frame, if in front of the camera.
@@ -53,17 +60,30 @@ pub struct Camera {
 
 impl Camera {
     /// A camera at `eye` looking at `target`, with the image's up direction close to `up`.
-    pub fn look_at(intrinsics: Intrinsics, eye: Vector3<f64>, target: Vector3<f64>, up: Vector3<f64>) -> Camera {
+    pub fn look_at(
+        intrinsics: Intrinsics,
+        eye: Vector3<f64>,
+        target: Vector3<f64>,
+        up: Vector3<f64>,
+    ) -> Camera {
         let z = (target - eye).normalize();
         let x = z.cross(&up).normalize(); // right
         let y = z.cross(&x); // down
-        let rot = nalgebra::Rotation3::from_matrix_unchecked(nalgebra::Matrix3::from_columns(&[x, y, z]));
-        Camera { intrinsics, pose: Isometry3::from_parts(eye.into(), nalgebra::UnitQuaternion::from_rotation_matrix(&rot)) }
+        let rot =
+            nalgebra::Rotation3::from_matrix_unchecked(nalgebra::Matrix3::from_columns(&[x, y, z]));
+        Camera {
+            intrinsics,
+            pose: Isometry3::from_parts(
+                eye.into(),
+                nalgebra::UnitQuaternion::from_rotation_matrix(&rot),
+            ),
+        }
     }
 
     /// Pixel of a world point.
     pub fn project_world(&self, p: &Vector3<f64>) -> Option<(f64, f64)> {
-        self.intrinsics.project(&self.pose.inverse_transform_point(&Point3::from(*p)).coords)
+        self.intrinsics
+            .project(&self.pose.inverse_transform_point(&Point3::from(*p)).coords)
     }
 }
 
@@ -111,13 +131,24 @@ pub fn render(camera: &Camera, look: &Look, items: &[Drawable]) -> RgbImage {
                 c[i] = look.sky.0[i] * (1.0 - t) + look.sky.1[i] * t;
             }
             if let Some(g) = look.ground {
-                let dir_cam = Vector3::new((x as f64 + 0.5 - k.cx) / k.fx, (y as f64 + 0.5 - k.cy) / k.fy, 1.0);
+                let dir_cam = Vector3::new(
+                    (x as f64 + 0.5 - k.cx) / k.fx,
+                    (y as f64 + 0.5 - k.cy) / k.fy,
+                    1.0,
+                );
                 let dir = camera.pose.rotation * dir_cam;
                 let o = camera.pose.translation.vector;
                 if dir.z < -1e-9 {
                     let s = -o.z / dir.z;
                     let p = o + dir * s;
-                    let chk = if look.checker > 0.0 && ((p.x / look.checker).floor() + (p.y / look.checker).floor()) as i64 % 2 == 0 { 0.9 } else { 1.0 };
+                    let chk = if look.checker > 0.0
+                        && ((p.x / look.checker).floor() + (p.y / look.checker).floor()) as i64 % 2
+                            == 0
+                    {
+                        0.9
+                    } else {
+                        1.0
+                    };
                     let shade = look.ambient + (1.0 - look.ambient) * light.z.max(0.0);
                     let fog = (-s / 4.0).exp();
                     for i in 0..3 {
@@ -131,10 +162,18 @@ pub fn render(camera: &Camera, look: &Look, items: &[Drawable]) -> RgbImage {
     }
     for item in items {
         let m = item.mesh;
-        let cam: Vec<Vector3<f64>> = m.vertices.iter().map(|v| inv.transform_point(&Point3::from(*v)).coords).collect();
+        let cam: Vec<Vector3<f64>> = m
+            .vertices
+            .iter()
+            .map(|v| inv.transform_point(&Point3::from(*v)).coords)
+            .collect();
         let mut normals = vec![Vector3::zeros(); m.vertices.len()];
         for f in &m.faces {
-            let (a, b, c) = (m.vertices[f[0] as usize], m.vertices[f[1] as usize], m.vertices[f[2] as usize]);
+            let (a, b, c) = (
+                m.vertices[f[0] as usize],
+                m.vertices[f[1] as usize],
+                m.vertices[f[2] as usize],
+            );
             let n = (b - a).cross(&(c - a));
             for &i in f {
                 normals[i as usize] += n;
@@ -156,24 +195,56 @@ pub fn render(camera: &Camera, look: &Look, items: &[Drawable]) -> RgbImage {
             if (p[1] - p[0]).cross(&(p[2] - p[0])).dot(&p[0]) >= 0.0 {
                 continue;
             }
-            let s: Vec<(f64, f64)> = p.iter().map(|q| (k.fx * q.x / q.z + k.cx, k.fy * q.y / q.z + k.cy)).collect();
-            let area = (s[1].0 - s[0].0) * (s[2].1 - s[0].1) - (s[2].0 - s[0].0) * (s[1].1 - s[0].1);
+            let s: Vec<(f64, f64)> = p
+                .iter()
+                .map(|q| (k.fx * q.x / q.z + k.cx, k.fy * q.y / q.z + k.cy))
+                .collect();
+            let area =
+                (s[1].0 - s[0].0) * (s[2].1 - s[0].1) - (s[2].0 - s[0].0) * (s[1].1 - s[0].1);
             if area.abs() < 1e-12 {
                 continue;
             }
-            let x0 = s.iter().map(|q| q.0).fold(f64::INFINITY, f64::min).floor().max(0.0) as usize;
-            let x1 = s.iter().map(|q| q.0).fold(f64::NEG_INFINITY, f64::max).ceil().min(w as f64 - 1.0);
-            let y0 = s.iter().map(|q| q.1).fold(f64::INFINITY, f64::min).floor().max(0.0) as usize;
-            let y1 = s.iter().map(|q| q.1).fold(f64::NEG_INFINITY, f64::max).ceil().min(h as f64 - 1.0);
+            let x0 = s
+                .iter()
+                .map(|q| q.0)
+                .fold(f64::INFINITY, f64::min)
+                .floor()
+                .max(0.0) as usize;
+            let x1 = s
+                .iter()
+                .map(|q| q.0)
+                .fold(f64::NEG_INFINITY, f64::max)
+                .ceil()
+                .min(w as f64 - 1.0);
+            let y0 = s
+                .iter()
+                .map(|q| q.1)
+                .fold(f64::INFINITY, f64::min)
+                .floor()
+                .max(0.0) as usize;
+            let y1 = s
+                .iter()
+                .map(|q| q.1)
+                .fold(f64::NEG_INFINITY, f64::max)
+                .ceil()
+                .min(h as f64 - 1.0);
             if x1 < 0.0 || y1 < 0.0 {
                 continue;
             }
-            let sh = [shade[f[0] as usize], shade[f[1] as usize], shade[f[2] as usize]];
+            let sh = [
+                shade[f[0] as usize],
+                shade[f[1] as usize],
+                shade[f[2] as usize],
+            ];
             for y in y0..=(y1 as usize) {
                 for x in x0..=(x1 as usize) {
                     let (px, py) = (x as f64 + 0.5, y as f64 + 0.5);
-                    let l1 = ((px - s[0].0) * (s[2].1 - s[0].1) - (s[2].0 - s[0].0) * (py - s[0].1)) / area;
-                    let l2 = ((s[1].0 - s[0].0) * (py - s[0].1) - (px - s[0].0) * (s[1].1 - s[0].1)) / area;
+                    let l1 = ((px - s[0].0) * (s[2].1 - s[0].1)
+                        - (s[2].0 - s[0].0) * (py - s[0].1))
+                        / area;
+                    let l2 = ((s[1].0 - s[0].0) * (py - s[0].1)
+                        - (px - s[0].0) * (s[1].1 - s[0].1))
+                        / area;
                     let l0 = 1.0 - l1 - l2;
                     if l0 < 0.0 || l1 < 0.0 || l2 < 0.0 {
                         continue;
@@ -202,16 +273,50 @@ mod tests {
     #[test]
     fn renders_an_object_where_it_projects_and_is_deterministic() {
         let k = Intrinsics::from_fov(64, 48, 1.0);
-        let cam = Camera::look_at(k, Vector3::new(0.0, -0.5, 0.3), Vector3::new(0.0, 0.0, 0.05), Vector3::z());
+        let cam = Camera::look_at(
+            k,
+            Vector3::new(0.0, -0.5, 0.3),
+            Vector3::new(0.0, 0.0, 0.05),
+            Vector3::z(),
+        );
         let cup = lathe(&[(0.04, 0.0), (0.04, 0.1)], 16, (0.005, 0.005));
-        let look = Look { light: Vector3::new(0.3, -0.5, 1.0), ambient: 0.3, ground: Some([0.5, 0.5, 0.5]), checker: 0.05, sky: ([0.9; 3], [0.7; 3]) };
+        let look = Look {
+            light: Vector3::new(0.3, -0.5, 1.0),
+            ambient: 0.3,
+            ground: Some([0.5, 0.5, 0.5]),
+            checker: 0.05,
+            sky: ([0.9; 3], [0.7; 3]),
+        };
         let red = [0.9, 0.1, 0.1];
-        let img = render(&cam, &look, &[Drawable { mesh: &cup, colour: red }]);
+        let img = render(
+            &cam,
+            &look,
+            &[Drawable {
+                mesh: &cup,
+                colour: red,
+            }],
+        );
         let (u, v) = cam.project_world(&Vector3::new(0.0, 0.0, 0.05)).unwrap();
         let px = img.get_pixel(u as u32, v as u32).0.map(u32::from);
-        assert!(px[0] > 2 * px[1] && px[0] > 60, "the cup's red at its projected centre: {px:?}");
+        assert!(
+            px[0] > 2 * px[1] && px[0] > 60,
+            "the cup's red at its projected centre: {px:?}"
+        );
         let corner = img.get_pixel(0, 0).0.map(u32::from);
-        assert!(corner[0] < corner[1] + 10, "no red in the sky corner: {corner:?}");
-        assert_eq!(img, render(&cam, &look, &[Drawable { mesh: &cup, colour: red }]));
+        assert!(
+            corner[0] < corner[1] + 10,
+            "no red in the sky corner: {corner:?}"
+        );
+        assert_eq!(
+            img,
+            render(
+                &cam,
+                &look,
+                &[Drawable {
+                    mesh: &cup,
+                    colour: red
+                }]
+            )
+        );
     }
 }

@@ -5,27 +5,84 @@
 /// `(full name "pkg/msg/Name", .msg text)` of every known type.
 pub const DEFINITIONS: &[(&str, &str)] = &[
     ("builtin_interfaces/msg/Time", "int32 sec\nuint32 nanosec\n"),
-    ("builtin_interfaces/msg/Duration", "int32 sec\nuint32 nanosec\n"),
-    ("std_msgs/msg/Header", "builtin_interfaces/Time stamp\nstring frame_id\n"),
+    (
+        "builtin_interfaces/msg/Duration",
+        "int32 sec\nuint32 nanosec\n",
+    ),
+    (
+        "std_msgs/msg/Header",
+        "builtin_interfaces/Time stamp\nstring frame_id\n",
+    ),
     ("std_msgs/msg/String", "string data\n"),
-    ("std_msgs/msg/ColorRGBA", "float32 r\nfloat32 g\nfloat32 b\nfloat32 a\n"),
-    ("geometry_msgs/msg/Point", "float64 x\nfloat64 y\nfloat64 z\n"),
-    ("geometry_msgs/msg/Vector3", "float64 x\nfloat64 y\nfloat64 z\n"),
-    ("geometry_msgs/msg/Quaternion", "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n"),
-    ("geometry_msgs/msg/Pose", "Point position\nQuaternion orientation\n"),
-    ("geometry_msgs/msg/PoseStamped", "std_msgs/Header header\nPose pose\n"),
-    ("geometry_msgs/msg/PoseWithCovariance", "Pose pose\nfloat64[36] covariance\n"),
-    ("sensor_msgs/msg/Image", "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 step\nuint8[] data\n"),
-    ("sensor_msgs/msg/CompressedImage", "std_msgs/Header header\nstring format\nuint8[] data\n"),
+    (
+        "std_msgs/msg/ColorRGBA",
+        "float32 r\nfloat32 g\nfloat32 b\nfloat32 a\n",
+    ),
+    (
+        "geometry_msgs/msg/Point",
+        "float64 x\nfloat64 y\nfloat64 z\n",
+    ),
+    (
+        "geometry_msgs/msg/Vector3",
+        "float64 x\nfloat64 y\nfloat64 z\n",
+    ),
+    (
+        "geometry_msgs/msg/Quaternion",
+        "float64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n",
+    ),
+    (
+        "geometry_msgs/msg/Pose",
+        "Point position\nQuaternion orientation\n",
+    ),
+    (
+        "geometry_msgs/msg/PoseStamped",
+        "std_msgs/Header header\nPose pose\n",
+    ),
+    (
+        "geometry_msgs/msg/PoseWithCovariance",
+        "Pose pose\nfloat64[36] covariance\n",
+    ),
+    (
+        "sensor_msgs/msg/Image",
+        "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 step\nuint8[] data\n",
+    ),
+    (
+        "sensor_msgs/msg/CompressedImage",
+        "std_msgs/Header header\nstring format\nuint8[] data\n",
+    ),
     ("vision_msgs/msg/Point2D", "float64 x\nfloat64 y\n"),
-    ("vision_msgs/msg/Pose2D", "vision_msgs/Point2D position\nfloat64 theta\n"),
-    ("vision_msgs/msg/BoundingBox2D", "vision_msgs/Pose2D center\nfloat64 size_x\nfloat64 size_y\n"),
-    ("vision_msgs/msg/ObjectHypothesis", "string class_id\nfloat64 score\n"),
-    ("vision_msgs/msg/ObjectHypothesisWithPose", "ObjectHypothesis hypothesis\ngeometry_msgs/PoseWithCovariance pose\n"),
-    ("vision_msgs/msg/Detection2D", "std_msgs/Header header\nObjectHypothesisWithPose[] results\nBoundingBox2D bbox\nstring id\n"),
-    ("vision_msgs/msg/Detection2DArray", "std_msgs/Header header\nDetection2D[] detections\n"),
-    ("visualization_msgs/msg/UVCoordinate", "float32 u\nfloat32 v\n"),
-    ("visualization_msgs/msg/MeshFile", "string filename\nuint8[] data\n"),
+    (
+        "vision_msgs/msg/Pose2D",
+        "vision_msgs/Point2D position\nfloat64 theta\n",
+    ),
+    (
+        "vision_msgs/msg/BoundingBox2D",
+        "vision_msgs/Pose2D center\nfloat64 size_x\nfloat64 size_y\n",
+    ),
+    (
+        "vision_msgs/msg/ObjectHypothesis",
+        "string class_id\nfloat64 score\n",
+    ),
+    (
+        "vision_msgs/msg/ObjectHypothesisWithPose",
+        "ObjectHypothesis hypothesis\ngeometry_msgs/PoseWithCovariance pose\n",
+    ),
+    (
+        "vision_msgs/msg/Detection2D",
+        "std_msgs/Header header\nObjectHypothesisWithPose[] results\nBoundingBox2D bbox\nstring id\n",
+    ),
+    (
+        "vision_msgs/msg/Detection2DArray",
+        "std_msgs/Header header\nDetection2D[] detections\n",
+    ),
+    (
+        "visualization_msgs/msg/UVCoordinate",
+        "float32 u\nfloat32 v\n",
+    ),
+    (
+        "visualization_msgs/msg/MeshFile",
+        "string filename\nuint8[] data\n",
+    ),
     (
         "visualization_msgs/msg/Marker",
         "int32 ARROW=0\nint32 CUBE=1\nint32 SPHERE=2\nint32 CYLINDER=3\nint32 LINE_STRIP=4\nint32 LINE_LIST=5\nint32 CUBE_LIST=6\nint32 SPHERE_LIST=7\nint32 POINTS=8\nint32 TEXT_VIEW_FACING=9\nint32 MESH_RESOURCE=10\nint32 TRIANGLE_LIST=11\nint32 ARROW_STRIP=12\nint32 ADD=0\nint32 MODIFY=0\nint32 DELETE=2\nint32 DELETEALL=3\n\
@@ -33,19 +90,43 @@ std_msgs/Header header\nstring ns\nint32 id\nint32 type\nint32 action\ngeometry_
     ),
     ("visualization_msgs/msg/MarkerArray", "Marker[] markers\n"),
     ("diagnostic_msgs/msg/KeyValue", "string key\nstring value\n"),
-    ("diagnostic_msgs/msg/DiagnosticStatus", "byte OK=0\nbyte WARN=1\nbyte ERROR=2\nbyte STALE=3\nbyte level\nstring name\nstring message\nstring hardware_id\nKeyValue[] values\n"),
-    ("diagnostic_msgs/msg/DiagnosticArray", "std_msgs/Header header\nDiagnosticStatus[] status\n"),
-    ("sight_msgs/msg/HandTrajectory", include_str!("../../msg/sight_msgs/msg/HandTrajectory.msg")),
-    ("sight_msgs/msg/ObjectTrajectory", include_str!("../../msg/sight_msgs/msg/ObjectTrajectory.msg")),
-    ("sight_msgs/msg/HoiSample", include_str!("../../msg/sight_msgs/msg/HoiSample.msg")),
-    ("sight_msgs/msg/InferenceInfo", include_str!("../../msg/sight_msgs/msg/InferenceInfo.msg")),
-    ("sight_msgs/msg/HoiTrajectories", include_str!("../../msg/sight_msgs/msg/HoiTrajectories.msg")),
+    (
+        "diagnostic_msgs/msg/DiagnosticStatus",
+        "byte OK=0\nbyte WARN=1\nbyte ERROR=2\nbyte STALE=3\nbyte level\nstring name\nstring message\nstring hardware_id\nKeyValue[] values\n",
+    ),
+    (
+        "diagnostic_msgs/msg/DiagnosticArray",
+        "std_msgs/Header header\nDiagnosticStatus[] status\n",
+    ),
+    (
+        "sight_msgs/msg/HandTrajectory",
+        include_str!("../../msg/sight_msgs/msg/HandTrajectory.msg"),
+    ),
+    (
+        "sight_msgs/msg/ObjectTrajectory",
+        include_str!("../../msg/sight_msgs/msg/ObjectTrajectory.msg"),
+    ),
+    (
+        "sight_msgs/msg/HoiSample",
+        include_str!("../../msg/sight_msgs/msg/HoiSample.msg"),
+    ),
+    (
+        "sight_msgs/msg/InferenceInfo",
+        include_str!("../../msg/sight_msgs/msg/InferenceInfo.msg"),
+    ),
+    (
+        "sight_msgs/msg/HoiTrajectories",
+        include_str!("../../msg/sight_msgs/msg/HoiTrajectories.msg"),
+    ),
 ];
 
 /// The .msg text of `name` ("pkg/msg/Name" or "pkg/Name").
 pub fn definition(name: &str) -> Option<&'static str> {
     let full = full_name(name);
-    DEFINITIONS.iter().find(|(n, _)| *n == full).map(|(_, t)| *t)
+    DEFINITIONS
+        .iter()
+        .find(|(n, _)| *n == full)
+        .map(|(_, t)| *t)
 }
 
 /// "pkg/Name" -> "pkg/msg/Name" (unchanged when already full).
@@ -65,7 +146,10 @@ pub struct Field {
     pub ty: String,
 }
 
-const PRIMITIVES: &[&str] = &["bool", "byte", "char", "int8", "uint8", "int16", "uint16", "int32", "uint32", "int64", "uint64", "float32", "float64", "string", "wstring"];
+const PRIMITIVES: &[&str] = &[
+    "bool", "byte", "char", "int8", "uint8", "int16", "uint16", "int32", "uint32", "int64",
+    "uint64", "float32", "float64", "string", "wstring",
+];
 
 /// Parses the fields of a .msg text of package `pkg` (comments, constants and defaults skipped;
 /// `byte` read as `uint8`, `Header` as `std_msgs/Header`, bare message names prefixed by `pkg`).
@@ -77,7 +161,9 @@ pub fn parse_fields(pkg: &str, text: &str) -> Result<Vec<Field>, String> {
             continue;
         }
         let mut words = line.split_whitespace();
-        let (Some(ty), Some(name)) = (words.next(), words.next()) else { return Err(format!("line {}: '{raw}' is not 'TYPE NAME'", i + 1)) };
+        let (Some(ty), Some(name)) = (words.next(), words.next()) else {
+            return Err(format!("line {}: '{raw}' is not 'TYPE NAME'", i + 1));
+        };
         if name.contains('=') || words.clone().next().is_some_and(|w| w.starts_with('=')) {
             continue; // constant
         }
@@ -91,7 +177,10 @@ pub fn parse_fields(pkg: &str, text: &str) -> Result<Vec<Field>, String> {
             b if PRIMITIVES.contains(&b) || b.contains('/') => b.to_string(),
             b => format!("{pkg}/{b}"),
         };
-        out.push(Field { name: name.to_string(), ty: format!("{base}{suffix}") });
+        out.push(Field {
+            name: name.to_string(),
+            ty: format!("{base}{suffix}"),
+        });
     }
     Ok(out)
 }
@@ -120,7 +209,9 @@ pub fn dependencies(name: &str) -> Result<Vec<String>, String> {
 /// each dependency after a `===` line and `MSG: pkg/Name`.
 pub fn schema_text(name: &str) -> Result<String, String> {
     let full = full_name(name);
-    let mut s = definition(&full).ok_or_else(|| format!("no definition of {full}"))?.to_string();
+    let mut s = definition(&full)
+        .ok_or_else(|| format!("no definition of {full}"))?
+        .to_string();
     for d in dependencies(&full)? {
         let text = definition(&d).ok_or_else(|| format!("no definition of {d}"))?;
         s.push_str(&format!("================================================================================\nMSG: {d}\n{text}"));

@@ -14,7 +14,9 @@ pub fn from_image(m: &Image) -> Result<RgbImage> {
         "rgb8" | "bgr8" => 3usize,
         "rgba8" | "bgra8" => 4,
         "mono8" | "8UC1" => 1,
-        other => bail!("image encoding '{other}' is not supported (rgb8, bgr8, rgba8, bgra8, mono8)"),
+        other => {
+            bail!("image encoding '{other}' is not supported (rgb8, bgr8, rgba8, bgra8, mono8)")
+        }
     };
     if m.width == 0 || m.height == 0 || m.width > MAX_SIDE || m.height > MAX_SIDE {
         bail!("image size {}x{} is out of range", m.width, m.height);
@@ -24,7 +26,12 @@ pub fn from_image(m: &Image) -> Result<RgbImage> {
         bail!("image step {step} is less than width {w} x {channels} bytes");
     }
     if m.data.len() < step * (h - 1) + w * channels {
-        bail!("image data has {} bytes; {w}x{h} {} with step {step} needs {}", m.data.len(), m.encoding, step * h);
+        bail!(
+            "image data has {} bytes; {w}x{h} {} with step {step} needs {}",
+            m.data.len(),
+            m.encoding,
+            step * h
+        );
     }
     let mut out = RgbImage::new(m.width, m.height);
     for y in 0..h {
@@ -51,16 +58,32 @@ pub fn from_compressed(m: &CompressedImage) -> Result<RgbImage> {
     } else if f.contains("jpeg") || f.contains("jpg") {
         image::ImageFormat::Jpeg
     } else {
-        bail!("compressed image format '{}' is not supported (jpeg or png)", m.format);
+        bail!(
+            "compressed image format '{}' is not supported (jpeg or png)",
+            m.format
+        );
     };
-    let img = image::load_from_memory_with_format(&m.data, fmt).map_err(|e| anyhow::anyhow!("compressed image ({}) does not decode: {e}", m.format))?;
+    let img = image::load_from_memory_with_format(&m.data, fmt)
+        .map_err(|e| anyhow::anyhow!("compressed image ({}) does not decode: {e}", m.format))?;
     if img.width() > MAX_SIDE || img.height() > MAX_SIDE {
-        bail!("image size {}x{} is out of range", img.width(), img.height());
+        bail!(
+            "image size {}x{} is out of range",
+            img.width(),
+            img.height()
+        );
     }
     Ok(img.to_rgb8())
 }
 
 /// An rgb8 image message of `img`.
 pub fn to_image(img: &RgbImage, header: super::types::Header) -> Image {
-    Image { header, height: img.height(), width: img.width(), encoding: "rgb8".into(), is_bigendian: 0, step: img.width() * 3, data: img.as_raw().clone() }
+    Image {
+        header,
+        height: img.height(),
+        width: img.width(),
+        encoding: "rgb8".into(),
+        is_bigendian: 0,
+        step: img.width() * 3,
+        data: img.as_raw().clone(),
+    }
 }

@@ -6,7 +6,9 @@ use crate::geometry::mesh::Mesh;
 use crate::motion::Motion;
 
 /// Parent of each of the 21 OpenPose joints (the wrist has none).
-const OPENPOSE_PARENT: [usize; 21] = [0, 0, 1, 2, 3, 0, 5, 6, 7, 0, 9, 10, 11, 0, 13, 14, 15, 0, 17, 18, 19];
+const OPENPOSE_PARENT: [usize; 21] = [
+    0, 0, 1, 2, 3, 0, 5, 6, 7, 0, 9, 10, 11, 0, 13, 14, 15, 0, 17, 18, 19,
+];
 /// Marker types and actions of visualization_msgs/Marker.
 const CUBE: i32 = 1;
 const LINE_LIST: i32 = 5;
@@ -14,41 +16,100 @@ const TRIANGLE_LIST: i32 = 11;
 const DELETEALL: i32 = 3;
 
 fn colour(s: f64, alpha: f32) -> ColorRgba {
-    ColorRgba { r: s as f32, g: 0.25, b: (1.0 - s) as f32, a: alpha }
+    ColorRgba {
+        r: s as f32,
+        g: 0.25,
+        b: (1.0 - s) as f32,
+        a: alpha,
+    }
 }
 
 fn point(v: &nalgebra::Vector3<f64>) -> Point {
-    Point { x: v.x, y: v.y, z: v.z }
+    Point {
+        x: v.x,
+        y: v.y,
+        z: v.z,
+    }
 }
 
 fn identity() -> Pose {
-    Pose { orientation: Quaternion { w: 1.0, ..Default::default() }, ..Default::default() }
+    Pose {
+        orientation: Quaternion {
+            w: 1.0,
+            ..Default::default()
+        },
+        ..Default::default()
+    }
 }
 
 /// The markers of the first motion, whose posed 21 joints are `joints[hand][frame]`: a DELETEALL,
 /// then per keyframe one skeleton line list per hand and one marker per object part.
-pub fn markers(header: &Header, motions: &[Motion], joints: &[Vec<Vec<[f64; 3]>>], mesh: &[Mesh], keyframes: usize) -> MarkerArray {
-    let mut out = vec![Marker { header: header.clone(), ns: "sight".into(), action: DELETEALL, pose: identity(), ..Default::default() }];
-    let Some(m) = motions.first() else { return MarkerArray { markers: out } };
+pub fn markers(
+    header: &Header,
+    motions: &[Motion],
+    joints: &[Vec<Vec<[f64; 3]>>],
+    mesh: &[Mesh],
+    keyframes: usize,
+) -> MarkerArray {
+    let mut out = vec![Marker {
+        header: header.clone(),
+        ns: "sight".into(),
+        action: DELETEALL,
+        pose: identity(),
+        ..Default::default()
+    }];
+    let Some(m) = motions.first() else {
+        return MarkerArray { markers: out };
+    };
     let frames = m.frames();
     if frames == 0 || keyframes == 0 {
         return MarkerArray { markers: out };
     }
-    let keys: Vec<usize> = (0..keyframes).map(|i| if keyframes == 1 { 0 } else { i * (frames - 1) / (keyframes - 1) }).collect();
-    let tris: Vec<Vec<Point>> = mesh.iter().map(|part| part.faces.iter().flat_map(|f| f.iter().map(|&i| point(&part.vertices[i as usize]))).collect()).collect();
+    let keys: Vec<usize> = (0..keyframes)
+        .map(|i| {
+            if keyframes == 1 {
+                0
+            } else {
+                i * (frames - 1) / (keyframes - 1)
+            }
+        })
+        .collect();
+    let tris: Vec<Vec<Point>> = mesh
+        .iter()
+        .map(|part| {
+            part.faces
+                .iter()
+                .flat_map(|f| f.iter().map(|&i| point(&part.vertices[i as usize])))
+                .collect()
+        })
+        .collect();
     let mut id = 0;
     for (k, &f) in keys.iter().enumerate() {
-        let s = if keys.len() > 1 { k as f64 / (keys.len() - 1) as f64 } else { 0.0 };
+        let s = if keys.len() > 1 {
+            k as f64 / (keys.len() - 1) as f64
+        } else {
+            0.0
+        };
         for (hi, hand) in joints.iter().enumerate() {
             let js = &hand[f];
-            let points = (1..21).flat_map(|j| [js[OPENPOSE_PARENT[j]], js[j]]).map(|p| Point { x: p[0], y: p[1], z: p[2] }).collect();
+            let points = (1..21)
+                .flat_map(|j| [js[OPENPOSE_PARENT[j]], js[j]])
+                .map(|p| Point {
+                    x: p[0],
+                    y: p[1],
+                    z: p[2],
+                })
+                .collect();
             out.push(Marker {
                 header: header.clone(),
                 ns: format!("sight/hand{hi}"),
                 id,
                 r#type: LINE_LIST,
                 pose: identity(),
-                scale: Vector3 { x: 0.004, ..Default::default() },
+                scale: Vector3 {
+                    x: 0.004,
+                    ..Default::default()
+                },
                 color: colour(s, 1.0),
                 points,
                 ..Default::default()
@@ -57,16 +118,31 @@ pub fn markers(header: &Header, motions: &[Motion], joints: &[Vec<Vec<[f64; 3]>>
         }
         if let Some(o) = &m.object {
             for (pi, part) in o.parts.iter().enumerate() {
-                let mut mk = Marker { header: header.clone(), ns: format!("sight/object{pi}"), id, pose: Pose::from(&part[f]), color: colour(s, 0.5), ..Default::default() };
+                let mut mk = Marker {
+                    header: header.clone(),
+                    ns: format!("sight/object{pi}"),
+                    id,
+                    pose: Pose::from(&part[f]),
+                    color: colour(s, 0.5),
+                    ..Default::default()
+                };
                 match tris.get(pi) {
                     Some(t) => {
                         mk.r#type = TRIANGLE_LIST;
-                        mk.scale = Vector3 { x: 1.0, y: 1.0, z: 1.0 };
+                        mk.scale = Vector3 {
+                            x: 1.0,
+                            y: 1.0,
+                            z: 1.0,
+                        };
                         mk.points = t.clone();
                     }
                     None => {
                         mk.r#type = CUBE;
-                        mk.scale = Vector3 { x: 0.05, y: 0.05, z: 0.05 };
+                        mk.scale = Vector3 {
+                            x: 0.05,
+                            y: 0.05,
+                            z: 0.05,
+                        };
                     }
                 }
                 out.push(mk);

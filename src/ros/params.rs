@@ -118,19 +118,32 @@ pub struct Resolved {
 impl Resolved {
     /// The topic `name` after remapping.
     pub fn topic(&self, name: &str) -> String {
-        self.remap.get(name).cloned().unwrap_or_else(|| name.to_string())
+        self.remap
+            .get(name)
+            .cloned()
+            .unwrap_or_else(|| name.to_string())
     }
 }
 
 fn set(params: &mut Params, name: &str, value: serde_yaml::Value) -> Result<()> {
     let mut map = serde_yaml::to_value(&*params)?;
-    let m = map.as_mapping_mut().ok_or_else(|| anyhow!("parameters are not a mapping"))?;
+    let m = map
+        .as_mapping_mut()
+        .ok_or_else(|| anyhow!("parameters are not a mapping"))?;
     let key = serde_yaml::Value::String(name.to_string());
-    let Some(old) = m.get(&key) else { bail!("unknown parameter '{name}' (see config/sight_node.yaml)") };
+    let Some(old) = m.get(&key) else {
+        bail!("unknown parameter '{name}' (see config/sight_node.yaml)")
+    };
     // `-p steps:=10` arrives as YAML; a string parameter given a number keeps the text.
     let value = match (old, &value) {
-        (serde_yaml::Value::String(_), v) if !v.is_string() => serde_yaml::Value::String(serde_yaml::to_string(v)?.trim().to_string()),
-        (serde_yaml::Value::Number(o), serde_yaml::Value::Number(n)) if o.is_f64() && !n.is_f64() => serde_yaml::Value::Number(n.as_f64().unwrap_or(0.0).into()),
+        (serde_yaml::Value::String(_), v) if !v.is_string() => {
+            serde_yaml::Value::String(serde_yaml::to_string(v)?.trim().to_string())
+        }
+        (serde_yaml::Value::Number(o), serde_yaml::Value::Number(n))
+            if o.is_f64() && !n.is_f64() =>
+        {
+            serde_yaml::Value::Number(n.as_f64().unwrap_or(0.0).into())
+        }
         _ => value,
     };
     m.insert(key, value);
@@ -140,15 +153,28 @@ fn set(params: &mut Params, name: &str, value: serde_yaml::Value) -> Result<()> 
 
 /// Applies a ROS 2 params YAML: the `sight_node` (or `/**`) section's `ros__parameters`.
 pub fn apply_file(params: &mut Params, path: &Path) -> Result<()> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("cannot read params file {}", path.display()))?;
-    let doc: serde_yaml::Value = serde_yaml::from_str(&text).map_err(|e| anyhow!("{}: not YAML: {e}", path.display()))?;
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read params file {}", path.display()))?;
+    let doc: serde_yaml::Value =
+        serde_yaml::from_str(&text).map_err(|e| anyhow!("{}: not YAML: {e}", path.display()))?;
     let mut found = false;
     for key in ["/**", NODE_NAME, &format!("/{NODE_NAME}")] {
-        let Some(section) = doc.get(key) else { continue };
-        let p = section.get("ros__parameters").ok_or_else(|| anyhow!("{}: section '{key}' has no ros__parameters", path.display()))?;
-        let map = p.as_mapping().ok_or_else(|| anyhow!("{}: ros__parameters of '{key}' is not a mapping", path.display()))?;
+        let Some(section) = doc.get(key) else {
+            continue;
+        };
+        let p = section
+            .get("ros__parameters")
+            .ok_or_else(|| anyhow!("{}: section '{key}' has no ros__parameters", path.display()))?;
+        let map = p.as_mapping().ok_or_else(|| {
+            anyhow!(
+                "{}: ros__parameters of '{key}' is not a mapping",
+                path.display()
+            )
+        })?;
         for (k, v) in map {
-            let name = k.as_str().ok_or_else(|| anyhow!("{}: a parameter name is not text", path.display()))?;
+            let name = k
+                .as_str()
+                .ok_or_else(|| anyhow!("{}: a parameter name is not text", path.display()))?;
             set(params, name, v.clone()).with_context(|| path.display().to_string())?;
         }
         found = true;
@@ -160,7 +186,8 @@ pub fn apply_file(params: &mut Params, path: &Path) -> Result<()> {
 }
 
 fn split_assign<'a>(s: &'a str, what: &str, form: &str) -> Result<(&'a str, &'a str)> {
-    s.split_once(":=").ok_or_else(|| anyhow!("{what} '{s}' is not {form}"))
+    s.split_once(":=")
+        .ok_or_else(|| anyhow!("{what} '{s}' is not {form}"))
 }
 
 /// Resolves parameters from an optional params file and the words after `--ros-args`.
@@ -177,7 +204,8 @@ pub fn resolve(params_file: Option<&Path>, ros_args: &[String]) -> Result<Resolv
                 let a = it.next().ok_or_else(|| anyhow!("{w} needs NAME:=VALUE"))?;
                 let (name, value) = split_assign(a, "parameter", "NAME:=VALUE")?;
                 let name = name.strip_prefix(&format!("{NODE_NAME}:")).unwrap_or(name);
-                let v: serde_yaml::Value = serde_yaml::from_str(value).unwrap_or(serde_yaml::Value::String(value.to_string()));
+                let v: serde_yaml::Value = serde_yaml::from_str(value)
+                    .unwrap_or(serde_yaml::Value::String(value.to_string()));
                 set(&mut r.params, name, v)?;
             }
             "-r" | "--remap" => {
@@ -189,7 +217,9 @@ pub fn resolve(params_file: Option<&Path>, ros_args: &[String]) -> Result<Resolv
                 r.remap.insert(from.to_string(), to.to_string());
             }
             "--params-file" => {
-                let f = it.next().ok_or_else(|| anyhow!("--params-file needs a file"))?;
+                let f = it
+                    .next()
+                    .ok_or_else(|| anyhow!("--params-file needs a file"))?;
                 apply_file(&mut r.params, Path::new(f))?;
             }
             other => bail!("unsupported ROS argument '{other}' (-p, -r, --params-file)"),
@@ -219,7 +249,13 @@ pub fn check(p: &Params) -> Result<()> {
     if !(0.0..=1.0).contains(&p.guidance_start) {
         bail!("guidance_start {} is not in [0, 1]", p.guidance_start);
     }
-    for (n, t) in [("image_topic", &p.image_topic), ("task_topic", &p.task_topic), ("trajectories_topic", &p.trajectories_topic), ("markers_topic", &p.markers_topic), ("diagnostics_topic", &p.diagnostics_topic)] {
+    for (n, t) in [
+        ("image_topic", &p.image_topic),
+        ("task_topic", &p.task_topic),
+        ("trajectories_topic", &p.trajectories_topic),
+        ("markers_topic", &p.markers_topic),
+        ("diagnostics_topic", &p.diagnostics_topic),
+    ] {
         if !t.starts_with('/') {
             bail!("{n} '{t}' must be an absolute topic name");
         }

@@ -65,20 +65,35 @@ pub struct Pipeline {
 
 fn pose_msg(p: &crate::model::output::PoseJson) -> Pose {
     Pose {
-        position: Point { x: p.position[0], y: p.position[1], z: p.position[2] },
-        orientation: Quaternion { x: p.orientation[0], y: p.orientation[1], z: p.orientation[2], w: p.orientation[3] },
+        position: Point {
+            x: p.position[0],
+            y: p.position[1],
+            z: p.position[2],
+        },
+        orientation: Quaternion {
+            x: p.orientation[0],
+            y: p.orientation[1],
+            z: p.orientation[2],
+            w: p.orientation[3],
+        },
     }
 }
 
 /// Seconds as a builtin_interfaces/Duration.
 pub fn duration(secs: f64) -> Duration {
     let s = secs.max(0.0);
-    Duration { sec: s.floor() as i32, nanosec: ((s - s.floor()) * 1e9).round().min(999_999_999.0) as u32 }
+    Duration {
+        sec: s.floor() as i32,
+        nanosec: ((s - s.floor()) * 1e9).round().min(999_999_999.0) as u32,
+    }
 }
 
 /// Nanoseconds since the epoch as a builtin_interfaces/Time.
 pub fn time(ns: u64) -> Time {
-    Time { sec: (ns / 1_000_000_000) as i32, nanosec: (ns % 1_000_000_000) as u32 }
+    Time {
+        sec: (ns / 1_000_000_000) as i32,
+        nanosec: (ns % 1_000_000_000) as u32,
+    }
 }
 
 /// A builtin_interfaces/Time as nanoseconds since the epoch.
@@ -95,16 +110,52 @@ pub fn samples_msg(json: &TrajectoriesJson) -> Vec<HoiSample> {
                 .hands
                 .iter()
                 .map(|h| HandTrajectory {
-                    side: if h.side == Side::Right { "right" } else { "left" }.into(),
+                    side: if h.side == Side::Right {
+                        "right"
+                    } else {
+                        "left"
+                    }
+                    .into(),
                     wrist: h.frames.iter().map(|f| pose_msg(&f.wrist)).collect(),
-                    joint_rotations: h.frames.iter().flat_map(|f| f.joint_rotations.iter().map(|q| Quaternion { x: q[0], y: q[1], z: q[2], w: q[3] })).collect(),
-                    joints: h.frames.iter().flat_map(|f| f.joints.iter().map(|p| Point { x: p[0], y: p[1], z: p[2] })).collect(),
+                    joint_rotations: h
+                        .frames
+                        .iter()
+                        .flat_map(|f| {
+                            f.joint_rotations.iter().map(|q| Quaternion {
+                                x: q[0],
+                                y: q[1],
+                                z: q[2],
+                                w: q[3],
+                            })
+                        })
+                        .collect(),
+                    joints: h
+                        .frames
+                        .iter()
+                        .flat_map(|f| {
+                            f.joints.iter().map(|p| Point {
+                                x: p[0],
+                                y: p[1],
+                                z: p[2],
+                            })
+                        })
+                        .collect(),
                     betas: h.betas.iter().map(|b| *b as f32).collect(),
                 })
                 .collect(),
             object: ObjectTrajectory {
-                base: s.object.as_ref().and_then(|o| o.parts.first()).map(|p| p.iter().map(pose_msg).collect()).unwrap_or_default(),
-                moving: s.object.as_ref().and_then(|o| o.parts.get(1)).map(|p| p.iter().map(pose_msg).collect()).unwrap_or_default(),
+                base: s
+                    .object
+                    .as_ref()
+                    .and_then(|o| o.parts.first())
+                    .map(|p| p.iter().map(pose_msg).collect())
+                    .unwrap_or_default(),
+                moving: s
+                    .object
+                    .as_ref()
+                    .and_then(|o| o.parts.get(1))
+                    .map(|p| p.iter().map(pose_msg).collect())
+                    .unwrap_or_default(),
                 ..Default::default()
             },
             max_penetration: 0.0,
@@ -113,7 +164,12 @@ pub fn samples_msg(json: &TrajectoriesJson) -> Vec<HoiSample> {
 }
 
 /// Largest penetration depth (metres) of hand vertices into the parts, by their grids.
-fn max_penetration(m: &Motion, grids: &[SdfGrid], right: &HandModel, left: &HandModel) -> Result<f64> {
+fn max_penetration(
+    m: &Motion,
+    grids: &[SdfGrid],
+    right: &HandModel,
+    left: &HandModel,
+) -> Result<f64> {
     let Some(obj) = &m.object else { return Ok(0.0) };
     let hands = crate::render::preview::hand_meshes(m, None, right, left)?;
     let mut depth: f64 = 0.0;
@@ -121,7 +177,8 @@ fn max_penetration(m: &Motion, grids: &[SdfGrid], right: &HandModel, left: &Hand
         for (part, grid) in obj.parts.iter().zip(grids) {
             let inv = part[f].inverse();
             for v in meshes.iter().flat_map(|h| &h.vertices) {
-                depth = depth.max(-grid.signed_distance(&(inv * nalgebra::Point3::from(*v)).coords));
+                depth =
+                    depth.max(-grid.signed_distance(&(inv * nalgebra::Point3::from(*v)).coords));
             }
         }
     }
@@ -130,17 +187,27 @@ fn max_penetration(m: &Motion, grids: &[SdfGrid], right: &HandModel, left: &Hand
 
 /// The wrist pixel from the best-scoring detection whose class is `class` (any when empty); an
 /// error when it lies outside the `w` x `h` image.
-pub fn wrist_from_detections(d: &Detection2DArray, class: &str, w: u32, h: u32) -> Result<Option<(f64, f64)>> {
+pub fn wrist_from_detections(
+    d: &Detection2DArray,
+    class: &str,
+    w: u32,
+    h: u32,
+) -> Result<Option<(f64, f64)>> {
     let best = d
         .detections
         .iter()
         .filter_map(|det| {
-            let top = det.results.iter().max_by(|a, b| a.hypothesis.score.total_cmp(&b.hypothesis.score));
+            let top = det
+                .results
+                .iter()
+                .max_by(|a, b| a.hypothesis.score.total_cmp(&b.hypothesis.score));
             let ok = class.is_empty() || top.is_some_and(|t| t.hypothesis.class_id == class);
             ok.then(|| (top.map_or(0.0, |t| t.hypothesis.score), det))
         })
         .max_by(|a, b| a.0.total_cmp(&b.0));
-    let Some((_, det)) = best else { return Ok(None) };
+    let Some((_, det)) = best else {
+        return Ok(None);
+    };
     let (x, y) = (det.bbox.center.position.x, det.bbox.center.position.y);
     if !(x.is_finite() && y.is_finite()) || x < 0.0 || y < 0.0 || x >= w as f64 || y >= h as f64 {
         anyhow::bail!("detection centre ({x:.1}, {y:.1}) is outside the {w}x{h} image");
@@ -153,13 +220,17 @@ impl Pipeline {
     pub fn load(params: &Params) -> Result<Pipeline> {
         let ck = Path::new(&params.checkpoint);
         if !ck.exists() {
-            bail!("no checkpoint at {}: set the 'checkpoint' parameter (models/README.md says how to train one)", ck.display());
+            bail!(
+                "no checkpoint at {}: set the 'checkpoint' parameter (models/README.md says how to train one)",
+                ck.display()
+            );
         }
         let model = SightModel::load(ck, &PretrainedPaths::default())?;
         let db = match params.database.as_str() {
             "" => None,
             d => {
-                let db = Database::open(Path::new(d)).with_context(|| format!("retrieval database {d}"))?;
+                let db = Database::open(Path::new(d))
+                    .with_context(|| format!("retrieval database {d}"))?;
                 db.require_model(&model)?;
                 Some(db)
             }
@@ -167,7 +238,14 @@ impl Pipeline {
         let right = crate::hand::builtin::builtin(Side::Right);
         let left = crate::hand::builtin::builtin(Side::Left);
         let hand32 = right.to(DType::F32, &Device::Cpu)?;
-        Ok(Pipeline { model, db, right, left, hand32, params: params.clone() })
+        Ok(Pipeline {
+            model,
+            db,
+            right,
+            left,
+            hand32,
+            params: params.clone(),
+        })
     }
 
     /// The parameters it answers with.
@@ -179,7 +257,11 @@ impl Pipeline {
     /// (None without a database or when the instance has no grids).
     pub fn guidance_for(&self, instance: &str) -> Result<Option<PenetrationGuidance>> {
         let Some(db) = &self.db else { return Ok(None) };
-        let meshes = if self.params.guidance_exact { db.meshes(instance)? } else { Vec::new() };
+        let meshes = if self.params.guidance_exact {
+            db.meshes(instance)?
+        } else {
+            Vec::new()
+        };
         Ok(self.guidance_from(db.grids(instance)?, &meshes))
     }
 
@@ -191,19 +273,34 @@ impl Pipeline {
         }
         let p = &self.params;
         let exact = match p.guidance_exact {
-            true => meshes.iter().map(ExactPart::new).collect::<std::result::Result<Vec<_>, String>>().unwrap_or_else(|e| {
-                tracing::warn!("exact guidance unavailable ({e}); using the grids");
-                Vec::new()
-            }),
+            true => meshes
+                .iter()
+                .map(ExactPart::new)
+                .collect::<std::result::Result<Vec<_>, String>>()
+                .unwrap_or_else(|e| {
+                    tracing::warn!("exact guidance unavailable ({e}); using the grids");
+                    Vec::new()
+                }),
             false => Vec::new(),
         };
-        Some(PenetrationGuidance::for_model(&self.model, self.hand32.clone(), grids, exact, p.guidance_scale, p.guidance_start))
+        Some(PenetrationGuidance::for_model(
+            &self.model,
+            self.hand32.clone(),
+            grids,
+            exact,
+            p.guidance_scale,
+            p.guidance_start,
+        ))
     }
 
     /// The classifier-free guidance scale requests run at: the `cfg_scale` parameter, or the
     /// checkpoint's when it is 0.
     pub fn cfg_scale(&self) -> f64 {
-        if self.params.cfg_scale > 0.0 { self.params.cfg_scale } else { self.model.cfg.cfg_scale }
+        if self.params.cfg_scale > 0.0 {
+            self.params.cfg_scale
+        } else {
+            self.model.cfg.cfg_scale
+        }
     }
 
     /// Answers one request; `dropped` is the node's count of superseded images so far.
@@ -216,31 +313,66 @@ impl Pipeline {
         let (w, h) = (input.image.width() as f64, input.image.height() as f64);
         let wrist = input.wrist_px.unwrap_or((w / 2.0, h / 2.0));
         if !(0.0..w).contains(&wrist.0) || !(0.0..h).contains(&wrist.1) {
-            bail!("wrist pixel ({:.1}, {:.1}) is outside the {w}x{h} image", wrist.0, wrist.1);
+            bail!(
+                "wrist pixel ({:.1}, {:.1}) is outside the {w}x{h} image",
+                wrist.0,
+                wrist.1
+            );
         }
         let hit = match &self.db {
             Some(db) => Some(db.query_image(&self.model, &input.image, wrist, task)?),
             None => None,
         };
         let (grids, mesh) = match (&self.db, &hit) {
-            (Some(db), Some(hit)) => (db.grids(&hit.entry.instance)?, db.meshes(&hit.entry.instance)?),
+            (Some(db), Some(hit)) => (
+                db.grids(&hit.entry.instance)?,
+                db.meshes(&hit.entry.instance)?,
+            ),
             _ => (Vec::new(), Vec::new()),
         };
         // The grids and meshes just read serve the guidance too, rather than being read again.
-        let guidance = if p.guidance { self.guidance_from(grids.clone(), &mesh) } else { None };
+        let guidance = if p.guidance {
+            self.guidance_from(grids.clone(), &mesh)
+        } else {
+            None
+        };
         let mut req = Request::new(&self.model, &input.image, Some(wrist), task);
         req.samples = p.samples as usize;
-        let kind = if p.sampler == "ddpm" { SamplerKind::Ddpm } else { SamplerKind::Ddim { steps: p.steps as usize, eta: p.eta } };
-        let target = if p.guidance_target == "mean" { GuidanceTarget::PosteriorMean } else { GuidanceTarget::PredictedX0 };
-        req.settings = SampleSettings { kind, seed: p.seed.wrapping_add(input.sequence), target };
+        let kind = if p.sampler == "ddpm" {
+            SamplerKind::Ddpm
+        } else {
+            SamplerKind::Ddim {
+                steps: p.steps as usize,
+                eta: p.eta,
+            }
+        };
+        let target = if p.guidance_target == "mean" {
+            GuidanceTarget::PosteriorMean
+        } else {
+            GuidanceTarget::PredictedX0
+        };
+        req.settings = SampleSettings {
+            kind,
+            seed: p.seed.wrapping_add(input.sequence),
+            target,
+        };
         req.cfg_scale = self.cfg_scale();
         req.two_hands = p.two_hands;
         let mut steps = 0u32;
-        let mut motions = self.model.generate(&req, guidance.as_ref().map(|g| g as &dyn Guidance), &mut |_, _| steps += 1)?;
+        let mut motions = self.model.generate(
+            &req,
+            guidance.as_ref().map(|g| g as &dyn Guidance),
+            &mut |_, _| steps += 1,
+        )?;
         // The normalised frame puts the right wrist at the origin in frame 0; a sample does so only
         // approximately, so move it there exactly: the answer starts where the observed wrist is.
         for m in &mut motions {
-            if let Some(w0) = m.hand(Side::Right).or(m.hands.first()).and_then(|h| h.wrist.first()).copied() {
+            if let Some(w0) = m
+                .hand(Side::Right)
+                .or(m.hands.first())
+                .and_then(|h| h.wrist.first())
+                .copied()
+            {
                 m.translate(&-w0);
             }
         }
@@ -251,15 +383,28 @@ impl Pipeline {
             }
             None => (p.wrist_origin_frame.clone(), "wrist_origin"),
         };
-        let json = to_json(&motions, task, &frame_id, serde_json::Value::Null, &self.right, &self.left)?;
+        let json = to_json(
+            &motions,
+            task,
+            &frame_id,
+            serde_json::Value::Null,
+            &self.right,
+            &self.left,
+        )?;
         let mut samples = samples_msg(&json);
         for (s, m) in samples.iter_mut().zip(&motions) {
             if let (Some(hit), Some(db)) = (&hit, &self.db) {
                 s.object.mesh_id = hit.entry.instance.clone();
                 s.object.category = hit.entry.category.clone();
                 s.object.retrieval_score = hit.image_score as f32;
-                if let Some(first) = db.index.meshes.get(&hit.entry.instance).and_then(|dm| dm.parts.first()) {
-                    let abs = std::fs::canonicalize(db.root.join(first)).unwrap_or_else(|_| db.root.join(first));
+                if let Some(first) = db
+                    .index
+                    .meshes
+                    .get(&hit.entry.instance)
+                    .and_then(|dm| dm.parts.first())
+                {
+                    let abs = std::fs::canonicalize(db.root.join(first))
+                        .unwrap_or_else(|_| db.root.join(first));
                     s.object.mesh_uri = format!("file://{}", abs.display());
                 }
             }
@@ -268,10 +413,28 @@ impl Pipeline {
             }
         }
         let fps = motions.first().map_or(30.0, |m| m.fps);
-        let header = Header { stamp: input.header.stamp.clone(), frame_id };
+        let header = Header {
+            stamp: input.header.stamp.clone(),
+            frame_id,
+        };
         // The first sample's joints, posed once by to_json.
-        let joints: Vec<Vec<Vec<[f64; 3]>>> = json.samples.first().map(|s| s.hands.iter().map(|h| h.frames.iter().map(|f| f.joints.clone()).collect()).collect()).unwrap_or_default();
-        let markers = super::markers::markers(&header, &motions, &joints, &mesh, p.marker_keyframes as usize);
+        let joints: Vec<Vec<Vec<[f64; 3]>>> = json
+            .samples
+            .first()
+            .map(|s| {
+                s.hands
+                    .iter()
+                    .map(|h| h.frames.iter().map(|f| f.joints.clone()).collect())
+                    .collect()
+            })
+            .unwrap_or_default();
+        let markers = super::markers::markers(
+            &header,
+            &motions,
+            &joints,
+            &mesh,
+            p.marker_keyframes as usize,
+        );
         let trajectories = HoiTrajectories {
             header,
             task: task.to_string(),
@@ -282,13 +445,27 @@ impl Pipeline {
                 sampler: p.sampler.clone(),
                 steps,
                 cfg_scale: req.cfg_scale as f32,
-                guidance: if guidance.is_some() { "retrieved" } else { "none" }.into(),
-                guidance_scale: if guidance.is_some() { p.guidance_scale as f32 } else { 0.0 },
+                guidance: if guidance.is_some() {
+                    "retrieved"
+                } else {
+                    "none"
+                }
+                .into(),
+                guidance_scale: if guidance.is_some() {
+                    p.guidance_scale as f32
+                } else {
+                    0.0
+                },
                 latency: input.received.elapsed().as_secs_f32(),
                 dropped_images: dropped,
                 anchor: anchor.into(),
             },
         };
-        Ok(Output { trajectories, markers, motions, mesh })
+        Ok(Output {
+            trajectories,
+            markers,
+            motions,
+            mesh,
+        })
     }
 }

@@ -27,9 +27,25 @@ impl AdamW {
     /// An optimiser over `vars` (sorted by name for a stable state layout).
     pub fn new(mut vars: Vec<(String, Var)>, lr: f64, weight_decay: f64) -> Result<AdamW> {
         vars.sort_by(|a, b| a.0.cmp(&b.0));
-        let m = vars.iter().map(|(_, v)| v.as_tensor().zeros_like()).collect::<candle_core::Result<_>>()?;
-        let v = vars.iter().map(|(_, v)| v.as_tensor().zeros_like()).collect::<candle_core::Result<_>>()?;
-        Ok(AdamW { vars, m, v, step: 0, lr, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay })
+        let m = vars
+            .iter()
+            .map(|(_, v)| v.as_tensor().zeros_like())
+            .collect::<candle_core::Result<_>>()?;
+        let v = vars
+            .iter()
+            .map(|(_, v)| v.as_tensor().zeros_like())
+            .collect::<candle_core::Result<_>>()?;
+        Ok(AdamW {
+            vars,
+            m,
+            v,
+            step: 0,
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay,
+        })
     }
 
     /// The global L2 norm of the gradients.
@@ -65,7 +81,9 @@ impl AdamW {
         let t = self.step as i32;
         let (bc1, bc2) = (1.0 - self.beta1.powi(t), 1.0 - self.beta2.powi(t));
         for (i, (_, var)) in self.vars.iter().enumerate() {
-            let Some(g) = grads.get(var.as_tensor()) else { continue };
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
             // Detach everything kept across steps: a tensor remembers the ops that made it, so
             // moments built from gradients would otherwise hold every step's graph (the first
             // default training run grew to 23 GB and was killed at epoch 29).
@@ -88,19 +106,32 @@ impl AdamW {
             t.insert(format!("m.{name}"), self.m[i].clone());
             t.insert(format!("v.{name}"), self.v[i].clone());
         }
-        let meta = BTreeMap::from([("format".to_string(), OPTIMIZER_FORMAT.to_string()), ("step".to_string(), self.step.to_string())]);
+        let meta = BTreeMap::from([
+            ("format".to_string(), OPTIMIZER_FORMAT.to_string()),
+            ("step".to_string(), self.step.to_string()),
+        ]);
         crate::util::save_tensors(path, &t, meta)
     }
 
     /// Restores moments and step count written by [`AdamW::save`] for the same variables.
     pub fn load(&mut self, path: &Path) -> Result<()> {
         let (t, meta) = crate::util::load_tensors(path, OPTIMIZER_FORMAT)?;
-        let step: usize = meta.get("step").and_then(|s| s.parse().ok()).ok_or_else(|| anyhow!("{}: no step count", path.display()))?;
+        let step: usize = meta
+            .get("step")
+            .and_then(|s| s.parse().ok())
+            .ok_or_else(|| anyhow!("{}: no step count", path.display()))?;
         for (i, (name, var)) in self.vars.iter().enumerate() {
             for (slot, store) in [("m", &mut self.m), ("v", &mut self.v)] {
-                let x = t.get(&format!("{slot}.{name}")).ok_or_else(|| anyhow!("{}: missing moment '{slot}.{name}'", path.display()))?;
+                let x = t
+                    .get(&format!("{slot}.{name}"))
+                    .ok_or_else(|| anyhow!("{}: missing moment '{slot}.{name}'", path.display()))?;
                 if x.dims() != var.dims() {
-                    return Err(anyhow!("{}: moment '{slot}.{name}' has shape {:?}, expected {:?}", path.display(), x.dims(), var.dims()));
+                    return Err(anyhow!(
+                        "{}: moment '{slot}.{name}' has shape {:?}, expected {:?}",
+                        path.display(),
+                        x.dims(),
+                        var.dims()
+                    ));
                 }
                 store[i] = x.clone();
             }
@@ -117,7 +148,8 @@ mod tests {
 
     #[test]
     fn minimises_a_quadratic_and_resumes_exactly() {
-        let path = std::env::temp_dir().join(format!("sight-adamw-{}.safetensors", std::process::id()));
+        let path =
+            std::env::temp_dir().join(format!("sight-adamw-{}.safetensors", std::process::id()));
         let steps = |x: &Var, opt: &mut AdamW, n: usize| {
             for _ in 0..n {
                 let loss = x.as_tensor().sqr().unwrap().sum_all().unwrap();
@@ -128,7 +160,11 @@ mod tests {
         let x = Var::new(&[3f32, -2.0], &Device::Cpu).unwrap();
         let mut opt = AdamW::new(vec![("x".into(), x.clone())], 0.1, 0.0).unwrap();
         steps(&x, &mut opt, 200);
-        assert!(value(&x).iter().all(|v| v.abs() < 0.05), "converges: {:?}", value(&x));
+        assert!(
+            value(&x).iter().all(|v| v.abs() < 0.05),
+            "converges: {:?}",
+            value(&x)
+        );
         // 50 steps straight vs 20 steps, save, restore into a fresh variable and optimiser, 30 more.
         let a = Var::new(&[3f32, -2.0], &Device::Cpu).unwrap();
         let mut oa = AdamW::new(vec![("x".into(), a.clone())], 0.1, 0.0).unwrap();
@@ -142,7 +178,11 @@ mod tests {
         oc.load(&path).unwrap();
         assert_eq!(oc.step, 20);
         steps(&c, &mut oc, 30);
-        assert_eq!(value(&a), value(&c), "a save and restore mid-run changes nothing");
+        assert_eq!(
+            value(&a),
+            value(&c),
+            "a save and restore mid-run changes nothing"
+        );
         std::fs::remove_file(&path).unwrap();
     }
 }

@@ -1,9 +1,9 @@
 //! Training examples: dataset sequences normalised, packed, masked and cropped, held in memory.
 
 use crate::data::format::{Dataset, SequenceInfo, Split};
+use crate::motion::Side;
 use crate::motion::normalize::{NormStats, normalize};
 use crate::motion::pack::{Layout, Packed, SLOT, pack};
-use crate::motion::Side;
 use crate::vision::{CropConfig, crop};
 use anyhow::{Result, anyhow};
 use candle_core::{Device, Tensor};
@@ -22,24 +22,48 @@ pub struct Example {
 
 /// The wrist pixel a crop is centred on: the right hand's, else the first hand's.
 pub fn crop_centre(info: &SequenceInfo) -> (f64, f64) {
-    let w = info.wrist_px.iter().find(|w| w.side == Side::Right).or(info.wrist_px.first());
+    let w = info
+        .wrist_px
+        .iter()
+        .find(|w| w.side == Side::Right)
+        .or(info.wrist_px.first());
     w.map_or((info.intrinsics.cx, info.intrinsics.cy), |w| (w.u, w.v))
 }
 
 /// Crops an image for the model as a `(3, S, S)` vector.
-pub fn crop_values(img: &image::RgbImage, centre: (f64, f64), cfg: &CropConfig) -> Result<Vec<f32>> {
+pub fn crop_values(
+    img: &image::RgbImage,
+    centre: (f64, f64),
+    cfg: &CropConfig,
+) -> Result<Vec<f32>> {
     let c = crop(img, centre.0, centre.1, cfg).map_err(|e| anyhow!(e))?;
-    Ok(crate::vision::to_tensor(&c, &Device::Cpu)?.flatten_all()?.to_vec1()?)
+    Ok(crate::vision::to_tensor(&c, &Device::Cpu)?
+        .flatten_all()?
+        .to_vec1()?)
 }
 
 /// Loads and prepares the sequences of `split` (all when None), with a progress bar.
-pub fn prepare(ds: &Dataset, split: Option<Split>, layout: &Layout, crop_cfg: &CropConfig, frames: usize, limit: Option<usize>) -> Result<Vec<Example>> {
-    let seqs: Vec<&SequenceInfo> = ds.sequences(split).take(limit.unwrap_or(usize::MAX)).collect();
+pub fn prepare(
+    ds: &Dataset,
+    split: Option<Split>,
+    layout: &Layout,
+    crop_cfg: &CropConfig,
+    frames: usize,
+    limit: Option<usize>,
+) -> Result<Vec<Example>> {
+    let seqs: Vec<&SequenceInfo> = ds
+        .sequences(split)
+        .take(limit.unwrap_or(usize::MAX))
+        .collect();
     let pb = crate::util::progress(seqs.len() as u64, "load");
     let mut out = Vec::with_capacity(seqs.len());
     for s in seqs {
         if s.frames != frames {
-            return Err(anyhow!("sequence '{}' has {} frames; this model uses {frames}", s.id, s.frames));
+            return Err(anyhow!(
+                "sequence '{}' has {} frames; this model uses {frames}",
+                s.id,
+                s.frames
+            ));
         }
         let motion = ds.load_motion(s)?;
         let norm = normalize(&motion);
@@ -49,13 +73,20 @@ pub fn prepare(ds: &Dataset, split: Option<Split>, layout: &Layout, crop_cfg: &C
         for f in 0..frames {
             for (j, present) in packed.present.iter().enumerate() {
                 if *present {
-                    mask[f * feats + j * SLOT..f * feats + (j + 1) * SLOT].iter_mut().for_each(|m| *m = 1.0);
+                    mask[f * feats + j * SLOT..f * feats + (j + 1) * SLOT]
+                        .iter_mut()
+                        .for_each(|m| *m = 1.0);
                 }
             }
         }
         let img = ds.load_image(s)?;
         let crop = crop_values(&img, crop_centre(s), crop_cfg)?;
-        out.push(Example { info: s.clone(), packed, mask, crop });
+        out.push(Example {
+            info: s.clone(),
+            packed,
+            mask,
+            crop,
+        });
         pb.inc(1);
     }
     pb.finish_and_clear();
@@ -64,9 +95,17 @@ pub fn prepare(ds: &Dataset, split: Option<Split>, layout: &Layout, crop_cfg: &C
 
 /// A batch as tensors: standardised x0 `(B, F, feats)`, mask `(B, F, feats)`, crops `(B, 3, S, S)`
 /// and task texts.
-pub fn batch(examples: &[&Example], stats: &NormStats, crop_size: u32, device: &Device) -> Result<(Tensor, Tensor, Tensor, Vec<String>)> {
+pub fn batch(
+    examples: &[&Example],
+    stats: &NormStats,
+    crop_size: u32,
+    device: &Device,
+) -> Result<(Tensor, Tensor, Tensor, Vec<String>)> {
     let b = examples.len();
-    let (f, feats) = (examples[0].packed.frames, examples[0].packed.layout.features());
+    let (f, feats) = (
+        examples[0].packed.frames,
+        examples[0].packed.layout.features(),
+    );
     let mut x = Vec::with_capacity(b * f * feats);
     let mut m: Vec<f32> = Vec::with_capacity(b * f * feats);
     let mut c: Vec<f32> = Vec::with_capacity(b * 3 * (crop_size * crop_size) as usize);

@@ -7,10 +7,13 @@ pub mod data;
 use crate::data::format::{Dataset, Split};
 use crate::denoiser::{Arch, Conditions, DenoiserConfig};
 use crate::diffusion::DiffusionConfig;
-use crate::encode::{EncoderSpec, ImageSpec, TextSpec};
 use crate::encode::builtin::vocabulary;
 use crate::encode::cache::FeatureCache;
-use crate::model::{DataFingerprint, MODEL_FORMAT, MODEL_VERSION, ModelConfig, PretrainedPaths, SightModel, TaskInfo, fnv_hex};
+use crate::encode::{EncoderSpec, ImageSpec, TextSpec};
+use crate::model::{
+    DataFingerprint, MODEL_FORMAT, MODEL_VERSION, ModelConfig, PretrainedPaths, SightModel,
+    TaskInfo, fnv_hex,
+};
 use crate::motion::normalize::NormStats;
 use crate::motion::pack::Layout;
 use crate::vision::CropConfig;
@@ -120,11 +123,18 @@ pub struct FrozenFeatures {
 impl FrozenFeatures {
     /// Encodes (or loads from `cache_dir`) the features of every example for the model's frozen
     /// encoders; the built-in ones are trained and left to the model.
-    pub fn prepare(model: &SightModel, sets: &[&[Example]], cache_dir: &Path) -> Result<FrozenFeatures> {
+    pub fn prepare(
+        model: &SightModel,
+        sets: &[&[Example]],
+        cache_dir: &Path,
+    ) -> Result<FrozenFeatures> {
         let frozen_image = matches!(model.cfg.encoders.image, ImageSpec::Siglip { .. });
         let frozen_text = matches!(model.cfg.encoders.text, TextSpec::Clip { .. });
         if !frozen_image && !frozen_text {
-            return Ok(FrozenFeatures { image: None, text: None });
+            return Ok(FrozenFeatures {
+                image: None,
+                text: None,
+            });
         }
         let key = serde_json::to_string(&(&model.cfg.encoders, &model.cfg.crop))?;
         let path = cache_dir.join(format!("features-{}.safetensors", fnv_hex(key.as_bytes())));
@@ -144,31 +154,57 @@ impl FrozenFeatures {
                 image.insert(e.info.id.clone(), cache.get(&k).expect("inserted").clone());
             }
             if frozen_text && !text.contains_key(&e.info.task) {
-                let (kt, km) = (format!("text:{}", e.info.task), format!("mask:{}", e.info.task));
+                let (kt, km) = (
+                    format!("text:{}", e.info.task),
+                    format!("mask:{}", e.info.task),
+                );
                 if cache.get(&kt).is_none() || cache.get(&km).is_none() {
                     let f = model.text.encode(&[e.info.task.as_str()])?;
                     cache.insert(kt.clone(), f.tokens.squeeze(0)?);
                     cache.insert(km.clone(), f.mask.squeeze(0)?);
                 }
-                text.insert(e.info.task.clone(), (cache.get(&kt).expect("inserted").clone(), cache.get(&km).expect("inserted").clone()));
+                text.insert(
+                    e.info.task.clone(),
+                    (
+                        cache.get(&kt).expect("inserted").clone(),
+                        cache.get(&km).expect("inserted").clone(),
+                    ),
+                );
             }
             pb.inc(1);
         }
         pb.finish_and_clear();
         std::fs::create_dir_all(cache_dir)?;
         cache.save()?;
-        tracing::info!("frozen encoder features: {} cached in {}", cache.len(), path.display());
-        Ok(FrozenFeatures { image: frozen_image.then_some(image), text: frozen_text.then_some(text) })
+        tracing::info!(
+            "frozen encoder features: {} cached in {}",
+            cache.len(),
+            path.display()
+        );
+        Ok(FrozenFeatures {
+            image: frozen_image.then_some(image),
+            text: frozen_text.then_some(text),
+        })
     }
 
     /// Conditions of a batch: cached features for frozen encoders, the model's own otherwise;
     /// ReMoDiffuse's retrieved motions drawn with `rng` (None: the first two).
-    fn conditions(&self, model: &SightModel, ex: &[&Example], crops: &Tensor, texts: &[&str], rng: Option<&mut dyn rand::RngCore>) -> Result<Conditions> {
+    fn conditions(
+        &self,
+        model: &SightModel,
+        ex: &[&Example],
+        crops: &Tensor,
+        texts: &[&str],
+        rng: Option<&mut dyn rand::RngCore>,
+    ) -> Result<Conditions> {
         let b = ex.len();
         let (tokens, mask) = match &self.text {
             Some(t) => {
                 let rows: Vec<&(Tensor, Tensor)> = texts.iter().map(|x| &t[*x]).collect();
-                (Tensor::stack(&rows.iter().map(|r| &r.0).collect::<Vec<_>>(), 0)?, Tensor::stack(&rows.iter().map(|r| &r.1).collect::<Vec<_>>(), 0)?)
+                (
+                    Tensor::stack(&rows.iter().map(|r| &r.0).collect::<Vec<_>>(), 0)?,
+                    Tensor::stack(&rows.iter().map(|r| &r.1).collect::<Vec<_>>(), 0)?,
+                )
             }
             None => {
                 let f = model.text.encode(texts)?;
@@ -181,7 +217,13 @@ impl FrozenFeatures {
         };
         let ids: Vec<&str> = ex.iter().map(|e| e.info.id.as_str()).collect();
         let retrieved = model.retrieve(texts, &ids, rng)?;
-        Ok(Conditions { text: tokens, text_mask: mask, image, image_mask: model.image_mask(b)?, retrieved })
+        Ok(Conditions {
+            text: tokens,
+            text_mask: mask,
+            image,
+            image_mask: model.image_mask(b)?,
+            retrieved,
+        })
     }
 }
 
@@ -195,8 +237,15 @@ impl TrainConfig {
             (Some(d), _) => d.clone(),
             (None, "small") => DenoiserConfig::small(),
             (None, "paper") => match self.arch {
-                Arch::Mdm => DenoiserConfig { layers: 8, heads: 4, ..DenoiserConfig::paper() },
-                Arch::MotionDiffuse => DenoiserConfig { layers: 8, ..DenoiserConfig::paper() },
+                Arch::Mdm => DenoiserConfig {
+                    layers: 8,
+                    heads: 4,
+                    ..DenoiserConfig::paper()
+                },
+                Arch::MotionDiffuse => DenoiserConfig {
+                    layers: 8,
+                    ..DenoiserConfig::paper()
+                },
                 _ => DenoiserConfig::paper(),
             },
             (None, p) => bail!("unknown preset '{p}' (small or paper)"),
@@ -233,13 +282,30 @@ fn randn(rng: &mut impl Rng, shape: (usize, usize, usize)) -> Result<Tensor> {
 /// Loss of one batch at timesteps `ts` with noise drawn from `rng`, with condition dropout `drop`.
 /// Training weighs the trajectory values by the configured `trajectory_weight`; validation
 /// (`weighted` false) reports the paper's unweighted loss, comparable across models.
-fn batch_loss(model: &SightModel, feats_src: &FrozenFeatures, ex: &[&Example], ts: &[usize], rng: &mut impl Rng, drop: f64, weighted: bool) -> Result<(Tensor, Tensor, Tensor)> {
-    let (x0, mask, crops, texts) = batch(ex, &model.stats, model.cfg.encoders.crop_size(), &model.device)?;
+fn batch_loss(
+    model: &SightModel,
+    feats_src: &FrozenFeatures,
+    ex: &[&Example],
+    ts: &[usize],
+    rng: &mut impl Rng,
+    drop: f64,
+    weighted: bool,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let (x0, mask, crops, texts) = batch(
+        ex,
+        &model.stats,
+        model.cfg.encoders.crop_size(),
+        &model.device,
+    )?;
     let w = model.cfg.diffusion.trajectory_weight as f32;
     let mask = if weighted && w != 1.0 {
         // The masked means divide by the summed weights: a weighted mean on the same scale.
         let weights = model.cfg.layout.trajectory_weights(w);
-        mask.broadcast_mul(&Tensor::from_vec(weights, (1, 1, mask.dim(2)?), &model.device)?)?
+        mask.broadcast_mul(&Tensor::from_vec(
+            weights,
+            (1, 1, mask.dim(2)?),
+            &model.device,
+        )?)?
     } else {
         mask
     };
@@ -249,12 +315,22 @@ fn batch_loss(model: &SightModel, feats_src: &FrozenFeatures, ex: &[&Example], t
     let refs: Vec<&str> = texts.iter().map(String::as_str).collect();
     let mut c: Conditions = feats_src.conditions(model, ex, &crops, &refs, Some(rng))?;
     if drop > 0.0 {
-        let keep_t: Vec<f32> = (0..b).map(|_| if rng.random_bool(drop) { 0.0 } else { 1.0 }).collect();
-        let keep_i: Vec<f32> = (0..b).map(|_| if rng.random_bool(drop) { 0.0 } else { 1.0 }).collect();
-        c.text_mask = c.text_mask.broadcast_mul(&Tensor::from_vec(keep_t, (b, 1), &model.device)?)?;
+        let keep_t: Vec<f32> = (0..b)
+            .map(|_| if rng.random_bool(drop) { 0.0 } else { 1.0 })
+            .collect();
+        let keep_i: Vec<f32> = (0..b)
+            .map(|_| if rng.random_bool(drop) { 0.0 } else { 1.0 })
+            .collect();
+        c.text_mask =
+            c.text_mask
+                .broadcast_mul(&Tensor::from_vec(keep_t, (b, 1), &model.device)?)?;
         c.image_mask = (c.image_mask * Tensor::from_vec(keep_i, b, &model.device)?)?;
     }
-    let t = Tensor::from_vec(ts.iter().map(|&t| t as f32).collect::<Vec<_>>(), b, &model.device)?;
+    let t = Tensor::from_vec(
+        ts.iter().map(|&t| t as f32).collect::<Vec<_>>(),
+        b,
+        &model.device,
+    )?;
     let frame_mask = Tensor::ones((b, f), DType::F32, &model.device)?;
     let out = model.denoiser.forward(&xt, &t, &c, &frame_mask)?;
     if model.cfg.arch.predicts_noise() {
@@ -262,7 +338,12 @@ fn batch_loss(model: &SightModel, feats_src: &FrozenFeatures, ex: &[&Example], t
         return Ok(crate::diffusion::loss(&out, &noise, &mask, 0.0)?);
     }
     let x0_hat = model.x0_from_output(&xt, ts, out)?;
-    Ok(crate::diffusion::loss(&x0_hat, &x0, &mask, model.cfg.diffusion.lambda_vel)?)
+    Ok(crate::diffusion::loss(
+        &x0_hat,
+        &x0,
+        &mask,
+        model.cfg.diffusion.lambda_vel,
+    )?)
 }
 
 /// Fills ReMoDiffuse's retrieval bank with the first `per_task` training motions of each task.
@@ -275,20 +356,45 @@ fn build_bank(model: &mut SightModel, train_ex: &[Example], per_task: usize) -> 
         }
     }
     for (task, ex) in by_task {
-        let (x0, ..) = batch(&ex, &model.stats, model.cfg.encoders.crop_size(), &model.device)?;
-        model.cfg.bank.push(crate::model::BankTask { task: task.to_string(), ids: ex.iter().map(|e| e.info.id.clone()).collect() });
+        let (x0, ..) = batch(
+            &ex,
+            &model.stats,
+            model.cfg.encoders.crop_size(),
+            &model.device,
+        )?;
+        model.cfg.bank.push(crate::model::BankTask {
+            task: task.to_string(),
+            ids: ex.iter().map(|e| e.info.id.clone()).collect(),
+        });
         model.bank.push(x0);
     }
     Ok(())
 }
 
 /// Validation loss over `val` at fixed timesteps and noise (no dropout), so epochs compare.
-pub fn validation_loss(model: &SightModel, val: &[Example], batch_size: usize) -> Result<(f64, f64, f64)> {
-    validation_loss_with(model, &FrozenFeatures { image: None, text: None }, val, batch_size)
+pub fn validation_loss(
+    model: &SightModel,
+    val: &[Example],
+    batch_size: usize,
+) -> Result<(f64, f64, f64)> {
+    validation_loss_with(
+        model,
+        &FrozenFeatures {
+            image: None,
+            text: None,
+        },
+        val,
+        batch_size,
+    )
 }
 
 /// [`validation_loss`] with precomputed frozen-encoder features.
-pub fn validation_loss_with(model: &SightModel, frozen: &FrozenFeatures, val: &[Example], batch_size: usize) -> Result<(f64, f64, f64)> {
+pub fn validation_loss_with(
+    model: &SightModel,
+    frozen: &FrozenFeatures,
+    val: &[Example],
+    batch_size: usize,
+) -> Result<(f64, f64, f64)> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12345);
     let steps = model.schedule.steps();
     let (mut tot, mut rec, mut vel, mut n) = (0.0, 0.0, 0.0, 0.0);
@@ -306,32 +412,76 @@ pub fn validation_loss_with(model: &SightModel, frozen: &FrozenFeatures, val: &[
 }
 
 /// Trains on `data_dir` into `out`; resumes when `out` holds a checkpoint and `resume` is set.
-pub fn train(data_dir: &Path, out: &Path, tc: &TrainConfig, resume: bool, pretrained: &PretrainedPaths) -> Result<Vec<EpochLog>> {
+pub fn train(
+    data_dir: &Path,
+    out: &Path,
+    tc: &TrainConfig,
+    resume: bool,
+    pretrained: &PretrainedPaths,
+) -> Result<Vec<EpochLog>> {
     let ds = Dataset::open(data_dir)?;
-    let frames = ds.index.sequences.first().map(|s| s.frames).ok_or_else(|| anyhow!("{}: no sequences", data_dir.display()))?;
+    let frames = ds
+        .index
+        .sequences
+        .first()
+        .map(|s| s.frames)
+        .ok_or_else(|| anyhow!("{}: no sequences", data_dir.display()))?;
     let layout = Layout::full();
     let train_ex = prepare(&ds, Some(Split::Train), &layout, &tc.crop, frames, None)?;
     if train_ex.is_empty() {
         bail!("{}: no training sequences", data_dir.display());
     }
-    let val_ex = prepare(&ds, Some(Split::Test), &layout, &tc.crop, frames, Some(tc.val_sequences))?;
+    let val_ex = prepare(
+        &ds,
+        Some(Split::Test),
+        &layout,
+        &tc.crop,
+        frames,
+        Some(tc.val_sequences),
+    )?;
     let ckpt = out.join(crate::model::checkpoint::WEIGHTS);
     let (model, mut opt) = if resume && ckpt.is_file() {
-        let paths = PretrainedPaths { clip: tc.clip.clone().or(pretrained.clip.clone()), siglip: tc.siglip.clone().or(pretrained.siglip.clone()) };
+        let paths = PretrainedPaths {
+            clip: tc.clip.clone().or(pretrained.clip.clone()),
+            siglip: tc.siglip.clone().or(pretrained.siglip.clone()),
+        };
         let model = SightModel::load(out, &paths)?;
-        let mut opt = AdamW::new(model.varmap.data().lock().expect("no poisoned lock").iter().map(|(k, v)| (k.clone(), v.clone())).collect(), tc.lr, tc.weight_decay)?;
-        opt.load(&out.join("optimizer.safetensors")).context("resuming needs the optimiser state next to the checkpoint")?;
-        tracing::info!("resuming from epoch {} (step {})", model.cfg.epoch, model.cfg.step);
+        let mut opt = AdamW::new(
+            model
+                .varmap
+                .data()
+                .lock()
+                .expect("no poisoned lock")
+                .iter()
+                .map(|(k, v)| (k.clone(), v.clone()))
+                .collect(),
+            tc.lr,
+            tc.weight_decay,
+        )?;
+        opt.load(&out.join("optimizer.safetensors"))
+            .context("resuming needs the optimiser state next to the checkpoint")?;
+        tracing::info!(
+            "resuming from epoch {} (step {})",
+            model.cfg.epoch,
+            model.cfg.step
+        );
         (model, opt)
     } else {
-        let stats = NormStats::compute(train_ex.iter().map(|e| &e.packed)).map_err(|e| anyhow!(e))?;
+        let stats =
+            NormStats::compute(train_ex.iter().map(|e| &e.packed)).map_err(|e| anyhow!(e))?;
         let mut tasks: BTreeMap<String, TaskInfo> = BTreeMap::new();
         for e in &train_ex {
-            let t = tasks.entry(e.info.task.clone()).or_insert(TaskInfo { articulated: e.info.articulated, two_hands: 0.0, count: 0 });
+            let t = tasks.entry(e.info.task.clone()).or_insert(TaskInfo {
+                articulated: e.info.articulated,
+                two_hands: 0.0,
+                count: 0,
+            });
             t.count += 1;
             t.two_hands += (e.info.hands.len() == 2) as usize as f64;
         }
-        tasks.values_mut().for_each(|t| t.two_hands /= t.count as f64);
+        tasks
+            .values_mut()
+            .for_each(|t| t.two_hands /= t.count as f64);
         let mut betas = [0.0; crate::motion::BETAS];
         for e in &train_ex {
             let m = ds.load_motion(&e.info)?;
@@ -342,15 +492,26 @@ pub fn train(data_dir: &Path, out: &Path, tc: &TrainConfig, resume: bool, pretra
         let index_bytes = std::fs::read(data_dir.join("index.json"))?;
         let text_spec = match &tc.clip {
             Some(c) => crate::encode::pretrained::ClipText::load(c, &candle_core::Device::Cpu)?.1,
-            None => TextSpec::Builtin { vocab: vocabulary(ds.index.sequences.iter().map(|s| s.task.as_str())), dim: tc.text_dim, max_tokens: tc.text_tokens },
+            None => TextSpec::Builtin {
+                vocab: vocabulary(ds.index.sequences.iter().map(|s| s.task.as_str())),
+                dim: tc.text_dim,
+                max_tokens: tc.text_tokens,
+            },
         };
         let image_spec = match &tc.siglip {
-            Some(c) => crate::encode::pretrained::SiglipImage::load(c, &candle_core::Device::Cpu)?.1,
-            None => ImageSpec::Builtin { size: tc.crop.size, dim: tc.image_dim },
+            Some(c) => {
+                crate::encode::pretrained::SiglipImage::load(c, &candle_core::Device::Cpu)?.1
+            }
+            None => ImageSpec::Builtin {
+                size: tc.crop.size,
+                dim: tc.image_dim,
+            },
         };
         if let ImageSpec::Siglip { size, .. } = &image_spec {
             if *size != tc.crop.size {
-                bail!("the SigLIP model takes {size} x {size} crops; set crop.size to {size} in the training config");
+                bail!(
+                    "the SigLIP model takes {size} x {size} crops; set crop.size to {size} in the training config"
+                );
             }
         }
         let crop = tc.crop;
@@ -365,41 +526,87 @@ pub fn train(data_dir: &Path, out: &Path, tc: &TrainConfig, resume: bool, pretra
             layout: layout.clone(),
             frames,
             fps: ds.index.sequences[0].fps,
-            encoders: EncoderSpec { text: text_spec, image: image_spec },
+            encoders: EncoderSpec {
+                text: text_spec,
+                image: image_spec,
+            },
             crop,
-            cfg_scale: if tc.arch == Arch::MotionDiffuse { 1.0 } else { tc.cfg_scale },
+            cfg_scale: if tc.arch == Arch::MotionDiffuse {
+                1.0
+            } else {
+                tc.cfg_scale
+            },
             betas,
             tasks,
-            data: DataFingerprint { dir: data_dir.display().to_string(), sequences: train_ex.len(), index_hash: fnv_hex(&index_bytes) },
+            data: DataFingerprint {
+                dir: data_dir.display().to_string(),
+                sequences: train_ex.len(),
+                index_hash: fnv_hex(&index_bytes),
+            },
             epoch: 0,
             step: 0,
         };
-        let paths = PretrainedPaths { clip: tc.clip.clone().or(pretrained.clip.clone()), siglip: tc.siglip.clone().or(pretrained.siglip.clone()) };
+        let paths = PretrainedPaths {
+            clip: tc.clip.clone().or(pretrained.clip.clone()),
+            siglip: tc.siglip.clone().or(pretrained.siglip.clone()),
+        };
         let mut model = SightModel::new(cfg, stats, &paths)?;
         if model.cfg.arch == Arch::ReMoDiffuse {
             build_bank(&mut model, &train_ex, tc.bank_per_task)?;
         }
-        let opt = AdamW::new(model.varmap.data().lock().expect("no poisoned lock").iter().map(|(k, v)| (k.clone(), v.clone())).collect(), tc.lr, tc.weight_decay)?;
+        let opt = AdamW::new(
+            model
+                .varmap
+                .data()
+                .lock()
+                .expect("no poisoned lock")
+                .iter()
+                .map(|(k, v)| (k.clone(), v.clone()))
+                .collect(),
+            tc.lr,
+            tc.weight_decay,
+        )?;
         (model, opt)
     };
     let mut model = model;
     let frozen = FrozenFeatures::prepare(&model, &[&train_ex, &val_ex], &data_dir.join("cache"))?;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
-    crate::util::write_atomic(&out.join("train.json"), serde_json::to_string_pretty(tc)?.as_bytes())?;
-    tracing::info!("model: {} parameters; {} training and {} validation sequences", model.parameters(), train_ex.len(), val_ex.len());
+    crate::util::write_atomic(
+        &out.join("train.json"),
+        serde_json::to_string_pretty(tc)?.as_bytes(),
+    )?;
+    tracing::info!(
+        "model: {} parameters; {} training and {} validation sequences",
+        model.parameters(),
+        train_ex.len(),
+        val_ex.len()
+    );
     let log_path = out.join("train_log.csv");
     let new_log = !(resume && log_path.is_file());
-    let mut log = std::fs::OpenOptions::new().create(true).append(!new_log).write(true).truncate(new_log).open(&log_path)?;
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(!new_log)
+        .write(true)
+        .truncate(new_log)
+        .open(&log_path)?;
     if new_log {
-        writeln!(log, "epoch,step,lr,train_loss,train_rec,train_vel,val_loss,val_rec,val_vel,seconds")?;
+        writeln!(
+            log,
+            "epoch,step,lr,train_loss,train_rec,train_vel,val_loss,val_rec,val_vel,seconds"
+        )?;
     }
     let per_epoch = train_ex.len().div_ceil(tc.batch);
     let total_steps = per_epoch * tc.epochs;
     let start_epoch = model.cfg.epoch;
-    let pb = crate::util::progress(((tc.epochs.saturating_sub(start_epoch)) * per_epoch) as u64, "train");
+    let pb = crate::util::progress(
+        ((tc.epochs.saturating_sub(start_epoch)) * per_epoch) as u64,
+        "train",
+    );
     let start = std::time::Instant::now();
     let mut logs = Vec::new();
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(tc.seed ^ (start_epoch as u64).wrapping_mul(0x9E37_79B9));
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
+        tc.seed ^ (start_epoch as u64).wrapping_mul(0x9E37_79B9),
+    );
     for epoch in start_epoch..tc.epochs {
         let mut order: Vec<usize> = (0..train_ex.len()).collect();
         for i in (1..order.len()).rev() {
@@ -407,41 +614,110 @@ pub fn train(data_dir: &Path, out: &Path, tc: &TrainConfig, resume: bool, pretra
         }
         let (mut sum, mut n) = ((0.0, 0.0, 0.0), 0.0);
         for chunk in order.chunks(tc.batch) {
-            let decay = if tc.cosine { 0.5 * (1.0 + (std::f64::consts::PI * opt.step as f64 / total_steps.max(1) as f64).cos()) } else { 1.0 };
-            let warm = if tc.warmup > 0 { ((opt.step + 1) as f64 / tc.warmup as f64).min(1.0) } else { 1.0 };
+            let decay = if tc.cosine {
+                0.5 * (1.0
+                    + (std::f64::consts::PI * opt.step as f64 / total_steps.max(1) as f64).cos())
+            } else {
+                1.0
+            };
+            let warm = if tc.warmup > 0 {
+                ((opt.step + 1) as f64 / tc.warmup as f64).min(1.0)
+            } else {
+                1.0
+            };
             opt.lr = tc.lr * decay * warm;
             let ex: Vec<&Example> = chunk.iter().map(|&i| &train_ex[i]).collect();
-            let ts: Vec<usize> = (0..ex.len()).map(|_| rng.random_range(0..model.schedule.steps())).collect();
-            let (loss, rec, vel) = batch_loss(&model, &frozen, &ex, &ts, &mut rng, model.cfg.denoiser.cond_drop, true)?;
+            let ts: Vec<usize> = (0..ex.len())
+                .map(|_| rng.random_range(0..model.schedule.steps()))
+                .collect();
+            let (loss, rec, vel) = batch_loss(
+                &model,
+                &frozen,
+                &ex,
+                &ts,
+                &mut rng,
+                model.cfg.denoiser.cond_drop,
+                true,
+            )?;
             let grads = loss.backward()?;
             let gnorm = opt.step_clipped(&grads, tc.grad_clip)?;
             let l = loss.to_scalar::<f32>()? as f64;
             if !l.is_finite() {
-                bail!("training diverged at epoch {} step {} (loss {l}); try a lower learning rate", epoch + 1, opt.step);
+                bail!(
+                    "training diverged at epoch {} step {} (loss {l}); try a lower learning rate",
+                    epoch + 1,
+                    opt.step
+                );
             }
             tracing::debug!(step = opt.step, loss = l, grad_norm = gnorm, "train step");
-            sum = (sum.0 + l, sum.1 + rec.to_scalar::<f32>()? as f64, sum.2 + vel.to_scalar::<f32>()? as f64);
+            sum = (
+                sum.0 + l,
+                sum.1 + rec.to_scalar::<f32>()? as f64,
+                sum.2 + vel.to_scalar::<f32>()? as f64,
+            );
             n += 1.0;
             pb.set_message(format!("loss {l:.4}"));
             pb.inc(1);
         }
         model.cfg.epoch = epoch + 1;
         model.cfg.step = opt.step;
-        let val = if tc.val_every > 0 && !val_ex.is_empty() && ((epoch + 1) % tc.val_every == 0 || epoch + 1 == tc.epochs) {
+        let val = if tc.val_every > 0
+            && !val_ex.is_empty()
+            && ((epoch + 1) % tc.val_every == 0 || epoch + 1 == tc.epochs)
+        {
             Some(validation_loss_with(&model, &frozen, &val_ex, tc.batch)?)
         } else {
             None
         };
-        let entry = EpochLog { epoch: epoch + 1, step: opt.step, train: (sum.0 / n, sum.1 / n, sum.2 / n), val, seconds: start.elapsed().as_secs_f64() };
-        let v = entry.val.map_or(",,".to_string(), |v| format!("{:.6},{:.6},{:.6}", v.0, v.1, v.2));
-        writeln!(log, "{},{},{:.3e},{:.6},{:.6},{:.6},{v},{:.1}", entry.epoch, entry.step, opt.lr, entry.train.0, entry.train.1, entry.train.2, entry.seconds)?;
+        let entry = EpochLog {
+            epoch: epoch + 1,
+            step: opt.step,
+            train: (sum.0 / n, sum.1 / n, sum.2 / n),
+            val,
+            seconds: start.elapsed().as_secs_f64(),
+        };
+        let v = entry.val.map_or(",,".to_string(), |v| {
+            format!("{:.6},{:.6},{:.6}", v.0, v.1, v.2)
+        });
+        writeln!(
+            log,
+            "{},{},{:.3e},{:.6},{:.6},{:.6},{v},{:.1}",
+            entry.epoch,
+            entry.step,
+            opt.lr,
+            entry.train.0,
+            entry.train.1,
+            entry.train.2,
+            entry.seconds
+        )?;
         log.flush()?;
         model.save(out)?;
         opt.save(&out.join("optimizer.safetensors"))?;
-        crate::util::say(&pb, &format!("epoch {:>4}: train {:.4} (rec {:.4}, vel {:.4}){}", entry.epoch, entry.train.0, entry.train.1, entry.train.2, entry.val.map_or(String::new(), |v| format!(", val {:.4}", v.0))));
+        crate::util::say(
+            &pb,
+            &format!(
+                "epoch {:>4}: train {:.4} (rec {:.4}, vel {:.4}){}",
+                entry.epoch,
+                entry.train.0,
+                entry.train.1,
+                entry.train.2,
+                entry
+                    .val
+                    .map_or(String::new(), |v| format!(", val {:.4}", v.0))
+            ),
+        );
         logs.push(entry);
-        if tc.max_minutes.is_some_and(|m| start.elapsed().as_secs_f64() > m * 60.0) {
-            crate::util::say(&pb, &format!("stopping after {:.1} minutes (max_minutes); resume with --resume", start.elapsed().as_secs_f64() / 60.0));
+        if tc
+            .max_minutes
+            .is_some_and(|m| start.elapsed().as_secs_f64() > m * 60.0)
+        {
+            crate::util::say(
+                &pb,
+                &format!(
+                    "stopping after {:.1} minutes (max_minutes); resume with --resume",
+                    start.elapsed().as_secs_f64() / 60.0
+                ),
+            );
             break;
         }
     }

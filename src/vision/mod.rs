@@ -20,7 +20,11 @@ pub struct CropConfig {
 
 impl Default for CropConfig {
     fn default() -> Self {
-        CropConfig { scale: 0.6, size: 64, scene: false }
+        CropConfig {
+            scale: 0.6,
+            size: 64,
+            scene: false,
+        }
     }
 }
 
@@ -42,7 +46,10 @@ pub fn crop(img: &RgbImage, u: f64, v: f64, cfg: &CropConfig) -> Result<RgbImage
         return Err(format!("wrist pixel ({u}, {v}) is not finite"));
     }
     if !(cfg.scale.is_finite() && cfg.scale > 0.0) || cfg.size == 0 {
-        return Err(format!("crop scale {} / size {} must be positive", cfg.scale, cfg.size));
+        return Err(format!(
+            "crop scale {} / size {} must be positive",
+            cfg.scale, cfg.size
+        ));
     }
     let side = (cfg.scale * img.width().min(img.height()) as f64).max(1.0);
     let (u, v) = if cfg.scene { image_centre(img) } else { (u, v) };
@@ -55,9 +62,18 @@ pub fn crop(img: &RgbImage, u: f64, v: f64, cfg: &CropConfig) -> Result<RgbImage
         let (xi, yi) = (xf.floor(), yf.floor());
         let (fx, fy) = (xf - xi, yf - yi);
         let mut acc = [0.0; 3];
-        for (dx, dy, w) in [(0.0, 0.0, (1.0 - fx) * (1.0 - fy)), (1.0, 0.0, fx * (1.0 - fy)), (0.0, 1.0, (1.0 - fx) * fy), (1.0, 1.0, fx * fy)] {
+        for (dx, dy, w) in [
+            (0.0, 0.0, (1.0 - fx) * (1.0 - fy)),
+            (1.0, 0.0, fx * (1.0 - fy)),
+            (0.0, 1.0, (1.0 - fx) * fy),
+            (1.0, 1.0, fx * fy),
+        ] {
             let (px, py) = (xi + dx, yi + dy);
-            let p = if px >= 0.0 && py >= 0.0 && (px as u32) < img.width() && (py as u32) < img.height() {
+            let p = if px >= 0.0
+                && py >= 0.0
+                && (px as u32) < img.width()
+                && (py as u32) < img.height()
+            {
                 *img.get_pixel(px as u32, py as u32)
             } else {
                 PAD
@@ -110,22 +126,41 @@ mod tests {
                 img.put_pixel(x, y, Rgb([255, 0, 0]));
             }
         }
-        let cfg = CropConfig { scale: 0.5, size: 20, scene: false };
+        let cfg = CropConfig {
+            scale: 0.5,
+            size: 20,
+            scene: false,
+        };
         let c = crop(&img, 72.0, 22.0, &cfg).unwrap();
         assert_eq!(c.dimensions(), (20, 20));
         let centre = c.get_pixel(10, 10);
-        assert!(centre[0] > 100 && centre[1] < 40, "red block at the crop centre: {centre:?}");
+        assert!(
+            centre[0] > 100 && centre[1] < 40,
+            "red block at the crop centre: {centre:?}"
+        );
         // Near a corner, the crop pads with grey.
         let corner = crop(&img, 2.0, 2.0, &cfg).unwrap();
         assert_eq!(*corner.get_pixel(0, 0), PAD);
-        assert_eq!(corner.get_pixel(19, 19)[0], 0, "inside the image it is black");
+        assert_eq!(
+            corner.get_pixel(19, 19)[0],
+            0,
+            "inside the image it is black"
+        );
         assert!(crop(&img, f64::NAN, 1.0, &cfg).is_err());
         let t = to_tensor(&c, &Device::Cpu).unwrap();
         assert_eq!(t.dims(), &[3, 20, 20]);
         // A scene crop ignores the wrist: any wrist gives the centred crop of the whole height.
-        let scene = CropConfig { scale: 1.0, size: 20, scene: true };
+        let scene = CropConfig {
+            scale: 1.0,
+            size: 20,
+            scene: true,
+        };
         let a = crop(&img, 2.0, 2.0, &scene).unwrap();
         assert_eq!(a, crop(&img, 90.0, 70.0, &scene).unwrap());
-        assert_ne!(*a.get_pixel(0, 0), PAD, "an 80x80 centred crop of a 100x80 image needs no padding");
+        assert_ne!(
+            *a.get_pixel(0, 0),
+            PAD,
+            "an 80x80 centred crop of a 100x80 image needs no padding"
+        );
     }
 }

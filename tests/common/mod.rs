@@ -14,7 +14,11 @@ pub fn scratch(name: &str) -> PathBuf {
 
 /// Runs the `sight` binary with `args`.
 pub fn sight(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_sight")).args(args).env("RUST_LOG", "warn").output().expect("run sight")
+    Command::new(env!("CARGO_BIN_EXE_sight"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run sight")
 }
 
 /// The Python interpreter with the test peers installed: $SIGHT_PYTHON, else the repo's .venv.
@@ -33,9 +37,19 @@ pub fn python() -> PathBuf {
 
 /// Runs a peer script from tests/peers with the test Python, panicking with its stderr on failure.
 pub fn run_peer(script: &str, args: &[&str]) -> Output {
-    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/peers").join(script);
-    let out = Command::new(python()).arg(path).args(args).output().expect("run python");
-    assert!(out.status.success(), "{script} failed: {}", String::from_utf8_lossy(&out.stderr));
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/peers")
+        .join(script);
+    let out = Command::new(python())
+        .arg(path)
+        .args(args)
+        .output()
+        .expect("run python");
+    assert!(
+        out.status.success(),
+        "{script} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     out
 }
 
@@ -43,8 +57,24 @@ pub fn run_peer(script: &str, args: &[&str]) -> Output {
 pub fn tiny_dataset(name: &str) -> std::path::PathBuf {
     let d = scratch(name);
     let data = d.join("data");
-    let out = sight(&["synth", "--out", data.to_str().unwrap(), "--sequences", "24", "--instances", "4", "--frames", "16", "--image-size", "64"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = sight(&[
+        "synth",
+        "--out",
+        data.to_str().unwrap(),
+        "--sequences",
+        "24",
+        "--instances",
+        "4",
+        "--frames",
+        "16",
+        "--image-size",
+        "64",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     data
 }
 
@@ -58,11 +88,26 @@ pub fn tiny_config(dir: &std::path::Path, epochs: usize) -> std::path::PathBuf {
 }
 
 /// A tiny dataset and a checkpoint trained on it for `epochs`: (data, scratch dir, checkpoint).
-pub fn tiny_trained(name: &str, epochs: usize) -> (std::path::PathBuf, std::path::PathBuf, std::path::PathBuf) {
+pub fn tiny_trained(
+    name: &str,
+    epochs: usize,
+) -> (std::path::PathBuf, std::path::PathBuf, std::path::PathBuf) {
     let data = tiny_dataset(name);
     let dir = data.parent().unwrap().to_path_buf();
     let ck = dir.join("ck");
-    let out = sight(&["train", "--data", data.to_str().unwrap(), "--out", ck.to_str().unwrap(), "--config", tiny_config(&dir, epochs).to_str().unwrap()]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = sight(&[
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        ck.to_str().unwrap(),
+        "--config",
+        tiny_config(&dir, epochs).to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     (data, dir, ck)
 }

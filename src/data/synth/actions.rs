@@ -22,16 +22,46 @@ pub struct Group {
 
 /// The ten groups, in the order of the paper's split table.
 pub const GROUPS: [Group; 10] = [
-    Group { action: "bind", category: Category::Stapler },
-    Group { action: "clamp", category: Category::Pliers },
-    Group { action: "cut", category: Category::Scissors },
-    Group { action: "fill", category: Category::Mug },
-    Group { action: "open/close", category: Category::Laptop },
-    Group { action: "pour", category: Category::Bottle },
-    Group { action: "pour", category: Category::Kettle },
-    Group { action: "pour", category: Category::Mug },
-    Group { action: "pour", category: Category::Bucket },
-    Group { action: "slice", category: Category::Knife },
+    Group {
+        action: "bind",
+        category: Category::Stapler,
+    },
+    Group {
+        action: "clamp",
+        category: Category::Pliers,
+    },
+    Group {
+        action: "cut",
+        category: Category::Scissors,
+    },
+    Group {
+        action: "fill",
+        category: Category::Mug,
+    },
+    Group {
+        action: "open/close",
+        category: Category::Laptop,
+    },
+    Group {
+        action: "pour",
+        category: Category::Bottle,
+    },
+    Group {
+        action: "pour",
+        category: Category::Kettle,
+    },
+    Group {
+        action: "pour",
+        category: Category::Mug,
+    },
+    Group {
+        action: "pour",
+        category: Category::Bucket,
+    },
+    Group {
+        action: "slice",
+        category: Category::Knife,
+    },
 ];
 
 impl Group {
@@ -69,7 +99,11 @@ impl Keys {
         for w in k.windows(2) {
             let ((t0, v0), (t1, v1)) = (w[0], w[1]);
             if t <= t1 {
-                let s = if t1 > t0 { ((t - t0) / (t1 - t0)).clamp(0.0, 1.0) } else { 1.0 };
+                let s = if t1 > t0 {
+                    ((t - t0) / (t1 - t0)).clamp(0.0, 1.0)
+                } else {
+                    1.0
+                };
                 let s = s * s * s * (10.0 - 15.0 * s + 6.0 * s * s);
                 return v0 + (v1 - v0) * s;
             }
@@ -83,10 +117,19 @@ struct Wobble([(f64, f64, f64); 3]);
 
 impl Wobble {
     fn new(rng: &mut impl Rng, amp: f64) -> Wobble {
-        Wobble(std::array::from_fn(|_| (amp * rng.random_range(0.3..1.0), rng.random_range(0.1..0.6), rng.random_range(0.0..TAU))))
+        Wobble(std::array::from_fn(|_| {
+            (
+                amp * rng.random_range(0.3..1.0),
+                rng.random_range(0.1..0.6),
+                rng.random_range(0.0..TAU),
+            )
+        }))
     }
     fn at(&self, t: f64) -> f64 {
-        self.0.iter().map(|(a, f, p)| a * (TAU * f * t + p).sin()).sum()
+        self.0
+            .iter()
+            .map(|(a, f, p)| a * (TAU * f * t + p).sin())
+            .sum()
     }
 }
 
@@ -95,7 +138,13 @@ fn u(rng: &mut impl Rng, a: f64, b: f64) -> f64 {
 }
 
 /// Scripts the object's motion for `group` over `frames` frames at `fps`.
-pub fn script(group: Group, obj: &ObjectModel, frames: usize, fps: f64, rng: &mut impl Rng) -> Script {
+pub fn script(
+    group: Group,
+    obj: &ObjectModel,
+    frames: usize,
+    fps: f64,
+    rng: &mut impl Rng,
+) -> Script {
     // Key times are drawn for the default 6.5 s and scaled to the sequence length.
     let scale = frames as f64 / fps / (196.0 / 30.0);
     let mut lift = Keys(vec![]);
@@ -162,7 +211,11 @@ pub fn script(group: Group, obj: &ObjectModel, frames: usize, fps: f64, rng: &mu
             let t2 = t1 + u(rng, 1.5, 2.8);
             let opening = rng.random_bool(0.5);
             verb = if opening { "open" } else { "close" };
-            angle = if opening { Keys(vec![(t1, 0.0), (t2, open)]) } else { Keys(vec![(t1, open), (t2, 0.0)]) };
+            angle = if opening {
+                Keys(vec![(t1, 0.0), (t2, open)])
+            } else {
+                Keys(vec![(t1, open), (t2, 0.0)])
+            };
             resting = true;
         }
         ("bind", _) => {
@@ -183,15 +236,28 @@ pub fn script(group: Group, obj: &ObjectModel, frames: usize, fps: f64, rng: &mu
             let t1 = u(rng, 0.2, 0.6);
             let t2 = t1 + u(rng, 0.6, 1.0);
             let h = u(rng, 0.05, 0.12);
-            let cycles = if group.action == "cut" { rng.random_range(2..=4) } else { rng.random_range(1..=2) };
+            let cycles = if group.action == "cut" {
+                rng.random_range(2..=4)
+            } else {
+                rng.random_range(1..=2)
+            };
             let mut t = t2 + u(rng, 0.1, 0.4);
             let mut k = vec![(0.0, open)];
             let mut fwd = vec![(t1, 0.0)];
             let mut x = 0.0;
             for _ in 0..cycles {
                 let d = u(rng, 0.6, 1.1);
-                let hold = if group.action == "clamp" { u(rng, 0.3, 0.8) } else { 0.0 };
-                k.extend([(t, open), (t + d * 0.5, closed), (t + d * 0.5 + hold, closed), (t + d + hold, open)]);
+                let hold = if group.action == "clamp" {
+                    u(rng, 0.3, 0.8)
+                } else {
+                    0.0
+                };
+                k.extend([
+                    (t, open),
+                    (t + d * 0.5, closed),
+                    (t + d * 0.5 + hold, closed),
+                    (t + d + hold, open),
+                ]);
                 if group.action == "cut" {
                     x += u(rng, 0.015, 0.03);
                 }
@@ -199,15 +265,28 @@ pub fn script(group: Group, obj: &ObjectModel, frames: usize, fps: f64, rng: &mu
                 t += d + hold + u(rng, 0.1, 0.3);
             }
             angle = Keys(k);
-            lift = Keys(vec![(t1, 0.0), (t2, h), (t.max(t2 + 0.1), h), (t + 0.8, 0.0)]);
+            lift = Keys(vec![
+                (t1, 0.0),
+                (t2, h),
+                (t.max(t2 + 0.1), h),
+                (t + 0.8, 0.0),
+            ]);
             dx = Keys(fwd);
         }
         _ => {}
     }
     let (axis, pivot) = obj.tilt;
     let axis = Unit::new_normalize(axis);
-    let wob = [Wobble::new(rng, 0.003), Wobble::new(rng, 0.003), Wobble::new(rng, 0.002)];
-    let wob_r = [Wobble::new(rng, 0.02), Wobble::new(rng, 0.02), Wobble::new(rng, 0.02)];
+    let wob = [
+        Wobble::new(rng, 0.003),
+        Wobble::new(rng, 0.003),
+        Wobble::new(rng, 0.002),
+    ];
+    let wob_r = [
+        Wobble::new(rng, 0.02),
+        Wobble::new(rng, 0.02),
+        Wobble::new(rng, 0.02),
+    ];
     let moves = !resting;
     let mut base = Vec::with_capacity(frames);
     let mut angles = Vec::with_capacity(frames);
@@ -215,18 +294,35 @@ pub fn script(group: Group, obj: &ObjectModel, frames: usize, fps: f64, rng: &mu
         let t = i as f64 / fps / scale;
         let lifted = lift.at(t);
         // Drift only while the object is off the table, so resting objects stay put.
-        let off = if moves { (lifted / 0.02).clamp(0.0, 1.0) } else { 0.0 };
-        let mut p = V3::new(dx.at(t), dy.at(t), lifted) + V3::new(wob[0].at(t), wob[1].at(t), wob[2].at(t)) * off;
+        let off = if moves {
+            (lifted / 0.02).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        let mut p = V3::new(dx.at(t), dy.at(t), lifted)
+            + V3::new(wob[0].at(t), wob[1].at(t), wob[2].at(t)) * off;
         if let Some((t0, n, period, amp)) = stroke {
             let s = ((t - t0) / period).clamp(0.0, n);
             let ramp = (s.min(n - s) * 2.0).clamp(0.0, 1.0);
             p.x += amp * (TAU * s).sin() * ramp;
         }
-        let r_wob = UnitQuaternion::from_scaled_axis(V3::new(wob_r[0].at(t), wob_r[1].at(t), wob_r[2].at(t)) * off);
+        let r_wob = UnitQuaternion::from_scaled_axis(
+            V3::new(wob_r[0].at(t), wob_r[1].at(t), wob_r[2].at(t)) * off,
+        );
         let r = UnitQuaternion::from_axis_angle(&axis, tilt.at(t)) * r_wob;
-        let pose = Translation3::from(p) * Translation3::from(pivot) * r * Translation3::from(-pivot);
+        let pose =
+            Translation3::from(p) * Translation3::from(pivot) * r * Translation3::from(-pivot);
         base.push(pose);
-        angles.push(if obj.hinge.is_some() { angle.at(t) } else { 0.0 });
+        angles.push(if obj.hinge.is_some() {
+            angle.at(t)
+        } else {
+            0.0
+        });
     }
-    Script { verb, base, angle: angles, resting }
+    Script {
+        verb,
+        base,
+        angle: angles,
+        resting,
+    }
 }

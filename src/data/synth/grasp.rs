@@ -79,16 +79,36 @@ impl HandFrame {
         let thumb_axis = thumb_dir.cross(&target).normalize();
         let mut finger_verts: [Vec<usize>; 5] = Default::default();
         for (f, (joints, _)) in FINGERS.iter().enumerate() {
-            finger_verts[f] = (0..nv).filter(|&v| joints.iter().map(|&k| weights[v * HAND_JOINTS + k]).sum::<f64>() > 0.5).collect();
+            finger_verts[f] = (0..nv)
+                .filter(|&v| {
+                    joints
+                        .iter()
+                        .map(|&k| weights[v * HAND_JOINTS + k])
+                        .sum::<f64>()
+                        > 0.5
+                })
+                .collect();
         }
-        Ok(HandFrame { axes, wrist, palm, finger_axis: z, thumb_axis, finger_verts, betas: *betas })
+        Ok(HandFrame {
+            axes,
+            wrist,
+            palm,
+            finger_axis: z,
+            thumb_axis,
+            finger_verts,
+            betas: *betas,
+        })
     }
 
     /// Local joint rotations for flexion values (thumb, index, middle, ring, pinky); joint 0 identity.
     pub fn finger_rotations(&self, flex: &[f64; 5]) -> [Rotation3<f64>; HAND_JOINTS] {
         let mut r = [Rotation3::identity(); HAND_JOINTS];
         for (f, (joints, share)) in FINGERS.iter().enumerate() {
-            let axis = Unit::new_normalize(if f == 0 { self.thumb_axis } else { self.finger_axis });
+            let axis = Unit::new_normalize(if f == 0 {
+                self.thumb_axis
+            } else {
+                self.finger_axis
+            });
             for k in 0..3 {
                 r[joints[k]] = Rotation3::from_axis_angle(&axis, flex[f] * share[k]);
             }
@@ -110,7 +130,13 @@ impl HandFrame {
 
 /// Vertices of the hand posed with global rotation `r0`, wrist position `wrist`, and per-pose finger
 /// flexions, one vertex list per pose.
-pub fn pose_vertices(model: &HandModel, hf: &HandFrame, r0: &Rotation3<f64>, wrist: &V3, flexes: &[[f64; 5]]) -> Result<Vec<Vec<V3>>> {
+pub fn pose_vertices(
+    model: &HandModel,
+    hf: &HandFrame,
+    r0: &Rotation3<f64>,
+    wrist: &V3,
+    flexes: &[[f64; 5]],
+) -> Result<Vec<Vec<V3>>> {
     let b = flexes.len();
     let mut rot = Vec::with_capacity(b * HAND_JOINTS * 9);
     for fl in flexes {
@@ -122,17 +148,40 @@ pub fn pose_vertices(model: &HandModel, hf: &HandFrame, r0: &Rotation3<f64>, wri
     }
     let dev = Device::Cpu;
     let rot = Tensor::from_vec(rot, (b, HAND_JOINTS, 3, 3), &dev)?;
-    let betas = Tensor::from_vec(hf.betas.iter().map(|x| *x as f32).collect::<Vec<_>>(), (1, BETAS), &dev)?.repeat((b, 1))?;
+    let betas = Tensor::from_vec(
+        hf.betas.iter().map(|x| *x as f32).collect::<Vec<_>>(),
+        (1, BETAS),
+        &dev,
+    )?
+    .repeat((b, 1))?;
     let t = wrist - hf.wrist;
-    let trans = Tensor::from_vec(vec![t.x as f32, t.y as f32, t.z as f32], (1, 3), &dev)?.repeat((b, 1))?;
+    let trans =
+        Tensor::from_vec(vec![t.x as f32, t.y as f32, t.z as f32], (1, 3), &dev)?.repeat((b, 1))?;
     let out = model.forward(&rot, &betas, &trans)?;
     let v: Vec<f32> = out.vertices.flatten_all()?.to_vec1()?;
     let nv = model.num_vertices();
-    Ok((0..b).map(|i| (0..nv).map(|k| V3::new(v[(i * nv + k) * 3] as f64, v[(i * nv + k) * 3 + 1] as f64, v[(i * nv + k) * 3 + 2] as f64)).collect()).collect())
+    Ok((0..b)
+        .map(|i| {
+            (0..nv)
+                .map(|k| {
+                    V3::new(
+                        v[(i * nv + k) * 3] as f64,
+                        v[(i * nv + k) * 3 + 1] as f64,
+                        v[(i * nv + k) * 3 + 2] as f64,
+                    )
+                })
+                .collect()
+        })
+        .collect())
 }
 
 /// Deepest penetration of `verts` into the solid or below the table plane z = `table` (if given).
-pub fn penetration(verts: &[V3], ids: impl Iterator<Item = usize>, solid: &Solid, table: Option<f64>) -> f64 {
+pub fn penetration(
+    verts: &[V3],
+    ids: impl Iterator<Item = usize>,
+    solid: &Solid,
+    table: Option<f64>,
+) -> f64 {
     let mut d: f64 = 0.0;
     for i in ids {
         let v = &verts[i];
@@ -146,7 +195,13 @@ pub fn penetration(verts: &[V3], ids: impl Iterator<Item = usize>, solid: &Solid
 
 /// How far the palm must stand off the surface so the open hand does not penetrate: the smallest
 /// gap (2 mm steps, up to 5 cm) with penetration under 1 mm.
-pub fn palm_gap(model: &HandModel, hf: &HandFrame, site: &GraspSite, solid: &Solid, table: Option<f64>) -> Result<f64> {
+pub fn palm_gap(
+    model: &HandModel,
+    hf: &HandFrame,
+    site: &GraspSite,
+    solid: &Solid,
+    table: Option<f64>,
+) -> Result<f64> {
     let (r0, w) = hf.place(site, 0.0);
     let verts = &pose_vertices(model, hf, &r0, &w, &[[0.0; 5]])?[0];
     let n = site.normal.normalize();
@@ -163,12 +218,23 @@ pub fn palm_gap(model: &HandModel, hf: &HandFrame, site: &GraspSite, solid: &Sol
 
 /// Closes each finger until it touches: a 6-degree sweep to the first contact, then bisection.
 /// Returns the flexions (thumb, index, middle, ring, pinky) just short of contact.
-pub fn close_fingers(model: &HandModel, hf: &HandFrame, r0: &Rotation3<f64>, wrist: &V3, solid: &Solid, table: Option<f64>) -> Result<[f64; 5]> {
+pub fn close_fingers(
+    model: &HandModel,
+    hf: &HandFrame,
+    r0: &Rotation3<f64>,
+    wrist: &V3,
+    solid: &Solid,
+    table: Option<f64>,
+) -> Result<[f64; 5]> {
     let step = 6f64.to_radians();
     let n = (MAX_FLEX / step).ceil() as usize + 1;
-    let sweep: Vec<[f64; 5]> = (0..n).map(|k| [(k as f64 * step).min(MAX_FLEX); 5]).collect();
+    let sweep: Vec<[f64; 5]> = (0..n)
+        .map(|k| [(k as f64 * step).min(MAX_FLEX); 5])
+        .collect();
     let verts = pose_vertices(model, hf, r0, wrist, &sweep)?;
-    let touching = |v: &[V3], f: usize| penetration(v, hf.finger_verts[f].iter().copied(), solid, table) > 5e-4;
+    let touching = |v: &[V3], f: usize| {
+        penetration(v, hf.finger_verts[f].iter().copied(), solid, table) > 5e-4
+    };
     let mut lo = [0.0; 5];
     let mut hi = [f64::NAN; 5];
     for f in 0..5 {
@@ -182,7 +248,13 @@ pub fn close_fingers(model: &HandModel, hf: &HandFrame, r0: &Rotation3<f64>, wri
         }
     }
     for _ in 0..4 {
-        let mid: [f64; 5] = std::array::from_fn(|f| if hi[f].is_nan() { lo[f] } else { 0.5 * (lo[f] + hi[f]) });
+        let mid: [f64; 5] = std::array::from_fn(|f| {
+            if hi[f].is_nan() {
+                lo[f]
+            } else {
+                0.5 * (lo[f] + hi[f])
+            }
+        });
         let v = &pose_vertices(model, hf, r0, wrist, &[mid])?[0];
         for f in 0..5 {
             if hi[f].is_nan() {

@@ -9,7 +9,10 @@ pub mod actions;
 pub mod grasp;
 pub mod objects;
 
-use crate::data::format::{Dataset, INDEX_FORMAT, INDEX_VERSION, Index, MeshInfo, SequenceInfo, Split, WristPixel, write_motion};
+use crate::data::format::{
+    Dataset, INDEX_FORMAT, INDEX_VERSION, Index, MeshInfo, SequenceInfo, Split, WristPixel,
+    write_motion,
+};
 use crate::geometry::inside::Solid;
 use crate::geometry::mesh::Mesh;
 use crate::hand::HandModel;
@@ -114,10 +117,16 @@ impl Hands {
     pub fn load(mano: &Option<(PathBuf, Option<PathBuf>)>) -> Result<Hands> {
         let f32 = |m: HandModel| m.to(candle_core::DType::F32, &candle_core::Device::Cpu);
         Ok(match mano {
-            None => Hands { right: f32(crate::hand::builtin::builtin(Side::Right))?, left: Some(f32(crate::hand::builtin::builtin(Side::Left))?) },
+            None => Hands {
+                right: f32(crate::hand::builtin::builtin(Side::Right))?,
+                left: Some(f32(crate::hand::builtin::builtin(Side::Left))?),
+            },
             Some((r, l)) => Hands {
                 right: f32(crate::hand::mano::load(r, Side::Right, true)?)?,
-                left: l.as_ref().map(|p| crate::hand::mano::load(p, Side::Left, true).and_then(|m| Ok(f32(m)?))).transpose()?,
+                left: l
+                    .as_ref()
+                    .map(|p| crate::hand::mano::load(p, Side::Left, true).and_then(|m| Ok(f32(m)?)))
+                    .transpose()?,
             },
         })
     }
@@ -132,17 +141,31 @@ fn skin_colour(rng: &mut impl Rng) -> [f64; 3] {
 
 fn random_look(rng: &mut impl Rng) -> Look {
     let g = |rng: &mut ChaCha8Rng| -> [f64; 3] {
-        let base = [[0.55, 0.4, 0.28], [0.75, 0.75, 0.72], [0.35, 0.35, 0.38], [0.85, 0.8, 0.7], [0.3, 0.45, 0.35]][rng.random_range(0..5)];
+        let base = [
+            [0.55, 0.4, 0.28],
+            [0.75, 0.75, 0.72],
+            [0.35, 0.35, 0.38],
+            [0.85, 0.8, 0.7],
+            [0.3, 0.45, 0.35],
+        ][rng.random_range(0..5)];
         base.map(|c| (c + rng.random_range(-0.08..0.08f64)).clamp(0.0, 1.0))
     };
     let mut r = ChaCha8Rng::seed_from_u64(rng.random());
     let ground = g(&mut r);
     let wall = g(&mut r).map(|c| (c * 1.1).min(1.0));
     Look {
-        light: V3::new(r.random_range(-1.0..1.0), r.random_range(-1.0..1.0), r.random_range(0.6..1.5)),
+        light: V3::new(
+            r.random_range(-1.0..1.0),
+            r.random_range(-1.0..1.0),
+            r.random_range(0.6..1.5),
+        ),
         ambient: r.random_range(0.25..0.5),
         ground: Some(ground),
-        checker: if r.random_bool(0.5) { r.random_range(0.04..0.1) } else { 0.0 },
+        checker: if r.random_bool(0.5) {
+            r.random_range(0.04..0.1)
+        } else {
+            0.0
+        },
         sky: (wall, wall.map(|c| c * 0.85)),
     }
 }
@@ -158,7 +181,14 @@ struct HandPlan {
     flex_end: [f64; 5],
 }
 
-fn plan_hand(model: &HandModel, obj: &ObjectModel, site: &objects::GraspSite, a0: f64, a_far: f64, betas: [f64; BETAS]) -> Result<HandPlan> {
+fn plan_hand(
+    model: &HandModel,
+    obj: &ObjectModel,
+    site: &objects::GraspSite,
+    a0: f64,
+    a_far: f64,
+    betas: [f64; BETAS],
+) -> Result<HandPlan> {
     let frame = HandFrame::new(model, &betas)?;
     let holder = obj.part_pose(site.part, a0);
     // The site is defined in the part's frame; move it into the object frame at the start angle.
@@ -197,16 +227,34 @@ fn plan_hand(model: &HandModel, obj: &ObjectModel, site: &objects::GraspSite, a0
 }
 
 /// Generates sequence `index` of the dataset (deterministic in the seed and the index).
-pub fn generate_one(cfg: &SynthConfig, index: usize, objects: &[Vec<ObjectModel>], splits: &[Vec<Split>], hands: &Hands) -> Result<Generated> {
+pub fn generate_one(
+    cfg: &SynthConfig,
+    index: usize,
+    objects: &[Vec<ObjectModel>],
+    splits: &[Vec<Split>],
+    hands: &Hands,
+) -> Result<Generated> {
     let mut rng = stream(cfg.seed, 2, index as u64);
     let group: Group = GROUPS[index % GROUPS.len()];
-    let ci = CATEGORIES.iter().position(|c| *c == group.category).expect("groups use known categories");
+    let ci = CATEGORIES
+        .iter()
+        .position(|c| *c == group.category)
+        .expect("groups use known categories");
     let inst = rng.random_range(0..cfg.instances);
     let obj = &objects[ci][inst];
     let sc = script(group, obj, cfg.frames, cfg.fps, &mut rng);
-    let two_hands = group.has_two_hand_variant() && hands.left.is_some() && obj.second_grasp.is_some() && rng.random_bool(cfg.two_hand_share);
+    let two_hands = group.has_two_hand_variant()
+        && hands.left.is_some()
+        && obj.second_grasp.is_some()
+        && rng.random_bool(cfg.two_hand_share);
     let a0 = sc.angle[0];
-    let a_far = sc.angle.iter().copied().fold(a0, |m, a| if (a - a0).abs() > (m - a0).abs() { a } else { m });
+    let a_far = sc.angle.iter().copied().fold(a0, |m, a| {
+        if (a - a0).abs() > (m - a0).abs() {
+            a
+        } else {
+            m
+        }
+    });
     let mut betas = [0.0; BETAS];
     let nb = if cfg.mano.is_some() { BETAS } else { 4 };
     let bd = Normal::<f64>::new(0.0, 0.6).expect("valid normal");
@@ -221,8 +269,12 @@ pub fn generate_one(cfg: &SynthConfig, index: usize, objects: &[Vec<ObjectModel>
     }
     // Camera: behind the right hand, looking down at hand and object.
     let hp = &plans[0];
-    let wrist0 = (sc.base[0] * obj.part_pose(hp.part, a0)).transform_point(&Point3::from(hp.wrist)).coords;
-    let centre = sc.base[0].transform_point(&Point3::new(0.0, 0.0, obj.height * 0.4)).coords;
+    let wrist0 = (sc.base[0] * obj.part_pose(hp.part, a0))
+        .transform_point(&Point3::from(hp.wrist))
+        .coords;
+    let centre = sc.base[0]
+        .transform_point(&Point3::new(0.0, 0.0, obj.height * 0.4))
+        .coords;
     let mut away = wrist0 - centre;
     away.z = 0.0;
     if away.norm() < 0.02 {
@@ -231,16 +283,27 @@ pub fn generate_one(cfg: &SynthConfig, index: usize, objects: &[Vec<ObjectModel>
     }
     let az = away.y.atan2(away.x) + rng.random_range(-0.7..0.7);
     let el: f64 = rng.random_range(0.6..1.15);
-    let extra = if matches!(group.category, Category::Laptop | Category::Bucket) { 0.12 } else { 0.0 };
+    let extra = if matches!(group.category, Category::Laptop | Category::Bucket) {
+        0.12
+    } else {
+        0.0
+    };
     let dist = rng.random_range(0.26..0.38) + 0.7 * obj.height.max(0.05) + extra;
-    let target = centre * 0.5 + wrist0 * 0.5 + V3::new(rng.random_range(-0.02..0.02), rng.random_range(-0.02..0.02), rng.random_range(-0.02..0.02));
+    let target = centre * 0.5
+        + wrist0 * 0.5
+        + V3::new(
+            rng.random_range(-0.02..0.02),
+            rng.random_range(-0.02..0.02),
+            rng.random_range(-0.02..0.02),
+        );
     let eye = target + V3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin()) * dist;
     let fov: f64 = rng.random_range(0.9..1.2);
     let k = Intrinsics::from_fov(cfg.image_size, cfg.image_size, fov);
     let cam = Camera::look_at(k, eye, target, V3::z());
     let to_cam = cam.pose.inverse();
     // Per-frame hand tracks in the camera frame.
-    let noise = |rng: &mut ChaCha8Rng, s: f64| Normal::new(0.0, s).expect("valid normal").sample(rng);
+    let noise =
+        |rng: &mut ChaCha8Rng, s: f64| Normal::new(0.0, s).expect("valid normal").sample(rng);
     let span = (a_far - a0).abs();
     let mut tracks = Vec::new();
     for p in &plans {
@@ -248,21 +311,55 @@ pub fn generate_one(cfg: &SynthConfig, index: usize, objects: &[Vec<ObjectModel>
         let mut wrist = Vec::with_capacity(cfg.frames);
         for f in 0..cfg.frames {
             let part = sc.base[f] * obj.part_pose(p.part, sc.angle[f]);
-            let frac = if span > 1e-6 { ((sc.angle[f] - a0).abs() / span).clamp(0.0, 1.0) } else { 0.0 };
-            let flex: [f64; 5] = std::array::from_fn(|i| p.flex_start[i] + (p.flex_end[i] - p.flex_start[i]) * frac + noise(&mut rng, 0.012));
+            let frac = if span > 1e-6 {
+                ((sc.angle[f] - a0).abs() / span).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            let flex: [f64; 5] = std::array::from_fn(|i| {
+                p.flex_start[i] + (p.flex_end[i] - p.flex_start[i]) * frac + noise(&mut rng, 0.012)
+            });
             let mut rs = p.frame.finger_rotations(&flex);
-            let jitter = Rotation3::from_scaled_axis(V3::new(noise(&mut rng, 0.004), noise(&mut rng, 0.004), noise(&mut rng, 0.004)));
-            rs[0] = jitter * to_cam.rotation.to_rotation_matrix() * part.rotation.to_rotation_matrix() * p.r0;
+            let jitter = Rotation3::from_scaled_axis(V3::new(
+                noise(&mut rng, 0.004),
+                noise(&mut rng, 0.004),
+                noise(&mut rng, 0.004),
+            ));
+            rs[0] = jitter
+                * to_cam.rotation.to_rotation_matrix()
+                * part.rotation.to_rotation_matrix()
+                * p.r0;
             rotations.push(rs);
-            let w = (to_cam * part).transform_point(&Point3::from(p.wrist)).coords;
-            wrist.push(w + V3::new(noise(&mut rng, 0.0006), noise(&mut rng, 0.0006), noise(&mut rng, 0.0006)));
+            let w = (to_cam * part)
+                .transform_point(&Point3::from(p.wrist))
+                .coords;
+            wrist.push(
+                w + V3::new(
+                    noise(&mut rng, 0.0006),
+                    noise(&mut rng, 0.0006),
+                    noise(&mut rng, 0.0006),
+                ),
+            );
         }
-        tracks.push(HandTrack { side: p.side, rotations, wrist, betas });
+        tracks.push(HandTrack {
+            side: p.side,
+            rotations,
+            wrist,
+            betas,
+        });
     }
     let parts: Vec<Vec<Isometry3<f64>>> = (0..obj.parts.len())
-        .map(|pi| (0..cfg.frames).map(|f| to_cam * sc.base[f] * obj.part_pose(pi, sc.angle[f])).collect())
+        .map(|pi| {
+            (0..cfg.frames)
+                .map(|f| to_cam * sc.base[f] * obj.part_pose(pi, sc.angle[f]))
+                .collect()
+        })
         .collect();
-    let motion = Motion { fps: cfg.fps, hands: tracks, object: Some(ObjectTrack { parts }) };
+    let motion = Motion {
+        fps: cfg.fps,
+        hands: tracks,
+        object: Some(ObjectTrack { parts }),
+    };
     // Image of the first frame.
     let look = random_look(&mut rng);
     let skin = skin_colour(&mut rng);
@@ -270,20 +367,44 @@ pub fn generate_one(cfg: &SynthConfig, index: usize, objects: &[Vec<ObjectModel>
         .parts
         .iter()
         .enumerate()
-        .map(|(pi, m)| (m.transformed(&(cam.pose * motion.object.as_ref().expect("set above").parts[pi][0])), obj.colours[pi]))
+        .map(|(pi, m)| {
+            (
+                m.transformed(
+                    &(cam.pose * motion.object.as_ref().expect("set above").parts[pi][0]),
+                ),
+                obj.colours[pi],
+            )
+        })
         .collect();
     let mut wrist_px = Vec::new();
     for (h, p) in motion.hands.iter().zip(&plans) {
-        let model = if h.side == Side::Right { &hands.right } else { hands.left.as_ref().expect("left planned only when present") };
+        let model = if h.side == Side::Right {
+            &hands.right
+        } else {
+            hands.left.as_ref().expect("left planned only when present")
+        };
         let r0 = cam.pose.rotation.to_rotation_matrix() * h.rotations[0][0];
         let w = cam.pose.transform_point(&Point3::from(h.wrist[0])).coords;
         let flex0: [f64; 5] = p.flex_start;
         let verts = pose_vertices(model, &p.frame, &r0, &w, &[flex0])?.remove(0);
-        meshes.push((Mesh { vertices: verts, faces: model.faces.clone(), components: model.components.clone() }, skin));
+        meshes.push((
+            Mesh {
+                vertices: verts,
+                faces: model.faces.clone(),
+                components: model.components.clone(),
+            },
+            skin,
+        ));
         let (u, v) = k.project(&h.wrist[0]).unwrap_or((k.cx, k.cy));
         wrist_px.push(WristPixel { side: h.side, u, v });
     }
-    let drawables: Vec<Drawable> = meshes.iter().map(|(m, c)| Drawable { mesh: m, colour: *c }).collect();
+    let drawables: Vec<Drawable> = meshes
+        .iter()
+        .map(|(m, c)| Drawable {
+            mesh: m,
+            colour: *c,
+        })
+        .collect();
     let image = render(&cam, &look, &drawables);
     let id = format!("syn_{index:05}");
     let task = format!("{} {}", sc.verb, group.category.name());
@@ -305,7 +426,11 @@ pub fn generate_one(cfg: &SynthConfig, index: usize, objects: &[Vec<ObjectModel>
         intrinsics: k,
         mesh: obj.instance.clone(),
     };
-    Ok(Generated { info, motion, image })
+    Ok(Generated {
+        info,
+        motion,
+        image,
+    })
 }
 
 /// Builds every object instance of every category.
@@ -313,7 +438,11 @@ pub fn build_objects(cfg: &SynthConfig) -> Vec<Vec<ObjectModel>> {
     CATEGORIES
         .iter()
         .enumerate()
-        .map(|(ci, &c)| (0..cfg.instances).map(|i| build(c, i, &mut stream(cfg.seed, 3, (ci * 10_000 + i) as u64))).collect())
+        .map(|(ci, &c)| {
+            (0..cfg.instances)
+                .map(|i| build(c, i, &mut stream(cfg.seed, 3, (ci * 10_000 + i) as u64)))
+                .collect()
+        })
         .collect()
 }
 
@@ -322,7 +451,8 @@ pub fn generate(out: &Path, cfg: &SynthConfig) -> Result<Dataset> {
     if cfg.sequences == 0 || cfg.instances < 2 || cfg.frames < 2 {
         anyhow::bail!("synth needs at least 1 sequence, 2 instances per category and 2 frames");
     }
-    std::fs::create_dir_all(out.join("motion")).with_context(|| format!("cannot create {}", out.display()))?;
+    std::fs::create_dir_all(out.join("motion"))
+        .with_context(|| format!("cannot create {}", out.display()))?;
     std::fs::create_dir_all(out.join("images"))?;
     let hands = Hands::load(&cfg.mano)?;
     if hands.left.is_none() {
@@ -330,7 +460,9 @@ pub fn generate(out: &Path, cfg: &SynthConfig) -> Result<Dataset> {
     }
     tracing::info!("hands: {}", hands.right.describe());
     let objects = build_objects(cfg);
-    let splits: Vec<Vec<Split>> = (0..CATEGORIES.len()).map(|ci| instance_split(cfg.seed, ci, cfg.instances)).collect();
+    let splits: Vec<Vec<Split>> = (0..CATEGORIES.len())
+        .map(|ci| instance_split(cfg.seed, ci, cfg.instances))
+        .collect();
     let mut meshes = BTreeMap::new();
     for cat in &objects {
         for o in cat {
@@ -338,10 +470,19 @@ pub fn generate(out: &Path, cfg: &SynthConfig) -> Result<Dataset> {
             let mut parts = Vec::new();
             for (pi, m) in o.parts.iter().enumerate() {
                 let rel = format!("{dir}/part{pi}.obj");
-                m.write_obj(&out.join(&rel)).with_context(|| format!("cannot write {rel}"))?;
+                m.write_obj(&out.join(&rel))
+                    .with_context(|| format!("cannot write {rel}"))?;
                 parts.push(rel);
             }
-            meshes.insert(o.instance.clone(), MeshInfo { category: o.category.name().into(), instance: o.instance.clone(), parts, hinge: o.hinge.clone() });
+            meshes.insert(
+                o.instance.clone(),
+                MeshInfo {
+                    category: o.category.name().into(),
+                    instance: o.instance.clone(),
+                    parts,
+                    hinge: o.hinge.clone(),
+                },
+            );
         }
     }
     let pb = crate::util::progress(cfg.sequences as u64, "synth");
@@ -354,21 +495,27 @@ pub fn generate(out: &Path, cfg: &SynthConfig) -> Result<Dataset> {
             s.spawn(|| {
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
-                    if i >= cfg.sequences || first_error.lock().expect("no poisoned lock").is_some() {
+                    if i >= cfg.sequences || first_error.lock().expect("no poisoned lock").is_some()
+                    {
                         break;
                     }
                     let r = generate_one(cfg, i, &objects, &splits, &hands).and_then(|g| {
                         write_motion(&out.join(&g.info.motion), &g.motion)?;
                         crate::util::write_png(&out.join(&g.info.image), &g.image)?;
                         if i < 24 {
-                            sheet.lock().expect("no poisoned lock").push((i, g.image.clone(), g.info.task.clone()));
+                            sheet.lock().expect("no poisoned lock").push((
+                                i,
+                                g.image.clone(),
+                                g.info.task.clone(),
+                            ));
                         }
                         Ok(g.info)
                     });
                     match r {
                         Ok(info) => results.lock().expect("no poisoned lock")[i] = Some(info),
                         Err(e) => {
-                            *first_error.lock().expect("no poisoned lock") = Some(e.context(format!("sequence {i}")));
+                            *first_error.lock().expect("no poisoned lock") =
+                                Some(e.context(format!("sequence {i}")));
                         }
                     }
                     pb.inc(1);
@@ -380,12 +527,26 @@ pub fn generate(out: &Path, cfg: &SynthConfig) -> Result<Dataset> {
     if let Some(e) = first_error.into_inner().expect("no poisoned lock") {
         return Err(e);
     }
-    let sequences: Vec<SequenceInfo> = results.into_inner().expect("no poisoned lock").into_iter().map(|s| s.expect("every sequence ran")).collect();
-    let index = Index { format: INDEX_FORMAT.into(), version: INDEX_VERSION, sequences, meshes };
+    let sequences: Vec<SequenceInfo> = results
+        .into_inner()
+        .expect("no poisoned lock")
+        .into_iter()
+        .map(|s| s.expect("every sequence ran"))
+        .collect();
+    let index = Index {
+        format: INDEX_FORMAT.into(),
+        version: INDEX_VERSION,
+        sequences,
+        meshes,
+    };
     // Contact sheet: a dozen images spread over the groups, with their task text.
     let mut tiles = sheet.into_inner().expect("no poisoned lock");
     tiles.sort_by_key(|t| t.0);
-    let tiles: Vec<(image::RgbImage, String)> = tiles.into_iter().take(12).map(|(_, img, t)| (img, t)).collect();
+    let tiles: Vec<(image::RgbImage, String)> = tiles
+        .into_iter()
+        .take(12)
+        .map(|(_, img, t)| (img, t))
+        .collect();
     let grid = crate::render::text::grid(&tiles, 4);
     crate::util::write_png(&out.join("contact_sheet.png"), &grid)?;
     Dataset::write_index(out, &index)?;
