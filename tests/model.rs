@@ -690,7 +690,8 @@ fn the_default_model_does_what_the_task_says_for_objects_it_never_saw() {
     let report = report.join("\n");
     let mut checked = 0;
     for (task, r) in &rows {
-        // The quantity the task is about reaches at least 60% of the ground truth's.
+        // The quantity the task is about reaches at least 60% of the ground truth's and at most
+        // 135%: an overshoot is as wrong as a shortfall (CFG 1.5 tilts the kettle 1.4x, 2.5 1.6x).
         let (got, want) = match task.split(' ').next().unwrap() {
             "pour" | "slice" => (r.generated.tilt_deg, r.truth.tilt_deg),
             "open" | "close" => (r.generated.hinge_deg, r.truth.hinge_deg),
@@ -701,8 +702,8 @@ fn the_default_model_does_what_the_task_says_for_objects_it_never_saw() {
             "{task}: the ground truth moves ({want:.0} deg)\n{report}"
         );
         assert!(
-            got > 0.6 * want,
-            "{task}: {got:.0} of {want:.0} deg\n{report}"
+            got > 0.6 * want && got < 1.35 * want,
+            "{task}: {got:.0} of {want:.0} deg (bounds 60-135%)\n{report}"
         );
         checked += 1;
     }
