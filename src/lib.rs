@@ -6,6 +6,10 @@
 //! (text and image encoders), [`denoiser`], [`diffusion`] (schedule, loss, samplers); the
 //! command-line front end is [`cli`].
 
+// Numeric kernels index several arrays (joints, vertices, parents) by the same loop index;
+// iterator zips over three or four of them would hide the index the maths is written in.
+#![allow(clippy::needless_range_loop)]
+
 pub mod bag;
 pub mod cli;
 pub mod data;

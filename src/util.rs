@@ -58,26 +58,6 @@ pub fn keep_workers_spinning() {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn atomic_write_replaces_and_leaves_no_temp() {
-        let dir = std::env::temp_dir().join(format!("sight-atomic-{}", std::process::id()));
-        let p = dir.join("a.json");
-        write_atomic(&p, b"one").unwrap();
-        write_atomic(&p, b"two").unwrap();
-        assert_eq!(std::fs::read(&p).unwrap(), b"two");
-        let entries: Vec<_> = std::fs::read_dir(&dir).unwrap().collect();
-        assert_eq!(entries.len(), 1, "no temporary file left behind");
-        // A write into a path whose parent is a file fails and leaves the old file alone.
-        assert!(write_atomic(&p.join("x"), b"three").is_err());
-        assert_eq!(std::fs::read(&p).unwrap(), b"two");
-        std::fs::remove_dir_all(&dir).unwrap();
-    }
-}
-
 /// Encodes `img` as PNG and writes it atomically; the error names the file.
 pub fn write_png(path: &Path, img: &image::RgbImage) -> anyhow::Result<()> {
     let mut bytes = Vec::new();
@@ -183,4 +163,24 @@ pub fn load_tensors(path: &Path, format: &str) -> anyhow::Result<TensorFile> {
         out.insert(name.to_string(), t);
     }
     Ok((out, meta))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn atomic_write_replaces_and_leaves_no_temp() {
+        let dir = std::env::temp_dir().join(format!("sight-atomic-{}", std::process::id()));
+        let p = dir.join("a.json");
+        write_atomic(&p, b"one").unwrap();
+        write_atomic(&p, b"two").unwrap();
+        assert_eq!(std::fs::read(&p).unwrap(), b"two");
+        let entries: Vec<_> = std::fs::read_dir(&dir).unwrap().collect();
+        assert_eq!(entries.len(), 1, "no temporary file left behind");
+        // A write into a path whose parent is a file fails and leaves the old file alone.
+        assert!(write_atomic(&p.join("x"), b"three").is_err());
+        assert_eq!(std::fs::read(&p).unwrap(), b"two");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

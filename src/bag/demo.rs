@@ -30,10 +30,10 @@ pub fn record_synth(ds: &Dataset, count: usize, out: &Path) -> Result<Vec<String
     for round in 0.. {
         let before = chosen.len();
         for l in &lists {
-            if let Some(s) = l.get(round) {
-                if chosen.len() < count {
-                    chosen.push(*s);
-                }
+            if let Some(s) = l.get(round)
+                && chosen.len() < count
+            {
+                chosen.push(*s);
             }
         }
         if chosen.len() == before || chosen.len() >= count {

@@ -191,7 +191,7 @@ pub fn replay(
         } else if m.topic == image_topic {
             seen += 1;
             pb.inc(1);
-            if (seen - 1) % every != 0 {
+            if !(seen - 1).is_multiple_of(every) {
                 s.skipped += 1;
                 continue;
             }

@@ -203,6 +203,10 @@ impl StepCase {
     }
 }
 
+/// The guidance hook of a request, its calls (step, ms, returned a gradient) and the predictions
+/// of the calls that returned one.
+pub type GuidanceCase = (PenetrationGuidance, Vec<(usize, f64, bool)>, Vec<Tensor>);
+
 /// Penetration guidance timed inside one guided DDIM-20 request for `task` on `image` (crop at
 /// `centre`, mesh retrieved from `db`): the hook, each call's (step, ms, returned a gradient),
 /// and the predictions of the calls that returned one.
@@ -212,7 +216,7 @@ pub fn timed_guidance(
     image: &image::RgbImage,
     centre: (f64, f64),
     task: &str,
-) -> Result<(PenetrationGuidance, Vec<(usize, f64, bool)>, Vec<Tensor>)> {
+) -> Result<GuidanceCase> {
     let m = &pipeline.model;
     let hit = db.query_image(m, image, centre, task)?;
     let hook = pipeline.guidance_for(&hit.entry.instance)?.ok_or_else(|| {

@@ -228,13 +228,13 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
         .as_deref()
         .map(|p| SightModel::load(p, &PretrainedPaths::default()))
         .transpose()?;
-    if let Some(s) = &scene {
-        if !s.cfg.crop.scene {
-            bail!(
-                "--scene-checkpoint {}: that model was trained on wrist crops, not scene crops",
-                a.scene_checkpoint.as_ref().expect("given").display()
-            );
-        }
+    if let Some(s) = &scene
+        && !s.cfg.crop.scene
+    {
+        bail!(
+            "--scene-checkpoint {}: that model was trained on wrist crops, not scene crops",
+            a.scene_checkpoint.as_ref().expect("given").display()
+        );
     }
     let mut models: Vec<&SightModel> = vec![&main];
     models.extend(baselines.iter());

@@ -162,7 +162,7 @@ pub struct TemporalConv {
 impl TemporalConv {
     /// A block of width `latent` with an odd `kernel`.
     pub fn new(latent: usize, kernel: usize, time_dim: usize, vb: VarBuilder) -> Result<Self> {
-        if kernel % 2 == 0 {
+        if kernel.is_multiple_of(2) {
             candle_core::bail!("the temporal kernel must be odd, got {kernel}");
         }
         let bound = 1.0 / (kernel as f64).sqrt();

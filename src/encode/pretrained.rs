@@ -127,12 +127,10 @@ impl ClipText {
         let section = cfg.get("text_config").cloned().unwrap_or(cfg);
         let hc: HfClipText =
             serde_json::from_value(section).map_err(|e| anyhow!("{what}: config.json: {e}"))?;
-        if let Some(a) = &hc.hidden_act {
-            if a != "quick_gelu" {
-                bail!(
-                    "{what}: config.json: hidden_act '{a}' is not supported (CLIP uses quick_gelu)"
-                );
-            }
+        if let Some(a) = &hc.hidden_act
+            && a != "quick_gelu"
+        {
+            bail!("{what}: config.json: hidden_act '{a}' is not supported (CLIP uses quick_gelu)");
         }
         let c = ClipTextConfig {
             vocab_size: hc.vocab_size,

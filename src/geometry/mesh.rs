@@ -193,7 +193,7 @@ impl Mesh {
                     .chunks_exact(3)
                     .map(|c| [c[0], c[1], c[2]])
                     .collect(),
-                components: vec![0..m.mesh.indices.len() / 3],
+                components: std::iter::once(0..m.mesh.indices.len() / 3).collect(),
             };
             if let Some(i) = part
                 .faces

@@ -176,7 +176,7 @@ pub fn tube(spec: &TubeSpec) -> Tube {
         mesh.faces
             .push([idx(lr, k), idx(lr, k + 1), end_pole as u32]);
     }
-    mesh.components = vec![0..mesh.faces.len()];
+    mesh.components = std::iter::once(0..mesh.faces.len()).collect();
     let station_rings = (0..st.len())
         .map(|i| (first_station_ring + i) * n..(first_station_ring + i + 1) * n)
         .collect();

@@ -325,10 +325,9 @@ impl Guidance for PenetrationGuidance {
         if !self.active(step, total) || self.parts().is_empty() {
             return Ok(None);
         }
-        Ok(self
-            .loss_gradient(x0_hat)?
+        self.loss_gradient(x0_hat)?
             .map(|g| g * self.scale)
-            .transpose()?)
+            .transpose()
     }
 }
 

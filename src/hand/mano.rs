@@ -254,7 +254,7 @@ pub fn from_fields(
         j_regressor: t(jr.data.clone(), (HAND_JOINTS, v))?,
         weights: t(w.data.clone(), (v, HAND_JOINTS))?,
         faces,
-        components: vec![0..nfaces],
+        components: std::iter::once(0..nfaces).collect(),
         tips: if side == Side::Right {
             MANO_TIPS_RIGHT
         } else {

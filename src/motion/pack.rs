@@ -72,7 +72,7 @@ impl Layout {
         (0..self.features())
             .map(|i| {
                 let slot = i / SLOT;
-                slot >= self.hands.len() * HAND_JOINTS || slot % HAND_JOINTS == 0
+                slot >= self.hands.len() * HAND_JOINTS || slot.is_multiple_of(HAND_JOINTS)
             })
             .collect()
     }

@@ -20,6 +20,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration as StdDuration, Instant};
 
+/// A callback the node calls with every answer it publishes (the in-process demo prints them).
+pub type AnswerCallback = Box<dyn FnMut(&HoiTrajectories) + Send>;
+
 /// Counters the node reports in its diagnostics.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Counters {
@@ -77,7 +80,7 @@ pub fn reliable_qos() -> QosProfile {
 fn type_name<T: RosMessage>() -> MessageTypeName {
     let mut it = T::NAME.split('/');
     let pkg = it.next().unwrap_or("");
-    MessageTypeName::new(pkg, it.last().unwrap_or(""))
+    MessageTypeName::new(pkg, it.next_back().unwrap_or(""))
 }
 
 /// A subscription to `topic` of message type `T`.
@@ -177,7 +180,7 @@ struct Hints {
 pub fn run(
     r: &Resolved,
     stop: Arc<AtomicBool>,
-    mut on_answer: Option<Box<dyn FnMut(&HoiTrajectories) + Send>>,
+    mut on_answer: Option<AnswerCallback>,
 ) -> Result<Counters> {
     let p = r.params.clone();
     let pipeline = Pipeline::load(&p)?;

@@ -507,12 +507,12 @@ pub fn train(
                 dim: tc.image_dim,
             },
         };
-        if let ImageSpec::Siglip { size, .. } = &image_spec {
-            if *size != tc.crop.size {
-                bail!(
-                    "the SigLIP model takes {size} x {size} crops; set crop.size to {size} in the training config"
-                );
-            }
+        if let ImageSpec::Siglip { size, .. } = &image_spec
+            && *size != tc.crop.size
+        {
+            bail!(
+                "the SigLIP model takes {size} x {size} crops; set crop.size to {size} in the training config"
+            );
         }
         let crop = tc.crop;
         let cfg = ModelConfig {
