@@ -191,6 +191,9 @@ fn the_suite_writes_a_report_for_a_tiny_run() {
         "MDM (1 ep)",
         "SIGHT-Fusion (1 ep) + guidance",
         "Rand. mesh in category",
+        "Retrieved mesh, gradient on the posterior mean",
+        "Random (same category)",
+        "detector-jittered wrist",
         "Object Img.",
     ] {
         assert!(md.contains(needle), "report.md lacks '{needle}':\n{md}");

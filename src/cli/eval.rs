@@ -1,6 +1,7 @@
 //! `sight eval`: evaluate a checkpoint on a dataset.
 
 use crate::data::format::{Dataset, Split};
+use crate::diffusion::sampler::GuidanceTarget;
 use crate::model::{PretrainedPaths, SightModel};
 use anyhow::{Result, bail};
 use std::path::PathBuf;
@@ -60,6 +61,11 @@ pub struct SuiteArgs {
     /// Base seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Where the guidance gradient applies in the guided rows: x0 (the predicted clean sample,
+    /// the node's default) or mean (the posterior mean, the paper's classifier-guidance form).
+    /// Table 4 also shows the retrieved-mesh row with the other target.
+    #[arg(long, default_value = "x0")]
+    pub target: String,
     /// Test sequences sampled together in one batched forward pass per step.
     #[arg(long, default_value_t = 32)]
     pub batch: usize,
@@ -173,11 +179,7 @@ fn run_guidance(a: &GuidanceArgs) -> Result<()> {
     } else {
         super::sample::settings("ddim", a.steps, 0.0, a.seed)?
     };
-    settings.target = match a.target.as_str() {
-        "x0" => crate::diffusion::sampler::GuidanceTarget::PredictedX0,
-        "mean" => crate::diffusion::sampler::GuidanceTarget::PosteriorMean,
-        other => bail!("unknown guidance target '{other}' (x0 or mean)"),
-    };
+    settings.target = parse_target(&a.target)?;
     let cfg = crate::eval::guidance::AblationConfig {
         per_task: a.per_task,
         settings,
@@ -208,6 +210,7 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
         bail!("sight eval needs --checkpoint and --data (or a subcommand)")
     };
     let split = parse_split(&a.split)?;
+    let target = parse_target(&a.target)?;
     let main = SightModel::load(checkpoint, &PretrainedPaths::default())?;
     let ds = Dataset::open(data)?;
     let db =
@@ -295,6 +298,15 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
             0,
             MeshSource::Retrieved,
         ));
+        // The node crops at a detection box centre, not at the true wrist pixel.
+        t3.push(
+            Method::new(
+                "Text + Object Img. + Guidance, detector-jittered wrist (sigma 5% of the image side)",
+                0,
+                MeshSource::Retrieved,
+            )
+            .with_jitter(0.05),
+        );
     }
     tables.push(Table {
         title: T3.into(),
@@ -308,12 +320,27 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
                 Method::new("No guidance", 0, MeshSource::None),
                 Method::new("Rand. mesh in category", 0, MeshSource::Random),
                 Method::new("Retrieved mesh (ours)", 0, MeshSource::Retrieved),
+                Method::new(
+                    match target {
+                        GuidanceTarget::PredictedX0 => {
+                            "Retrieved mesh, gradient on the posterior mean"
+                        }
+                        GuidanceTarget::PosteriorMean => {
+                            "Retrieved mesh, gradient on the predicted x0"
+                        }
+                    },
+                    0,
+                    MeshSource::Retrieved,
+                )
+                .with_target(match target {
+                    GuidanceTarget::PredictedX0 => GuidanceTarget::PosteriorMean,
+                    GuidanceTarget::PosteriorMean => GuidanceTarget::PredictedX0,
+                }),
             ],
         });
     }
     let mut settings = super::sample::settings(&a.sampler, a.steps, 0.0, a.seed)?;
-    // As the node's default: guidance moves the predicted x0 (on the posterior mean it barely acts).
-    settings.target = crate::diffusion::sampler::GuidanceTarget::PredictedX0;
+    settings.target = target;
     let sampler = if a.sampler == "ddpm" {
         "DDPM-1000".to_string()
     } else {
@@ -358,6 +385,14 @@ Machine: {machine}. Classifier: `{}` ({} classes; ground-truth accuracy train {:
     print!("{}", crate::eval::report::markdown(&rep, &header));
     eprintln!("report written to {}", a.out.display());
     Ok(())
+}
+
+fn parse_target(s: &str) -> Result<GuidanceTarget> {
+    match s {
+        "x0" => Ok(GuidanceTarget::PredictedX0),
+        "mean" => Ok(GuidanceTarget::PosteriorMean),
+        other => bail!("unknown guidance target '{other}' (x0 or mean)"),
+    }
 }
 
 fn parse_split(s: &str) -> Result<Split> {

@@ -9,7 +9,7 @@ use super::geometry::{GeometryMetrics, ObjectGeometry, SequenceGeometry, aggrega
 use super::guidance::{GuidanceBuilder, MeshSource, metrics_of};
 use super::metrics::{div_halves, div_pairs, fid, mean_ci};
 use crate::data::format::{Dataset, ObjectMesh, SequenceInfo, Split};
-use crate::diffusion::sampler::{Guidance, SampleSettings};
+use crate::diffusion::sampler::{Guidance, GuidanceTarget, SampleSettings};
 use crate::model::SightModel;
 use crate::model::infer::Request;
 use crate::motion::{Motion, Side};
@@ -34,6 +34,11 @@ pub struct Method {
     /// The mesh that guides sampling.
     #[serde(serialize_with = "ser_source")]
     pub guide: MeshSource,
+    /// Where this row's guidance gradient applies; `None`: the suite's setting.
+    pub target: Option<GuidanceTarget>,
+    /// Standard deviation of the crop centre's offset from the ground-truth wrist pixel, as a
+    /// fraction of the image's shorter side (0: the ground-truth pixel). See [`jittered_centre`].
+    pub jitter: f64,
 }
 
 fn ser_split<S: serde::Serializer>(m: &Split, s: S) -> std::result::Result<S::Ok, S::Error> {
@@ -53,11 +58,33 @@ impl Method {
             drop_text: false,
             drop_image: false,
             guide,
+            target: None,
+            jitter: 0.0,
         }
     }
 
-    fn key(&self) -> (usize, bool, bool, MeshSource) {
-        (self.model, self.drop_text, self.drop_image, self.guide)
+    /// The same row with its crop centred where a hand detector would put it (see [`jittered_centre`]).
+    pub fn with_jitter(mut self, fraction: f64) -> Method {
+        self.jitter = fraction;
+        self
+    }
+
+    /// The same row with its guidance gradient on `target` instead of the suite's setting.
+    pub fn with_target(mut self, target: GuidanceTarget) -> Method {
+        self.target = Some(target);
+        self
+    }
+
+    fn key(&self) -> (usize, bool, bool, MeshSource, Option<GuidanceTarget>, u64) {
+        let j = self.jitter.to_bits();
+        (
+            self.model,
+            self.drop_text,
+            self.drop_image,
+            self.guide,
+            self.target,
+            j,
+        )
     }
 }
 
@@ -358,17 +385,27 @@ pub fn run(
             for (ci, chunk) in ctx.chunks(cfg.batch.max(1)).enumerate() {
                 let mut hooks = Vec::with_capacity(chunk.len());
                 let mut reqs = Vec::with_capacity(chunk.len());
-                for c in chunk {
-                    hooks.push(match (&mut builder, &c.hit) {
+                for (k, c) in chunk.iter().enumerate() {
+                    let mut centre = crop_centre(c.info);
+                    let mut hit = c.hit.clone();
+                    if m.jitter > 0.0 {
+                        // A detector's crop moves retrieval too, so the hit is queried again.
+                        let seed = (r * 1_000_003 + ci * 1009 + k) as u64;
+                        centre = jittered_centre(&c.image, centre, m.jitter, seed);
+                        if let Some(d) = db {
+                            hit = Some(d.query_image(model, &c.image, centre, &c.info.task)?);
+                        }
+                    }
+                    hooks.push(match (&mut builder, &hit) {
                         (Some(b), Some(h)) => {
                             b.build(m.guide, c.info, &c.mesh, &h.entry.instance)?
                         }
                         _ => None,
                     });
-                    let mut req =
-                        Request::new(model, &c.image, Some(crop_centre(c.info)), &c.info.task);
+                    let mut req = Request::new(model, &c.image, Some(centre), &c.info.task);
                     req.settings = SampleSettings {
                         seed: cfg.settings.seed + (r * 100_003 + ci) as u64,
+                        target: m.target.unwrap_or(cfg.settings.target),
                         ..cfg.settings.clone()
                     };
                     req.articulated = Some(c.info.articulated);
@@ -409,7 +446,7 @@ pub fn run(
     }
     pb.finish_and_clear();
     let chamfer = match db {
-        Some(d) => chamfer_rows(models[0], d, &ctx, cfg.runs)?,
+        Some(d) => chamfer_rows(models[0], ds, d, &ctx, cfg.runs)?,
         None => Vec::new(),
     };
     let tables = tables
@@ -442,10 +479,13 @@ pub fn run(
 }
 
 /// Chamfer distance (cm) between the ground-truth mesh and the mesh retrieved by a random pick
-/// (a new one per run), a whole-image query (image centre, crop side = the shorter image side)
-/// and the object crop at the wrist (what the pipeline uses). Vertices of all parts, part frames.
+/// of the same category (a new one per run, as the paper's Random), a whole-image query against
+/// whole-image keys of the same database entries (image centre, crop side = the shorter image
+/// side) and the object crop at the wrist against wrist-crop keys (what the pipeline uses).
+/// Vertices of all parts, part frames.
 fn chamfer_rows(
     model: &SightModel,
+    ds: &Dataset,
     db: &Database,
     ctx: &[SeqCtx],
     runs: usize,
@@ -456,12 +496,12 @@ fn chamfer_rows(
             .flat_map(|p| p.vertices.iter().copied())
             .collect()
     };
-    let instances: Vec<&String> = db.index.meshes.keys().collect();
     let whole = crate::vision::CropConfig {
         scale: 1.0,
         scene: true,
         ..model.cfg.crop
     };
+    let whole_db = db.with_image_keys(&whole_image_keys(model, ds, db, &whole)?)?;
     let (mut image_cd, mut crop_cd) = (0.0, 0.0);
     let mut random_cd = vec![0.0; runs.max(1)];
     let db_verts = |k: &str| -> Result<Vec<nalgebra::Vector3<f64>>> { Ok(verts(&db.meshes(k)?)) };
@@ -469,7 +509,7 @@ fn chamfer_rows(
     for c in ctx {
         let gt = verts(&c.mesh.parts);
         let centre = crate::vision::image_centre(&c.image);
-        let hit = db.query_crop(model, &c.image, centre, &whole, &c.info.task)?;
+        let hit = whole_db.query_crop(model, &c.image, centre, &whole, &c.info.task)?;
         image_cd += chamfer(&gt, &db_verts(&hit.entry.instance)?);
         let own = c
             .hit
@@ -477,18 +517,29 @@ fn chamfer_rows(
             .map(|h| h.entry.instance.clone())
             .ok_or_else(|| anyhow!("no retrieval hit"))?;
         crop_cd += chamfer(&gt, &db_verts(&own)?);
-        for r in random_cd.iter_mut() {
-            *r += chamfer(
-                &gt,
-                &db_verts(instances[rng.random_range(0..instances.len())])?,
+        let same: Vec<&String> = db
+            .index
+            .meshes
+            .iter()
+            .filter(|(_, m)| m.category == c.info.category)
+            .map(|(k, _)| k)
+            .collect();
+        if same.is_empty() {
+            bail!(
+                "retrieval database {}: no mesh of category '{}' for the Random row",
+                db.root.display(),
+                c.info.category
             );
+        }
+        for r in random_cd.iter_mut() {
+            *r += chamfer(&gt, &db_verts(same[rng.random_range(0..same.len())])?);
         }
     }
     let n = ctx.len() as f64 * 0.01; // mean, in cm
     let (rm, rc) = mean_ci(&random_cd.iter().map(|x| x / n).collect::<Vec<_>>());
     Ok(vec![
         ChamferRow {
-            query: "Random".into(),
+            query: "Random (same category)".into(),
             mean_cm: rm,
             ci_cm: rc,
         },
@@ -503,4 +554,61 @@ fn chamfer_rows(
             ci_cm: 0.0,
         },
     ])
+}
+
+/// Whole-image features `(N, Di)` of the training sequences behind `db`'s entries, in entry order.
+fn whole_image_keys(
+    model: &SightModel,
+    ds: &Dataset,
+    db: &Database,
+    whole: &crate::vision::CropConfig,
+) -> Result<candle_core::Tensor> {
+    let by_id: std::collections::HashMap<&str, &SequenceInfo> =
+        ds.sequences(None).map(|s| (s.id.as_str(), s)).collect();
+    let s = whole.size as usize;
+    let mut rows = Vec::new();
+    for chunk in db.index.entries.chunks(64) {
+        let mut crops = Vec::with_capacity(chunk.len() * 3 * s * s);
+        for e in chunk {
+            let info = by_id.get(e.sequence.as_str()).ok_or_else(|| {
+                anyhow!(
+                    "retrieval database {}: entry '{}' is not a sequence of {}",
+                    db.root.display(),
+                    e.sequence,
+                    ds.root.display()
+                )
+            })?;
+            let img = ds.load_image(info)?;
+            let centre = crate::vision::image_centre(&img);
+            crops.extend(crate::train::data::crop_values(&img, centre, whole)?);
+        }
+        let t = candle_core::Tensor::from_vec(
+            crops,
+            (chunk.len(), 3, s, s),
+            &candle_core::Device::Cpu,
+        )?;
+        rows.push(crate::retrieval::image_features(model, &t)?);
+    }
+    Ok(candle_core::Tensor::cat(&rows, 0)?)
+}
+
+/// The crop centre a hand detector would report: the ground-truth wrist pixel plus an isotropic
+/// Gaussian offset of standard deviation `fraction` x the image's shorter side (a box centre lies
+/// on the hand, not on the wrist joint, and moves from frame to frame), clamped into the image.
+/// Deterministic in `seed`.
+pub fn jittered_centre(
+    img: &image::RgbImage,
+    centre: (f64, f64),
+    fraction: f64,
+    seed: u64,
+) -> (f64, f64) {
+    use rand_distr::{Distribution, Normal};
+    let side = img.width().min(img.height()) as f64;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed_0000 ^ seed);
+    let n = Normal::new(0.0, fraction * side).expect("finite sigma");
+    let (du, dv) = (n.sample(&mut rng), n.sample(&mut rng));
+    (
+        (centre.0 + du).clamp(0.0, img.width() as f64 - 1.0),
+        (centre.1 + dv).clamp(0.0, img.height() as f64 - 1.0),
+    )
 }

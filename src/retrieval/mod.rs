@@ -437,6 +437,28 @@ impl Database {
         }
     }
 
+    /// The same entries keyed by other image features `(N, Di)`, one row per entry (for example
+    /// whole-image features, to compare query kinds on equal terms), centred on their own mean.
+    pub fn with_image_keys(&self, image: &Tensor) -> Result<Database> {
+        let image = image.to_dtype(DType::F32)?;
+        if image.dims().first() != Some(&self.index.entries.len()) || image.rank() != 2 {
+            bail!(
+                "retrieval database {}: {:?} image keys for {} entries",
+                self.root.display(),
+                image.dims(),
+                self.index.entries.len()
+            );
+        }
+        let mean = image.mean_keepdim(0)?;
+        Ok(Database::from_parts(
+            self.root.clone(),
+            self.index.clone(),
+            unit_rows(&image.broadcast_sub(&mean)?)?,
+            mean,
+            self.text.clone(),
+        ))
+    }
+
     fn loaded(&self) -> Result<std::sync::MutexGuard<'_, Loaded>> {
         self.loaded
             .lock()
