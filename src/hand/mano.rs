@@ -71,7 +71,7 @@ fn read_pickle(path: &Path) -> Result<HashMap<String, NdArray>> {
         );
     };
     let mut out = HashMap::new();
-    for (k, v) in items {
+    for (k, v) in items.iter() {
         let Some(key) = k.as_str() else { continue };
         let parsed = if key == "J_regressor" {
             pickle::dense_matrix(v)

@@ -13,6 +13,7 @@ pub mod builtin;
 pub mod fake_mano;
 pub mod mano;
 pub mod pickle;
+mod pickle_vm;
 
 use crate::motion::rotation::{axis_angle_to_matrix, eye_like};
 use crate::motion::{BETAS, HAND_JOINTS, Side};
