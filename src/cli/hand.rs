@@ -100,12 +100,26 @@ pub fn run(a: &HandArgs) -> Result<()> {
         &Tensor::from_vec(trans, (1, 3), &dev)?,
     )?;
     let vertices = rows(&out.vertices)?;
+    let joints = rows(&out.joints)?;
+    // Finite but absurd inputs (a pose of 1e300 rad) overflow inside the rotations: refuse the
+    // result before anything is written rather than write null / NaN coordinates.
+    if vertices
+        .iter()
+        .chain(&joints)
+        .flatten()
+        .any(|x| !x.is_finite())
+    {
+        bail!(
+            "{}: the posed hand has non-finite coordinates (pose, betas or trans values too large); nothing written",
+            a.pose.display()
+        );
+    }
     let json = HandJson {
         model: model.describe(),
         side: a.side,
         units: "metres",
         frame: "the hand model's canonical frame, rotated about the wrist joint by the global rotation, then translated by trans",
-        joints: rows(&out.joints)?,
+        joints,
         vertices,
         faces: model.faces.clone(),
         joint_names: OPENPOSE_NAMES,
