@@ -101,20 +101,31 @@ impl AdamW {
 
     /// Writes the moments and step count atomically.
     pub fn save(&self, path: &Path) -> Result<()> {
+        self.save_with(path, BTreeMap::new())
+    }
+
+    /// [`AdamW::save`] with extra string metadata stored beside the step (what else belongs to
+    /// the checkpoint, e.g. the epoch's log row).
+    pub fn save_with(&self, path: &Path, extra: BTreeMap<String, String>) -> Result<()> {
         let mut t = HashMap::new();
         for (i, (name, _)) in self.vars.iter().enumerate() {
             t.insert(format!("m.{name}"), self.m[i].clone());
             t.insert(format!("v.{name}"), self.v[i].clone());
         }
-        let meta = BTreeMap::from([
-            ("format".to_string(), OPTIMIZER_FORMAT.to_string()),
-            ("step".to_string(), self.step.to_string()),
-        ]);
+        let mut meta = extra;
+        meta.insert("format".to_string(), OPTIMIZER_FORMAT.to_string());
+        meta.insert("step".to_string(), self.step.to_string());
         crate::util::save_tensors(path, &t, meta)
     }
 
     /// Restores moments and step count written by [`AdamW::save`] for the same variables.
     pub fn load(&mut self, path: &Path) -> Result<()> {
+        self.load_with(path).map(|_| ())
+    }
+
+    /// [`AdamW::load`], returning the file's metadata (with the extra keys of
+    /// [`AdamW::save_with`]).
+    pub fn load_with(&mut self, path: &Path) -> Result<BTreeMap<String, String>> {
         let (t, meta) = crate::util::load_tensors(path, OPTIMIZER_FORMAT)?;
         let step: usize = meta
             .get("step")
@@ -137,7 +148,7 @@ impl AdamW {
             }
         }
         self.step = step;
-        Ok(())
+        Ok(meta)
     }
 }
 

@@ -2,6 +2,7 @@
 //! validation on the held-out split, atomic checkpoints every epoch, resume, and a CSV log.
 
 pub mod adamw;
+pub mod ckpt;
 pub mod data;
 
 use crate::data::format::{Dataset, Split};
@@ -25,7 +26,6 @@ use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
-use std::io::Write;
 use std::path::Path;
 
 /// Training settings (`--config FILE` JSON; every field optional).
@@ -440,7 +440,9 @@ pub fn train(
         Some(tc.val_sequences),
     )?;
     let ckpt = out.join(crate::model::checkpoint::WEIGHTS);
-    let (model, mut opt) = if resume && ckpt.is_file() {
+    let resumed = resume && ckpt.is_file();
+    ckpt::clean(out, resumed)?;
+    let (model, mut opt) = if resumed {
         let paths = PretrainedPaths {
             clip: tc.clip.clone().or(pretrained.clip.clone()),
             siglip: tc.siglip.clone().or(pretrained.siglip.clone()),
@@ -458,8 +460,7 @@ pub fn train(
             tc.lr,
             tc.weight_decay,
         )?;
-        opt.load(&out.join("optimizer.safetensors"))
-            .context("resuming needs the optimiser state next to the checkpoint")?;
+        ckpt::resume(out, &model, &mut opt)?;
         tracing::info!(
             "resuming from epoch {} (step {})",
             model.cfg.epoch,
@@ -581,19 +582,8 @@ pub fn train(
         train_ex.len(),
         val_ex.len()
     );
-    let log_path = out.join("train_log.csv");
-    let new_log = !(resume && log_path.is_file());
-    let mut log = std::fs::OpenOptions::new()
-        .create(true)
-        .append(!new_log)
-        .write(true)
-        .truncate(new_log)
-        .open(&log_path)?;
-    if new_log {
-        writeln!(
-            log,
-            "epoch,step,lr,train_loss,train_rec,train_vel,val_loss,val_rec,val_vel,seconds"
-        )?;
+    if !resumed {
+        ckpt::new_log(out)?;
     }
     let per_epoch = train_ex.len().div_ceil(tc.batch);
     let total_steps = per_epoch * tc.epochs;
@@ -679,8 +669,7 @@ pub fn train(
         let v = entry.val.map_or(",,".to_string(), |v| {
             format!("{:.6},{:.6},{:.6}", v.0, v.1, v.2)
         });
-        writeln!(
-            log,
+        let row = format!(
             "{},{},{:.3e},{:.6},{:.6},{:.6},{v},{:.1}",
             entry.epoch,
             entry.step,
@@ -689,10 +678,9 @@ pub fn train(
             entry.train.1,
             entry.train.2,
             entry.seconds
-        )?;
-        log.flush()?;
-        model.save(out)?;
-        opt.save(&out.join("optimizer.safetensors"))?;
+        );
+        // The row goes in after the checkpoint (and inside it), so a kill never repeats it.
+        ckpt::save(out, &model, &opt, entry.epoch, &row)?;
         crate::util::say(
             &pb,
             &format!(
