@@ -1,7 +1,6 @@
-//! MCAP storage: reading every message, and writing bags with `ros2msg` schemas and a
-//! rosbag2 metadata.yaml.
+//! MCAP storage: writing bags with `ros2msg` schemas and a rosbag2 metadata.yaml (reading is
+//! `mcap_read`).
 
-use super::BagMessage;
 use crate::ros::types::RosMessage;
 use anyhow::{Context, Result, anyhow, bail};
 use serde::Serialize;
@@ -10,50 +9,31 @@ use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
-/// Reads every message of an .mcap file.
-pub fn read(path: &Path) -> Result<Vec<BagMessage>> {
-    let bytes =
-        std::fs::read(path).with_context(|| format!("cannot read bag file {}", path.display()))?;
-    let stream = mcap::MessageStream::new(&bytes)
-        .map_err(|e| anyhow!("{}: not an MCAP file: {e}", path.display()))?;
-    let mut out = Vec::new();
-    for m in stream {
-        let m = m.map_err(|e| anyhow!("{}: corrupt MCAP data: {e}", path.display()))?;
-        if m.channel.message_encoding != "cdr" {
-            bail!(
-                "{}: topic {} is encoded as '{}', not cdr",
-                path.display(),
-                m.channel.topic,
-                m.channel.message_encoding
-            );
-        }
-        let ty = m
-            .channel
-            .schema
-            .as_ref()
-            .map(|s| s.name.clone())
-            .unwrap_or_default();
-        out.push(BagMessage {
-            topic: m.channel.topic.clone(),
-            ty,
-            log_time: m.log_time,
-            data: m.data.into_owned(),
-        });
-    }
-    Ok(out)
-}
-
 /// Writes a rosbag2 MCAP bag: `DIR/<name>_0.mcap` and `DIR/metadata.yaml`. The .mcap is written
 /// under a temporary name and renamed by [`BagWriter::finish`], so an interrupted run never leaves
-/// a truncated bag under the real name.
+/// a truncated bag under the real name; on any error (a full disk included) the temporary file is
+/// removed, and errors name the file.
 pub struct BagWriter {
     dir: PathBuf,
     file: String,
     tmp: PathBuf,
-    writer: mcap::Writer<BufWriter<File>>,
+    writer: Option<mcap::Writer<BufWriter<File>>>,
     channels: BTreeMap<String, (u16, String, usize)>,
+    /// Schema texts given by the caller (a recovered bag keeps its own), by type.
+    schemas: BTreeMap<String, (String, Vec<u8>)>,
     seq: u32,
     bounds: Option<(u64, u64)>,
+}
+
+impl Drop for BagWriter {
+    fn drop(&mut self) {
+        // Not finished: an error path. Close the file first (its footer write may fail on a full
+        // disk; that is moot), then remove it so no partial file keeps the disk full.
+        if let Some(w) = self.writer.take() {
+            drop(w);
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
 }
 
 impl BagWriter {
@@ -73,17 +53,40 @@ impl BagWriter {
             .profile("ros2")
             .library(concat!("sight ", env!("CARGO_PKG_VERSION")))
             .compression(Some(mcap::Compression::Zstd))
-            .create(BufWriter::new(f))
-            .map_err(|e| anyhow!("cannot start MCAP {}: {e}", tmp.display()))?;
+            .create(BufWriter::new(f));
+        let writer = match writer {
+            Ok(w) => w,
+            Err(e) => {
+                let _ = std::fs::remove_file(&tmp);
+                return Err(chain(
+                    e,
+                    format!("cannot start MCAP file {}", tmp.display()),
+                ));
+            }
+        };
         Ok(BagWriter {
             dir: dir.to_path_buf(),
             file,
             tmp,
-            writer,
+            writer: Some(writer),
             channels: BTreeMap::new(),
+            schemas: BTreeMap::new(),
             seq: 0,
             bounds: None,
         })
+    }
+
+    /// Uses `data` (encoding `encoding`) as the schema of type `ty` instead of sight's own
+    /// message definitions, e.g. to copy a recording's types sight does not know.
+    pub fn set_schema(&mut self, ty: &str, encoding: &str, data: &[u8]) {
+        self.schemas
+            .insert(ty.to_string(), (encoding.to_string(), data.to_vec()));
+    }
+
+    fn io(&mut self) -> &mut mcap::Writer<BufWriter<File>> {
+        self.writer
+            .as_mut()
+            .expect("the writer lives until finish consumes self")
     }
 
     fn channel(&mut self, topic: &str, ty: &str) -> Result<u16> {
@@ -93,16 +96,25 @@ impl BagWriter {
             }
             return Ok(*id);
         }
-        let schema = crate::ros::defs::schema_text(ty).map_err(|e| anyhow!(e))?;
+        let (encoding, schema) = match self.schemas.get(ty) {
+            Some((e, d)) => (e.clone(), d.clone()),
+            None => (
+                "ros2msg".to_string(),
+                crate::ros::defs::schema_text(ty)
+                    .map_err(|e| anyhow!(e))?
+                    .into_bytes(),
+            ),
+        };
+        let tmp = self.tmp.display().to_string();
         let sid = self
-            .writer
-            .add_schema(ty, "ros2msg", schema.as_bytes())
-            .map_err(|e| anyhow!("MCAP schema {ty}: {e}"))?;
+            .io()
+            .add_schema(ty, &encoding, &schema)
+            .map_err(|e| chain(e, format!("cannot write {tmp} (schema {ty})")))?;
         let meta = BTreeMap::from([("offered_qos_profiles".to_string(), String::new())]);
         let id = self
-            .writer
+            .io()
             .add_channel(sid, topic, "cdr", &meta)
-            .map_err(|e| anyhow!("MCAP channel {topic}: {e}"))?;
+            .map_err(|e| chain(e, format!("cannot write {tmp} (channel {topic})")))?;
         self.channels
             .insert(topic.to_string(), (id, ty.to_string(), 0));
         Ok(id)
@@ -118,9 +130,10 @@ impl BagWriter {
             log_time,
             publish_time: log_time,
         };
-        self.writer
+        let tmp = self.tmp.display().to_string();
+        self.io()
             .write_to_known_channel(&header, data)
-            .map_err(|e| anyhow!("MCAP write on {topic}: {e}"))?;
+            .map_err(|e| chain(e, format!("cannot write {tmp} (a message on {topic})")))?;
         if let Some(c) = self.channels.get_mut(topic) {
             c.2 += 1;
         }
@@ -141,23 +154,48 @@ impl BagWriter {
         self.write_raw(topic, T::NAME, log_time, &data)
     }
 
-    /// Finishes the MCAP, moves it to its name and writes metadata.yaml; returns the .mcap path.
+    /// Finishes the MCAP, writes metadata.yaml, then moves the MCAP to its name; returns the
+    /// .mcap path. On failure nothing partial stays behind and the error names the file.
     pub fn finish(mut self) -> Result<PathBuf> {
-        self.writer
-            .finish()
-            .map_err(|e| anyhow!("cannot finish MCAP {}: {e}", self.tmp.display()))?;
-        drop(self.writer);
-        let dest = self.dir.join(&self.file);
-        std::fs::rename(&self.tmp, &dest)
-            .with_context(|| format!("cannot move {} to {}", self.tmp.display(), dest.display()))?;
+        let tmp = self.tmp.clone();
+        let mut w = self.writer.take().expect("finish runs once");
+        let done = w.finish();
+        drop(w);
+        let fail = |e: anyhow::Error| {
+            let _ = std::fs::remove_file(&tmp);
+            e
+        };
+        done.map_err(|e| {
+            fail(chain(
+                e,
+                format!("cannot finish MCAP file {}", tmp.display()),
+            ))
+        })?;
         let topics: Vec<(String, String, usize)> = self
             .channels
             .iter()
             .map(|(t, (_, ty, n))| (t.clone(), ty.clone(), *n))
             .collect();
         let (start, end) = self.bounds.unwrap_or((0, 0));
-        let meta = super::metadata::mcap_metadata(&self.file, &topics, start, end)?;
-        crate::util::write_atomic(&self.dir.join("metadata.yaml"), meta.as_bytes())?;
+        let meta = super::metadata::mcap_metadata(&self.file, &topics, start, end).map_err(fail)?;
+        let meta_path = self.dir.join("metadata.yaml");
+        crate::util::write_atomic(&meta_path, meta.as_bytes())
+            .map_err(|e| fail(anyhow!("cannot write {}: {e}", meta_path.display())))?;
+        let dest = self.dir.join(&self.file);
+        if let Err(e) = std::fs::rename(&tmp, &dest) {
+            let _ = std::fs::remove_file(&meta_path);
+            return Err(fail(anyhow!(
+                "cannot move {} to {}: {e}",
+                tmp.display(),
+                dest.display()
+            )));
+        }
         Ok(dest)
     }
+}
+
+/// An MCAP error with its cause (mcap says only "I/O error"; the cause says "No space left on
+/// device") under `context`, which names the file.
+fn chain(e: mcap::McapError, context: String) -> anyhow::Error {
+    anyhow::Error::new(e).context(context)
 }

@@ -1,8 +1,18 @@
 //! rosbag2's metadata.yaml: read (the fields replay needs) and written for MCAP bags.
 
-use anyhow::{Context, Result, anyhow};
+use anyhow::{Context, Result, anyhow, bail};
 use serde::{Deserialize, Serialize};
-use std::path::Path;
+use std::io::Read;
+use std::path::{Component, Path, PathBuf};
+
+/// A metadata.yaml larger than this is refused before parsing (a bag of a thousand topics and
+/// files writes well under 1 MiB).
+pub const MAX_METADATA_BYTES: u64 = 4 << 20;
+
+/// Flow-collection nesting (`[`, `{`) and indentation deeper than this are refused before
+/// parsing: rosbag2 writes 4 levels, and the YAML parser's time grows faster than linearly with
+/// depth.
+pub const MAX_METADATA_DEPTH: usize = 64;
 
 /// The parts of `rosbag2_bagfile_information` that locate the files.
 #[derive(Clone, Debug, Deserialize)]
@@ -13,6 +23,25 @@ pub struct Metadata {
     pub storage_identifier: String,
     /// Bag files, relative to the bag directory.
     pub relative_file_paths: Vec<String>,
+    /// Messages per topic as recorded (what a recovery compares against).
+    #[serde(default)]
+    pub topics_with_message_count: Vec<TopicCountIn>,
+}
+
+/// One entry of `topics_with_message_count`.
+#[derive(Clone, Debug, Deserialize)]
+pub struct TopicCountIn {
+    /// The topic.
+    pub topic_metadata: TopicMetaIn,
+    /// Messages recorded on it.
+    pub message_count: usize,
+}
+
+/// The part of `topic_metadata` read back.
+#[derive(Clone, Debug, Deserialize)]
+pub struct TopicMetaIn {
+    /// Topic name.
+    pub name: String,
 }
 
 #[derive(Deserialize)]
@@ -21,13 +50,121 @@ struct Top {
 }
 
 impl Metadata {
-    /// Reads and checks a metadata.yaml.
+    /// Reads and checks a metadata.yaml: at most [`MAX_METADATA_BYTES`] and
+    /// [`MAX_METADATA_DEPTH`] levels deep, checked before the YAML parser sees it.
     pub fn read(path: &Path) -> Result<Metadata> {
-        let text = std::fs::read_to_string(path)
+        let mut text = String::new();
+        std::fs::File::open(path)
+            .and_then(|f| f.take(MAX_METADATA_BYTES + 1).read_to_string(&mut text))
             .with_context(|| format!("cannot read {}", path.display()))?;
+        if text.len() as u64 > MAX_METADATA_BYTES {
+            bail!(
+                "{}: larger than {} MiB, not a rosbag2 metadata file",
+                path.display(),
+                MAX_METADATA_BYTES >> 20
+            );
+        }
+        check_depth(&text).map_err(|e| anyhow!("{}: {e}", path.display()))?;
         let top: Top = serde_yaml::from_str(&text)
             .map_err(|e| anyhow!("{}: not a rosbag2 metadata file: {e}", path.display()))?;
         Ok(top.rosbag2_bagfile_information)
+    }
+
+    /// The bag files, each inside `dir` (relative, no `..`, no symlink out of it) and listed
+    /// once; errors name the metadata file and the entry.
+    pub fn files(&self, dir: &Path) -> Result<Vec<PathBuf>> {
+        let meta = dir.join("metadata.yaml");
+        let root = dir
+            .canonicalize()
+            .with_context(|| format!("cannot resolve bag directory {}", dir.display()))?;
+        let mut out: Vec<PathBuf> = Vec::new();
+        let mut seen: Vec<PathBuf> = Vec::new();
+        for f in &self.relative_file_paths {
+            let rel = Path::new(f);
+            if f.is_empty()
+                || !rel
+                    .components()
+                    .all(|c| matches!(c, Component::Normal(_) | Component::CurDir))
+            {
+                bail!(
+                    "{}: relative_file_paths entry '{f}' is not a plain path inside the bag directory (absolute paths and '..' are refused)",
+                    meta.display()
+                );
+            }
+            let path = dir.join(rel);
+            let real = path.canonicalize().with_context(|| {
+                format!(
+                    "bag file {} (listed in {}) does not exist",
+                    path.display(),
+                    meta.display()
+                )
+            })?;
+            if !real.starts_with(&root) {
+                bail!(
+                    "{}: relative_file_paths entry '{f}' leads outside the bag directory (to {})",
+                    meta.display(),
+                    real.display()
+                );
+            }
+            if seen.contains(&real) {
+                bail!(
+                    "{}: relative_file_paths lists {} twice (its messages would be read twice)",
+                    meta.display(),
+                    real.display()
+                );
+            }
+            seen.push(real);
+            out.push(path);
+        }
+        if out.is_empty() {
+            bail!("{}: lists no bag files", meta.display());
+        }
+        Ok(out)
+    }
+}
+
+/// Refuses flow nesting or indentation deeper than [`MAX_METADATA_DEPTH`], in one pass over the
+/// text (brackets inside quoted scalars do not count).
+fn check_depth(text: &str) -> Result<(), String> {
+    let (mut depth, mut quote) = (0usize, None::<char>);
+    for (n, line) in text.lines().enumerate() {
+        let indent = line.len() - line.trim_start_matches([' ', '-']).len();
+        if indent > 2 * MAX_METADATA_DEPTH {
+            return Err(format!(
+                "line {} is indented {indent} columns, deeper than {MAX_METADATA_DEPTH} levels",
+                n + 1
+            ));
+        }
+        for c in line.chars() {
+            match (quote, c) {
+                (Some(q), c) if c == q => quote = None,
+                (Some(_), _) => {}
+                (None, '\'' | '"') => quote = Some(c),
+                (None, '#') => break,
+                (None, '[' | '{') => {
+                    depth += 1;
+                    if depth > MAX_METADATA_DEPTH {
+                        return Err(format!(
+                            "nested more than {MAX_METADATA_DEPTH} levels deep (line {})",
+                            n + 1
+                        ));
+                    }
+                }
+                (None, ']' | '}') => depth = depth.saturating_sub(1),
+                _ => {}
+            }
+        }
+    }
+    Ok(())
+}
+
+impl Metadata {
+    /// Recorded message counts per topic, from `topics_with_message_count`.
+    pub fn counts(&self) -> Vec<(String, usize)> {
+        self.topics_with_message_count
+            .iter()
+            .map(|t| (t.topic_metadata.name.clone(), t.message_count))
+            .collect()
     }
 }
 

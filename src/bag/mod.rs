@@ -4,7 +4,9 @@
 pub mod cdr;
 pub mod demo;
 mod mcap_io;
+pub mod mcap_read;
 mod metadata;
+pub mod recover;
 pub mod replay;
 mod sqlite;
 
@@ -69,15 +71,7 @@ pub fn read(path: &Path) -> Result<Bag> {
         let meta_path = path.join("metadata.yaml");
         if meta_path.exists() {
             let meta = Metadata::read(&meta_path)?;
-            let files: Vec<PathBuf> = meta
-                .relative_file_paths
-                .iter()
-                .map(|f| path.join(f))
-                .collect();
-            if files.is_empty() {
-                bail!("{}: lists no bag files", meta_path.display());
-            }
-            (files, meta.storage_identifier)
+            (meta.files(path)?, meta.storage_identifier)
         } else {
             let mut files: Vec<PathBuf> = std::fs::read_dir(path)
                 .with_context(|| format!("cannot list bag directory {}", path.display()))?
@@ -102,13 +96,10 @@ pub fn read(path: &Path) -> Result<Bag> {
     let mut messages = Vec::new();
     for f in &files {
         if !f.exists() {
-            bail!(
-                "bag file {} (listed in metadata.yaml) does not exist",
-                f.display()
-            );
+            bail!("bag file {} does not exist", f.display());
         }
         let mut m = match storage.as_str() {
-            "mcap" => mcap_io::read(f)?,
+            "mcap" => mcap_read::read(f)?,
             "sqlite3" => sqlite::read(f)?,
             other => bail!(
                 "{}: storage '{other}' is not supported (mcap or sqlite3)",
@@ -135,4 +126,56 @@ pub fn read(path: &Path) -> Result<Bag> {
         topics,
         messages,
     })
+}
+
+/// `path` made absolute with symlinks resolved, for a path whose tail may not exist yet: the
+/// longest existing ancestor is canonicalised and the rest appended.
+fn canonical_lenient(path: &Path) -> Result<PathBuf> {
+    let abs =
+        std::path::absolute(path).with_context(|| format!("cannot resolve {}", path.display()))?;
+    let mut tail = Vec::new();
+    let mut p = abs.as_path();
+    loop {
+        if let Ok(c) = p.canonicalize() {
+            return Ok(tail.iter().rev().fold(c, |acc: PathBuf, t| acc.join(t)));
+        }
+        match (p.parent(), p.file_name()) {
+            (Some(parent), Some(name)) => {
+                tail.push(name.to_os_string());
+                p = parent;
+            }
+            // ".." components that do not exist: resolve them lexically.
+            _ => return Ok(abs),
+        }
+    }
+}
+
+/// Refuses an output bag directory that overlaps the input bag (the same directory, inside it,
+/// or containing it; for a one-file input, the directory holding it or one above), after
+/// resolving symlinks, so writing the output can never replace or orphan the recording.
+pub fn check_output_apart(input: &Path, out: &Path) -> Result<()> {
+    let inp = canonical_lenient(input)?;
+    let o = canonical_lenient(out)?;
+    let (clash, what) = if inp.is_dir() {
+        (
+            o.starts_with(&inp) || inp.starts_with(&o),
+            "the input bag directory",
+        )
+    } else {
+        let dir = inp.parent().map(Path::to_path_buf).unwrap_or_default();
+        (
+            o == inp || dir.starts_with(&o),
+            "the directory of the input bag file",
+        )
+    };
+    if clash {
+        bail!(
+            "output bag {} overlaps the input {} ({what}, resolved: {} and {}); choose an output directory outside it",
+            out.display(),
+            input.display(),
+            o.display(),
+            inp.display()
+        );
+    }
+    Ok(())
 }

@@ -90,6 +90,9 @@ pub fn run(a: &DemoArgs) -> Result<()> {
             a.bag.display()
         );
     }
+    if !a.live {
+        crate::bag::check_output_apart(&a.bag, &a.out.join("bag"))?;
+    }
     let r = a.params.resolve()?;
     let bag = crate::bag::read(&a.bag)?;
     if a.live {

@@ -87,6 +87,7 @@ pub fn print_summary(s: &ReplaySummary, out: &std::path::Path) {
 
 /// Runs `sight replay`.
 pub fn run_replay(a: &ReplayArgs) -> Result<()> {
+    crate::bag::check_output_apart(&a.bag, &a.out)?;
     let r = a.params.resolve()?;
     let bag = crate::bag::read(&a.bag)?;
     let pipeline = Pipeline::load(&r.params)?;
@@ -119,6 +120,14 @@ pub enum BagCommand {
         /// The bag.
         bag: PathBuf,
     },
+    /// Copy every intact message of a damaged or truncated MCAP bag into a new bag and report
+    /// what was lost (damaged byte ranges, messages per topic), as `ros2 bag reindex` rebuilds one.
+    Recover {
+        /// The damaged bag: a rosbag2 directory or one .mcap file.
+        bag: PathBuf,
+        /// Output bag directory (MCAP), outside the input.
+        out: PathBuf,
+    },
     /// Record a bag from a synthetic dataset's test split (tasks, detections, wrist poses, images).
     RecordSynth {
         /// Dataset directory.
@@ -147,6 +156,11 @@ pub fn run_bag(c: &BagCommand) -> Result<()> {
             for t in &b.topics {
                 println!("  {:<32} {:<40} {}", t.name, t.ty, t.count);
             }
+            Ok(())
+        }
+        BagCommand::Recover { bag, out } => {
+            let r = crate::bag::recover::recover(bag, out)?;
+            crate::bag::recover::print_report(&r);
             Ok(())
         }
         BagCommand::RecordSynth { data, out, count } => {
