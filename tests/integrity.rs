@@ -323,6 +323,24 @@ fn chunk_crcs_are_checked_and_a_truncated_bag_is_recovered() {
             && r.contains("recovered 20 messages"),
         "{r}"
     );
+    // A corrupt record length between chunks (a message index's) breaks the framing: the normal
+    // read fails there, recovery finds the next intact chunk and loses no message.
+    let mut bad = good.clone();
+    bad[ch[2].1 + 7] = 0x7f;
+    std::fs::write(&file, &bad).unwrap();
+    let out = sight(&["bag", "info", s(&file)]);
+    assert!(
+        stderr(&out).contains(&format!("record at offset {}", ch[2].1)),
+        "{}",
+        stderr(&out)
+    );
+    let out = sight(&["bag", "recover", s(&file), s(&d.join("fixed-len"))]);
+    let r = stdout(&out);
+    assert!(
+        r.contains(&format!("lost bytes {}..{}", ch[2].1, ch[3].0))
+            && r.contains("recovered 22 messages"),
+        "{r}"
+    );
     // Truncated in the middle of a chunk: the normal read says so; recovery keeps what precedes.
     let cut = d.join("cut.mcap");
     let at = ch[4].0;

@@ -95,15 +95,27 @@ pub fn scan(path: &Path, recover: bool) -> Result<Scan> {
         );
         let body_start = pos + 9;
         if rec_len > len - body_start {
+            // Truncated, or a corrupt length: recovery looks for the next intact chunk.
+            let next = if recover {
+                resync(&bytes, pos + 1)
+            } else {
+                None
+            };
             damaged(
                 &mut out,
                 pos,
-                len,
+                next.unwrap_or(len),
                 format!(
-                    "record at offset {pos} (opcode 0x{op:02x}) runs {rec_len} bytes past the end of the file (truncated)"
+                    "record at offset {pos} (opcode 0x{op:02x}) claims {rec_len} bytes, past the end of the file (truncated, or a corrupt length)"
                 ),
             )?;
-            break;
+            match next {
+                Some(n) => {
+                    pos = n;
+                    continue;
+                }
+                None => break,
+            }
         }
         let end = body_start + rec_len;
         let body = &bytes[body_start as usize..end as usize];
@@ -189,6 +201,35 @@ pub fn scan(path: &Path, recover: bool) -> Result<Scan> {
         out.schemas.entry(ty).or_insert((enc, data));
     }
     Ok(out)
+}
+
+/// The most candidate positions [`resync`] tries, so hostile data cannot make it quadratic.
+const MAX_RESYNC_TRIES: usize = 10_000;
+
+/// The offset of the next intact chunk record at or after `from`: a chunk opcode whose length
+/// fits the file and whose records decompress, parse and pass the CRC.
+fn resync(bytes: &[u8], from: u64) -> Option<u64> {
+    let mut tries = 0;
+    for p in from as usize..bytes.len().saturating_sub(9) {
+        if bytes[p] != 0x06 {
+            continue;
+        }
+        let l = u64::from_le_bytes(bytes[p + 1..p + 9].try_into().expect("8 bytes"));
+        if l > (bytes.len() - p - 9) as u64 {
+            continue;
+        }
+        tries += 1;
+        if tries > MAX_RESYNC_TRIES {
+            return None;
+        }
+        let body = &bytes[p + 9..p + 9 + l as usize];
+        if let Ok(Record::Chunk { header, data }) = mcap::read::parse_record(0x06, body) {
+            if chunk_records(&header, &data).is_ok_and(|r| !r.is_empty()) {
+                return Some(p as u64);
+            }
+        }
+    }
+    None
 }
 
 /// The records of a chunk, decompressed, its CRC checked; any problem is an error.
