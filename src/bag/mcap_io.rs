@@ -83,6 +83,15 @@ impl BagWriter {
             .insert(ty.to_string(), (encoding.to_string(), data.to_vec()));
     }
 
+    /// The file for error messages: its final name and the temporary it is written as.
+    fn label(&self) -> String {
+        format!(
+            "{} (being written as {})",
+            self.dir.join(&self.file).display(),
+            self.tmp.file_name().unwrap_or_default().to_string_lossy()
+        )
+    }
+
     fn io(&mut self) -> &mut mcap::Writer<BufWriter<File>> {
         self.writer
             .as_mut()
@@ -105,7 +114,7 @@ impl BagWriter {
                     .into_bytes(),
             ),
         };
-        let tmp = self.tmp.display().to_string();
+        let tmp = self.label();
         let sid = self
             .io()
             .add_schema(ty, &encoding, &schema)
@@ -130,7 +139,7 @@ impl BagWriter {
             log_time,
             publish_time: log_time,
         };
-        let tmp = self.tmp.display().to_string();
+        let tmp = self.label();
         self.io()
             .write_to_known_channel(&header, data)
             .map_err(|e| chain(e, format!("cannot write {tmp} (a message on {topic})")))?;
@@ -168,7 +177,7 @@ impl BagWriter {
         done.map_err(|e| {
             fail(chain(
                 e,
-                format!("cannot finish MCAP file {}", tmp.display()),
+                format!("cannot finish MCAP file {}", self.label()),
             ))
         })?;
         let topics: Vec<(String, String, usize)> = self

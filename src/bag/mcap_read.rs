@@ -223,10 +223,10 @@ fn resync(bytes: &[u8], from: u64) -> Option<u64> {
             return None;
         }
         let body = &bytes[p + 9..p + 9 + l as usize];
-        if let Ok(Record::Chunk { header, data }) = mcap::read::parse_record(0x06, body) {
-            if chunk_records(&header, &data).is_ok_and(|r| !r.is_empty()) {
-                return Some(p as u64);
-            }
+        if let Ok(Record::Chunk { header, data }) = mcap::read::parse_record(0x06, body)
+            && chunk_records(&header, &data).is_ok_and(|r| !r.is_empty())
+        {
+            return Some(p as u64);
         }
     }
     None

@@ -118,8 +118,8 @@ pub fn resume(out: &Path, model: &SightModel, opt: &mut AdamW) -> Result<()> {
         .context("resuming needs the optimiser state next to the checkpoint")?;
     if opt.step != step {
         bail!(
-            "checkpoint {} is inconsistent: model.safetensors is at step {step} (epoch {}), {} at step {}; \
-             it was not written by this version's atomic save. Train afresh without --resume, or restore both files from one save",
+            "checkpoint {} is inconsistent: model.safetensors is at step {step} (epoch {}) but {} at step {}: \
+             the files come from different saves. Train afresh without --resume, or restore both files from one save",
             out.display(),
             model.cfg.epoch,
             dest.display(),
@@ -139,10 +139,10 @@ fn trim_log(log: &Path, epoch: usize, row: Option<&str>) -> Result<()> {
     let text = std::fs::read_to_string(log).unwrap_or_default();
     let mut rows: BTreeMap<usize, String> = BTreeMap::new();
     for line in text.lines().skip(1) {
-        if let Some(e) = line.split(',').next().and_then(|e| e.parse::<usize>().ok()) {
-            if e >= 1 && e <= epoch {
-                rows.insert(e, line.to_string());
-            }
+        if let Some(e) = line.split(',').next().and_then(|e| e.parse::<usize>().ok())
+            && (1..=epoch).contains(&e)
+        {
+            rows.insert(e, line.to_string());
         }
     }
     if let Some(r) = row {
