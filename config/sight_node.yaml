@@ -43,3 +43,10 @@ sight_node:
     guidance_target: x0     # where the gradient applies: x0 (predicted clean sample) or mean (posterior mean)
     guidance_exact: false   # exact inside tests (parry3d) instead of the signed-distance grids; slower
     two_hands: false        # generate the left hand too
+
+    # --- hostile input (what a peer may send; docs/reliability.md) ---
+    max_image_pixels: 12582912   # largest image, width x height (4096 x 3072); compressed images are sized by
+                                 # their header before decoding, and larger ones refused (counted in diagnostics)
+    max_task_chars: 256          # longest task text; longer tasks are refused (the previous task stays)
+    max_wrist_distance: 10.0     # m; wrist poses farther from the camera, non-finite, or in another frame than
+                                 # the image's (when both frame ids are set) are refused

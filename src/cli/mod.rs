@@ -82,7 +82,7 @@ pub fn main() -> ExitCode {
     }
 }
 
-/// Logs to stderr, filtered by RUST_LOG (default: info).
+/// Logs to stderr, filtered by RUST_LOG (default: info), with control characters escaped.
 fn init_logging() {
     // rustdds reports routine discovery hiccups (peers without usable locators) as warnings, many
     // a second: keep them out unless RUST_LOG asks for rustdds explicitly.
@@ -96,7 +96,7 @@ fn init_logging() {
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,rustdds=off"));
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr)
+        .with_writer(crate::ros::logsafe::SafeStderrMaker)
         .with_target(false)
         .try_init();
 }

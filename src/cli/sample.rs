@@ -142,6 +142,13 @@ pub fn run(a: &SampleArgs) -> Result<()> {
     let sampler = serde_json::json!({"kind": a.sampler, "steps": total, "eta": a.eta, "seed": a.seed, "cfg_scale": req.cfg_scale, "seconds": secs});
     let json =
         crate::model::output::to_json(&motions, &a.task, WRIST_FRAME, sampler, &right, &left)?;
+    // Nothing is written when any value is non-finite or absurd (a damaged model gives such).
+    crate::model::sanity::check_trajectories(&json).with_context(|| {
+        format!(
+            "refused the answer of checkpoint {}",
+            a.checkpoint.display()
+        )
+    })?;
     let text = serde_json::to_string(&json)?;
     match &a.out {
         Some(p) => crate::util::write_atomic(p, text.as_bytes())

@@ -9,6 +9,9 @@ use candle_core::Tensor;
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
+/// Largest magnitude a loaded weight may have (trained weights are below 10^2).
+pub const MAX_WEIGHT: f32 = 1e6;
+
 /// File name of the weights.
 pub const WEIGHTS: &str = "model.safetensors";
 
@@ -101,8 +104,20 @@ impl SightModel {
             if !finite {
                 bail!("{what}: tensor '{name}' holds NaN or infinite values");
             }
+            // A trained weight is far below this; a flipped exponent bit (1e37) is far above.
+            let largest = t
+                .to_dtype(candle_core::DType::F32)?
+                .abs()?
+                .max_all()?
+                .to_scalar::<f32>()?;
+            if largest > MAX_WEIGHT {
+                bail!(
+                    "{what}: tensor '{name}' holds a value of magnitude {largest:.3e}, implausible for a trained weight (over {MAX_WEIGHT:e}): the file is damaged"
+                );
+            }
             var.set(&t.to_dtype(var.dtype())?)?;
         }
+        super::sanity::canary(&model).map_err(|e| anyhow!("{what}: {e:#}"))?;
         Ok(model)
     }
 }

@@ -74,7 +74,8 @@ impl SightModel {
             Some(t) => t.articulated,
             None => {
                 tracing::warn!(
-                    "task '{task}' was not in the training data; assuming a rigid object"
+                    "task '{}' was not in the training data; assuming a rigid object",
+                    crate::ros::printable(task, 80)
                 );
                 false
             }

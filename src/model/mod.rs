@@ -7,6 +7,7 @@
 pub mod checkpoint;
 pub mod infer;
 pub mod output;
+pub mod sanity;
 
 use crate::denoiser::{Arch, Conditions, Denoiser, DenoiserConfig};
 use crate::diffusion::{DiffusionConfig, Schedule};

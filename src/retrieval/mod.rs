@@ -377,6 +377,17 @@ impl Database {
             }
         }
         let image = image.to_dtype(DType::F32)?;
+        // A NaN row would make every cosine NaN and retrieval pick an arbitrary entry.
+        for (name, t) in [("image", &image), ("text", &text_t)] {
+            let rows = t.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+            if let Some(i) = rows.iter().position(|r| r.iter().any(|v| !v.is_finite())) {
+                bail!(
+                    "{}: tensor '{name}' row {i} (entry '{}') holds NaN or infinite values",
+                    root.join("features.safetensors").display(),
+                    index.entries[i].instance
+                );
+            }
+        }
         let image_mean = image.mean_keepdim(0)?;
         let image = unit_rows(&image.broadcast_sub(&image_mean)?)?;
         Ok(Database::from_parts(
@@ -401,6 +412,9 @@ impl Database {
         let t = unit_rows(&text_feature.to_dtype(DType::F32)?.reshape((1, ()))?)?;
         let is: Vec<f32> = self.image.matmul(&f.t()?)?.flatten_all()?.to_vec1()?;
         let ts: Vec<f32> = self.text.matmul(&t.t()?)?.flatten_all()?.to_vec1()?;
+        if is.iter().chain(&ts).any(|v| !v.is_finite()) {
+            bail!("the query's features are not finite (the encoders gave NaN or infinite values)");
+        }
         let thr = self.index.text_threshold as f32;
         let pick = |filter: bool| -> Option<usize> {
             (0..is.len())

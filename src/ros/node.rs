@@ -5,8 +5,16 @@
 //! diagnostics (reliable). A reader thread takes messages off DDS and keeps only the newest image
 //! in a one-slot mailbox; an inference thread answers it, so a slow model never builds a queue:
 //! an image replaced before inference took it is counted as dropped.
+//!
+//! Peers are not trusted (docs/reliability.md): the reader thread sizes each image from its
+//! header without decoding it, keeps only the newest acceptable one undecoded, and the inference
+//! thread decodes just the image it answers. Oversized or malformed images, over-long tasks and
+//! implausible hints are refused, counted by kind in the diagnostics and logged at most once a
+//! second per kind, with peer text escaped.
 
-use super::image::{from_compressed, from_image};
+use super::guard::{check_same_frame, check_task, check_wrist_position};
+use super::image::{from_compressed_limited, from_image_limited, probe_compressed, probe_image};
+use super::logsafe::{RateLimited, printable};
 use super::params::Resolved;
 use super::pipeline::{Input, Pipeline};
 use super::types::*;
@@ -29,15 +37,67 @@ pub struct Counters {
     pub dropped: u64,
     /// Images that arrived before any task.
     pub no_task: u64,
-    /// Messages that could not be used (bad encoding, size, empty task, detections off the image).
+    /// Messages that could not be used, of every kind below plus unreadable (undecodable CDR) ones.
     pub rejected: u64,
-    /// Requests the pipeline failed on.
+    /// Images refused: unsupported encoding or format, inconsistent size/step/data, a size over
+    /// `max_image_pixels`, or pixels that do not decode.
+    pub rejected_images: u64,
+    /// Task texts refused (empty, or longer than `max_task_chars`).
+    pub rejected_tasks: u64,
+    /// Hints refused: wrist poses non-finite, too far or in another frame; detections off the
+    /// image or in another frame.
+    pub rejected_hints: u64,
+    /// Requests the pipeline failed on (including the implausible answers below).
     pub failed: u64,
+    /// Answers refused because a value was non-finite or absurd (never published).
+    pub implausible: u64,
+}
+
+/// An image taken off DDS, checked by its header but not decoded yet.
+enum Frame {
+    Raw(Image),
+    Compressed(CompressedImage),
+}
+
+/// A request whose image the inference thread decodes when it takes it.
+struct Pending {
+    frame: Frame,
+    task: String,
+    wrist_px: Option<(f64, f64)>,
+    wrist_position: Option<nalgebra::Vector3<f64>>,
+    received: Instant,
+    sequence: u64,
+}
+
+impl Pending {
+    fn header(&self) -> &Header {
+        match &self.frame {
+            Frame::Raw(m) => &m.header,
+            Frame::Compressed(m) => &m.header,
+        }
+    }
+
+    /// Decodes the image (at most `max_pixels`) into the pipeline's input.
+    fn decode(self, max_pixels: u64) -> Result<Input> {
+        let (image, header) = match self.frame {
+            Frame::Raw(m) => (from_image_limited(&m, max_pixels)?, m.header),
+            Frame::Compressed(m) => (from_compressed_limited(&m, max_pixels)?, m.header),
+        };
+        Ok(Input {
+            image,
+            header,
+            task: self.task,
+            wrist_px: self.wrist_px,
+            wrist_position: self.wrist_position,
+            received: self.received,
+            sequence: self.sequence,
+        })
+    }
 }
 
 #[derive(Default)]
 struct Mailbox {
-    input: Option<Input>,
+    input: Option<Pending>,
     counters: Counters,
     stop: bool,
 }
@@ -108,25 +168,26 @@ pub fn advertise<T: RosMessage + serde::Serialize>(
         .map_err(|e| anyhow!("publisher {topic}: {e:?}"))
 }
 
-/// Takes every waiting message of `sub`; malformed ones are logged and counted.
+/// Hands every waiting message of `sub` to `each`, one at a time (so a burst is never held in
+/// memory at once); unreadable ones are counted and logged (rate-limited).
 fn drain<T: RosMessage + serde::de::DeserializeOwned + 'static>(
     sub: &Option<Subscription<T>>,
     topic: &str,
     rejected: &mut u64,
-) -> Vec<T> {
-    let mut out = Vec::new();
-    let Some(sub) = sub else { return out };
+    log: &mut RateLimited,
+    mut each: impl FnMut(T),
+) {
+    let Some(sub) = sub else { return };
     loop {
         match sub.take() {
-            Ok(Some((m, _))) => out.push(m),
+            Ok(Some((m, _))) => each(m),
             Ok(None) => break,
             Err(e) => {
-                tracing::warn!("{topic}: dropped an unreadable message: {e:?}");
+                log.warn(|| format!("{topic}: dropped an unreadable message: {e:?}"));
                 *rejected += 1;
             }
         }
     }
-    out
 }
 
 fn diagnostics(
@@ -145,7 +206,11 @@ fn diagnostics(
         kv("dropped_images", c.dropped.to_string()),
         kv("images_without_task", c.no_task.to_string()),
         kv("rejected_messages", c.rejected.to_string()),
+        kv("rejected_images", c.rejected_images.to_string()),
+        kv("rejected_tasks", c.rejected_tasks.to_string()),
+        kv("rejected_hints", c.rejected_hints.to_string()),
         kv("failed_requests", c.failed.to_string()),
+        kv("implausible_answers", c.implausible.to_string()),
     ];
     if let Some(l) = latency {
         values.push(kv("latency_s", format!("{l:.3}")));
@@ -224,13 +289,16 @@ pub fn run(
     );
 
     let mailbox = Arc::new((Mutex::new(Mailbox::default()), Condvar::new()));
+    let max_pixels = p.max_image_pixels;
     let worker = {
         let mailbox = mailbox.clone();
         std::thread::Builder::new()
             .name("sight-inference".into())
             .spawn(move || -> Counters {
+                let mut bad_image_log = RateLimited::new(StdDuration::from_secs(1));
+                let mut failure_log = RateLimited::new(StdDuration::from_secs(1));
                 loop {
-                    let (input, dropped) = {
+                    let (pending, dropped) = {
                         let (lock, cv) = &*mailbox;
                         let mut mb = lock.lock().unwrap_or_else(|e| e.into_inner());
                         while mb.input.is_none() && !mb.stop {
@@ -241,8 +309,22 @@ pub fn run(
                         }
                         (mb.input.take().expect("checked above"), mb.counters.dropped)
                     };
-                    let stamp = input.header.stamp.clone();
+                    let stamp = pending.header().stamp.clone();
+                    // Only the image about to be answered is decoded (its size was checked).
+                    let input = match pending.decode(max_pixels) {
+                        Ok(i) => i,
+                        Err(e) => {
+                            let (lock, _) = &*mailbox;
+                            let mut mb = lock.lock().unwrap_or_else(|e| e.into_inner());
+                            mb.counters.rejected += 1;
+                            mb.counters.rejected_images += 1;
+                            drop(mb);
+                            bad_image_log.warn(|| format!("skipped an image: {e:#}"));
+                            continue;
+                        }
+                    };
                     let result = pipeline.answer(&input, dropped);
+                    drop(input);
                     let (lock, _) = &*mailbox;
                     let mut mb = lock.lock().unwrap_or_else(|e| e.into_inner());
                     match result {
@@ -266,7 +348,7 @@ pub fn run(
                             ));
                             tracing::info!(
                                 "answered '{}' in {latency:.2} s ({} dropped so far)",
-                                out.trajectories.task,
+                                printable(&out.trajectories.task, 80),
                                 c.dropped
                             );
                             if let Some(f) = on_answer.as_mut() {
@@ -275,9 +357,14 @@ pub fn run(
                         }
                         Err(e) => {
                             mb.counters.failed += 1;
+                            if e.downcast_ref::<crate::model::sanity::Implausible>()
+                                .is_some()
+                            {
+                                mb.counters.implausible += 1;
+                            }
                             let c = mb.counters.clone();
                             drop(mb);
-                            tracing::warn!("request failed: {e:#}");
+                            failure_log.warn(|| format!("request failed: {e:#}"));
                             let _ = diag_pub.publish(diagnostics(
                                 &c,
                                 2,
@@ -295,105 +382,178 @@ pub fn run(
     let mut hints = Hints::default();
     let mut sequence = 0u64;
     let max_age = StdDuration::from_secs_f64(p.hint_max_age.max(0.0));
+    let second = StdDuration::from_secs(1);
+    let (mut unreadable_log, mut task_log, mut hint_log, mut image_log) = (
+        RateLimited::new(second),
+        RateLimited::new(second),
+        RateLimited::new(second),
+        RateLimited::new(second),
+    );
+    let mut warned_no_task = false;
     while !stop.load(Ordering::Relaxed) {
-        let mut rejected = 0u64;
-        for m in drain(&task_sub, &p.task_topic, &mut rejected) {
-            match m.data.trim() {
-                "" => {
-                    tracing::warn!("{}: ignored an empty task", p.task_topic);
-                    rejected += 1;
-                }
-                t => task = Some(t.to_string()),
-            }
-        }
-        for d in drain(&det_sub, &p.detections_topic, &mut rejected) {
-            hints.detections = Some((Instant::now(), d));
-        }
-        for w in drain(&wrist_sub, &p.wrist_pose_topic, &mut rejected) {
-            let q = &w.pose.position;
-            if q.x.is_finite() && q.y.is_finite() && q.z.is_finite() {
-                hints.wrist = Some((Instant::now(), w));
-            } else {
-                tracing::warn!("{}: ignored a non-finite wrist pose", p.wrist_pose_topic);
-                rejected += 1;
-            }
-        }
-        let mut images: Vec<(Header, Result<image::RgbImage>)> =
-            drain(&image_sub, &p.image_topic, &mut rejected)
-                .into_iter()
-                .map(|m| (m.header.clone(), from_image(&m)))
-                .collect();
-        images.extend(
-            drain(&compressed_sub, &p.compressed_image_topic, &mut rejected)
-                .into_iter()
-                .map(|m| (m.header.clone(), from_compressed(&m))),
-        );
-        let mut no_task = 0u64;
-        let mut newest: Option<Input> = None;
-        let mut superseded = 0u64;
-        for (header, img) in images {
-            let img = match img {
-                Ok(i) => i,
+        let mut c = Counters::default();
+        let mut unreadable = 0u64;
+        drain(
+            &task_sub,
+            &p.task_topic,
+            &mut unreadable,
+            &mut unreadable_log,
+            |m| match check_task(&m.data, p.max_task_chars) {
+                Ok(t) => task = Some(t.to_string()),
                 Err(e) => {
-                    tracing::warn!("skipped an image: {e:#}");
-                    rejected += 1;
-                    continue;
+                    task_log.warn(|| format!("{}: ignored a task: {e}", p.task_topic));
+                    c.rejected_tasks += 1;
                 }
-            };
-            let Some(t) = &task else {
-                no_task += 1;
-                if no_task == 1 {
-                    tracing::warn!(
-                        "an image arrived before any task on {}; skipped",
-                        p.task_topic
-                    );
+            },
+        );
+        drain(
+            &det_sub,
+            &p.detections_topic,
+            &mut unreadable,
+            &mut unreadable_log,
+            |d| {
+                hints.detections = Some((Instant::now(), d));
+            },
+        );
+        drain(
+            &wrist_sub,
+            &p.wrist_pose_topic,
+            &mut unreadable,
+            &mut unreadable_log,
+            |w| match check_wrist_position(&w.pose.position, p.max_wrist_distance) {
+                Ok(()) => hints.wrist = Some((Instant::now(), w)),
+                Err(e) => {
+                    hint_log.warn(|| format!("{}: ignored a wrist pose: {e}", p.wrist_pose_topic));
+                    c.rejected_hints += 1;
                 }
-                continue;
-            };
-            let fresh = |at: &Instant| at.elapsed() <= max_age;
-            let wrist_px = match &hints.detections {
-                Some((at, d)) if fresh(at) => match super::pipeline::wrist_from_detections(
-                    d,
-                    &p.detection_class,
-                    img.width(),
-                    img.height(),
-                ) {
-                    Ok(px) => px,
-                    Err(e) => {
-                        tracing::warn!("{}: {e}; cropping at the image centre", p.detections_topic);
-                        rejected += 1;
-                        None
-                    }
-                },
-                _ => None,
-            };
-            let wrist_position = hints
-                .wrist
-                .as_ref()
-                .filter(|(at, _)| fresh(at))
-                .map(|(_, w)| {
-                    nalgebra::Vector3::new(w.pose.position.x, w.pose.position.y, w.pose.position.z)
-                });
-            if newest.is_some() {
-                superseded += 1;
+            },
+        );
+        // Each image is sized from its header; only the newest acceptable one is kept, undecoded.
+        let mut frames: Option<(Frame, u32, u32)> = None;
+        let mut superseded = 0u64;
+        let mut accept = |f: Frame, size: Result<(u32, u32)>, c: &mut Counters| match size {
+            Ok((w, h)) => {
+                if frames.replace((f, w, h)).is_some() {
+                    superseded += 1;
+                }
             }
-            sequence += 1;
-            newest = Some(Input {
-                image: img,
-                header,
-                task: t.clone(),
-                wrist_px,
-                wrist_position,
-                received: Instant::now(),
-                sequence,
-            });
+            Err(e) => {
+                image_log.warn(|| format!("skipped an image: {e:#}"));
+                c.rejected_images += 1;
+            }
+        };
+        drain(
+            &image_sub,
+            &p.image_topic,
+            &mut unreadable,
+            &mut unreadable_log,
+            |m| {
+                let size = probe_image(&m, p.max_image_pixels);
+                accept(Frame::Raw(m), size, &mut c);
+            },
+        );
+        drain(
+            &compressed_sub,
+            &p.compressed_image_topic,
+            &mut unreadable,
+            &mut unreadable_log,
+            |m| {
+                let size = probe_compressed(&m, p.max_image_pixels);
+                accept(Frame::Compressed(m), size, &mut c);
+            },
+        );
+        drop(accept);
+        let mut newest: Option<Pending> = None;
+        if let Some((frame, w, h)) = frames {
+            match &task {
+                None => {
+                    c.no_task += 1 + superseded;
+                    superseded = 0;
+                    if !warned_no_task {
+                        warned_no_task = true;
+                        tracing::warn!(
+                            "an image arrived before any task on {}; skipped",
+                            p.task_topic
+                        );
+                    }
+                }
+                Some(t) => {
+                    let header = match &frame {
+                        Frame::Raw(m) => &m.header,
+                        Frame::Compressed(m) => &m.header,
+                    };
+                    let fresh = |at: &Instant| at.elapsed() <= max_age;
+                    // A hint in another frame than the image's is dropped (and counted once).
+                    if let Some((_, d)) = &hints.detections
+                        && let Err(e) = check_same_frame("detections", &d.header, header)
+                    {
+                        hint_log
+                            .warn(|| format!("{}: ignored detections: {e}", p.detections_topic));
+                        c.rejected_hints += 1;
+                        hints.detections = None;
+                    }
+                    if let Some((_, w)) = &hints.wrist
+                        && let Err(e) = check_same_frame("wrist pose", &w.header, header)
+                    {
+                        hint_log
+                            .warn(|| format!("{}: ignored a wrist pose: {e}", p.wrist_pose_topic));
+                        c.rejected_hints += 1;
+                        hints.wrist = None;
+                    }
+                    let wrist_px = match &hints.detections {
+                        Some((at, d)) if fresh(at) => {
+                            match super::pipeline::wrist_from_detections(
+                                d,
+                                &p.detection_class,
+                                w,
+                                h,
+                            ) {
+                                Ok(px) => px,
+                                Err(e) => {
+                                    hint_log.warn(|| {
+                                        format!(
+                                            "{}: {e}; cropping at the image centre",
+                                            p.detections_topic
+                                        )
+                                    });
+                                    c.rejected_hints += 1;
+                                    None
+                                }
+                            }
+                        }
+                        _ => None,
+                    };
+                    let wrist_position =
+                        hints
+                            .wrist
+                            .as_ref()
+                            .filter(|(at, _)| fresh(at))
+                            .map(|(_, w)| {
+                                let q = &w.pose.position;
+                                nalgebra::Vector3::new(q.x, q.y, q.z)
+                            });
+                    sequence += 1;
+                    newest = Some(Pending {
+                        frame,
+                        task: t.clone(),
+                        wrist_px,
+                        wrist_position,
+                        received: Instant::now(),
+                        sequence,
+                    });
+                }
+            }
         }
         {
             let (lock, cv) = &*mailbox;
             let mut mb = lock.lock().unwrap_or_else(|e| e.into_inner());
-            mb.counters.rejected += rejected;
-            mb.counters.no_task += no_task;
-            mb.counters.dropped += superseded;
+            let m = &mut mb.counters;
+            m.rejected += unreadable + c.rejected_images + c.rejected_tasks + c.rejected_hints;
+            m.rejected_images += c.rejected_images;
+            m.rejected_tasks += c.rejected_tasks;
+            m.rejected_hints += c.rejected_hints;
+            m.no_task += c.no_task;
+            m.dropped += superseded;
             if let Some(n) = newest {
                 if mb.input.replace(n).is_some() {
                     mb.counters.dropped += 1;

@@ -66,6 +66,13 @@ pub struct Params {
     pub marker_keyframes: u32,
     /// Seconds a detection or wrist pose stays valid for later images.
     pub hint_max_age: f64,
+    // --- hostile input (issue 17) ---
+    /// Largest image accepted, pixels (width x height; compressed images by their header's size, before decoding).
+    pub max_image_pixels: u64,
+    /// Longest task text accepted, characters (after trimming).
+    pub max_task_chars: u32,
+    /// Farthest wrist-pose hint accepted from the camera, metres (farther or non-finite hints are refused).
+    pub max_wrist_distance: f64,
 }
 
 impl Default for Params {
@@ -99,6 +106,10 @@ impl Default for Params {
             two_hands: false,
             marker_keyframes: 6,
             hint_max_age: 1.0,
+            // --- hostile input (issue 17) ---
+            max_image_pixels: super::image::DEFAULT_MAX_PIXELS,
+            max_task_chars: 256,
+            max_wrist_distance: 10.0,
         }
     }
 }
@@ -248,6 +259,19 @@ pub fn check(p: &Params) -> Result<()> {
     }
     if !(0.0..=1.0).contains(&p.guidance_start) {
         bail!("guidance_start {} is not in [0, 1]", p.guidance_start);
+    }
+    // --- hostile input (issue 17) ---
+    if p.max_image_pixels == 0 {
+        bail!("max_image_pixels must be at least 1");
+    }
+    if p.max_task_chars == 0 {
+        bail!("max_task_chars must be at least 1");
+    }
+    if !(p.max_wrist_distance.is_finite() && p.max_wrist_distance > 0.0) {
+        bail!(
+            "max_wrist_distance {} is not a positive number of metres",
+            p.max_wrist_distance
+        );
     }
     for (n, t) in [
         ("image_topic", &p.image_topic),

@@ -306,9 +306,14 @@ impl Pipeline {
     /// Answers one request; `dropped` is the node's count of superseded images so far.
     pub fn answer(&self, input: &Input, dropped: u64) -> Result<Output> {
         let p = &self.params;
-        let task = input.task.trim();
-        if task.is_empty() {
-            bail!("the task text is empty");
+        let task = super::guard::check_task(&input.task, p.max_task_chars)?;
+        if let Some(w) = &input.wrist_position {
+            let pt = Point {
+                x: w.x,
+                y: w.y,
+                z: w.z,
+            };
+            super::guard::check_wrist_position(&pt, p.max_wrist_distance)?;
         }
         let (w, h) = (input.image.width() as f64, input.image.height() as f64);
         let wrist = input.wrist_px.unwrap_or((w / 2.0, h / 2.0));
@@ -391,6 +396,11 @@ impl Pipeline {
             &self.right,
             &self.left,
         )?;
+        // Nothing non-finite or absurd leaves the pipeline (a damaged model gives such values).
+        let implausible = |e: anyhow::Error| {
+            anyhow::Error::new(crate::model::sanity::Implausible(format!("{e:#}")))
+        };
+        crate::model::sanity::check_trajectories(&json).map_err(implausible)?;
         let mut samples = samples_msg(&json);
         for (s, m) in samples.iter_mut().zip(&motions) {
             if let (Some(hit), Some(db)) = (&hit, &self.db) {
@@ -410,6 +420,15 @@ impl Pipeline {
             }
             if !grids.is_empty() {
                 s.max_penetration = max_penetration(m, &grids, &self.right, &self.left)? as f32;
+            }
+        }
+        for (i, s) in samples.iter().enumerate() {
+            if !(s.max_penetration.is_finite() && s.object.retrieval_score.is_finite()) {
+                return Err(implausible(anyhow::anyhow!(
+                    "sample {i}: penetration {} or retrieval score {} is not finite",
+                    s.max_penetration,
+                    s.object.retrieval_score
+                )));
             }
         }
         let fps = motions.first().map_or(30.0, |m| m.fps);

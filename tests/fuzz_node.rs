@@ -1,0 +1,207 @@
+//! Bounded fuzz test of the running node over DDS on loopback (issue 17): thousands of hostile
+//! messages of every input type it subscribes to, typed (invalid encodings, sizes and steps,
+//! forged JPEG/PNG headers, garbage, huge and control-character tasks, NaN / huge / other-frame
+//! hints) and as random CDR under the same type names; valid images interleaved with the flood
+//! must keep being answered, a valid request afterwards must be answered correctly, the node's
+//! peak RSS must stay bounded and its log must hold no panic and no unescaped peer text.
+
+mod common;
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// Hostile messages of each input type per phase (the issue asks for at least 2,000).
+const PER_TYPE: usize = 2000;
+/// Peak resident memory the node may reach, bytes.
+const MAX_HWM: u64 = 1 << 30;
+
+fn peak_rss(pid: u32) -> u64 {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let kb: u64 = s
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap();
+    kb * 1024
+}
+
+fn start_node(domain: u32, log: &Path) -> Child {
+    let model = root().join("models/default");
+    Command::new(env!("CARGO_BIN_EXE_sight"))
+        .current_dir(root())
+        .args([
+            "node",
+            "--ros-args",
+            "-p",
+            &format!("domain_id:={domain}"),
+            "-p",
+            "loopback_only:=true",
+            "-p",
+            &format!("checkpoint:={}", model.display()),
+        ])
+        .env("RUST_LOG", "info")
+        .stderr(std::fs::File::create(log).unwrap())
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+fn peer(mode: &str, domain: u32, n: usize, dir: &Path) -> serde_json::Value {
+    let out = Command::new(common::python())
+        .arg(root().join("tests/peers/hostile_peer.py"))
+        .args([
+            mode,
+            &domain.to_string(),
+            &n.to_string(),
+            dir.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "hostile_peer {mode} failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+        panic!(
+            "hostile_peer {mode} printed no JSON ({e}): {}",
+            String::from_utf8_lossy(&out.stdout)
+        )
+    })
+}
+
+fn write_images(dir: &Path) {
+    let img = image::RgbImage::from_fn(96, 96, |x, y| {
+        image::Rgb([(x * 2) as u8, (y * 2) as u8, 128])
+    });
+    let d = image::DynamicImage::ImageRgb8(img);
+    d.save(dir.join("valid.jpg")).unwrap();
+    d.save(dir.join("valid.png")).unwrap();
+}
+
+/// The final valid request was answered as a valid one must be: its task, the camera frame of the
+/// image and wrist pose, anchored at the wrist pose, every value finite.
+fn assert_final_answer(v: &serde_json::Value, phase: &str) {
+    let f = &v["final"];
+    assert!(
+        f.is_object(),
+        "{phase}: the valid request got no answer: {v}"
+    );
+    assert_eq!(f["task"], "pour kettle", "{phase}: {v}");
+    assert_eq!(f["frame_id"], "camera_color_optical_frame", "{phase}: {v}");
+    assert_eq!(f["anchor"], "camera", "{phase}: {v}");
+    assert_eq!(f["finite"], true, "{phase}: {v}");
+    let w: Vec<f64> = f["first_wrist"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    for (a, b) in w.iter().zip([0.05, 0.02, 0.45]) {
+        assert!(
+            (a - b).abs() < 1e-6,
+            "{phase}: first wrist {w:?} is not the hint"
+        );
+    }
+}
+
+#[test]
+fn node_survives_hostile_peers() {
+    // Test domain ids 130-149 belong to this test file; loopback only.
+    let domain = 131;
+    let dir = common::scratch("fuzz-node");
+    write_images(&dir);
+    let log = dir.join("node.log");
+    let mut node = start_node(domain, &log);
+    let pid = node.id();
+
+    let typed = peer("typed", domain, PER_TYPE, &dir);
+    eprintln!("typed phase: {typed}");
+    let hwm_typed = peak_rss(pid);
+    let raw = peer("raw", domain, PER_TYPE, &dir);
+    eprintln!("raw phase: {raw}");
+    let check = peer("check", domain, 0, &dir);
+    eprintln!("check: {check}");
+    let hwm = peak_rss(pid);
+    let alive = node.try_wait().unwrap().is_none();
+    let _ = node.kill();
+    let _ = node.wait();
+    let mut text = String::new();
+    std::fs::File::open(&log)
+        .unwrap()
+        .read_to_string(&mut text)
+        .unwrap();
+    eprintln!(
+        "node peak RSS: {:.0} MB after the typed phase, {:.0} MB at the end; log {} lines",
+        hwm_typed as f64 / 1e6,
+        hwm as f64 / 1e6,
+        text.lines().count()
+    );
+
+    assert!(alive, "the node died: {}", tail(&text));
+    for k in ["image", "compressed", "task", "detections", "wrist"] {
+        assert!(
+            typed["sent"][k].as_u64().unwrap() >= PER_TYPE as u64,
+            "{typed}"
+        );
+        assert!(raw["sent"][k].as_u64().unwrap() >= PER_TYPE as u64, "{raw}");
+    }
+    assert_final_answer(&typed, "after the typed flood");
+    assert_final_answer(&check, "after the random-CDR flood");
+    // Valid images sent during the flood were answered during it (before the fix: none).
+    let during = typed["answers_during_flood"].as_u64().unwrap();
+    assert!(
+        during >= 2,
+        "{during} answers to valid images during the flood: {typed}"
+    );
+    // Every kind of refusal is counted in the diagnostics.
+    let d = &check["diagnostics"];
+    let n = |k: &str| d[k].as_u64().unwrap_or_else(|| panic!("no {k} in {d}"));
+    assert!(n("rejected_images") >= PER_TYPE as u64, "{d}");
+    assert!(n("rejected_tasks") >= PER_TYPE as u64 / 2, "{d}");
+    assert!(n("rejected_hints") >= PER_TYPE as u64 / 2, "{d}");
+    assert!(n("rejected_messages") >= 3 * PER_TYPE as u64, "{d}");
+    assert_eq!(n("implausible_answers"), 0, "{d}");
+    assert!(hwm < MAX_HWM, "peak RSS {hwm} bytes");
+    assert!(
+        !text.contains("panicked"),
+        "a panic in the node's log: {}",
+        tail(&text)
+    );
+    // Peer text never starts a log line of its own nor carries raw control characters.
+    assert!(
+        !text
+            .lines()
+            .any(|l| l.trim_start().starts_with("FORGED-LINE")),
+        "a forged log line: {}",
+        tail(&text)
+    );
+    assert!(
+        text.contains("FORGED-LINE"),
+        "the hostile tasks were not logged at all"
+    );
+    assert!(
+        !text.contains("\x1b[2J"),
+        "a terminal control sequence from a peer in the log"
+    );
+    assert!(
+        !text
+            .bytes()
+            .any(|b| b < 0x20 && b != b'\n' && b != b'\t' && b != 0x1b),
+        "a control character in the log"
+    );
+    assert!(
+        text.lines().all(|l| l.len() < 4096),
+        "a log line over 4 KB (a task echoed in full?)"
+    );
+}
+
+fn tail(s: &str) -> String {
+    let lines: Vec<&str> = s.lines().collect();
+    lines[lines.len().saturating_sub(30)..].join("\n")
+}
