@@ -133,7 +133,7 @@ def run(a, node):
                 diag.update(rt.counters(d))
         if sent % 6 == 0:
             rss_min.append(mem(node.pid)[0])
-        if now >= minute_end:
+        if now >= minute_end or now >= end:
             rss, hwm = mem(node.pid)
             rss_min.append(rss)
             row = {"minute": minute, "sent": sent_min, "answered": answered_min, "p50": pct(lat_min, 50), "p95": pct(lat_min, 95), "p99": pct(lat_min, 99),

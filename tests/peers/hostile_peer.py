@@ -43,9 +43,9 @@ TOPICS = {
 
 dp = DomainParticipant(DOMAIN)
 raw = MODE == "raw"
-writers = {}
+writers, blobs = {}, {}
 for k, (topic, ros_name, typ, qos) in TOPICS.items():
-    t = rt.blob_type(ros_name) if raw else typ
+    t = blobs.setdefault(k, rt.blob_type(ros_name)) if raw else typ
     writers[k] = DataWriter(dp, Topic(dp, topic, t), qos=qos)
 traj_r = DataReader(dp, Topic(dp, "rt/sight/trajectories", rt.HoiTrajectories), qos=rt.RELIABLE)
 diag_r = DataReader(dp, Topic(dp, "rt/diagnostics", rt.DiagnosticArray), qos=rt.RELIABLE)
@@ -239,7 +239,7 @@ if MODE in ("typed", "raw"):
     for i in range(N):
         for k in TOPICS:
             if raw:
-                writers[k].write(rt.blob_type(TOPICS[k][1])(data=random_blob()))
+                writers[k].write(blobs[k](data=random_blob()))
             else:
                 writers[k].write(makers[k](i))
             sent[k] += 1
