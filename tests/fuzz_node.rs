@@ -30,7 +30,18 @@ fn peak_rss(pid: u32) -> u64 {
     kb * 1024
 }
 
-fn start_node(domain: u32, log: &Path) -> Child {
+/// The node under test, killed when dropped: a failing assertion must not leave it running
+/// (it would answer the next run's peers on the same domain).
+struct NodeProcess(Child);
+
+impl Drop for NodeProcess {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn start_node(domain: u32, log: &Path) -> NodeProcess {
     let model = root().join("models/default");
     Command::new(env!("CARGO_BIN_EXE_sight"))
         .current_dir(root())
@@ -48,6 +59,7 @@ fn start_node(domain: u32, log: &Path) -> Child {
         .stderr(std::fs::File::create(log).unwrap())
         .stdout(Stdio::null())
         .spawn()
+        .map(NodeProcess)
         .unwrap()
 }
 
@@ -118,7 +130,7 @@ fn node_survives_hostile_peers() {
     write_images(&dir);
     let log = dir.join("node.log");
     let mut node = start_node(domain, &log);
-    let pid = node.id();
+    let pid = node.0.id();
 
     let typed = peer("typed", domain, PER_TYPE, &dir);
     eprintln!("typed phase: {typed}");
@@ -128,9 +140,8 @@ fn node_survives_hostile_peers() {
     let check = peer("check", domain, 0, &dir);
     eprintln!("check: {check}");
     let hwm = peak_rss(pid);
-    let alive = node.try_wait().unwrap().is_none();
-    let _ = node.kill();
-    let _ = node.wait();
+    let alive = node.0.try_wait().unwrap().is_none();
+    drop(node);
     let mut text = String::new();
     std::fs::File::open(&log)
         .unwrap()
@@ -163,7 +174,8 @@ fn node_survives_hostile_peers() {
     let d = &check["diagnostics"];
     let n = |k: &str| d[k].as_u64().unwrap_or_else(|| panic!("no {k} in {d}"));
     assert!(n("rejected_images") >= PER_TYPE as u64, "{d}");
-    assert!(n("rejected_tasks") >= PER_TYPE as u64 / 2, "{d}");
+    // Over-long and empty tasks are a quarter of the typed ones at least (the rest are odd but valid).
+    assert!(n("rejected_tasks") >= PER_TYPE as u64 / 4, "{d}");
     assert!(n("rejected_hints") >= PER_TYPE as u64 / 2, "{d}");
     assert!(n("rejected_messages") >= 3 * PER_TYPE as u64, "{d}");
     assert_eq!(n("implausible_answers"), 0, "{d}");

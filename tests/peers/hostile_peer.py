@@ -139,7 +139,7 @@ def hostile_image(i):
         return rt.Image(header=header(1, i), height=2**16, width=2**16, encoding="rgba8", is_bigendian=0, step=2**18, data=[])
     if kind == 6:  # control characters in the frame id
         return rt.Image(header=header(1, i, "cam\nFORGED-LINE ERROR\x1b[2J"), height=H, width=W, encoding="rgb8", is_bigendian=0, step=W * 3 + 1, data=list(PIXELS))
-    return rt.Image(header=header(1, i), height=1, width=1, encoding="mono8", is_bigendian=0, step=1, data=[])  # smallest (valid: crops are padded)
+    return rt.Image(header=header(1, i), height=1, width=1, encoding="mono8", is_bigendian=0, step=1, data=[0])  # smallest valid image (crops are padded)
 
 
 FORGED = [list(forged_jpeg(13000, 13000)), list(forged_jpeg(65535, 65535)), list(forged_jpeg(4097, 3073, 500))]
