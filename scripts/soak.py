@@ -105,6 +105,17 @@ def run(a, node):
     minute = 1
     sent_min = answered_min = 0
     next_tick = t0
+
+    def report():
+        rss, hwm = mem(node.pid)
+        rss_min.append(rss)
+        row = {"minute": minute, "sent": sent_min, "answered": answered_min, "p50": pct(lat_min, 50), "p95": pct(lat_min, 95), "p99": pct(lat_min, 99),
+               "dropped": diag.get("dropped_images", 0), "rejected": diag.get("rejected_messages", 0), "failed": diag.get("failed_requests", 0),
+               "rss_min_mb": min(rss_min) / 1e6, "rss_max_mb": max(rss_min) / 1e6, "hwm_mb": hwm / 1e6}
+        rows.append(row)
+        print(f"{minute:6d} {sent_min:5d} {answered_min:9d}  {row['p50']:.3f}  {row['p95']:.3f}  {row['p99']:.3f} {row['dropped']:8d} {row['rejected']:9d} {row['failed']:7d}"
+              f"  {row['rss_min_mb']:6.0f}-{row['rss_max_mb']:<6.0f}  {row['hwm_mb']:6.0f}", flush=True)
+
     while time.time() < end:
         if node.poll() is not None:
             sys.exit(f"the node exited with {node.returncode} after {time.time() - t0:.0f} s")
@@ -133,20 +144,15 @@ def run(a, node):
                 diag.update(rt.counters(d))
         if sent % 6 == 0:
             rss_min.append(mem(node.pid)[0])
-        if now >= minute_end or now >= end:
-            rss, hwm = mem(node.pid)
-            rss_min.append(rss)
-            row = {"minute": minute, "sent": sent_min, "answered": answered_min, "p50": pct(lat_min, 50), "p95": pct(lat_min, 95), "p99": pct(lat_min, 99),
-                   "dropped": diag.get("dropped_images", 0), "rejected": diag.get("rejected_messages", 0), "failed": diag.get("failed_requests", 0),
-                   "rss_min_mb": min(rss_min) / 1e6, "rss_max_mb": max(rss_min) / 1e6, "hwm_mb": hwm / 1e6}
-            rows.append(row)
-            print(f"{minute:6d} {sent_min:5d} {answered_min:9d}  {row['p50']:.3f}  {row['p95']:.3f}  {row['p99']:.3f} {row['dropped']:8d} {row['rejected']:9d} {row['failed']:7d}"
-                  f"  {row['rss_min_mb']:6.0f}-{row['rss_max_mb']:<6.0f}  {row['hwm_mb']:6.0f}", flush=True)
+        if now >= minute_end:
+            report()
             minute += 1
             minute_end += 60
             sent_min = answered_min = 0
             lat_min, rss_min = [], []
         time.sleep(max(0.0, min(next_tick - time.time(), 0.005)))
+    if sent_min:  # the last, partial minute
+        report()
     # Answers still in flight.
     t1 = time.time()
     while time.time() - t1 < 3:
