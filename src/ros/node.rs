@@ -465,7 +465,6 @@ pub fn run(
                 accept(Frame::Compressed(m), size, &mut c);
             },
         );
-        drop(accept);
         let mut newest: Option<Pending> = None;
         if let Some((frame, w, h)) = frames {
             match &task {
