@@ -126,6 +126,16 @@ pub struct Index {
     pub sequences: Vec<SequenceInfo>,
     /// Object meshes by key.
     pub meshes: BTreeMap<String, MeshInfo>,
+    /// The hand model the motions were made with; absent (older datasets) means the built-in hand.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hand_model: Option<crate::hand::model_id::HandModelId>,
+}
+
+impl Index {
+    /// The hand model the motions were made with (the built-in hand when the index does not say).
+    pub fn hand_model(&self) -> crate::hand::model_id::HandModelId {
+        self.hand_model.clone().unwrap_or_default()
+    }
 }
 
 /// An object's part meshes, as loaded.

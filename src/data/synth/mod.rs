@@ -538,6 +538,14 @@ pub fn generate(out: &Path, cfg: &SynthConfig) -> Result<Dataset> {
         version: INDEX_VERSION,
         sequences,
         meshes,
+        hand_model: Some(match &cfg.mano {
+            None => crate::hand::model_id::HandModelId::Builtin,
+            Some((r, l)) => crate::hand::model_id::ManoFiles {
+                right: r.clone(),
+                left: l.clone(),
+            }
+            .id()?,
+        }),
     };
     // Contact sheet: a dozen images spread over the groups, with their task text.
     let mut tiles = sheet.into_inner().expect("no poisoned lock");
