@@ -28,6 +28,13 @@ pub enum DataCommand {
         /// Number of frames shown.
         #[arg(long, default_value_t = 6)]
         frames: usize,
+        /// MANO directory (MANO_RIGHT.pkl, MANO_LEFT.pkl); required when the dataset was made
+        /// with MANO (converted datasets), whose fingerprint it must match.
+        #[arg(long)]
+        mano: Option<PathBuf>,
+        /// Largest preview tile width, pixels (real images are scaled down to it).
+        #[arg(long, default_value_t = 480)]
+        tile_width: u32,
     },
 }
 
@@ -59,6 +66,8 @@ pub fn run(c: &DataCommand) -> Result<()> {
             id,
             out,
             frames,
+            mano,
+            tile_width,
         } => {
             let ds = Dataset::open(data)?;
             let seq = ds
@@ -69,13 +78,34 @@ pub fn run(c: &DataCommand) -> Result<()> {
                 .ok_or_else(|| anyhow!("{}: no sequence '{id}'", data.display()))?;
             let motion = ds.load_motion(seq)?;
             let mesh = ds.load_mesh(&seq.mesh)?;
-            let img = crate::render::preview::strip(
+            let recorded = ds.index.hand_model();
+            let (right, left) = match mano {
+                Some(dir) => {
+                    let pair = crate::data::converters::ManoPair::load(Some(dir))?;
+                    crate::hand::model_id::require_same(
+                        (&format!("the dataset {}", data.display()), &recorded),
+                        ("--mano", &pair.id),
+                    )?;
+                    (pair.right, pair.left)
+                }
+                None if recorded != crate::hand::model_id::HandModelId::Builtin => {
+                    return Err(anyhow!(
+                        "{}: the dataset was made with {recorded}; pass its --mano DIR so the preview draws that hand",
+                        data.display()
+                    ));
+                }
+                None => (builtin(Side::Right), builtin(Side::Left)),
+            };
+            let first = ds.load_image(seq)?;
+            let k = scaled(seq.intrinsics, *tile_width);
+            let img = crate::render::preview::strip_over_image(
                 &motion,
                 &mesh.parts,
-                seq.intrinsics,
+                k,
+                &first,
                 *frames,
-                &builtin(Side::Right),
-                &builtin(Side::Left),
+                &right,
+                &left,
             )?;
             crate::util::write_png(out, &img)?;
             println!(
@@ -87,5 +117,21 @@ pub fn run(c: &DataCommand) -> Result<()> {
             );
             Ok(())
         }
+    }
+}
+
+/// Intrinsics of the same camera for an image at most `max_width` pixels wide.
+fn scaled(k: crate::render::Intrinsics, max_width: u32) -> crate::render::Intrinsics {
+    if k.width <= max_width.max(16) {
+        return k;
+    }
+    let s = max_width.max(16) as f64 / k.width as f64;
+    crate::render::Intrinsics {
+        fx: k.fx * s,
+        fy: k.fy * s,
+        cx: k.cx * s,
+        cy: k.cy * s,
+        width: max_width.max(16),
+        height: ((k.height as f64 * s).round() as u32).max(1),
     }
 }

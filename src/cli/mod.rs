@@ -1,6 +1,7 @@
 //! The `sight` command line: one subcommand per job, each in its own file.
 
 pub mod bench;
+mod convert;
 mod data;
 mod db;
 mod demo;
@@ -31,6 +32,9 @@ pub enum Command {
     /// Inspect a dataset: check every file, preview a sequence.
     #[command(subcommand)]
     Data(data::DataCommand),
+    /// Convert a released dataset (HOI4D, H2O) into the dataset format.
+    #[command(subcommand)]
+    Convert(convert::ConvertCommand),
     /// Generate a synthetic hand-object dataset (objects, task motions, images) in the dataset format.
     Synth(synth::SynthArgs),
     /// Train a model on a dataset.
@@ -63,6 +67,7 @@ pub fn main() -> ExitCode {
         Command::Hand(a) => hand::run(&a),
         Command::Synth(a) => synth::run(&a),
         Command::Data(c) => data::run(&c),
+        Command::Convert(c) => convert::run(&c),
         Command::Train(a) => train::run(&a),
         Command::Sample(a) => sample::run(&a),
         Command::Eval(c) => eval::run(&c),

@@ -120,7 +120,6 @@ pub fn render(camera: &Camera, look: &Look, items: &[Drawable]) -> RgbImage {
     let (w, h) = (k.width as usize, k.height as usize);
     let mut img = RgbImage::new(k.width, k.height);
     let mut depth = vec![f64::INFINITY; w * h];
-    let inv = camera.pose.inverse();
     let light = look.light.normalize();
     // Background: sky gradient, then the ground plane by ray casting.
     for y in 0..h {
@@ -160,6 +159,54 @@ pub fn render(camera: &Camera, look: &Look, items: &[Drawable]) -> RgbImage {
             img.put_pixel(x as u32, y as u32, to_rgb(c));
         }
     }
+    draw(camera, look, items, &mut img, &mut depth, 1.0);
+    img
+}
+
+/// Renders the scene over an existing image (e.g. a dataset's real photo) from `camera`, blending
+/// each mesh pixel with weight `alpha` (1 = opaque); the image's size must match the intrinsics.
+pub fn render_over(
+    camera: &Camera,
+    look: &Look,
+    items: &[Drawable],
+    background: &RgbImage,
+    alpha: f64,
+) -> RgbImage {
+    let k = camera.intrinsics;
+    let mut img = background.clone();
+    if img.width() != k.width || img.height() != k.height {
+        img = image::imageops::resize(
+            &img,
+            k.width,
+            k.height,
+            image::imageops::FilterType::Triangle,
+        );
+    }
+    let mut depth = vec![f64::INFINITY; k.width as usize * k.height as usize];
+    draw(
+        camera,
+        look,
+        items,
+        &mut img,
+        &mut depth,
+        alpha.clamp(0.0, 1.0),
+    );
+    img
+}
+
+/// Z-buffered, shaded triangles of every item into `img`, blended with weight `alpha`.
+fn draw(
+    camera: &Camera,
+    look: &Look,
+    items: &[Drawable],
+    img: &mut RgbImage,
+    depth: &mut [f64],
+    alpha: f64,
+) {
+    let k = camera.intrinsics;
+    let (w, h) = (k.width as usize, k.height as usize);
+    let inv = camera.pose.inverse();
+    let light = look.light.normalize();
     for item in items {
         let m = item.mesh;
         let cam: Vec<Vector3<f64>> = m
@@ -257,12 +304,16 @@ pub fn render(camera: &Camera, look: &Look, items: &[Drawable]) -> RgbImage {
                     }
                     depth[y * w + x] = z;
                     let lit = (l0 / p[0].z * sh[0] + l1 / p[1].z * sh[1] + l2 / p[2].z * sh[2]) * z;
-                    img.put_pixel(x as u32, y as u32, to_rgb(item.colour.map(|c| c * lit)));
+                    let c = item.colour.map(|c| c * lit);
+                    let px = img.get_pixel_mut(x as u32, y as u32);
+                    let under = px.0.map(|b| b as f64 / 255.0);
+                    *px = to_rgb(std::array::from_fn(|i| {
+                        c[i] * alpha + under[i] * (1.0 - alpha)
+                    }));
                 }
             }
         }
     }
-    img
 }
 
 #[cfg(test)]

@@ -52,17 +52,103 @@ pub fn strip(
     right: &HandModel,
     left: &HandModel,
 ) -> Result<RgbImage> {
+    let tiles = tiles(motion, object_parts, intrinsics, count, right, left)?;
+    Ok(super::text::grid(&tiles, tiles.len()))
+}
+
+/// Like [`strip`], led by the motion's first frame drawn over `first_image` (the sample's real
+/// conditioning image, scaled to `intrinsics`), half transparent, with the wrists marked: the
+/// picture that shows whether a conversion put the hand and object where the photo has them.
+pub fn strip_over_image(
+    motion: &Motion,
+    object_parts: &[Mesh],
+    intrinsics: Intrinsics,
+    first_image: &RgbImage,
+    count: usize,
+    right: &HandModel,
+    left: &HandModel,
+) -> Result<RgbImage> {
     let cam = Camera {
         intrinsics,
         pose: Isometry3::identity(),
     };
-    let look = Look {
+    let meshes = frame_meshes(motion, object_parts, 0, right, left)?;
+    let d: Vec<Drawable> = meshes
+        .iter()
+        .map(|(m, c)| Drawable {
+            mesh: m,
+            colour: *c,
+        })
+        .collect();
+    let mut over = super::render_over(&cam, &look(), &d, first_image, 0.55);
+    for h in &motion.hands {
+        if let Some((u, v)) = intrinsics.project(&h.wrist[0]) {
+            mark(&mut over, u, v, image::Rgb([255, 30, 30]));
+        }
+    }
+    let mut all = vec![(over, "first image, frame 0".to_string())];
+    all.extend(tiles(motion, object_parts, intrinsics, count, right, left)?);
+    Ok(super::text::grid(&all, all.len()))
+}
+
+/// A small cross at pixel (u, v).
+fn mark(img: &mut RgbImage, u: f64, v: f64, c: image::Rgb<u8>) {
+    let (w, h) = (img.width() as i64, img.height() as i64);
+    let (x, y) = (u.round() as i64, v.round() as i64);
+    for d in -4i64..=4 {
+        for (px, py) in [(x + d, y), (x, y + d)] {
+            if (0..w).contains(&px) && (0..h).contains(&py) {
+                img.put_pixel(px as u32, py as u32, c);
+            }
+        }
+    }
+}
+
+/// The object parts (blue) and hands (skin) of one frame, posed.
+fn frame_meshes(
+    motion: &Motion,
+    object_parts: &[Mesh],
+    f: usize,
+    right: &HandModel,
+    left: &HandModel,
+) -> Result<Vec<(Mesh, [f64; 3])>> {
+    let mut meshes: Vec<(Mesh, [f64; 3])> = Vec::new();
+    if let Some(o) = &motion.object {
+        for (p, m) in object_parts.iter().enumerate() {
+            if let Some(track) = o.parts.get(p) {
+                meshes.push((m.transformed(&track[f]), [0.3, 0.55, 0.85]));
+            }
+        }
+    }
+    for m in hand_meshes(motion, Some(&[f]), right, left)?.remove(0) {
+        meshes.push((m, [0.9, 0.72, 0.6]));
+    }
+    Ok(meshes)
+}
+
+fn look() -> Look {
+    Look {
         light: Vector3::new(0.3, -1.0, -0.6),
         ambient: 0.35,
         ground: None,
         checker: 0.0,
         sky: ([0.95, 0.95, 0.97], [0.85, 0.86, 0.9]),
+    }
+}
+
+fn tiles(
+    motion: &Motion,
+    object_parts: &[Mesh],
+    intrinsics: Intrinsics,
+    count: usize,
+    right: &HandModel,
+    left: &HandModel,
+) -> Result<Vec<(RgbImage, String)>> {
+    let cam = Camera {
+        intrinsics,
+        pose: Isometry3::identity(),
     };
+    let look = look();
     let n = motion.frames();
     let mut tiles = Vec::new();
     for i in 0..count.max(1) {
@@ -71,17 +157,7 @@ pub fn strip(
         } else {
             i * (n - 1) / (count - 1)
         };
-        let mut meshes: Vec<(Mesh, [f64; 3])> = Vec::new();
-        if let Some(o) = &motion.object {
-            for (p, m) in object_parts.iter().enumerate() {
-                if let Some(track) = o.parts.get(p) {
-                    meshes.push((m.transformed(&track[f]), [0.3, 0.55, 0.85]));
-                }
-            }
-        }
-        for m in hand_meshes(motion, Some(&[f]), right, left)?.remove(0) {
-            meshes.push((m, [0.9, 0.72, 0.6]));
-        }
+        let meshes = frame_meshes(motion, object_parts, f, right, left)?;
         let d: Vec<Drawable> = meshes
             .iter()
             .map(|(m, c)| Drawable {
@@ -94,5 +170,5 @@ pub fn strip(
             format!("frame {f} ({:.1} s)", f as f64 / motion.fps),
         ));
     }
-    Ok(super::text::grid(&tiles, tiles.len()))
+    Ok(tiles)
 }
