@@ -24,6 +24,11 @@ fn ok(o: &Output) -> String {
 
 /// Writes a fixture: (root, MANO dir, truth).
 fn fixture(dir: &Path, kind: &str) -> (PathBuf, PathBuf, Value) {
+    fixture_of_length(dir, kind, 1)
+}
+
+/// A fixture whose sequences are `length` times longer (more samples).
+fn fixture_of_length(dir: &Path, kind: &str, length: usize) -> (PathBuf, PathBuf, Value) {
     let (root, mano, truth) = (dir.join(kind), dir.join("mano"), dir.join("truth.json"));
     run_peer(
         &format!("make_{kind}.py"),
@@ -31,6 +36,7 @@ fn fixture(dir: &Path, kind: &str) -> (PathBuf, PathBuf, Value) {
             root.to_str().unwrap(),
             mano.to_str().unwrap(),
             truth.to_str().unwrap(),
+            &length.to_string(),
         ],
     );
     let t = serde_json::from_str(&std::fs::read_to_string(&truth).unwrap()).unwrap();
@@ -500,4 +506,94 @@ fn bad_h2o_files_are_reported_by_name_and_the_rest_converts() {
     );
     ok(&sight(&["data", "check", out.to_str().unwrap()]));
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_tiny_train_and_eval_run_end_to_end_on_each_converted_fixture() {
+    for (kind, length, extra) in [("hoi4d", 4, &[][..]), ("h2o", 5, &["--windows", "all"][..])] {
+        let dir = scratch(&format!("convert-e2e-{kind}"));
+        let (root, mano_dir, _) = fixture_of_length(&dir, kind, length);
+        let data = dir.join("data");
+        ok(&convert(kind, &root, &mano_dir, &data, extra));
+        let ds = Dataset::open(&data).unwrap();
+        let tasks: std::collections::BTreeSet<&str> =
+            ds.index.sequences.iter().map(|s| s.task.as_str()).collect();
+        let test = ds.sequences(Some(sight::data::format::Split::Test)).count();
+        assert!(test >= 4, "{kind}: {test} test samples");
+        let (d, m) = (data.to_str().unwrap(), mano_dir.to_str().unwrap());
+        let (ck, db, clf, rep) = (
+            dir.join("ck"),
+            dir.join("db"),
+            dir.join("clf"),
+            dir.join("report"),
+        );
+        let cfg = common::tiny_config(&dir, 1);
+        ok(&sight(&[
+            "train",
+            "--data",
+            d,
+            "--out",
+            ck.to_str().unwrap(),
+            "--config",
+            cfg.to_str().unwrap(),
+            "--mano",
+            m,
+        ]));
+        ok(&sight(&[
+            "db",
+            "build",
+            "--data",
+            d,
+            "--checkpoint",
+            ck.to_str().unwrap(),
+            "--out",
+            db.to_str().unwrap(),
+            "--grid-cell",
+            "0.01",
+            "--mano",
+            m,
+        ]));
+        // The action classifier is trained on this dataset's own train split.
+        let c = ok(&sight(&[
+            "eval",
+            "classifier",
+            "--data",
+            d,
+            "--out",
+            clf.to_str().unwrap(),
+            "--epochs",
+            "2",
+        ]));
+        assert!(
+            c.contains(&format!("{} classes", tasks.len())),
+            "{kind}: {c}"
+        );
+        ok(&sight(&[
+            "eval",
+            "--checkpoint",
+            ck.to_str().unwrap(),
+            "--data",
+            d,
+            "--db",
+            db.to_str().unwrap(),
+            "--classifier",
+            clf.to_str().unwrap(),
+            "--runs",
+            "1",
+            "--per-task",
+            "0",
+            "--steps",
+            "3",
+            "--out",
+            rep.to_str().unwrap(),
+            "--mano",
+            m,
+        ]));
+        let md = std::fs::read_to_string(rep.join("report.md")).unwrap();
+        assert!(
+            md.contains("Table 1") && md.contains("SIGHT-Fusion"),
+            "{kind}:\n{md}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

@@ -6,7 +6,9 @@ converter must reproduce, computed independently: numpy MANO forward of each han
 the shapedirs fix) moved into the first frame's camera, inv(C_start) C_t p_t, and the object mesh's
 vertices through the same chain.
 
-usage: make_h2o.py ROOT MANO_DIR TRUTH.json
+usage: make_h2o.py ROOT MANO_DIR TRUTH.json [LENGTH]
+LENGTH (default 1) makes each row LENGTH times longer (for end-to-end runs with --windows all);
+the truth covers the first window.
 Samples: --frames 16 --fps 30, ids as sight names them.
 """
 import json
@@ -30,6 +32,7 @@ def line(path, values):
 
 def main():
     root, mano_dir, truth_path = sys.argv[1:4]
+    n = int(sys.argv[4]) if len(sys.argv) > 4 else 1
     right, left = hf.write_mano(mano_dir)
     rng = np.random.default_rng(9)
     meshes = {}
@@ -49,6 +52,7 @@ def main():
     files = {"train": [], "val": []}
     names = {23: "pour milk", 25: "take out cocoa", 5: "grab milk"}
     for split, rid, path, folder, action, cls, first, last, (hand_dir, obj_dir), left_valid in rows:
+        last = first + (last - first + 1) * n - 1
         files[split].append("%d %s %d %d %d %d %d" % (rid, path, action, first, last, first, last + 5))
         cam4 = os.path.join(root, folder, "cam4")
         line(os.path.join(cam4, "cam_intrinsics.txt"), [FX, FY, CX, CY, W, H])

@@ -4,7 +4,9 @@ rigid and articulated CAD models with mobility_v2.json), a fake MANO pair, and t
 converter must reproduce, computed independently: the numpy MANO forward pass (wrist = J0 + trans,
 21 joints) and scipy's Euler 'XYZ' for the part poses, as camera-frame mesh vertices.
 
-usage: make_hoi4d.py ROOT MANO_DIR TRUTH.json
+usage: make_hoi4d.py ROOT MANO_DIR TRUTH.json [LENGTH]
+LENGTH (default 1) multiplies the sequences' lengths (for end-to-end runs that need more
+samples); the truth covers the first window of each stretch.
 Samples: --frames 16 --fps 15 (the fixture's rate), ids as sight names them.
 """
 import json
@@ -55,6 +57,7 @@ def python_literal(obj):
 
 def main():
     root, mano_dir, truth_path = sys.argv[1:4]
+    n = int(sys.argv[4]) if len(sys.argv) > 4 else 1
     right, _ = hf.write_mano(mano_dir)
     rng = np.random.default_rng(5)
     truth = {"samples": {}}
@@ -65,9 +68,9 @@ def main():
     laptop = "ZY20210800002/H2/C3/N03/S20/s02/T2"
     other = "ZY20210800002/H2/C1/N04/S20/s02/T1"  # ToyCar: not one of the paper's groups
     plan = [
-        (kettle1, list(range(0, 20)) + list(range(22, 40)), 40, "padded0"),
-        (kettle2, list(range(0, 20)), 20, "plain"),
-        (laptop, list(range(0, 20)), 20, "padded"),
+        (kettle1, list(range(0, 20)) + list(range(22, 40 * n)), 40 * n, "padded0"),
+        (kettle2, list(range(0, 20 * n)), 20 * n, "plain"),
+        (laptop, list(range(0, 20 * n)), 20 * n, "padded"),
     ]
     os.makedirs(root, exist_ok=True)
     with open(os.path.join(root, "release.txt"), "w") as f:
