@@ -43,3 +43,8 @@ sight_node:
     guidance_target: x0     # where the gradient applies: x0 (predicted clean sample) or mean (posterior mean)
     guidance_exact: false   # exact inside tests (parry3d) instead of the signed-distance grids; slower
     two_hands: false        # generate the left hand too
+
+    # --- hand model ---
+    mano: ""                # MANO directory (MANO_RIGHT.pkl + MANO_LEFT.pkl) or one model file for the
+                            # joints, markers and guidance; "" = the built-in hand. Must match the
+                            # checkpoint's hand model (docs/mano.md), else the node refuses to start

@@ -75,6 +75,7 @@ struct QualityInputs {
     ds: crate::data::format::Dataset,
     db: crate::retrieval::Database,
     classifier: crate::eval::classifier::Classifier,
+    hands: crate::hand::pair::HandPair,
 }
 
 impl QualityInputs {
@@ -83,11 +84,17 @@ impl QualityInputs {
         p: &crate::ros::params::Params,
         data: &std::path::Path,
     ) -> Result<QualityInputs> {
+        let ck = std::path::Path::new(&p.checkpoint);
+        let model = SightModel::load(ck, &Default::default())?;
+        let ds = crate::data::format::Dataset::open(data)?;
+        let mano = (!p.mano.is_empty()).then(|| std::path::Path::new(&p.mano));
+        let hands = crate::hand::pair::for_run(mano, Some((ck, &model)), Some(&ds))?;
         Ok(QualityInputs {
-            model: SightModel::load(std::path::Path::new(&p.checkpoint), &Default::default())?,
-            ds: crate::data::format::Dataset::open(data)?,
+            model,
+            ds,
             db: crate::retrieval::Database::open(std::path::Path::new(&p.database))?,
             classifier: crate::eval::classifier::Classifier::load(&a.classifier)?,
+            hands,
         })
     }
 }
@@ -135,6 +142,7 @@ fn quality(
         Some(&q.db),
         &q.classifier,
         &tables,
+        &q.hands,
         &cfg,
     )?;
     let rows = &rep.tables[0].1;

@@ -26,6 +26,10 @@ pub enum DbCommand {
         /// Minimum cosine similarity of task texts.
         #[arg(long, default_value_t = 0.9)]
         text_threshold: f64,
+        /// MANO directory (MANO_RIGHT.pkl, MANO_LEFT.pkl) or one model file; must be the hand model
+        /// the dataset and checkpoint record (default: the built-in hand).
+        #[arg(long)]
+        mano: Option<PathBuf>,
     },
     /// Retrieve the mesh for an image and a task.
     Query {
@@ -56,9 +60,13 @@ pub fn run(c: &DbCommand) -> Result<()> {
             out,
             grid_cell,
             text_threshold,
+            mano,
         } => {
             let ds = Dataset::open(data)?;
             let model = SightModel::load(checkpoint, &PretrainedPaths::default())?;
+            // The grids are of objects only, but a database pairs a dataset with a checkpoint:
+            // both must be of the same hand model.
+            crate::hand::pair::for_run(mano.as_deref(), Some((checkpoint, &model)), Some(&ds))?;
             let start = std::time::Instant::now();
             let db =
                 crate::retrieval::build(&ds, &model, checkpoint, out, *grid_cell, *text_threshold)?;

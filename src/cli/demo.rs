@@ -5,7 +5,6 @@
 use super::node::{ParamArgs, print_summary};
 use crate::bag::replay::{ReplayTopics, replay};
 use crate::bag::{BagMessage, decode};
-use crate::motion::Side;
 use crate::ros::node::{advertise, context, reliable_qos, sensor_qos, subscribe};
 use crate::ros::pipeline::Pipeline;
 use crate::ros::types::*;
@@ -109,11 +108,10 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     let preview = a.out.join("preview.png");
     if let Some(first) = &s.first {
         println!("{}", describe(&first.trajectories));
-        let right = crate::hand::builtin::builtin(Side::Right);
-        let left = crate::hand::builtin::builtin(Side::Left);
+        let (right, left) = (&pipeline.hands().right, &pipeline.hands().left);
         let k = crate::render::Intrinsics::from_fov(320, 240, 1.05);
         let strip =
-            crate::render::preview::strip(&first.motions[0], &first.mesh, k, 6, &right, &left)?;
+            crate::render::preview::strip(&first.motions[0], &first.mesh, k, 6, right, left)?;
         crate::util::write_png(&preview, &strip)?;
     }
     let out = crate::bag::read(&out_bag)?;

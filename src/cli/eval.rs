@@ -69,6 +69,10 @@ pub struct SuiteArgs {
     /// Report directory (report.md, report.json, per_action.png, trajectories.png).
     #[arg(long, default_value = "report")]
     pub out: PathBuf,
+    /// MANO directory (MANO_RIGHT.pkl, MANO_LEFT.pkl) or one model file for guidance, ID / IV / CR
+    /// and the figures; must be the hand model of the dataset and checkpoint (default: built-in).
+    #[arg(long)]
+    pub mano: Option<PathBuf>,
 }
 
 /// Subcommands of `sight eval`.
@@ -161,11 +165,17 @@ pub struct GuidanceArgs {
     /// Also write the table to this Markdown file.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// MANO directory (MANO_RIGHT.pkl, MANO_LEFT.pkl) or one model file for guidance, ID / IV / CR
+    /// and the figures; must be the hand model of the dataset and checkpoint (default: built-in).
+    #[arg(long)]
+    pub mano: Option<PathBuf>,
 }
 
 fn run_guidance(a: &GuidanceArgs) -> Result<()> {
     let model = SightModel::load(&a.checkpoint, &PretrainedPaths::default())?;
     let ds = Dataset::open(&a.data)?;
+    let hands =
+        crate::hand::pair::for_run(a.mano.as_deref(), Some((&a.checkpoint, &model)), Some(&ds))?;
     let db = crate::retrieval::Database::open(&a.db)?;
     db.require_model(&model)?;
     let mut settings = if a.steps == 0 {
@@ -186,7 +196,7 @@ fn run_guidance(a: &GuidanceArgs) -> Result<()> {
         voxel: 0.005,
         exact: a.exact,
     };
-    let res = crate::eval::guidance::run(&model, &ds, &db, &cfg)?;
+    let res = crate::eval::guidance::run(&model, &ds, &db, &hands, &cfg)?;
     let text = crate::eval::guidance::markdown(&res);
     print!("{text}");
     if let Some(p) = &a.out {
@@ -210,6 +220,8 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
     let split = parse_split(&a.split)?;
     let main = SightModel::load(checkpoint, &PretrainedPaths::default())?;
     let ds = Dataset::open(data)?;
+    let hands =
+        crate::hand::pair::for_run(a.mano.as_deref(), Some((checkpoint, &main)), Some(&ds))?;
     let db =
         a.db.as_deref()
             .map(crate::retrieval::Database::open)
@@ -235,6 +247,15 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
                 a.scene_checkpoint.as_ref().expect("given").display()
             );
         }
+    }
+    // Every compared model must be of the dataset's hand model, as the main one is.
+    for (p, m) in a
+        .baselines
+        .iter()
+        .zip(&baselines)
+        .chain(a.scene_checkpoint.as_ref().zip(scene.as_ref()).into_iter())
+    {
+        crate::hand::pair::for_run(a.mano.as_deref(), Some((p, m)), Some(&ds))?;
     }
     let mut models: Vec<&SightModel> = vec![&main];
     models.extend(baselines.iter());
@@ -336,7 +357,15 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
             .filter(|t| !t.is_empty())
             .collect(),
     };
-    let rep = crate::eval::suite::run(&models, &ds, db.as_ref(), &classifier, &tables, &cfg)?;
+    let rep = crate::eval::suite::run(
+        &models,
+        &ds,
+        db.as_ref(),
+        &classifier,
+        &tables,
+        &hands,
+        &cfg,
+    )?;
     let machine = format!(
         "{} CPU threads, {}",
         std::thread::available_parallelism().map_or(0, |n| n.get()),
@@ -354,7 +383,7 @@ Machine: {machine}. Classifier: `{}` ({} classes; ground-truth accuracy train {:
         classifier.cfg.accuracy.0,
         classifier.cfg.accuracy.1
     );
-    crate::eval::report::write(&rep, &ds, &a.out, &header)?;
+    crate::eval::report::write(&rep, &ds, &hands, &a.out, &header)?;
     print!("{}", crate::eval::report::markdown(&rep, &header));
     eprintln!("report written to {}", a.out.display());
     Ok(())

@@ -17,15 +17,22 @@ pub struct ParamArgs {
     /// ROS arguments: `-p NAME:=VALUE`, `-r FROM:=TO`, `--params-file F` (everything after it).
     #[arg(long = "ros-args", num_args = 0.., allow_hyphen_values = true)]
     pub ros_args: Option<Vec<String>>,
+    /// MANO directory (MANO_RIGHT.pkl, MANO_LEFT.pkl) or one model file: sets the 'mano' parameter.
+    #[arg(long)]
+    pub mano: Option<PathBuf>,
 }
 
 impl ParamArgs {
     /// The resolved parameters.
     pub fn resolve(&self) -> Result<Resolved> {
-        resolve(
+        let mut r = resolve(
             self.params_file.as_deref(),
             self.ros_args.as_deref().unwrap_or(&[]),
-        )
+        )?;
+        if let Some(m) = &self.mano {
+            r.params.mano = m.display().to_string();
+        }
+        Ok(r)
     }
 }
 

@@ -1,10 +1,8 @@
 //! `sight sample`: generate trajectories for one image and task.
 
 use crate::diffusion::sampler::{GuidanceTarget, SampleSettings, SamplerKind};
-use crate::hand::load_hand;
 use crate::model::infer::Request;
 use crate::model::{PretrainedPaths, SightModel};
-use crate::motion::Side;
 use anyhow::{Context, Result, anyhow, bail};
 use std::path::PathBuf;
 
@@ -53,7 +51,8 @@ pub struct SampleArgs {
     /// SigLIP vision model (directory or hub name) for a checkpoint trained with it.
     #[arg(long)]
     pub siglip: Option<String>,
-    /// MANO right-hand file for the output joints (default: the built-in hand).
+    /// MANO directory (MANO_RIGHT.pkl, MANO_LEFT.pkl) or one model file, for the output joints and
+    /// the preview; must be the hand model the checkpoint records (default: the built-in hand).
     #[arg(long)]
     pub mano: Option<PathBuf>,
     /// Write the trajectories JSON here (default: stdout).
@@ -120,6 +119,8 @@ pub fn run(a: &SampleArgs) -> Result<()> {
     let img = image::open(&a.image)
         .with_context(|| format!("cannot decode image {}", a.image.display()))?
         .to_rgb8();
+    let hands = crate::hand::pair::for_run(a.mano.as_deref(), Some((&a.checkpoint, &model)), None)?;
+    let (right, left) = (&hands.right, &hands.left);
     let wrist = a.wrist.as_deref().map(parse_pair).transpose()?;
     let mut req = Request::new(&model, &img, wrist, &a.task);
     req.samples = a.samples;
@@ -137,11 +138,8 @@ pub fn run(a: &SampleArgs) -> Result<()> {
     let motions = model.generate(&req, None, &mut |_, _| pb.inc(1))?;
     pb.finish_and_clear();
     let secs = start.elapsed().as_secs_f64();
-    let right = load_hand(a.mano.as_deref(), Side::Right)?;
-    let left = crate::hand::builtin::builtin(Side::Left);
     let sampler = serde_json::json!({"kind": a.sampler, "steps": total, "eta": a.eta, "seed": a.seed, "cfg_scale": req.cfg_scale, "seconds": secs});
-    let json =
-        crate::model::output::to_json(&motions, &a.task, WRIST_FRAME, sampler, &right, &left)?;
+    let json = crate::model::output::to_json(&motions, &a.task, WRIST_FRAME, sampler, right, left)?;
     let text = serde_json::to_string(&json)?;
     match &a.out {
         Some(p) => crate::util::write_atomic(p, text.as_bytes())
@@ -180,7 +178,7 @@ pub fn run(a: &SampleArgs) -> Result<()> {
             }
         };
         let k = crate::render::Intrinsics::from_fov(img.width(), img.height(), 1.05);
-        let strip = crate::render::preview::strip(&shown, &parts, k, 6, &right, &left)?;
+        let strip = crate::render::preview::strip(&shown, &parts, k, 6, right, left)?;
         crate::util::write_png(p, &strip)?;
     }
     eprintln!(

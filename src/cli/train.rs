@@ -38,6 +38,10 @@ pub struct TrainArgs {
     /// Continue from the checkpoint in --out.
     #[arg(long)]
     pub resume: bool,
+    /// MANO directory (MANO_RIGHT.pkl, MANO_LEFT.pkl) or one model file: must be the hand model the
+    /// dataset records; the checkpoint records it (default: the built-in hand).
+    #[arg(long)]
+    pub mano: Option<PathBuf>,
 }
 
 /// Runs `sight train`.
@@ -69,6 +73,9 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     if a.max_minutes.is_some() {
         tc.max_minutes = a.max_minutes;
     }
+    let ds = crate::data::format::Dataset::open(&a.data)?;
+    let hands = crate::hand::pair::for_run(a.mano.as_deref(), None, Some(&ds))?;
+    eprintln!("hand model: {}", hands.id);
     let logs = train(&a.data, &a.out, &tc, a.resume, &PretrainedPaths::default())?;
     if let Some(last) = logs.last() {
         println!(

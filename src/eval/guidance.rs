@@ -10,13 +10,13 @@ use crate::geometry::mesh::Mesh;
 use crate::guidance::penetration::{ExactPart, PenetrationGuidance};
 use crate::guidance::sdf::SdfGrid;
 use crate::hand::HandModel;
+use crate::hand::pair::HandPair;
 use crate::model::SightModel;
-use crate::model::infer::Request;
 use crate::motion::{Motion, Side};
 use crate::retrieval::Database;
 use crate::train::data::crop_centre;
 use anyhow::Result;
-use candle_core::{DType, Device};
+use candle_core::DType;
 use rand::{Rng, SeedableRng};
 use std::collections::{BTreeMap, HashMap};
 
@@ -88,7 +88,7 @@ pub struct Ablation {
 pub struct GuidanceBuilder<'a> {
     model: &'a SightModel,
     db: &'a Database,
-    hand32: HandModel,
+    hands32: HandPair,
     by_cat: HashMap<String, Vec<String>>,
     rng: rand_chacha::ChaCha8Rng,
     gt_grids: HashMap<String, Vec<SdfGrid>>,
@@ -103,6 +103,7 @@ impl<'a> GuidanceBuilder<'a> {
     pub fn new(
         model: &'a SightModel,
         db: &'a Database,
+        hands: &HandPair,
         scale: f64,
         start: f64,
         exact: bool,
@@ -114,11 +115,10 @@ impl<'a> GuidanceBuilder<'a> {
                 .or_default()
                 .push(k.clone());
         }
-        let hand32 = crate::hand::builtin::builtin(Side::Right).to(DType::F32, &Device::Cpu)?;
         Ok(GuidanceBuilder {
             model,
             db,
-            hand32,
+            hands32: hands.to(DType::F32)?,
             by_cat,
             rng: rand_chacha::ChaCha8Rng::seed_from_u64(7),
             gt_grids: HashMap::new(),
@@ -129,7 +129,8 @@ impl<'a> GuidanceBuilder<'a> {
     }
 
     /// The guidance from `src` for sequence `s` whose ground-truth mesh is `gt` and for which the
-    /// database retrieved instance `retrieved` (None for no guidance or an empty category).
+    /// database retrieved instance `retrieved` (None for no guidance or an empty category); it
+    /// covers every hand the sequence has (both for a two-hand sequence).
     pub fn build(
         &mut self,
         src: MeshSource,
@@ -185,13 +186,19 @@ impl<'a> GuidanceBuilder<'a> {
             .map_err(|e| anyhow::anyhow!(e))?;
         Ok(Some(PenetrationGuidance::for_model(
             self.model,
-            self.hand32.clone(),
+            crate::ros::pipeline::guided_hands(&self.hands32, two_hands(s)),
             grids,
             exact,
             self.scale,
             self.start,
         )))
     }
+}
+
+/// Whether a test sequence has two hands: it is then sampled with two, so that samples and ground
+/// truth are comparable, and guided on both.
+pub fn two_hands(s: &SequenceInfo) -> bool {
+    s.hands.contains(&Side::Left) && s.hands.contains(&Side::Right)
 }
 
 /// ID / IV / CR of a motion against the ground-truth object geometry.
@@ -216,13 +223,13 @@ pub fn run(
     model: &SightModel,
     ds: &Dataset,
     db: &Database,
+    hands: &HandPair,
     cfg: &AblationConfig,
 ) -> Result<Ablation> {
-    let right = crate::hand::builtin::builtin(Side::Right);
-    let left = crate::hand::builtin::builtin(Side::Left);
+    let (right, left) = (&hands.right, &hands.left);
     let chosen = super::pick_per_task(ds, Split::Test, cfg.per_task);
     let seqs: Vec<&SequenceInfo> = chosen.values().flatten().copied().collect();
-    let mut builder = GuidanceBuilder::new(model, db, cfg.scale, cfg.start, cfg.exact)?;
+    let mut builder = GuidanceBuilder::new(model, db, hands, cfg.scale, cfg.start, cfg.exact)?;
     let pb = crate::util::progress((seqs.len() * MeshSource::ALL.len()) as u64, "ablation");
     let mut per: BTreeMap<MeshSource, Vec<SequenceGeometry>> = BTreeMap::new();
     let mut truth = Vec::new();
@@ -234,8 +241,8 @@ pub fn run(
         truth.push(metrics_of(
             &ds.load_motion(s)?,
             &geom,
-            &right,
-            &left,
+            right,
+            left,
             cfg.voxel,
         )?);
         let img = ds.load_image(s)?;
@@ -245,12 +252,11 @@ pub fn run(
         inst_ok += (hit.entry.instance == s.instance) as usize;
         for src in MeshSource::ALL {
             let guidance = builder.build(src, s, &gt_mesh, &hit.entry.instance)?;
-            let mut req = Request::new(model, &img, Some(wrist), &s.task);
+            let mut req = super::sequence_request(model, s, &img);
             req.settings = SampleSettings {
                 seed: cfg.settings.seed + i as u64,
                 ..cfg.settings.clone()
             };
-            req.articulated = Some(s.articulated);
             let start = std::time::Instant::now();
             let mut steps = 0usize;
             let m = model.generate(
@@ -268,7 +274,7 @@ pub fn run(
             }
             per.entry(src)
                 .or_default()
-                .push(metrics_of(&m[0], &geom, &right, &left, cfg.voxel)?);
+                .push(metrics_of(&m[0], &geom, right, left, cfg.voxel)?);
             pb.inc(1);
         }
     }

@@ -13,6 +13,25 @@ pub mod tasks;
 use crate::data::format::{Dataset, SequenceInfo, Split};
 use std::collections::BTreeMap;
 
+/// The request every evaluation samples test sequence `s` with: its image cropped at its wrist, its
+/// task, whether its object is articulated, and its hands (a two-hand sequence is sampled with two,
+/// so that samples and ground truth are comparable).
+pub fn sequence_request<'a>(
+    model: &crate::model::SightModel,
+    s: &'a SequenceInfo,
+    image: &'a image::RgbImage,
+) -> crate::model::infer::Request<'a> {
+    let mut req = crate::model::infer::Request::new(
+        model,
+        image,
+        Some(crate::train::data::crop_centre(s)),
+        &s.task,
+    );
+    req.articulated = Some(s.articulated);
+    req.two_hands = guidance::two_hands(s);
+    req
+}
+
 /// Up to `per_task` sequences of each task of `split`, in index order, grouped by task.
 pub fn pick_per_task(
     ds: &Dataset,

@@ -3,7 +3,6 @@
 
 use super::suite::{MethodResult, Report, Scores};
 use crate::data::format::Dataset;
-use crate::motion::Side;
 use crate::render::text::{draw_text, grid};
 use anyhow::{Context, Result};
 use image::{Rgb, RgbImage};
@@ -158,9 +157,12 @@ fn per_action_series(r: &MethodResult, tasks: &[String]) -> Vec<f64> {
 /// Renders the example sequences: per sequence a row of frames for the ground truth and for each
 /// method of the first table, the samples placed at the ground truth's first-frame wrist and
 /// drawn with the ground-truth mesh, in the sequence's camera at half resolution.
-pub fn trajectories(rep: &Report, ds: &Dataset) -> Result<RgbImage> {
-    let right = crate::hand::builtin::builtin(Side::Right);
-    let left = crate::hand::builtin::builtin(Side::Left);
+pub fn trajectories(
+    rep: &Report,
+    ds: &Dataset,
+    hands: &crate::hand::pair::HandPair,
+) -> Result<RgbImage> {
+    let (right, left) = (&hands.right, &hands.left);
     let Some((_, rows)) = rep.tables.first() else {
         return Ok(RgbImage::new(1, 1));
     };
@@ -192,7 +194,7 @@ pub fn trajectories(rep: &Report, ds: &Dataset) -> Result<RgbImage> {
             shown.push((m, r.label.clone()));
         }
         for (m, label) in shown {
-            let strip = crate::render::preview::strip(&m, &mesh.parts, k, frames, &right, &left)?;
+            let strip = crate::render::preview::strip(&m, &mesh.parts, k, frames, right, left)?;
             tiles.push((strip, label));
         }
     }
@@ -200,7 +202,13 @@ pub fn trajectories(rep: &Report, ds: &Dataset) -> Result<RgbImage> {
 }
 
 /// Writes `report.md`, `report.json`, `per_action.png` and `trajectories.png` into `dir`.
-pub fn write(rep: &Report, ds: &Dataset, dir: &Path, header: &str) -> Result<()> {
+pub fn write(
+    rep: &Report,
+    ds: &Dataset,
+    hands: &crate::hand::pair::HandPair,
+    dir: &Path,
+    header: &str,
+) -> Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     crate::util::write_atomic(&dir.join("report.md"), markdown(rep, header).as_bytes())?;
     crate::util::write_atomic(
@@ -226,6 +234,9 @@ pub fn write(rep: &Report, ds: &Dataset, dir: &Path, header: &str) -> Result<()>
             ),
         )?;
     }
-    crate::util::write_png(&dir.join("trajectories.png"), &trajectories(rep, ds)?)?;
+    crate::util::write_png(
+        &dir.join("trajectories.png"),
+        &trajectories(rep, ds, hands)?,
+    )?;
     Ok(())
 }

@@ -11,8 +11,7 @@ use super::metrics::{div_halves, div_pairs, fid, mean_ci};
 use crate::data::format::{Dataset, ObjectMesh, SequenceInfo, Split};
 use crate::diffusion::sampler::{Guidance, SampleSettings};
 use crate::model::SightModel;
-use crate::model::infer::Request;
-use crate::motion::{Motion, Side};
+use crate::motion::Motion;
 use crate::retrieval::{Database, Hit};
 use crate::train::data::crop_centre;
 use anyhow::{Result, anyhow, bail};
@@ -225,11 +224,11 @@ pub fn run(
     db: Option<&Database>,
     classifier: &Classifier,
     tables: &[Table],
+    hands: &crate::hand::pair::HandPair,
     cfg: &SuiteConfig,
 ) -> Result<Report> {
     let start = std::time::Instant::now();
-    let right = crate::hand::builtin::builtin(Side::Right);
-    let left = crate::hand::builtin::builtin(Side::Left);
+    let (right, left) = (&hands.right, &hands.left);
     let mut unique: Vec<Method> = Vec::new();
     for m in tables.iter().flat_map(|t| &t.methods) {
         if m.model >= models.len() {
@@ -273,7 +272,7 @@ pub fn run(
         let mesh = ds.load_mesh(&s.mesh)?;
         let geom = ObjectGeometry::new(&mesh.parts, cfg.voxel)?;
         let truth = ds.load_motion(s)?;
-        let truth_geom = metrics_of(&truth, &geom, &right, &left, cfg.voxel)?;
+        let truth_geom = metrics_of(&truth, &geom, right, left, cfg.voxel)?;
         let image = ds.load_image(s)?;
         let hit = match db {
             Some(d) => Some(d.query_image(models[0], &image, crop_centre(s), &s.task)?),
@@ -350,7 +349,7 @@ pub fn run(
             ..Default::default()
         };
         let mut builder = db
-            .map(|d| GuidanceBuilder::new(model, d, cfg.scale, cfg.start, false))
+            .map(|d| GuidanceBuilder::new(model, d, hands, cfg.scale, cfg.start, false))
             .transpose()?;
         for r in 0..cfg.runs {
             let (mut motions, mut geos) =
@@ -365,13 +364,11 @@ pub fn run(
                         }
                         _ => None,
                     });
-                    let mut req =
-                        Request::new(model, &c.image, Some(crop_centre(c.info)), &c.info.task);
+                    let mut req = super::sequence_request(model, c.info, &c.image);
                     req.settings = SampleSettings {
                         seed: cfg.settings.seed + (r * 100_003 + ci) as u64,
                         ..cfg.settings.clone()
                     };
-                    req.articulated = Some(c.info.articulated);
                     req.drop_text = m.drop_text;
                     req.drop_image = m.drop_image;
                     reqs.push(req);
@@ -385,7 +382,7 @@ pub fn run(
                 })?;
                 for (c, mut sample) in chunk.iter().zip(samples) {
                     let motion = sample.remove(0);
-                    geos.push(metrics_of(&motion, &c.geom, &right, &left, cfg.voxel)?);
+                    geos.push(metrics_of(&motion, &c.geom, right, left, cfg.voxel)?);
                     motions.push(motion);
                     pb.inc(1);
                 }

@@ -5,9 +5,7 @@
 use crate::data::format::{Dataset, Split};
 use crate::diffusion::sampler::SampleSettings;
 use crate::model::SightModel;
-use crate::model::infer::Request;
 use crate::motion::Motion;
-use crate::train::data::crop_centre;
 use anyhow::Result;
 use std::collections::BTreeMap;
 
@@ -95,12 +93,11 @@ pub fn evaluate(
         for (i, s) in seqs.iter().enumerate() {
             let gt = ds.load_motion(s)?;
             let img = ds.load_image(s)?;
-            let mut req = Request::new(model, &img, Some(crop_centre(s)), task);
+            let mut req = super::sequence_request(model, s, &img);
             req.settings = SampleSettings {
                 seed: settings.seed + i as u64,
                 ..settings.clone()
             };
-            req.articulated = Some(s.articulated);
             if let Some(c) = cfg_scale {
                 req.cfg_scale = c;
             }

@@ -105,11 +105,11 @@ fn inside_points(p: &[f32], part: &dyn Inside) -> Vec<(usize, [f32; 3])> {
     out
 }
 
-/// A sample decoded for the hand model: local joint rotations `(N, 16, 3, 3)`, wrist positions
-/// `(N, 3)` and, per object part, its rotation `(N, 3, 3)` and position `(N, 3)` in the wrist frame.
+/// A sample decoded for the hand models: per guided hand its local joint rotations `(N, 16, 3, 3)`
+/// and wrist positions `(N, 3)` and, per object part, its rotation `(N, 3, 3)` and position `(N, 3)`
+/// in the wrist frame.
 struct Decoded {
-    rot: Tensor,
-    wrist: Tensor,
+    hands: Vec<(Tensor, Tensor)>,
     parts: Vec<(Tensor, Tensor)>,
 }
 
@@ -119,9 +119,10 @@ pub struct PenetrationGuidance {
     pub stats: NormStats,
     /// Slot layout.
     pub layout: Layout,
-    /// The right hand's model (f32).
-    pub hand: HandModel,
-    /// Shape coefficients of the generated hand.
+    /// The models (f32) of the generated hands that are guided, each posed from its own slots: the
+    /// right hand, and the left one too for two-hand samples.
+    pub hands: Vec<HandModel>,
+    /// Shape coefficients of the generated hands.
     pub betas: [f64; BETAS],
     /// One grid per object part (base, moving part), in part frames.
     pub grids: Vec<SdfGrid>,
@@ -134,10 +135,11 @@ pub struct PenetrationGuidance {
 }
 
 impl PenetrationGuidance {
-    /// Guidance for samples of `model`, with `hand` (f32) posed by the model's shape coefficients.
+    /// Guidance for samples of `model`, over `hands` (f32; the right one, and the left one for
+    /// two-hand samples) posed by the model's shape coefficients.
     pub fn for_model(
         model: &crate::model::SightModel,
-        hand: HandModel,
+        hands: Vec<HandModel>,
         grids: Vec<SdfGrid>,
         exact: Vec<ExactPart>,
         scale: f64,
@@ -146,7 +148,7 @@ impl PenetrationGuidance {
         PenetrationGuidance {
             stats: model.stats.clone(),
             layout: model.cfg.layout.clone(),
-            hand,
+            hands,
             betas: model.cfg.betas,
             grids,
             exact,
@@ -168,13 +170,24 @@ impl PenetrationGuidance {
         let n = rows.dim(0)?;
         let j = self.layout.joints();
         let raw = self.stats.invert_tensor(rows)?.reshape((n, j, SLOT))?;
-        let hs = self
-            .layout
-            .hand_slot(Side::Right)
-            .ok_or_else(|| candle_core::Error::Msg("layout has no right hand".into()))?;
-        let hand = raw.narrow(1, hs, HAND_JOINTS)?;
-        let rot = rot6d_to_matrix(&hand.narrow(2, 0, 6)?.contiguous()?)?; // (N, 16, 3, 3)
-        let wrist = raw.narrow(1, hs, 1)?.narrow(2, 6, 3)?.squeeze(1)?; // (N, 3)
+        let slot_of = |side: Side| {
+            self.layout.hand_slot(side).ok_or_else(|| {
+                candle_core::Error::Msg(format!("layout has no {side} hand to guide"))
+            })
+        };
+        let hand_at = |hs: usize| -> Result<(Tensor, Tensor)> {
+            let hand = raw.narrow(1, hs, HAND_JOINTS)?;
+            let rot = rot6d_to_matrix(&hand.narrow(2, 0, 6)?.contiguous()?)?; // (N, 16, 3, 3)
+            let wrist = raw.narrow(1, hs, 1)?.narrow(2, 6, 3)?.squeeze(1)?; // (N, 3)
+            Ok((rot, wrist))
+        };
+        let hands = self
+            .hands
+            .iter()
+            .map(|h| hand_at(slot_of(h.side)?))
+            .collect::<Result<Vec<_>>>()?;
+        // Object parts are stored relative to the right wrist (the reference hand).
+        let (rot, wrist) = hand_at(slot_of(Side::Right)?)?;
         let r_w = rot.narrow(1, 0, 1)?.squeeze(1)?; // global wrist rotation (N, 3, 3)
         let mut parts = Vec::new();
         for p in 0..self.parts().len() {
@@ -189,20 +202,24 @@ impl PenetrationGuidance {
             let t_o = (r_w.matmul(&t_rel.unsqueeze(2)?)?.squeeze(2)? + &wrist)?;
             parts.push((r_o, t_o));
         }
-        Ok(Decoded { rot, wrist, parts })
+        Ok(Decoded { hands, parts })
     }
 
-    /// The hand model's inputs for decoded rows: shape coefficients and the translation that puts
+    /// Hand `h`'s model inputs for decoded rows: shape coefficients and the translation that puts
     /// the wrist joint at the decoded wrist position.
-    fn hand_inputs(&self, d: &Decoded) -> Result<(Tensor, Tensor)> {
-        let n = d.rot.dim(0)?;
+    fn hand_inputs(&self, d: &Decoded, h: usize) -> Result<(Tensor, Tensor)> {
+        let (rot, wrist) = &d.hands[h];
+        let n = rot.dim(0)?;
         let betas = Tensor::from_vec(
             self.betas.map(|b| b as f32).to_vec(),
             (1, BETAS),
-            d.rot.device(),
+            rot.device(),
         )?;
-        let j0 = self.hand.rest_joints(&betas)?.narrow(1, 0, 1)?.squeeze(1)?; // (1, 3)
-        Ok((betas.repeat((n, 1))?, d.wrist.broadcast_sub(&j0)?))
+        let j0 = self.hands[h]
+            .rest_joints(&betas)?
+            .narrow(1, 0, 1)?
+            .squeeze(1)?; // (1, 3)
+        Ok((betas.repeat((n, 1))?, wrist.broadcast_sub(&j0)?))
     }
 
     /// `L_pen` summed over samples and frames of standardised motions `x` `(K, F, feats)`, with the
@@ -210,16 +227,18 @@ impl PenetrationGuidance {
     pub fn loss(&self, x: &Tensor) -> Result<(Tensor, usize)> {
         let (k, f, feats) = x.dims3()?;
         let d = self.decode(&x.reshape((k * f, feats))?)?;
-        let (betas, trans) = self.hand_inputs(&d)?;
-        let verts = self.hand.forward(&d.rot, &betas, &trans)?.vertices; // (KF, V, 3)
         let mut total = Tensor::zeros((), x.dtype(), x.device())?;
         let mut inside = 0;
-        for ((r_o, t_o), grid) in d.parts.iter().zip(self.parts()) {
-            // Hand vertices in the part's frame: (v - t) R (row vectors).
-            let local = verts.broadcast_sub(&t_o.unsqueeze(1)?)?.matmul(r_o)?;
-            let (l, n) = penetration_loss(&local.reshape(((), 3))?, grid)?;
-            total = (total + l)?;
-            inside += n;
+        for (h, model) in self.hands.iter().enumerate() {
+            let (betas, trans) = self.hand_inputs(&d, h)?;
+            let verts = model.forward(&d.hands[h].0, &betas, &trans)?.vertices; // (KF, V, 3)
+            for ((r_o, t_o), grid) in d.parts.iter().zip(self.parts()) {
+                // Hand vertices in the part's frame: (v - t) R (row vectors).
+                let local = verts.broadcast_sub(&t_o.unsqueeze(1)?)?.matmul(r_o)?;
+                let (l, n) = penetration_loss(&local.reshape(((), 3))?, grid)?;
+                total = (total + l)?;
+                inside += n;
+            }
         }
         Ok((total, inside))
     }
@@ -232,12 +251,30 @@ impl PenetrationGuidance {
         let (k, f, feats) = x.dims3()?;
         let rows = x.detach().reshape((k * f, feats))?;
         let d = self.decode(&rows)?;
+        let mut sum: Option<Tensor> = None;
+        // Each hand's penetration is a separate sum of the loss: its gradients add up.
+        for h in 0..self.hands.len() {
+            if let Some(g) = self.hand_gradient(&rows, &d, h)? {
+                sum = Some(match sum {
+                    None => g,
+                    Some(s) => (s + g)?,
+                });
+            }
+        }
+        sum.map(|g| g.reshape((k, f, feats))).transpose()
+    }
+
+    /// The gradient `(rows, feats)` of hand `h`'s share of the loss (see [`Self::loss_gradient`]).
+    fn hand_gradient(&self, rows: &Tensor, d: &Decoded, h: usize) -> Result<Option<Tensor>> {
+        let x = rows;
+        let (kf, feats) = rows.dims2()?;
         let betas = Tensor::from_vec(
             self.betas.map(|b| b as f32).to_vec(),
             (1, BETAS),
             x.device(),
         )?;
-        let verts = FastHand::new(&self.hand, &betas)?.pose(&d.rot, &d.wrist)?;
+        let (rot, wrist) = &d.hands[h];
+        let verts = FastHand::new(&self.hands[h], &betas)?.pose(rot, wrist)?;
         let nv = verts.first().map_or(0, Vec::len);
         let mut hits: Vec<(usize, usize, usize, [f32; 3])> = Vec::new(); // (row, vertex, part, nearest)
         for (pi, ((r_o, t_o), grid)) in d.parts.iter().zip(self.parts()).enumerate() {
@@ -285,10 +322,8 @@ impl PenetrationGuidance {
         let vert_ids = Tensor::from_vec(sel_verts, nu, dev)?;
         let sub = Var::from_tensor(&rows.index_select(&row_ids, 0)?)?;
         let ds = self.decode(sub.as_tensor())?;
-        let (betas, trans) = self.hand_inputs(&ds)?;
-        let v = self
-            .hand
-            .forward_vertices(&ds.rot, &betas, &trans, &vert_ids)?; // (R, U, 3)
+        let (betas, trans) = self.hand_inputs(&ds, h)?;
+        let v = self.hands[h].forward_vertices(&ds.hands[h].0, &betas, &trans, &vert_ids)?; // (R, U, 3)
         let mut total = Tensor::zeros((), x.dtype(), dev)?;
         for (p, (r_o, t_o)) in ds.parts.iter().enumerate() {
             let local = v.broadcast_sub(&t_o.unsqueeze(1)?)?.matmul(r_o)?;
@@ -302,8 +337,9 @@ impl PenetrationGuidance {
         let Some(g) = g.get(sub.as_tensor()) else {
             return Ok(None);
         };
-        let full = Tensor::zeros((k * f, feats), x.dtype(), dev)?.index_add(&row_ids, g, 0)?;
-        Ok(Some(full.reshape((k, f, feats))?))
+        Ok(Some(
+            Tensor::zeros((kf, feats), x.dtype(), dev)?.index_add(&row_ids, g, 0)?,
+        ))
     }
 }
 
@@ -418,7 +454,7 @@ mod tests {
         let g = PenetrationGuidance {
             stats,
             layout: layout.clone(),
-            hand,
+            hands: vec![hand],
             betas: [0.0; BETAS],
             grids: vec![SdfGrid::build(&cube(), 0.004, 0.02).unwrap()],
             exact: vec![],
@@ -505,5 +541,73 @@ mod tests {
             ..exact
         };
         assert!(late.gradient(&x, 0, 10, 0).unwrap().is_none());
+    }
+
+    #[test]
+    fn guidance_reaches_the_left_hand_of_a_two_hand_sample() {
+        let layout = Layout::full();
+        let feats = layout.features();
+        let stats = NormStats {
+            mean: vec![0.0; feats],
+            std: vec![1.0; feats],
+            spread: Vec::new(),
+        };
+        let f32 = |s| {
+            crate::hand::builtin::builtin(s)
+                .to(DType::F32, &Device::Cpu)
+                .unwrap()
+        };
+        let both = PenetrationGuidance {
+            stats,
+            layout: layout.clone(),
+            hands: vec![f32(Side::Right), f32(Side::Left)],
+            betas: [0.0; BETAS],
+            grids: vec![SdfGrid::build(&cube(), 0.004, 0.02).unwrap()],
+            exact: vec![],
+            scale: 1.0,
+            start: 0.0,
+        };
+        // The cube half a metre from the right wrist, so the right hand is far outside it; the left
+        // wrist where the palm sinks about 1.5 cm into it.
+        let mut x = vec![0f32; feats];
+        for s in 0..layout.joints() {
+            x[s * SLOT] = 1.0;
+            x[s * SLOT + 4] = 1.0;
+        }
+        let part = layout.part_slot(0).unwrap() * SLOT;
+        x[part + 6..part + 9].copy_from_slice(&[0.5, 0.5, 0.5]);
+        let left = layout.hand_slot(Side::Left).unwrap() * SLOT;
+        x[left + 6..left + 9].copy_from_slice(&[0.45, 0.437, 0.5]);
+        let x = Tensor::from_vec(x, (1, 1, feats), &Device::Cpu).unwrap();
+        let (_, inside) = both.loss(&x).unwrap();
+        assert!(
+            inside > 20,
+            "the left hand starts inside ({inside} vertices)"
+        );
+        let g: Vec<f32> = both
+            .loss_gradient(&x)
+            .unwrap()
+            .expect("a gradient")
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let norm = |r: std::ops::Range<usize>| g[r].iter().map(|v| v.abs()).sum::<f32>();
+        let right = layout.hand_slot(Side::Right).unwrap() * SLOT;
+        assert!(
+            norm(left..left + HAND_JOINTS * SLOT) > 1e-3,
+            "the gradient reaches the left hand's values"
+        );
+        assert_eq!(
+            norm(right + SLOT..right + HAND_JOINTS * SLOT),
+            0.0,
+            "the right hand's fingers, far outside, get none"
+        );
+        // Guiding the right hand only (one-hand samples) leaves this penetration alone.
+        let right_only = PenetrationGuidance {
+            hands: vec![f32(Side::Right)],
+            ..both
+        };
+        assert!(right_only.loss_gradient(&x).unwrap().is_none());
     }
 }

@@ -13,6 +13,7 @@ pub mod builtin;
 pub mod fake_mano;
 pub mod mano;
 pub mod model_id;
+pub mod pair;
 pub mod pickle;
 
 use crate::motion::rotation::{axis_angle_to_matrix, eye_like};

@@ -89,6 +89,9 @@ pub struct ModelConfig {
     pub tasks: BTreeMap<String, TaskInfo>,
     /// Training data.
     pub data: DataFingerprint,
+    /// The hand model of the training data (absent in older checkpoints: the built-in hand).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hand_model: Option<crate::hand::model_id::HandModelId>,
     /// Completed epochs.
     pub epoch: usize,
     /// Completed optimiser steps.
@@ -118,6 +121,11 @@ impl ModelConfig {
             (a, true) => format!("{}-I", a.label()),
             (a, false) => a.label().into(),
         }
+    }
+
+    /// The hand model the model was trained with (the built-in hand when not recorded).
+    pub fn hand_model(&self) -> crate::hand::model_id::HandModelId {
+        self.hand_model.clone().unwrap_or_default()
     }
 
     /// Values per frame of the motion tensor.

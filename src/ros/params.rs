@@ -66,6 +66,10 @@ pub struct Params {
     pub marker_keyframes: u32,
     /// Seconds a detection or wrist pose stays valid for later images.
     pub hint_max_age: f64,
+    // --- hand model (issue 15) ---
+    /// MANO directory (MANO_RIGHT.pkl, MANO_LEFT.pkl) or one model file for the joints, markers and
+    /// guidance; "" = the built-in hand. Must be the hand model the checkpoint records.
+    pub mano: String,
 }
 
 impl Default for Params {
@@ -99,6 +103,8 @@ impl Default for Params {
             two_hands: false,
             marker_keyframes: 6,
             hint_max_age: 1.0,
+            // --- hand model (issue 15) ---
+            mano: String::new(),
         }
     }
 }

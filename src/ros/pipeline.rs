@@ -9,13 +9,14 @@ use crate::geometry::mesh::Mesh;
 use crate::guidance::penetration::{ExactPart, PenetrationGuidance};
 use crate::guidance::sdf::SdfGrid;
 use crate::hand::HandModel;
+use crate::hand::pair::HandPair;
 use crate::model::infer::Request;
 use crate::model::output::{TrajectoriesJson, to_json};
 use crate::model::{PretrainedPaths, SightModel};
 use crate::motion::{Motion, Side};
 use crate::retrieval::Database;
 use anyhow::{Context, Result, bail};
-use candle_core::{DType, Device};
+use candle_core::DType;
 use image::RgbImage;
 use nalgebra::Vector3;
 use std::path::Path;
@@ -57,9 +58,8 @@ pub struct Pipeline {
     /// The model.
     pub model: SightModel,
     db: Option<Database>,
-    right: HandModel,
-    left: HandModel,
-    hand32: HandModel,
+    hands: HandPair,
+    hands32: HandPair,
     params: Params,
 }
 
@@ -163,6 +163,16 @@ pub fn samples_msg(json: &TrajectoriesJson) -> Vec<HoiSample> {
         .collect()
 }
 
+/// The hand models penetration guidance covers: every generated hand (the right one, and the left
+/// one when both are generated).
+pub fn guided_hands(hands: &HandPair, two_hands: bool) -> Vec<HandModel> {
+    let mut out = vec![hands.right.clone()];
+    if two_hands {
+        out.push(hands.left.clone());
+    }
+    out
+}
+
 /// Largest penetration depth (metres) of hand vertices into the parts, by their grids.
 fn max_penetration(
     m: &Motion,
@@ -235,17 +245,22 @@ impl Pipeline {
                 Some(db)
             }
         };
-        let right = crate::hand::builtin::builtin(Side::Right);
-        let left = crate::hand::builtin::builtin(Side::Left);
-        let hand32 = right.to(DType::F32, &Device::Cpu)?;
+        let mano = (!params.mano.is_empty()).then(|| Path::new(&params.mano));
+        let hands = crate::hand::pair::for_run(mano, Some((ck, &model)), None)
+            .context("parameter 'mano'")?;
+        let hands32 = hands.to(DType::F32)?;
         Ok(Pipeline {
             model,
             db,
-            right,
-            left,
-            hand32,
+            hands,
+            hands32,
             params: params.clone(),
         })
+    }
+
+    /// The hand models its joints, markers and guidance use.
+    pub fn hands(&self) -> &HandPair {
+        &self.hands
     }
 
     /// The parameters it answers with.
@@ -268,6 +283,16 @@ impl Pipeline {
     /// The penetration guidance of an instance's `grids` (and part `meshes`, used for exact
     /// queries when `guidance_exact` is set); None without grids.
     fn guidance_from(&self, grids: Vec<SdfGrid>, meshes: &[Mesh]) -> Option<PenetrationGuidance> {
+        self.guidance_with(grids, meshes, self.params.two_hands)
+    }
+
+    /// [`Pipeline::guidance_from`] over the right hand, and the left one when `two_hands`.
+    pub fn guidance_with(
+        &self,
+        grids: Vec<SdfGrid>,
+        meshes: &[Mesh],
+        two_hands: bool,
+    ) -> Option<PenetrationGuidance> {
         if grids.is_empty() {
             return None;
         }
@@ -285,7 +310,7 @@ impl Pipeline {
         };
         Some(PenetrationGuidance::for_model(
             &self.model,
-            self.hand32.clone(),
+            guided_hands(&self.hands32, two_hands),
             grids,
             exact,
             p.guidance_scale,
@@ -388,8 +413,8 @@ impl Pipeline {
             task,
             &frame_id,
             serde_json::Value::Null,
-            &self.right,
-            &self.left,
+            &self.hands.right,
+            &self.hands.left,
         )?;
         let mut samples = samples_msg(&json);
         for (s, m) in samples.iter_mut().zip(&motions) {
@@ -409,7 +434,8 @@ impl Pipeline {
                 }
             }
             if !grids.is_empty() {
-                s.max_penetration = max_penetration(m, &grids, &self.right, &self.left)? as f32;
+                s.max_penetration =
+                    max_penetration(m, &grids, &self.hands.right, &self.hands.left)? as f32;
             }
         }
         let fps = motions.first().map_or(30.0, |m| m.fps);

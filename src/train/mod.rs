@@ -446,6 +446,16 @@ pub fn train(
             siglip: tc.siglip.clone().or(pretrained.siglip.clone()),
         };
         let model = SightModel::load(out, &paths)?;
+        crate::hand::model_id::require_same(
+            (
+                &format!("the checkpoint in {}", out.display()),
+                &model.cfg.hand_model(),
+            ),
+            (
+                &format!("the dataset {}", data_dir.display()),
+                &ds.index.hand_model(),
+            ),
+        )?;
         let mut opt = AdamW::new(
             model
                 .varmap
@@ -543,6 +553,7 @@ pub fn train(
                 sequences: train_ex.len(),
                 index_hash: fnv_hex(&index_bytes),
             },
+            hand_model: Some(ds.index.hand_model()),
             epoch: 0,
             step: 0,
         };

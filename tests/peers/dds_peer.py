@@ -275,5 +275,13 @@ print(json.dumps({
     "info": {"sampler": result.info.sampler, "steps": result.info.steps, "guidance": result.info.guidance, "anchor": result.info.anchor},
     "diagnostics": diag,
     "answers_after_burst": answers_after_burst,
+    # Every hand of the first sample in full, for the MANO test (tests/mano.rs).
+    "hands": [{
+        "side": h.side,
+        "wrist": [[w.position.x, w.position.y, w.position.z, w.orientation.x, w.orientation.y, w.orientation.z, w.orientation.w] for w in h.wrist],
+        "joint_rotations": [[q.x, q.y, q.z, q.w] for q in h.joint_rotations],
+        "joints": [[p.x, p.y, p.z] for p in h.joints],
+        "betas": list(h.betas),
+    } for h in s0.hands],
     "last_stamp": last_stamp,
 }))
