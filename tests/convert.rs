@@ -129,6 +129,54 @@ fn compare(ds: &Dataset, mano: &ManoPair, id: &str, truth: &Value) -> (f64, f64,
     (wrist, joints, parts)
 }
 
+/// The laptop: keyboard is the base part, the hinge (in the base frame) lies on the true axis in
+/// the camera, and its range covers the annotated angles. Returns the laptop sample.
+fn check_hinge<'a>(ds: &'a Dataset, truth: &Value) -> &'a sight::data::format::SequenceInfo {
+    // The laptop: keyboard is the base part, the hinge (from mobility_v2.json, in the base frame)
+    // lies on the true axis in the camera, and its range covers the annotated angles.
+    let lap = ds
+        .index
+        .meshes
+        .get("hoi4d-laptop-003")
+        .expect("laptop mesh");
+    let h = lap.hinge.as_ref().expect("hinge");
+    let s = ds
+        .index
+        .sequences
+        .iter()
+        .find(|s| s.category == "laptop")
+        .unwrap();
+    let m = ds.load_motion(s).unwrap();
+    let base0 = m.object.as_ref().unwrap().parts[0][0];
+    let axis_cam = base0.rotation * nalgebra::Vector3::from(h.axis);
+    let want = v3(&truth["hinge_cam"]["axis"]);
+    assert!(axis_cam.cross(&want).norm() < 1e-4, "{axis_cam} vs {want}");
+    let p_cam = base0
+        .transform_point(&nalgebra::Point3::from(nalgebra::Vector3::from(h.point)))
+        .coords;
+    let d = p_cam - v3(&truth["hinge_cam"]["point"]);
+    assert!(
+        (d - want * d.dot(&want)).norm() < 1e-4,
+        "hinge point off the axis by {d}"
+    );
+    let (lo, hi) = (
+        h.range[0].abs().min(h.range[1].abs()),
+        h.range[0].abs().max(h.range[1].abs()),
+    );
+    let th: Vec<f64> = truth["hinge_cam"]["angles"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    assert!(
+        (lo - th[0]).abs() < 1e-4 && (hi - th[1]).abs() < 1e-4,
+        "range {:?} vs {th:?}",
+        h.range
+    );
+    s
+}
+
 #[test]
 fn hoi4d_fixture_converts_and_agrees_with_numpy_mano_and_scipy_euler() {
     let dir = scratch("convert-hoi4d");
@@ -172,48 +220,7 @@ fn hoi4d_fixture_converts_and_agrees_with_numpy_mano_and_scipy_euler() {
         worst.0 < 1e-3 && worst.1 < 1e-3 && worst.2 < 1e-3,
         "{worst:?}"
     );
-    // The laptop: keyboard is the base part, the hinge (from mobility_v2.json, in the base frame)
-    // lies on the true axis in the camera, and its range covers the annotated angles.
-    let lap = ds
-        .index
-        .meshes
-        .get("hoi4d-laptop-003")
-        .expect("laptop mesh");
-    let h = lap.hinge.as_ref().expect("hinge");
-    let s = ds
-        .index
-        .sequences
-        .iter()
-        .find(|s| s.category == "laptop")
-        .unwrap();
-    let m = ds.load_motion(s).unwrap();
-    let base0 = m.object.as_ref().unwrap().parts[0][0];
-    let axis_cam = base0.rotation * nalgebra::Vector3::from(h.axis);
-    let want = v3(&truth["hinge_cam"]["axis"]);
-    assert!(axis_cam.cross(&want).norm() < 1e-4, "{axis_cam} vs {want}");
-    let p_cam = base0
-        .transform_point(&nalgebra::Point3::from(nalgebra::Vector3::from(h.point)))
-        .coords;
-    let d = p_cam - v3(&truth["hinge_cam"]["point"]);
-    assert!(
-        (d - want * d.dot(&want)).norm() < 1e-4,
-        "hinge point off the axis by {d}"
-    );
-    let (lo, hi) = (
-        h.range[0].abs().min(h.range[1].abs()),
-        h.range[0].abs().max(h.range[1].abs()),
-    );
-    let th: Vec<f64> = truth["hinge_cam"]["angles"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect();
-    assert!(
-        (lo - th[0]).abs() < 1e-4 && (hi - th[1]).abs() < 1e-4,
-        "range {:?} vs {th:?}",
-        h.range
-    );
+    let s = check_hinge(&ds, &truth);
     // The preview draws the MANO hand and the object over the real first image.
     let png = dir.join("preview.png");
     let id = &s.id;
@@ -596,4 +603,39 @@ fn a_tiny_train_and_eval_run_end_to_end_on_each_converted_fixture() {
         );
         std::fs::remove_dir_all(&dir).unwrap();
     }
+}
+
+#[test]
+fn the_hinge_is_checked_against_the_part_poses_and_fitted_without_a_mobility_file() {
+    let dir = scratch("convert-hinge");
+    let (root, mano_dir, truth) = fixture(&dir, "hoi4d");
+    let mob = root.join("HOI4D_CAD_Model_for_release/articulated/Laptop/003/mobility_v2.json");
+    let text = std::fs::read_to_string(&mob).unwrap();
+    std::fs::write(
+        &mob,
+        text.replace(
+            "\"direction\": [1.0, 0.0, 0.0]",
+            "\"direction\": [0.0, 1.0, 0.0]",
+        ),
+    )
+    .unwrap();
+    let o = convert("hoi4d", &root, &mano_dir, &dir.join("tilted"), &[]);
+    let stdout = ok(&o);
+    assert!(
+        stdout.contains("converted 3 samples; skipped 1 (1 hinge check)"),
+        "{stdout}"
+    );
+    assert!(
+        String::from_utf8_lossy(&o.stderr)
+            .contains("mobility_v2.json: the hinge fitted from the part poses is 90.0 deg")
+    );
+    std::fs::remove_file(&mob).unwrap();
+    let out = dir.join("fitted");
+    let stdout = ok(&convert("hoi4d", &root, &mano_dir, &out, &[]));
+    assert!(
+        stdout.contains("converted 4 samples; skipped 0"),
+        "{stdout}"
+    );
+    check_hinge(&Dataset::open(&out).unwrap(), &truth);
+    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -414,6 +414,10 @@ impl Ctx<'_> {
         let Some(moving) = &c.moving else {
             let p = self.cad().join(format!("rigid/{}/{inst:03}.obj", c.folder));
             let m = read_mesh(&p)?;
+            let pose_file = first_objpose(self.root, first)?;
+            if let Some(pp) = read_objpose(&pose_file)?.get(&c.base) {
+                check_units(&m, &pp.dims, &p)?;
+            }
             self.out
                 .write_mesh(&key, c.name, &instance, &[m], None)
                 .skip(SkipKind::Mesh, &p)?;
@@ -488,6 +492,7 @@ impl Ctx<'_> {
             Ok(t)
         };
         let (a_b, a_m) = (fit(b)?, fit(m)?);
+        check_units(&align[b], &db, &objs)?;
         let moving_mesh = whole[m].transformed(&a_b);
         let moving_fix = a_m * a_b.inverse();
         let mob = dir.join("mobility_v2.json");
@@ -559,6 +564,20 @@ impl Ctx<'_> {
             axis,
         })
     }
+}
+
+/// The CAD models are in metres [likely]: a mesh more than 5 times larger or smaller than its
+/// pose box (e.g. millimetres) is refused rather than converted at the wrong scale.
+fn check_units(m: &Mesh, dims: &Vector3<f64>, file: &Path) -> std::result::Result<(), Skip> {
+    let (e, d) = (extent(m).z, sorted(dims).z);
+    if d > 0.0 && !(0.2..=5.0).contains(&(e / d)) {
+        return Err(skip(
+            SkipKind::Mesh,
+            file,
+            format!("the mesh is {e:.3} units across but its pose box {d:.3} m: not in metres?"),
+        ));
+    }
+    Ok(())
 }
 
 fn first_objpose(root: &Path, s: &Seq) -> std::result::Result<PathBuf, Skip> {
