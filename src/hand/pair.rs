@@ -182,3 +182,72 @@ pub fn for_run(
     }
     Ok(pair)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::motion::BETAS;
+
+    #[test]
+    fn a_mirrored_model_poses_the_mirror_image() {
+        let dir = std::env::temp_dir().join(format!("sight-pair-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("MANO_RIGHT.pkl");
+        crate::hand::fake_mano::write_fake_mano_pickle(&file, 3).unwrap();
+        let pair = HandPair::load(Some(&file)).unwrap();
+        assert_eq!(pair.left.side, Side::Left);
+        let dev = Device::Cpu;
+        let pose: Vec<f64> = (0..48).map(|i| ((i as f64) * 0.61).sin() * 0.6).collect();
+        // The mirror of a pose in x = 0: axis-angle (x, y, z) -> (x, -y, -z).
+        let mirrored: Vec<f64> = pose
+            .iter()
+            .enumerate()
+            .map(|(i, &a)| if i % 3 == 0 { a } else { -a })
+            .collect();
+        let betas = Tensor::from_vec(
+            (0..BETAS).map(|i| i as f64 * 0.3 - 1.0).collect::<Vec<_>>(),
+            (1, BETAS),
+            &dev,
+        )
+        .unwrap();
+        let trans = Tensor::zeros((1, 3), DType::F64, &dev).unwrap();
+        let r = pair
+            .right
+            .forward_axis_angle(
+                &Tensor::from_vec(pose, (1, 48), &dev).unwrap(),
+                &betas,
+                &trans,
+            )
+            .unwrap();
+        let l = pair
+            .left
+            .forward_axis_angle(
+                &Tensor::from_vec(mirrored, (1, 48), &dev).unwrap(),
+                &betas,
+                &trans,
+            )
+            .unwrap();
+        let flip = Tensor::new(&[-1.0f64, 1.0, 1.0], &dev).unwrap();
+        let diff = (l.vertices - r.vertices.broadcast_mul(&flip).unwrap())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap();
+        assert!(
+            diff < 1e-12,
+            "left mesh differs from the mirrored right by {diff} m"
+        );
+        // The one-file fingerprint is that file's; a missing path is named.
+        assert!(
+            matches!(pair.id, HandModelId::Mano { ref files, .. } if files == &["MANO_RIGHT.pkl"])
+        );
+        let e = HandPair::load(Some(&dir.join("nope")))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("nope") && e.contains("no such file"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
