@@ -105,7 +105,7 @@ pub fn fix_left_shapedirs(left: &mut HandModel, right: &HandModel) -> Result<boo
     let x = |d: &[f64]| -> Vec<f64> {
         d.iter()
             .enumerate()
-            .filter(|(i, _)| (i % (v * 3)) % 3 == 0)
+            .filter(|(i, _)| (i % (v * 3)).is_multiple_of(3))
             .map(|(_, x)| *x)
             .collect()
     };
@@ -120,7 +120,13 @@ pub fn fix_left_shapedirs(left: &mut HandModel, right: &HandModel) -> Result<boo
     let fixed: Vec<f64> = l
         .iter()
         .enumerate()
-        .map(|(i, x)| if (i % (v * 3)) % 3 == 0 { -x } else { *x })
+        .map(|(i, x)| {
+            if (i % (v * 3)).is_multiple_of(3) {
+                -x
+            } else {
+                *x
+            }
+        })
         .collect();
     left.shapedirs =
         Tensor::from_vec(fixed, (BETAS, v * 3), &Device::Cpu)?.to_dtype(left.shapedirs.dtype())?;

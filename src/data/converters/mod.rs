@@ -11,6 +11,7 @@
 pub mod h2o;
 pub mod hinge;
 pub mod hoi4d;
+mod hoi4d_files;
 pub mod mano_pair;
 pub mod pyliteral;
 pub mod windows;
