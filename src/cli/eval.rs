@@ -253,7 +253,7 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
         .baselines
         .iter()
         .zip(&baselines)
-        .chain(a.scene_checkpoint.as_ref().zip(scene.as_ref()).into_iter())
+        .chain(a.scene_checkpoint.as_ref().zip(scene.as_ref()))
     {
         crate::hand::pair::for_run(a.mano.as_deref(), Some((p, m)), Some(&ds))?;
     }
