@@ -50,3 +50,8 @@ sight_node:
     max_task_chars: 256          # longest task text; longer tasks are refused (the previous task stays)
     max_wrist_distance: 10.0     # m; wrist poses farther from the camera, non-finite, or in another frame than
                                  # the image's (when both frame ids are set) are refused
+
+    # --- hand model ---
+    mano: ""                # MANO directory (MANO_RIGHT.pkl + MANO_LEFT.pkl) or one model file for the
+                            # joints, markers and guidance; "" = the built-in hand. Must match the
+                            # checkpoint's hand model (docs/mano.md), else the node refuses to start

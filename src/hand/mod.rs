@@ -12,6 +12,8 @@
 pub mod builtin;
 pub mod fake_mano;
 pub mod mano;
+pub mod model_id;
+pub mod pair;
 pub mod pickle;
 mod pickle_vm;
 

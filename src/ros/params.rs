@@ -73,6 +73,10 @@ pub struct Params {
     pub max_task_chars: u32,
     /// Farthest wrist-pose hint accepted from the camera, metres (farther or non-finite hints are refused).
     pub max_wrist_distance: f64,
+    // --- hand model (issue 15) ---
+    /// MANO directory (MANO_RIGHT.pkl, MANO_LEFT.pkl) or one model file for the joints, markers and
+    /// guidance; "" = the built-in hand. Must be the hand model the checkpoint records.
+    pub mano: String,
 }
 
 impl Default for Params {
@@ -110,6 +114,8 @@ impl Default for Params {
             max_image_pixels: super::image::DEFAULT_MAX_PIXELS,
             max_task_chars: 256,
             max_wrist_distance: 10.0,
+            // --- hand model (issue 15) ---
+            mano: String::new(),
         }
     }
 }
