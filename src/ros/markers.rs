@@ -1,9 +1,16 @@
-//! RViz / Foxglove markers of a sample: the hand skeletons and the object (retrieved mesh, or a
-//! box without one) at a few keyframes, coloured from blue (now) to red (the last frame).
+//! RViz / Foxglove markers of a sample: the hand skeletons and the object at a few keyframes,
+//! coloured from blue (now) to red (the last frame).
+//!
+//! The object is drawn compactly, since a MarkerArray is sent with every answer: where the
+//! retrieved part mesh is a file on disk, each keyframe is a MESH_RESOURCE marker naming it by an
+//! absolute `file://` URI (RViz loads OBJ through assimp; Foxglove loads local files); otherwise
+//! the part's triangles go once, at the first keyframe, and later keyframes draw its bounding box
+//! as a line list. Without a mesh each part is a 5 cm cube.
 
 use super::types::*;
 use crate::geometry::mesh::Mesh;
 use crate::motion::Motion;
+use std::path::PathBuf;
 
 /// Parent of each of the 21 OpenPose joints (the wrist has none).
 const OPENPOSE_PARENT: [usize; 21] = [
@@ -12,6 +19,7 @@ const OPENPOSE_PARENT: [usize; 21] = [
 /// Marker types and actions of visualization_msgs/Marker.
 const CUBE: i32 = 1;
 const LINE_LIST: i32 = 5;
+const MESH_RESOURCE: i32 = 10;
 const TRIANGLE_LIST: i32 = 11;
 const DELETEALL: i32 = 3;
 
@@ -42,13 +50,38 @@ fn identity() -> Pose {
     }
 }
 
+/// The 12 edges of `part`'s axis-aligned bounding box, as line-list point pairs (part frame).
+fn box_edges(part: &Mesh) -> Vec<Point> {
+    let Some(first) = part.vertices.first() else {
+        return Vec::new();
+    };
+    let (lo, hi) = part
+        .vertices
+        .iter()
+        .fold((*first, *first), |(lo, hi), v| (lo.inf(v), hi.sup(v)));
+    let corner = |i: usize| Point {
+        x: if i & 1 == 0 { lo.x } else { hi.x },
+        y: if i & 2 == 0 { lo.y } else { hi.y },
+        z: if i & 4 == 0 { lo.z } else { hi.z },
+    };
+    // Corners differing in one bit share an edge.
+    (0..8)
+        .flat_map(|i| [1, 2, 4].map(move |b| (i, i | b)))
+        .filter(|(i, j)| i != j)
+        .flat_map(|(i, j)| [corner(i), corner(j)])
+        .collect()
+}
+
 /// The markers of the first motion, whose posed 21 joints are `joints[hand][frame]`: a DELETEALL,
 /// then per keyframe one skeleton line list per hand and one marker per object part.
+/// `mesh_files[part]` is the absolute path of the part's mesh file when it exists on disk (then
+/// the part is a MESH_RESOURCE marker); parts without one send their triangles once.
 pub fn markers(
     header: &Header,
     motions: &[Motion],
     joints: &[Vec<Vec<[f64; 3]>>],
     mesh: &[Mesh],
+    mesh_files: &[Option<PathBuf>],
     keyframes: usize,
 ) -> MarkerArray {
     let mut out = vec![Marker {
@@ -74,9 +107,14 @@ pub fn markers(
             }
         })
         .collect();
+    // Triangles of the parts that have no mesh file (the others never need them).
     let tris: Vec<Vec<Point>> = mesh
         .iter()
-        .map(|part| {
+        .enumerate()
+        .map(|(pi, part)| {
+            if mesh_files.get(pi).is_some_and(Option::is_some) {
+                return Vec::new();
+            }
             part.faces
                 .iter()
                 .flat_map(|f| f.iter().map(|&i| point(&part.vertices[i as usize])))
@@ -126,17 +164,33 @@ pub fn markers(
                     color: colour(s, 0.5),
                     ..Default::default()
                 };
-                match tris.get(pi) {
-                    Some(t) => {
+                let unit = Vector3 {
+                    x: 1.0,
+                    y: 1.0,
+                    z: 1.0,
+                };
+                match (mesh_files.get(pi).cloned().flatten(), tris.get(pi)) {
+                    (Some(file), _) => {
+                        mk.r#type = MESH_RESOURCE;
+                        mk.scale = unit;
+                        mk.mesh_resource = format!("file://{}", file.display());
+                        mk.mesh_use_embedded_materials = false;
+                    }
+                    (None, Some(t)) if k == 0 => {
                         mk.r#type = TRIANGLE_LIST;
-                        mk.scale = Vector3 {
-                            x: 1.0,
-                            y: 1.0,
-                            z: 1.0,
-                        };
+                        mk.scale = unit;
                         mk.points = t.clone();
                     }
-                    None => {
+                    (None, Some(_)) => {
+                        mk.r#type = LINE_LIST;
+                        mk.scale = Vector3 {
+                            x: 0.002,
+                            ..Default::default()
+                        };
+                        mk.color = colour(s, 1.0);
+                        mk.points = box_edges(&mesh[pi]);
+                    }
+                    (None, None) => {
                         mk.r#type = CUBE;
                         mk.scale = Vector3 {
                             x: 0.05,
