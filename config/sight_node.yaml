@@ -1,11 +1,14 @@
 # Parameters of `sight node` (ROS 2 params-file layout). Pass with
 #   sight node --params-file config/sight_node.yaml [--ros-args -p NAME:=VALUE -r FROM:=TO]
-# Every parameter is listed with its default.
+# Every parameter is listed with its default (domain_id and loopback_only commented out: see below).
 sight_node:
   ros__parameters:
     # --- DDS ---
-    domain_id: 0                 # ROS_DOMAIN_ID of the graph to join (0-232)
-    loopback_only: false         # true: all DDS traffic stays on 127.0.0.1
+    # Both default from the ROS 2 environment, as in rclcpp: domain_id from ROS_DOMAIN_ID (else 0),
+    # loopback_only true when ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST (Jazzy) or ROS_LOCALHOST_ONLY=1
+    # (older). A value set here or with -p wins over the environment, so they are left commented out.
+    # domain_id: 0               # DDS domain of the graph to join (0-232)
+    # loopback_only: false       # true: all DDS traffic stays on 127.0.0.1
 
     # --- model ---
     checkpoint: models/default   # checkpoint directory (sight train writes one)

@@ -1,5 +1,7 @@
-//! The node's parameters: defaults, a ROS 2 params YAML (`sight_node: ros__parameters: ...`) and
-//! `--ros-args` (`-p NAME:=VALUE`, `-r FROM:=TO`, `--params-file F`), as rclcpp reads them.
+//! The node's parameters: defaults, the ROS 2 environment (`ROS_DOMAIN_ID`,
+//! `ROS_AUTOMATIC_DISCOVERY_RANGE`, `ROS_LOCALHOST_ONLY`), a ROS 2 params YAML
+//! (`sight_node: ros__parameters: ...`) and `--ros-args` (`-p NAME:=VALUE`, `-r FROM:=TO`,
+//! `--params-file F`), as rclcpp reads them; later sources win.
 
 use anyhow::{Context, Result, anyhow, bail};
 use serde::{Deserialize, Serialize};
@@ -10,9 +12,10 @@ use std::path::Path;
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct Params {
-    /// DDS domain id.
+    /// DDS domain id (default: `ROS_DOMAIN_ID`, else 0).
     pub domain_id: u16,
-    /// Keep all DDS traffic on 127.0.0.1 (tests, single-machine setups).
+    /// Keep all DDS traffic on 127.0.0.1 (default: true when `ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`
+    /// or `ROS_LOCALHOST_ONLY=1`).
     pub loopback_only: bool,
     /// Checkpoint directory.
     pub checkpoint: String,
@@ -190,9 +193,53 @@ fn split_assign<'a>(s: &'a str, what: &str, form: &str) -> Result<(&'a str, &'a 
         .ok_or_else(|| anyhow!("{what} '{s}' is not {form}"))
 }
 
-/// Resolves parameters from an optional params file and the words after `--ros-args`.
+/// Applies the ROS 2 environment, as rcl does, read through `var`: `ROS_DOMAIN_ID` sets
+/// `domain_id` (empty: unset); `ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST` (Jazzy) or
+/// `ROS_LOCALHOST_ONLY=1` (Humble, deprecated in Jazzy but still honoured) set `loopback_only`.
+/// `OFF` (no discovery beyond the process) has no equivalent here: it is refused, like an
+/// unknown value. Params files and `-p` are applied after this, so they win.
+pub fn apply_env(params: &mut Params, var: &dyn Fn(&str) -> Option<String>) -> Result<()> {
+    let get = |name: &str| {
+        var(name)
+            .map(|v| v.trim().to_string())
+            .filter(|v| !v.is_empty())
+    };
+    if let Some(v) = get("ROS_DOMAIN_ID") {
+        params.domain_id = v
+            .parse()
+            .ok()
+            .filter(|d| *d <= 232)
+            .ok_or_else(|| anyhow!("ROS_DOMAIN_ID '{v}' is not a domain id (0-232)"))?;
+    }
+    match get("ROS_AUTOMATIC_DISCOVERY_RANGE").as_deref() {
+        None | Some("SUBNET") | Some("SYSTEM_DEFAULT") => {}
+        Some("LOCALHOST") => params.loopback_only = true,
+        Some(other) => bail!(
+            "ROS_AUTOMATIC_DISCOVERY_RANGE '{other}' is not supported (SUBNET, LOCALHOST, SYSTEM_DEFAULT)"
+        ),
+    }
+    match get("ROS_LOCALHOST_ONLY").as_deref() {
+        None | Some("0") => {}
+        Some("1") => params.loopback_only = true,
+        Some(other) => bail!("ROS_LOCALHOST_ONLY '{other}' is not 0 or 1"),
+    }
+    Ok(())
+}
+
+/// Resolves parameters from the process environment (see [`apply_env`]), an optional params
+/// file and the words after `--ros-args`.
 pub fn resolve(params_file: Option<&Path>, ros_args: &[String]) -> Result<Resolved> {
+    resolve_with_env(params_file, ros_args, &|name| std::env::var(name).ok())
+}
+
+/// [`resolve`] with the environment read through `var` (tests pass their own).
+pub fn resolve_with_env(
+    params_file: Option<&Path>,
+    ros_args: &[String],
+    var: &dyn Fn(&str) -> Option<String>,
+) -> Result<Resolved> {
     let mut r = Resolved::default();
+    apply_env(&mut r.params, var)?;
     if let Some(f) = params_file {
         apply_file(&mut r.params, f)?;
     }
