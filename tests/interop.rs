@@ -15,7 +15,7 @@ use common::{scratch, sight};
 use serde_json::Value;
 use sight::ros::types::*;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::sync::{Mutex, OnceLock};
 use std::time::{Duration as StdDuration, Instant};
 
@@ -135,7 +135,8 @@ static SERIAL: Mutex<()> = Mutex::new(());
 fn run(peer: &Path, domain: u16, samples: u32) -> Result<Run, String> {
     let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let fx = fixture();
-    let log_path = scratch(&format!("interop-node-{domain}")).join("node.log");
+    let logs = scratch(&format!("interop-{domain}"));
+    let log_path = logs.join("node.log");
     let log = std::fs::File::create(&log_path).unwrap();
     let bin = std::env::var_os("SIGHT_NODE_BIN")
         .map(PathBuf::from)
@@ -154,15 +155,22 @@ fn run(peer: &Path, domain: u16, samples: u32) -> Result<Run, String> {
             &format!("checkpoint:={}", fx.ck.display()),
             "-p",
             &format!("database:={}", fx.db.display()),
+            // Penetration guidance changes the numbers, not the messages, and costs 10x the
+            // CPU of the rest of an answer at F = 196: off, so the test stays within its budget.
+            // Retrieval (the mesh the markers show) stays on.
+            "-p",
+            "guidance:=false",
         ])
         .env("RUST_LOG", "warn,sight=info")
         .stderr(log)
         .spawn()
         .unwrap();
+    // Files, not pipes: a peer logging every malformed datagram would fill a pipe and block.
+    let (peer_out, peer_err) = (logs.join("peer.json"), logs.join("peer.log"));
     let mut child = Command::new(peer)
         .args([domain.to_string(), REQUESTS.to_string()])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
+        .stdout(std::fs::File::create(&peer_out).unwrap())
+        .stderr(std::fs::File::create(&peer_err).unwrap())
         .spawn()
         .unwrap();
     // The peer bounds every wait itself; this only guards against a hung process.
@@ -171,20 +179,17 @@ fn run(peer: &Path, domain: u16, samples: u32) -> Result<Run, String> {
         std::thread::sleep(StdDuration::from_millis(100));
     }
     let _ = child.kill();
-    let out = child.wait_with_output().unwrap();
+    let status = child.wait().unwrap();
+    let stdout = std::fs::read(&peer_out).unwrap_or_default();
+    let stderr = std::fs::read_to_string(&peer_err).unwrap_or_default();
     let alive = node.try_wait().unwrap().is_none();
     let _ = node.kill();
     let _ = node.wait();
     let node_log = std::fs::read_to_string(&log_path).unwrap_or_default();
+    // The last lines of a log, each cut short: enough to see why, not the whole flood.
     let tail = |s: &str| {
-        s.lines()
-            .rev()
-            .take(30)
-            .collect::<Vec<_>>()
-            .into_iter()
-            .rev()
-            .collect::<Vec<_>>()
-            .join("\n")
+        let lines: Vec<String> = s.lines().map(|l| l.chars().take(300).collect()).collect();
+        lines[lines.len().saturating_sub(8)..].join("\n")
     };
     if !alive {
         return Err(format!(
@@ -192,27 +197,42 @@ fn run(peer: &Path, domain: u16, samples: u32) -> Result<Run, String> {
             tail(&node_log)
         ));
     }
-    if !out.status.success() {
+    if !stderr.is_empty() {
+        // What the peer's DDS stack complained about (Cyclone names each malformed submessage).
+        eprintln!(
+            "peer on domain {domain}: {} lines on stderr ({}), the first: {}",
+            stderr.lines().count(),
+            peer_err.display(),
+            stderr
+                .lines()
+                .next()
+                .unwrap_or("")
+                .chars()
+                .take(300)
+                .collect::<String>()
+        );
+    }
+    if !status.success() {
         return Err(format!(
-            "the peer failed ({}): {}\nnode log:\n{}",
-            out.status,
-            String::from_utf8_lossy(&out.stderr),
+            "the peer failed ({status}): {}\nnode log:\n{}",
+            tail(&stderr),
             tail(&node_log)
         ));
     }
-    let peer: Value = serde_json::from_slice(&out.stdout).map_err(|e| {
+    let peer: Value = serde_json::from_slice(&stdout).map_err(|e| {
         format!(
             "the peer's output is not JSON ({e}): {}",
-            String::from_utf8_lossy(&out.stdout)
+            String::from_utf8_lossy(&stdout)
         )
     })?;
     let answered = node_log.matches("answered '").count();
     Ok(Run { peer, answered })
 }
 
-/// What is wrong with one run, one line per problem (empty: all good), and the latencies in ms of
-/// each request's markers after its trajectories were published (the writer's source timestamp).
-fn check(r: &Run, samples: u64) -> (Vec<String>, Vec<f64>) {
+/// What is wrong with one run, one line per problem (empty: all good), and per request the arrival
+/// of its markers in ms after its trajectories were published (the node's source timestamp; same
+/// clock, same machine) and after the markers themselves were.
+fn check(r: &Run, samples: u64) -> (Vec<String>, Vec<(f64, f64)>) {
     let mut bad = Vec::new();
     let mut lat = Vec::new();
     let reqs = r.peer["requests"].as_array().cloned().unwrap_or_default();
@@ -289,7 +309,7 @@ fn check(r: &Run, samples: u64) -> (Vec<String>, Vec<f64>) {
                     ),
                     want(
                         "info",
-                        s["info"]["sampler"] == "ddim" && s["info"]["guidance"] == "retrieved",
+                        s["info"]["sampler"] == "ddim" && s["info"]["guidance"] == "none",
                     ),
                 ]
                 .into_iter()
@@ -303,7 +323,7 @@ fn check(r: &Run, samples: u64) -> (Vec<String>, Vec<f64>) {
                 && &s["stamp"] == stamp
                 && s["finite"] == true
                 && n >= 2
-                && s["types"]["3"] == 1)
+                && s["first_action"] == 3)
             {
                 bad.push(format!(
                     "request {stamp}: markers (stamp, DELETEALL first, finite): {s}"
@@ -324,7 +344,9 @@ fn check(r: &Run, samples: u64) -> (Vec<String>, Vec<f64>) {
             } else {
                 t["arrival"].as_f64().unwrap_or(0.0)
             };
-            lat.push((m["arrival"].as_f64().unwrap_or(0.0) - base) * 1e3);
+            let arrival = m["arrival"].as_f64().unwrap_or(0.0);
+            let own = m["source"].as_f64().filter(|s| *s > 0.0).unwrap_or(base);
+            lat.push(((arrival - base) * 1e3, (arrival - own) * 1e3));
         }
     }
     (bad, lat)
@@ -362,18 +384,24 @@ fn interop(dir: &str, name: &str, domains: [u16; 2]) {
                     bytes.join(", ")
                 );
                 if !lat.is_empty() {
-                    eprintln!(
-                        "{name} K={k}: markers after their answer's publication (ms): p50 {:.1}, p95 {:.1}, max {:.1} over {}: {:?}",
-                        percentile(&lat, 0.5),
-                        percentile(&lat, 0.95),
-                        percentile(&lat, 1.0),
-                        lat.len(),
-                        lat.iter()
+                    let after: Vec<f64> = lat.iter().map(|l| l.0).collect();
+                    let own: Vec<f64> = lat.iter().map(|l| l.1).collect();
+                    let tenth = |v: &[f64]| {
+                        v.iter()
                             .map(|x| (x * 10.0).round() / 10.0)
                             .collect::<Vec<_>>()
+                    };
+                    eprintln!(
+                        "{name} K={k}: markers after their answer's publication (ms): p50 {:.1}, p95 {:.1}, max {:.1} over {}: {:?}; after their own publication: {:?}",
+                        percentile(&after, 0.5),
+                        percentile(&after, 0.95),
+                        percentile(&after, 1.0),
+                        after.len(),
+                        tenth(&after),
+                        tenth(&own),
                     );
                 }
-                all.extend(lat);
+                all.extend(lat.iter().map(|l| l.0));
                 problems.extend(bad.into_iter().map(|b| format!("K = {k}: {b}")));
             }
         }

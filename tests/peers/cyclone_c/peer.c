@@ -38,8 +38,8 @@
 #define GRACE_S 10.0
 /* Without any sign of an answer, the image (best effort, like every camera) is resent this often,
  * at most RESENDS times. */
-#define RESEND_S 15.0
-#define RESENDS 3
+#define RESEND_S 20.0
+#define RESENDS 2
 
 typedef struct {
   int present, count;
@@ -176,12 +176,12 @@ static char *summarise_markers(const visualization_msgs_msg_dds__MarkerArray_ *m
                                int *sec, unsigned *nsec) {
   Buf b = {0};
   all_finite = 1;
-  int same_stamp = 1, types[16] = {0};
+  int same_stamp = 1, types[16] = {0}, first_action = -1;
   uint64_t points = 0;
   uint32_t with_mesh_resource = 0;
   for (uint32_t i = 0; i < m->markers_._length; i++) {
     const visualization_msgs_msg_dds__Marker_ *k = &m->markers_._buffer[i];
-    if (i == 0) *sec = k->header_.stamp_.sec_, *nsec = k->header_.stamp_.nanosec_;
+    if (i == 0) *sec = k->header_.stamp_.sec_, *nsec = k->header_.stamp_.nanosec_, first_action = k->action_;
     if (k->header_.stamp_.sec_ != *sec || k->header_.stamp_.nanosec_ != *nsec) same_stamp = 0;
     if (k->type_ >= 0 && k->type_ < 16) types[k->type_]++;
     fin_pose(&k->pose_);
@@ -196,8 +196,8 @@ static char *summarise_markers(const visualization_msgs_msg_dds__MarkerArray_ *m
     if (k->mesh_resource_ && k->mesh_resource_[0]) with_mesh_resource++;
   }
   put(&b, "{\"stamp\":[%d,%u],\"markers\":%u,\"bytes\":%zu,\"points\":%llu,\"mesh_resource\":%u,"
-          "\"same_stamp\":%s,\"finite\":%s,\"types\":{",
-      *sec, *nsec, m->markers_._length, bytes, (unsigned long long)points, with_mesh_resource,
+          "\"first_action\":%d,\"same_stamp\":%s,\"finite\":%s,\"types\":{",
+      *sec, *nsec, m->markers_._length, bytes, (unsigned long long)points, with_mesh_resource, first_action,
       same_stamp ? "true" : "false", all_finite ? "true" : "false");
   int first = 1;
   for (int t = 0; t < 16; t++)

@@ -47,8 +47,8 @@ constexpr int SIZE = 256;
 constexpr int STAMP_SEC = 1700000100;
 // See peer.c: how long the rest of an answer may lag its diagnostics, and the image resends.
 constexpr double GRACE_S = 10.0;
-constexpr double RESEND_S = 15.0;
-constexpr int RESENDS = 3;
+constexpr double RESEND_S = 20.0;
+constexpr int RESENDS = 2;
 
 double now_s() {
   return std::chrono::duration<double>(std::chrono::system_clock::now().time_since_epoch()).count();
@@ -149,10 +149,11 @@ std::string summarise(const visualization_msgs::msg::dds_::MarkerArray_& m, size
   std::map<int, int> types;
   unsigned long long points = 0;
   unsigned mesh_resource = 0;
+  int first_action = -1;
   for (size_t i = 0; i < m.markers_().size(); i++) {
     const auto& k = m.markers_()[i];
     const auto& st = k.header_().stamp_();
-    if (i == 0) sec = st.sec_(), nsec = st.nanosec_();
+    if (i == 0) sec = st.sec_(), nsec = st.nanosec_(), first_action = k.action_();
     same = same && st.sec_() == sec && st.nanosec_() == nsec;
     types[k.type_()]++;
     // The pose's orientation is checked for finiteness only: a marker's need not be unit.
@@ -168,7 +169,8 @@ std::string summarise(const visualization_msgs::msg::dds_::MarkerArray_& m, size
   }
   std::ostringstream o;
   o << "{\"stamp\":[" << sec << "," << nsec << "],\"markers\":" << m.markers_().size() << ",\"bytes\":" << bytes
-    << ",\"points\":" << points << ",\"mesh_resource\":" << mesh_resource << ",\"same_stamp\":"
+    << ",\"points\":" << points << ",\"mesh_resource\":" << mesh_resource
+    << ",\"first_action\":" << first_action << ",\"same_stamp\":"
     << (same ? "true" : "false") << ",\"finite\":" << (f.ok ? "true" : "false") << ",\"types\":{";
   bool first = true;
   for (const auto& [t, n] : types) o << (first ? "" : ",") << "\"" << t << "\":" << n, first = false;
