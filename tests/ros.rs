@@ -612,7 +612,8 @@ fn default_model() -> PathBuf {
 fn node_answers_an_independent_dds_implementation_on_loopback() {
     let model = default_model();
     // Test-only domain id; every participant is bound to 127.0.0.1. The task topic is remapped.
-    let domain = "77";
+    // 256 x 256 images and K = 2 samples: the image and every answer are fragmented on the wire.
+    let domain = "110";
     let mut node = std::process::Command::new(env!("CARGO_BIN_EXE_sight"))
         .current_dir(root())
         .args([
@@ -626,6 +627,8 @@ fn node_answers_an_independent_dds_implementation_on_loopback() {
             &format!("checkpoint:={}", model.display()),
             "-p",
             "steps:=10",
+            "-p",
+            "samples:=2",
             "-r",
             "/sight/task:=/test/task",
         ])
@@ -662,6 +665,7 @@ fn node_answers_an_independent_dds_implementation_on_loopback() {
         "no wrist pose was given"
     );
     assert_eq!(v["info"]["anchor"], "wrist_origin");
+    assert_eq!(v["samples"], 2);
     assert_eq!(v["sides"], serde_json::json!(["right"]));
     assert_eq!(v["wrist"].as_u64().unwrap(), frames);
     assert_eq!(v["joint_rotations"].as_u64().unwrap(), 15 * frames);
@@ -695,6 +699,24 @@ fn node_answers_an_independent_dds_implementation_on_loopback() {
     let after = v["answers_after_burst"].as_u64().unwrap();
     assert!(after <= 3, "{after} answers to a burst of 6 images");
     assert!(n("dropped_images") >= 2, "{d}");
+    // Every answer's markers and diagnostics arrived too, the first answer's with its stamp.
+    let got = &v["received"];
+    assert!(got["trajectories"].as_u64().unwrap() >= 2, "{got}");
+    assert_eq!(
+        got["markers"], got["trajectories"],
+        "markers received: {got}"
+    );
+    assert_eq!(
+        got["diagnostics"], got["trajectories"],
+        "diagnostics received: {got}"
+    );
+    let m = &v["first_markers"];
+    assert!(
+        m["count"].as_u64().is_some_and(|c| c >= 2)
+            && m["deleteall_first"] == true
+            && m["same_stamp"] == true,
+        "the first answer's markers: {m}"
+    );
 }
 
 fn rosbags_reads(bag: &Path) -> Vec<serde_json::Value> {

@@ -2,10 +2,11 @@
 
     dds_peer.py DOMAIN [TASK_TOPIC]
 
-Publishes a task, two malformed images (unknown encoding, short data) and then a valid rgb8
-image to the sight node, then a burst of six images; subscribes to its trajectories and
-diagnostics. Prints one JSON object: the decoded first answer, the answers to the burst and the
-diagnostics' counters.
+Publishes a task, two malformed images (unknown encoding, short data) and then a valid 256 x 256
+rgb8 image to the sight node, then a burst of six images; subscribes to its trajectories, markers
+and diagnostics. Prints one JSON object: the decoded first answer, its markers, the answers to the
+burst, how many of each message arrived, and the diagnostics' counters. At this image size and
+K >= 2 the image and every answer are fragmented (DATA_FRAG) on the wire.
 """
 import json
 import os
@@ -103,6 +104,75 @@ class Pose(IdlStruct, typename=ros("geometry_msgs/Pose")):
 
 @dataclass
 @annotate.final
+class Vector3(IdlStruct, typename=ros("geometry_msgs/Vector3")):
+    x: float64
+    y: float64
+    z: float64
+
+
+@dataclass
+@annotate.final
+class ColorRGBA(IdlStruct, typename=ros("std_msgs/ColorRGBA")):
+    r: float32
+    g: float32
+    b: float32
+    a: float32
+
+
+@dataclass
+@annotate.final
+class CompressedImage(IdlStruct, typename=ros("sensor_msgs/CompressedImage")):
+    header: Header
+    format: str
+    data: sequence[uint8]
+
+
+@dataclass
+@annotate.final
+class UVCoordinate(IdlStruct, typename=ros("visualization_msgs/UVCoordinate")):
+    u: float32
+    v: float32
+
+
+@dataclass
+@annotate.final
+class MeshFile(IdlStruct, typename=ros("visualization_msgs/MeshFile")):
+    filename: str
+    data: sequence[uint8]
+
+
+@dataclass
+@annotate.final
+class Marker(IdlStruct, typename=ros("visualization_msgs/Marker")):
+    header: Header
+    ns: str
+    id: int32
+    type: int32
+    action: int32
+    pose: Pose
+    scale: Vector3
+    color: ColorRGBA
+    lifetime: Duration
+    frame_locked: bool
+    points: sequence[Point]
+    colors: sequence[ColorRGBA]
+    texture_resource: str
+    texture: CompressedImage
+    uv_coordinates: sequence[UVCoordinate]
+    text: str
+    mesh_resource: str
+    mesh_file: MeshFile
+    mesh_use_embedded_materials: bool
+
+
+@dataclass
+@annotate.final
+class MarkerArray(IdlStruct, typename=ros("visualization_msgs/MarkerArray")):
+    markers: sequence[Marker]
+
+
+@dataclass
+@annotate.final
 class HandTrajectory(IdlStruct, typename=ros("sight_msgs/HandTrajectory")):
     side: str
     wrist: sequence[Pose]
@@ -186,6 +256,7 @@ task_w = DataWriter(dp, Topic(dp, "rt" + TASK_TOPIC, String), qos=reliable)
 image_w = DataWriter(dp, Topic(dp, "rt/camera/image_raw", Image), qos=best_effort)
 traj_r = DataReader(dp, Topic(dp, "rt/sight/trajectories", HoiTrajectories), qos=reliable)
 diag_r = DataReader(dp, Topic(dp, "rt/diagnostics", DiagnosticArray), qos=reliable)
+marker_r = DataReader(dp, Topic(dp, "rt/sight/markers", MarkerArray), qos=reliable)
 
 
 def wait_matched(entity, what, timeout=30.0):
@@ -201,10 +272,36 @@ def wait_matched(entity, what, timeout=30.0):
 wait_matched(task_w, "the task writer")
 wait_matched(image_w, "the image writer")
 wait_matched(traj_r, "the trajectory reader")
+wait_matched(marker_r, "the marker reader")
+wait_matched(diag_r, "the diagnostics reader")
 
-W, H = 96, 96
+W, H = 256, 256
 header = Header(stamp=Time(sec=1700000000, nanosec=42), frame_id="camera_color_optical_frame")
-pixels = bytes((x * 2) % 256 if c == 0 else (y * 2) % 256 if c == 1 else 128 for y in range(H) for x in range(W) for c in range(3))
+pixels = bytes(x % 256 if c == 0 else y % 256 if c == 1 else 128 for y in range(H) for x in range(W) for c in range(3))
+received = {"trajectories": 0, "markers": 0, "diagnostics": 0}
+markers = {}  # image stamp -> summary of its markers
+
+
+def take_markers():
+    for a in marker_r.take(10):
+        if isinstance(a, MarkerArray) and a.markers:
+            received["markers"] += 1
+            st = a.markers[0].header.stamp
+            markers[(st.sec, st.nanosec)] = {
+                "count": len(a.markers),
+                "points": sum(len(m.points) for m in a.markers),
+                "deleteall_first": a.markers[0].action == 3,
+                "same_stamp": all((m.header.stamp.sec, m.header.stamp.nanosec) == (st.sec, st.nanosec) for m in a.markers),
+            }
+
+
+def take_diag():
+    global diag
+    for d in diag_r.take(10):
+        if isinstance(d, DiagnosticArray):
+            received["diagnostics"] += 1
+            for s in d.status:
+                diag = {kv.key: kv.value for kv in s.values}
 task_w.write(String(data="pour kettle"))
 time.sleep(0.5)
 image_w.write(Image(header=header, height=H, width=W, encoding="yuv422_weird", is_bigendian=0, step=W * 2, data=list(pixels[: W * H * 2])))
@@ -221,11 +318,10 @@ while time.time() - t0 < 120 and result is None:
         last_send = time.time()
     for m in traj_r.take(10):
         if isinstance(m, HoiTrajectories):
+            received["trajectories"] += 1
             result = m
-    for d in diag_r.take(10):
-        if isinstance(d, DiagnosticArray):
-            for s in d.status:
-                diag = {kv.key: kv.value for kv in s.values}
+    take_diag()
+    take_markers()
     time.sleep(0.05)
 
 if result is None:
@@ -241,20 +337,22 @@ last_stamp = None
 while time.time() - t0 < 60:
     for m in traj_r.take(10):
         if isinstance(m, HoiTrajectories):
+            received["trajectories"] += 1
             answers_after_burst += 1
             last_stamp = [m.header.stamp.sec, m.header.stamp.nanosec]
-    for d in diag_r.take(10):
-        if isinstance(d, DiagnosticArray):
-            for s in d.status:
-                diag = {kv.key: kv.value for kv in s.values}
+    take_diag()
+    take_markers()
     if last_stamp == [1700000001, 5]:
         break
     time.sleep(0.05)
-time.sleep(1.0)
-for d in diag_r.take(10):
-    if isinstance(d, DiagnosticArray):
-        for s in d.status:
-            diag = {kv.key: kv.value for kv in s.values}
+# Late markers and diagnostics of the last answer still count.
+t0 = time.time()
+while time.time() - t0 < 5.0 and (received["markers"] < received["trajectories"] or received["diagnostics"] < received["trajectories"]):
+    take_diag()
+    take_markers()
+    time.sleep(0.05)
+take_diag()
+take_markers()
 
 s0 = result.samples[0]
 print(json.dumps({
@@ -274,6 +372,8 @@ print(json.dumps({
     "mesh_id": s0.object.mesh_id,
     "info": {"sampler": result.info.sampler, "steps": result.info.steps, "guidance": result.info.guidance, "anchor": result.info.anchor},
     "diagnostics": diag,
+    "received": received,
+    "first_markers": markers.get((result.header.stamp.sec, result.header.stamp.nanosec)),
     "answers_after_burst": answers_after_burst,
     "last_stamp": last_stamp,
 }))
