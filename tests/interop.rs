@@ -427,15 +427,43 @@ fn fast_dds_cpp_receives_every_answer() {
 }
 
 /// The IDL the peers are built from declares every member of the Rust types, in order, with the
-/// ROS 2 DDS mapping's names (`pkg::msg::dds_::Name_`, members with a trailing underscore).
+/// ROS 2 DDS mapping's names (`pkg::msg::dds_::Name_`, members with a trailing underscore) and
+/// types (float64 as double, uint8 as octet, T[] as sequence<T>, ...).
 #[test]
 fn peer_idl_matches_the_rust_types() {
+    /// The IDL type ROS 2 maps a .msg type of package `pkg` to.
+    fn idl_type(pkg: &str, ros: &str) -> String {
+        if let Some(inner) = ros.strip_suffix("[]") {
+            return format!("sequence<{}>", idl_type(pkg, inner));
+        }
+        let prim = match ros {
+            "bool" => "boolean",
+            "uint8" | "byte" => "octet",
+            "int32" => "long",
+            "uint32" => "unsigned long",
+            "uint64" => "unsigned long long",
+            "float32" => "float",
+            "float64" => "double",
+            "string" => "string",
+            _ => "",
+        };
+        if !prim.is_empty() {
+            return prim.to_string();
+        }
+        // A message: fully qualified, or its bare name inside its own package's module.
+        let (p, n) = ros.split_once('/').unwrap_or((pkg, ros));
+        if p == pkg {
+            format!("{n}_")
+        } else {
+            format!("{p}::msg::dds_::{n}_")
+        }
+    }
     fn fields<T: RosMessage>() -> (&'static str, Vec<String>) {
+        let pkg = T::NAME.split('/').next().unwrap();
+        let f = T::fields().into_iter();
         (
             T::NAME,
-            T::fields()
-                .into_iter()
-                .map(|(n, _)| format!("{n}_"))
+            f.map(|(n, t)| format!("{} {n}_", idl_type(pkg, &t)))
                 .collect(),
         )
     }
@@ -443,7 +471,7 @@ fn peer_idl_matches_the_rust_types() {
     for e in std::fs::read_dir(root().join("tests/peers/idl")).unwrap() {
         idl.push_str(&std::fs::read_to_string(e.unwrap().path()).unwrap());
     }
-    // Comments out, then "struct Name_ { ...; };" per type.
+    // Comments out, then "struct Name_ { TYPE member_; ... };" per type.
     let idl: String = idl
         .lines()
         .map(|l| l.split("//").next().unwrap())
@@ -455,7 +483,8 @@ fn peer_idl_matches_the_rust_types() {
         let body = &body[body.find('{')? + 1..body.find('}')?];
         Some(
             body.split(';')
-                .filter_map(|m| m.split_whitespace().last().map(str::to_string))
+                .map(|m| m.split_whitespace().collect::<Vec<_>>().join(" "))
+                .filter(|m| !m.is_empty())
                 .collect(),
         )
     };
