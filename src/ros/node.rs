@@ -251,11 +251,15 @@ pub fn run(
                             let c = mb.counters.clone();
                             drop(mb);
                             let latency = out.trajectories.info.latency;
-                            if let Err(e) = traj_pub.publish(out.trajectories.clone()) {
-                                tracing::warn!("cannot publish trajectories: {e:?}");
-                            }
+                            // The small MarkerArray goes first: published after a large answer,
+                            // its datagram met a reader socket still full of the answer's
+                            // fragments, was lost, and waited for the next periodic heartbeat
+                            // (up to 1 s; Fast DDS saw markers 0.3-0.8 s late at K = 8).
                             if let Err(e) = marker_pub.publish(out.markers) {
                                 tracing::warn!("cannot publish markers: {e:?}");
+                            }
+                            if let Err(e) = traj_pub.publish(out.trajectories.clone()) {
+                                tracing::warn!("cannot publish trajectories: {e:?}");
                             }
                             let _ = diag_pub.publish(diagnostics(
                                 &c,
