@@ -231,8 +231,8 @@ fn run(peer: &Path, domain: u16, samples: u32) -> Result<Run, String> {
 
 /// What is wrong with one run, one line per problem (empty: all good), and per request the arrival
 /// of its markers in ms after its trajectories were published (the node's source timestamp; same
-/// clock, same machine) and after the markers themselves were.
-fn check(r: &Run, samples: u64) -> (Vec<String>, Vec<(f64, f64)>) {
+/// clock, same machine), after the markers themselves were, and the trajectories' own delivery time.
+fn check(r: &Run, samples: u64) -> (Vec<String>, Vec<(f64, f64, f64)>) {
     let mut bad = Vec::new();
     let mut lat = Vec::new();
     let reqs = r.peer["requests"].as_array().cloned().unwrap_or_default();
@@ -346,7 +346,8 @@ fn check(r: &Run, samples: u64) -> (Vec<String>, Vec<(f64, f64)>) {
             };
             let arrival = m["arrival"].as_f64().unwrap_or(0.0);
             let own = m["source"].as_f64().filter(|s| *s > 0.0).unwrap_or(base);
-            lat.push(((arrival - base) * 1e3, (arrival - own) * 1e3));
+            let traj = (t["arrival"].as_f64().unwrap_or(0.0) - base) * 1e3;
+            lat.push(((arrival - base) * 1e3, (arrival - own) * 1e3, traj));
         }
     }
     (bad, lat)
@@ -386,19 +387,21 @@ fn interop(dir: &str, name: &str, domains: [u16; 2]) {
                 if !lat.is_empty() {
                     let after: Vec<f64> = lat.iter().map(|l| l.0).collect();
                     let own: Vec<f64> = lat.iter().map(|l| l.1).collect();
+                    let traj: Vec<f64> = lat.iter().map(|l| l.2).collect();
                     let tenth = |v: &[f64]| {
                         v.iter()
                             .map(|x| (x * 10.0).round() / 10.0)
                             .collect::<Vec<_>>()
                     };
                     eprintln!(
-                        "{name} K={k}: markers after their answer's publication (ms): p50 {:.1}, p95 {:.1}, max {:.1} over {}: {:?}; after their own publication: {:?}",
+                        "{name} K={k}: markers after their answer's publication (ms): p50 {:.1}, p95 {:.1}, max {:.1} over {}: {:?}; after their own publication: {:?}; trajectories after theirs: {:?}",
                         percentile(&after, 0.5),
                         percentile(&after, 0.95),
                         percentile(&after, 1.0),
                         after.len(),
                         tenth(&after),
                         tenth(&own),
+                        tenth(&traj),
                     );
                 }
                 all.extend(lat.iter().map(|l| l.0));
