@@ -445,6 +445,78 @@ fn a_fresh_denoiser_predicts_zero_and_has_the_documented_shapes() {
 }
 
 #[test]
+fn the_step_flop_count_includes_the_temporal_convolution() {
+    // The embedded default at F = 196 with 5 condition tokens (4 text + 1 image): 304.7 MFLOP,
+    // as torch's FlopCounterMode counts the same network (benches/torch/peer.py prints it);
+    // without the temporal convolution's stylization block and taps it was 277.5.
+    let m = SightModel::load(Path::new("models/default"), &PretrainedPaths::default()).unwrap();
+    let feats = m.cfg.features();
+    assert_eq!(2 * m.denoiser.macs(feats, 196, 5), 304_701_440);
+    let mut paper = m.denoiser.config().clone();
+    paper.temporal_kernel = 0;
+    let d = sight::denoiser::Denoiser::new(
+        &paper,
+        sight::denoiser::Arch::Sight,
+        feats,
+        64,
+        64,
+        VarBuilder::from_varmap(&VarMap::new(), DType::F32, &Device::Cpu),
+    )
+    .unwrap();
+    assert_eq!(2 * d.macs(feats, 196, 5), 277_483_520);
+}
+
+#[test]
+fn the_fused_sampling_forward_equals_the_candle_graph() {
+    // The sampler's fused pass (denoiser::fast) must predict what the trained graph predicts, for
+    // a batch with absent frames, a dropped text and dropped image, at both lengths used.
+    let m = SightModel::load(Path::new("models/default"), &PretrainedPaths::default()).unwrap();
+    let dev = Device::Cpu;
+    let crop = Tensor::rand(0f32, 1f32, (2, 3, 64, 64), &dev).unwrap();
+    let mut c = m
+        .conditions(&["pour kettle", "open laptop"], &crop)
+        .unwrap();
+    c.text_mask = c
+        .text_mask
+        .slice_assign(
+            &[1..2, 0..c.text_mask.dim(1).unwrap()],
+            &Tensor::zeros((1, c.text_mask.dim(1).unwrap()), DType::F32, &dev).unwrap(),
+        )
+        .unwrap();
+    c.image_mask = Tensor::new(&[0f32, 1.0], &dev).unwrap();
+    let enc = m.denoiser.encode_conditions(&c).unwrap();
+    for f in [48, 196] {
+        let x = Tensor::randn(0f32, 1.0, (2, f, m.cfg.features()), &dev).unwrap();
+        let t = Tensor::new(&[999f32, 37.0], &dev).unwrap();
+        let mut mask = vec![1f32; 2 * f];
+        mask[2 * f - 5..].iter_mut().for_each(|v| *v = 0.0); // the second sample is shorter
+        let mask = Tensor::from_vec(mask, (2, f), &dev).unwrap();
+        let graph = m.denoiser.forward_encoded(&x, &t, &enc, &mask).unwrap();
+        let fused = m.denoiser.forward_inference(&x, &t, &enc, &mask).unwrap();
+        let scale = graph
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        let diff = (&graph - &fused)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(scale > 0.1, "the trained output is not zero");
+        assert!(
+            diff <= 1e-4 * scale,
+            "F = {f}: fused differs by {diff} (output scale {scale})"
+        );
+    }
+}
+
+#[test]
 fn training_with_frozen_clip_and_siglip_caches_their_features() {
     let data = tiny_dataset("frozen");
     let dir = data.parent().unwrap().to_path_buf();

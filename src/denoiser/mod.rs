@@ -14,6 +14,7 @@
 //! MotionDiffuse's efficient self-attention + cross-attention (predicting the noise), and
 //! ReMoDiffuse's decoder with retrieved training motions as extra condition tokens.
 
+mod fast;
 pub mod gelu;
 pub mod layers;
 
@@ -430,6 +431,23 @@ impl Denoiser {
         self.out.forward(&h)
     }
 
+    /// [`Denoiser::forward_encoded`] for sampling, without autograd: one fused pass per block
+    /// on the CPU for the decoder bodies (`fast`), else the candle graph.
+    pub fn forward_inference(
+        &self,
+        x: &Tensor,
+        t: &Tensor,
+        cond: &(Tensor, Tensor, Tensor),
+        frame_mask: &Tensor,
+    ) -> Result<Tensor> {
+        if std::env::var_os("SIGHT_UNFUSED").is_none()
+            && let Some(y) = fast::forward(self, x, t, cond, frame_mask)?
+        {
+            return Ok(y);
+        }
+        self.forward_encoded(x, t, cond, frame_mask)
+    }
+
     /// [`Denoiser::encode_conditions`] then [`Denoiser::forward_encoded`].
     pub fn forward(
         &self,
@@ -443,7 +461,8 @@ impl Denoiser {
     }
 
     /// Multiply-accumulate count of one forward pass for one sample of `frames` frames with `n_cond`
-    /// condition tokens (linear layers and attention products; element-wise ops left out).
+    /// condition tokens (linear layers, attention products and the temporal convolution's taps;
+    /// element-wise ops left out).
     pub fn macs(&self, feats: usize, frames: usize, n_cond: usize) -> u64 {
         let (c, e, h) = (
             self.cfg.latent as u64,
@@ -457,6 +476,11 @@ impl Denoiser {
             + (2 * f + n) * h * dh * dh // k^T v over N + F tokens, then q attn over F
             + f * c * ff * 2 // ffn
             + 2 * (2 * e * c + f * c * c); // two stylization blocks
-        f * feats as u64 * c * 2 + self.cfg.layers as u64 * per_layer + c * e + e * e
+        // The temporal convolution: its taps and a third stylization block per layer.
+        let conv = match (self.arch, self.cfg.temporal_kernel as u64) {
+            (Arch::Sight | Arch::ReMoDiffuse, k) if k > 0 => f * c * k + 2 * e * c + f * c * c,
+            _ => 0,
+        };
+        f * feats as u64 * c * 2 + self.cfg.layers as u64 * (per_layer + conv) + c * e + e * e
     }
 }
