@@ -51,10 +51,19 @@ pub const WORKER_SPIN_LIMIT: &str = "5000000";
 /// waking a parked worker for each of a denoising step's many small operations cost more than the
 /// operations (`sight bench --frames 196`: step 35-46 ms parked, 16-24 ms spinning; README, Speed).
 /// Must run before the first tensor operation, while the process has one thread.
+///
+/// Also fixes `RAYON_NUM_THREADS` (unless set) to the cores available: candle reads it on every
+/// matmul, and without it re-counts the cores from /proc/cpuinfo each time (9,593 opens in a 2 s
+/// `sight bench` run; issue 18).
 pub fn keep_workers_spinning() {
     if std::env::var_os("CANDLE_BARRIER_POOL_SPIN_LIMIT").is_none() {
         // SAFETY: called first thing in main (and in the benchmarks), before any thread exists.
         unsafe { std::env::set_var("CANDLE_BARRIER_POOL_SPIN_LIMIT", WORKER_SPIN_LIMIT) };
+    }
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+        // SAFETY: as above.
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", n.to_string()) };
     }
 }
 

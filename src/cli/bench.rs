@@ -38,6 +38,16 @@ pub struct BenchArgs {
     /// Action classifier for --quality's FID.
     #[arg(long, default_value = "models/default/classifier")]
     pub classifier: PathBuf,
+    /// Compare with a peer instead: `torch` times a PyTorch re-implementation of the step and the
+    /// guidance (benches/torch/peer.py, its own venv) beside sight's, at F = 48 and 196.
+    #[arg(long, value_parser = ["torch"])]
+    pub peer: Option<String>,
+    /// Interleaved rounds of the peer comparison.
+    #[arg(long, default_value_t = 5)]
+    pub peer_rounds: usize,
+    /// The peer's script.
+    #[arg(long, default_value = "benches/torch/peer.py")]
+    pub peer_script: PathBuf,
     /// Parameters (checkpoint, database, ...).
     #[command(flatten)]
     pub params: ParamArgs,
@@ -128,6 +138,7 @@ fn quality(
         voxel: 0.005,
         batch: usize::MAX,
         example_tasks: Vec::new(),
+        interp: Default::default(),
     };
     let rep = crate::eval::suite::run(
         &[&q.model],
@@ -191,10 +202,10 @@ impl StepCase {
         })
     }
 
-    /// One denoiser step.
+    /// One denoiser step, as the sampler runs it.
     pub fn step(&self, m: &SightModel) -> Result<Tensor> {
         Ok(m.denoiser
-            .forward_encoded(&self.x, &self.t, &self.enc, &self.frame_mask)?)
+            .forward_inference(&self.x, &self.t, &self.enc, &self.frame_mask)?)
     }
 
     /// The matmul of the same multiply-accumulates.
@@ -254,6 +265,12 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         bail!("--requests must be at least 1");
     }
     let r = a.params.resolve()?;
+    if a.peer.is_some() {
+        if a.peer_rounds == 0 {
+            bail!("--peer-rounds must be at least 1");
+        }
+        return super::bench_peer::run(&r.params, a.peer_rounds, &a.peer_script);
+    }
     let input = crate::bag::replay::first_request(&a.bag)?;
     let (image, task) = (input.image.clone(), input.task.clone());
     let mut rows = Vec::new();

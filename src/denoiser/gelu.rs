@@ -26,8 +26,9 @@ fn tanh(x: f32) -> f32 {
     p / q
 }
 
+/// GELU (tanh approximation) of one value.
 #[inline(always)]
-fn gelu(x: f32) -> f32 {
+pub(crate) fn gelu(x: f32) -> f32 {
     0.5 * x * (1.0 + tanh(SQRT_2_OVER_PI * (x + COEF * x * x * x)))
 }
 

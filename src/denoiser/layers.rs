@@ -16,9 +16,9 @@ pub fn zero_linear(i: usize, o: usize, vb: VarBuilder) -> Result<Linear> {
 /// `h = LN(y) * (1 + scale) + shift` with `(scale, shift) = Linear(SiLU(emb))`, then
 /// SiLU -> zero-initialised Linear.
 pub struct Stylization {
-    emb: Linear,
-    norm: LayerNorm,
-    out: Linear,
+    pub(super) emb: Linear,
+    pub(super) norm: LayerNorm,
+    pub(super) out: Linear,
 }
 
 impl Stylization {
@@ -51,13 +51,13 @@ impl Stylization {
 
 /// Efficient (linear) attention of motion queries over [condition tokens; motion tokens].
 pub struct EfficientAttention {
-    norm: LayerNorm,
-    cond_norm: LayerNorm,
-    query: Linear,
-    key: Linear,
-    value: Linear,
-    heads: usize,
-    style: Stylization,
+    pub(super) norm: LayerNorm,
+    pub(super) cond_norm: LayerNorm,
+    pub(super) query: Linear,
+    pub(super) key: Linear,
+    pub(super) value: Linear,
+    pub(super) heads: usize,
+    pub(super) style: Stylization,
 }
 
 impl EfficientAttention {
@@ -153,10 +153,10 @@ impl EfficientAttention {
 /// only through one global summary per head, so a frame cannot see its neighbours, and a smooth
 /// wrist path cannot be read off a noisy input by averaging over nearby frames.
 pub struct TemporalConv {
-    weight: Tensor,
-    bias: Tensor,
-    kernel: usize,
-    style: Stylization,
+    pub(super) weight: Tensor,
+    pub(super) bias: Tensor,
+    pub(super) kernel: usize,
+    pub(super) style: Stylization,
 }
 
 impl TemporalConv {
@@ -205,9 +205,9 @@ impl TemporalConv {
 
 /// Linear -> GELU -> zero-initialised Linear, then a stylization block, added residually.
 pub struct Ffn {
-    l1: Linear,
-    l2: Linear,
-    style: Stylization,
+    pub(super) l1: Linear,
+    pub(super) l2: Linear,
+    pub(super) style: Stylization,
 }
 
 impl Ffn {

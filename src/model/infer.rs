@@ -233,7 +233,7 @@ impl SightModel {
         enc: &(Tensor, Tensor, Tensor),
         frame_mask: &Tensor,
     ) -> candle_core::Result<Tensor> {
-        let out = self.denoiser.forward_encoded(x, tt, enc, frame_mask)?;
+        let out = self.denoiser.forward_inference(x, tt, enc, frame_mask)?;
         if self.cfg.arch.predicts_noise() {
             return self.schedule.x0_from_eps(x, t, &out);
         }
