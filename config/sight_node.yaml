@@ -29,6 +29,8 @@ sight_node:
     wrist_origin_frame: sight_wrist_origin    # frame id when no wrist pose anchors the answer: camera optical
                                               # axes (x right, y down, z forward), origin at the right wrist's first-frame position
     marker_keyframes: 6                       # keyframes drawn per answer
+    output_fps: 30.0                          # Hz of the answer's frames over the paper's 6.53 s horizon (30: 196 frames),
+                                              # resampled from the model's (slerp, Catmull-Rom); 0 = the model's own frames
 
     # --- sampling ---
     samples: 1              # K samples per image (one message carries all K)

@@ -69,6 +69,10 @@ pub struct SuiteArgs {
     /// Report directory (report.md, report.json, per_action.png, trajectories.png).
     #[arg(long, default_value = "report")]
     pub out: PathBuf,
+    /// How samples are resampled to the data's frames when the model has fewer (rotations are
+    /// slerped; this picks the translations' interpolation).
+    #[arg(long, value_enum, default_value_t = crate::motion::resample::Interp::default())]
+    pub interp: crate::motion::resample::Interp,
 }
 
 /// Subcommands of `sight eval`.
@@ -335,6 +339,7 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
             .map(|t| t.trim().to_string())
             .filter(|t| !t.is_empty())
             .collect(),
+        interp: a.interp,
     };
     let rep = crate::eval::suite::run(&models, &ds, db.as_ref(), &classifier, &tables, &cfg)?;
     let machine = format!(

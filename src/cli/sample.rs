@@ -66,6 +66,13 @@ pub struct SampleArgs {
     /// instead of boxes.
     #[arg(long)]
     pub db: Option<PathBuf>,
+    /// Rate (Hz) of the output frames over the paper's 6.53 s horizon (30: 196 frames), resampled
+    /// from the model's frames; 0 keeps the model's own frames and rate.
+    #[arg(long, default_value_t = 30.0)]
+    pub output_fps: f64,
+    /// How translations are interpolated when resampling (rotations are slerped).
+    #[arg(long, value_enum, default_value_t = crate::motion::resample::Interp::default())]
+    pub interp: crate::motion::resample::Interp,
 }
 
 /// Parses "X,Y".
@@ -104,6 +111,12 @@ pub fn settings(sampler: &str, steps: usize, eta: f64, seed: u64) -> Result<Samp
 
 /// Runs `sight sample`.
 pub fn run(a: &SampleArgs) -> Result<()> {
+    if !(a.output_fps.is_finite() && (0.0..=1000.0).contains(&a.output_fps)) {
+        anyhow::bail!(
+            "--output-fps {} is not in [0, 1000] (0: the model's own rate)",
+            a.output_fps
+        );
+    }
     if !a.checkpoint.exists() {
         bail!(
             "no checkpoint at {}: pass --checkpoint, or train the default model as models/README.md says",
@@ -134,8 +147,15 @@ pub fn run(a: &SampleArgs) -> Result<()> {
     };
     let pb = crate::util::progress(total as u64, "denoise");
     let start = std::time::Instant::now();
-    let motions = model.generate(&req, None, &mut |_, _| pb.inc(1))?;
+    let mut motions = model.generate(&req, None, &mut |_, _| pb.inc(1))?;
     pb.finish_and_clear();
+    if a.output_fps != 0.0 {
+        let n = crate::motion::resample::horizon_frames(a.output_fps);
+        motions = motions
+            .iter()
+            .map(|m| crate::motion::resample::resample(m, n, a.output_fps, a.interp))
+            .collect();
+    }
     let secs = start.elapsed().as_secs_f64();
     let right = load_hand(a.mano.as_deref(), Side::Right)?;
     let left = crate::hand::builtin::builtin(Side::Left);

@@ -96,6 +96,8 @@ pub struct SuiteConfig {
     /// Tasks whose first sequence goes into the trajectory figure (unknown ones are skipped; with
     /// none left, the first task's).
     pub example_tasks: Vec<String>,
+    /// How samples are resampled to the ground truth's frames when the model's count differs.
+    pub interp: crate::motion::resample::Interp,
 }
 
 /// The metrics of one run of one method.
@@ -384,7 +386,12 @@ pub fn run(
                     pb.set_message(format!("{} run {}: step {}/{n}", m.label, r + 1, i + 1))
                 })?;
                 for (c, mut sample) in chunk.iter().zip(samples) {
-                    let motion = sample.remove(0);
+                    let motion = crate::motion::resample::resample(
+                        &sample.remove(0),
+                        c.truth.frames(),
+                        c.truth.fps,
+                        cfg.interp,
+                    );
                     geos.push(metrics_of(&motion, &c.geom, &right, &left, cfg.voxel)?);
                     motions.push(motion);
                     pb.inc(1);

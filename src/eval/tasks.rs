@@ -107,7 +107,15 @@ pub fn evaluate(
             let sampled = model.generate(&req, None, &mut |_, _| {})?;
             let w = 1.0 / seqs.len() as f64;
             add(&mut row.truth, &stats(&gt), w);
-            add(&mut row.generated, &stats(&sampled[0]), w);
+            // A model trained on fewer frames than the data is read at the data's frames, as the
+            // node resamples its answers (motion::resample).
+            let generated = crate::motion::resample::resample(
+                &sampled[0],
+                gt.frames(),
+                gt.fps,
+                crate::motion::resample::Interp::default(),
+            );
+            add(&mut row.generated, &stats(&generated), w);
             pb.inc(1);
         }
         rows.insert(task.clone(), row);

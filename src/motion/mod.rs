@@ -12,6 +12,7 @@
 
 pub mod normalize;
 pub mod pack;
+pub mod resample;
 pub mod rotation;
 
 use nalgebra::{Isometry3, Rotation3, Vector3};

@@ -66,6 +66,9 @@ pub struct Params {
     pub marker_keyframes: u32,
     /// Seconds a detection or wrist pose stays valid for later images.
     pub hint_max_age: f64,
+    /// Rate (Hz) of the answer's frames over the paper's 6.53 s horizon (30: 196 frames), resampled
+    /// from the model's frames (`motion::resample`); 0 keeps the model's own frames and rate.
+    pub output_fps: f64,
 }
 
 impl Default for Params {
@@ -99,6 +102,7 @@ impl Default for Params {
             two_hands: false,
             marker_keyframes: 6,
             hint_max_age: 1.0,
+            output_fps: 30.0,
         }
     }
 }
@@ -245,6 +249,12 @@ pub fn check(p: &Params) -> Result<()> {
     }
     if p.guidance_target != "x0" && p.guidance_target != "mean" {
         bail!("guidance_target '{}' is not x0 or mean", p.guidance_target);
+    }
+    if !(p.output_fps.is_finite() && (0.0..=1000.0).contains(&p.output_fps)) {
+        bail!(
+            "output_fps {} is not in [0, 1000] (0: the model's own rate)",
+            p.output_fps
+        );
     }
     if !(0.0..=1.0).contains(&p.guidance_start) {
         bail!("guidance_start {} is not in [0, 1]", p.guidance_start);

@@ -364,6 +364,15 @@ impl Pipeline {
             guidance.as_ref().map(|g| g as &dyn Guidance),
             &mut |_, _| steps += 1,
         )?;
+        // The paper's horizon at the planner's rate (docs/speed.md: why this interpolation).
+        if p.output_fps > 0.0 {
+            let n = crate::motion::resample::horizon_frames(p.output_fps);
+            let interp = crate::motion::resample::Interp::default();
+            motions = motions
+                .iter()
+                .map(|m| crate::motion::resample::resample(m, n, p.output_fps, interp))
+                .collect();
+        }
         // The normalised frame puts the right wrist at the origin in frame 0; a sample does so only
         // approximately, so move it there exactly: the answer starts where the observed wrist is.
         for m in &mut motions {
