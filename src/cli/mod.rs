@@ -1,6 +1,7 @@
 //! The `sight` command line: one subcommand per job, each in its own file.
 
 pub mod bench;
+mod bench_peer;
 mod data;
 mod db;
 mod demo;
