@@ -419,22 +419,33 @@ pub fn run(a: &EvalArgs) -> Result<()> {
             let split = parse_split(split)?;
             let model = SightModel::load(checkpoint, &PretrainedPaths::default())?;
             let ds = Dataset::open(data)?;
-            let ex = crate::train::data::prepare(
-                &ds,
-                Some(split),
-                &model.cfg.layout,
-                &model.cfg.crop,
-                model.cfg.frames,
-                Some(256),
-            )?;
-            let (val, rec, vel) = crate::train::validation_loss(&model, &ex, 64)?;
             let settings = super::sample::settings(sampler, *steps, 0.0, *seed)?;
+            let data_frames = ds.sequences(Some(split)).next().map(|s| s.frames);
+            // The held-out loss needs the model's own length; data at another length (the paper's
+            // 196 frames for a 48-frame model) gets only the statistics, on resampled samples.
+            let mut text = match data_frames {
+                Some(f) if f != model.cfg.frames => format!(
+                    "held-out loss: not computed ({f}-frame data, {}-frame model; samples resampled to {f} frames)\n\n",
+                    model.cfg.frames
+                ),
+                _ => {
+                    let ex = crate::train::data::prepare(
+                        &ds,
+                        Some(split),
+                        &model.cfg.layout,
+                        &model.cfg.crop,
+                        model.cfg.frames,
+                        Some(256),
+                    )?;
+                    let (val, rec, vel) = crate::train::validation_loss(&model, &ex, 64)?;
+                    format!(
+                        "held-out loss on {} {split:?} sequences: {val:.4} (rec {rec:.4}, vel {vel:.4})\n\n",
+                        ex.len()
+                    )
+                }
+            };
             let rows =
                 crate::eval::tasks::evaluate(&model, &ds, split, *per_task, &settings, *cfg_scale)?;
-            let mut text = format!(
-                "held-out loss on {} {split:?} sequences: {val:.4} (rec {rec:.4}, vel {vel:.4})\n\n",
-                ex.len()
-            );
             text += &crate::eval::tasks::markdown(&rows);
             print!("{text}");
             if let Some(p) = out {
