@@ -38,8 +38,11 @@ struct Shared(*mut f32);
 unsafe impl Send for Shared {}
 unsafe impl Sync for Shared {}
 
-/// Work below this many multiply-adds runs on the calling thread (waking the worker costs more).
-const PAR_MIN: usize = 100_000;
+/// Work below this many multiply-adds runs on the calling thread. Handing a pass to the worker
+/// costs a barrier, and on an oversubscribed machine the worker may wait a whole timeslice to be
+/// scheduled: with 100,000 here a 100-step DDIM sample at F = 48 took 4.9-11 s under load
+/// 15 against 0.48 s with every pass on the calling thread (`CANDLE_NUM_THREADS=1`).
+const PAR_MIN: usize = 2_000_000;
 
 /// Calls `f(rows, out_rows)` over `rows` rows of `out` (each `width` wide), split between the
 /// calling thread and candle's workers when the work (`cost` per row) is large enough.
