@@ -25,7 +25,7 @@ pub enum Interp {
     Nearest,
     /// Straight lines between source frames.
     Linear,
-    /// Uniform Catmull-Rom through the source frames (end frames repeated).
+    /// Uniform Catmull-Rom through the source frames (ends continued linearly).
     #[default]
     #[value(name = "catmull-rom")]
     #[serde(rename = "catmull-rom")]
@@ -57,8 +57,10 @@ fn lerp_vec(p: &[Vector3<f64>], i: usize, u: f64, interp: Interp) -> Vector3<f64
         }
         Interp::Linear => a + (b - a) * u,
         Interp::CatmullRom => {
-            let p0 = p[i.saturating_sub(1)];
-            let p3 = p[(i + 2).min(last)];
+            // Past the ends, points continue the end segments in a straight line (repeating the
+            // end point instead would halve the end tangents: 4x the error there).
+            let p0 = if i == 0 { 2.0 * a - b } else { p[i - 1] };
+            let p3 = if i + 2 > last { 2.0 * b - a } else { p[i + 2] };
             let (u2, u3) = (u * u, u * u * u);
             ((2.0 * a)
                 + (b - p0) * u
