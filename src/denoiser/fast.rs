@@ -62,6 +62,9 @@ fn par_rows(
     let ptr = Shared(out.as_mut_ptr());
     let chunk = rows.div_ceil(n);
     pool.execute(|tid| {
+        // The whole wrapper, not its raw-pointer field (which is not Sync), is what the closure
+        // must capture.
+        #[allow(clippy::redundant_locals)]
         let ptr = ptr;
         let start = (tid * chunk).min(rows);
         let end = ((tid + 1) * chunk).min(rows);
