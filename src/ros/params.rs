@@ -80,6 +80,9 @@ pub struct Params {
     /// MANO directory (MANO_RIGHT.pkl, MANO_LEFT.pkl) or one model file for the joints, markers and
     /// guidance; "" = the built-in hand. Must be the hand model the checkpoint records.
     pub mano: String,
+    /// Rate (Hz) of the answer's frames over the paper's 6.53 s horizon (30: 196 frames), resampled
+    /// from the model's frames (`motion::resample`); 0 keeps the model's own frames and rate.
+    pub output_fps: f64,
 }
 
 impl Default for Params {
@@ -119,6 +122,7 @@ impl Default for Params {
             max_wrist_distance: 10.0,
             // --- hand model (issue 15) ---
             mano: String::new(),
+            output_fps: 30.0,
         }
     }
 }
@@ -309,6 +313,12 @@ pub fn check(p: &Params) -> Result<()> {
     }
     if p.guidance_target != "x0" && p.guidance_target != "mean" {
         bail!("guidance_target '{}' is not x0 or mean", p.guidance_target);
+    }
+    if !(p.output_fps.is_finite() && (0.0..=1000.0).contains(&p.output_fps)) {
+        bail!(
+            "output_fps {} is not in [0, 1000] (0: the model's own rate)",
+            p.output_fps
+        );
     }
     if !(0.0..=1.0).contains(&p.guidance_start) {
         bail!("guidance_start {} is not in [0, 1]", p.guidance_start);
