@@ -81,7 +81,7 @@ fn par_rows(
 /// `out[r, j] (+)= sum_k a[r, k] w[j, k]` for `rows` rows of `a` (`k` wide) and `w` `(n, k)`,
 /// both row-major, single-threaded (callers split rows).
 fn gemm_nt(a: &[f32], rows: usize, k: usize, w: &[f32], n: usize, out: &mut [f32], acc: bool) {
-    debug_assert!(a.len() >= rows * k && w.len() >= n * k && out.len() >= rows * n);
+    assert!(a.len() >= rows * k && w.len() >= n * k && out.len() >= rows * n);
     // SAFETY: the strides describe the slices' own row-major layouts, checked above.
     unsafe {
         gemm::gemm(
