@@ -597,8 +597,14 @@ fn a_tiny_train_and_eval_run_end_to_end_on_each_converted_fixture() {
             m,
         ]));
         let md = std::fs::read_to_string(rep.join("report.md")).unwrap();
+        // The paper's numbering: HOI4D's baselines are Table 1, H2O's Table 2.
+        let table = if kind == "h2o" {
+            "Table 2: baselines (H2O)"
+        } else {
+            "Table 1: baselines (HOI4D)"
+        };
         assert!(
-            md.contains("Table 1") && md.contains("SIGHT-Fusion"),
+            md.contains(table) && md.contains("SIGHT-Fusion"),
             "{kind}:\n{md}"
         );
         std::fs::remove_dir_all(&dir).unwrap();

@@ -287,8 +287,14 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
         0,
         guided,
     ));
+    // The paper's baseline table is Table 1 on HOI4D and Table 2 on H2O.
+    let title = match ds.sequences(None).next().map(|s| s.source.as_str()) {
+        Some("h2o") => "Table 2: baselines (H2O)",
+        Some("hoi4d") => "Table 1: baselines (HOI4D)",
+        _ => "Table 1: baselines (synthetic benchmark)",
+    };
     let mut tables = vec![Table {
-        title: "Table 1: baselines (synthetic benchmark)".into(),
+        title: title.into(),
         methods: t1,
     }];
     let text_only = Method {
