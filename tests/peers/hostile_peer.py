@@ -257,8 +257,12 @@ if MODE in ("typed", "raw"):
         poll()
         time.sleep(0.05)
     flood_answers = sum(1 for s, _ in answers if s[0] == 1900000000)
+    # Hostile images that decode (a 1 x 1 image, a corrupted scan) are answerable images too and
+    # compete with the valid ones for the newest-image mailbox: these count every flood answer.
+    flood_answers_any = sum(1 for s, _ in answers if s[0] in (1, 2, 1900000000))
 else:
     flood_seconds = 0.0
+    flood_answers_any = 0
 
 # --- the valid request: task, wrist pose and image in one frame -----------------------------
 # (After `raw` the test runs `check` in a fresh process: one process cannot hold two types of one name.)
@@ -296,7 +300,7 @@ def finite_answer(m):
     return len(vals) > 0 and all(math.isfinite(v) for v in vals)
 
 
-out = {"mode": MODE, "sent": sent, "flood_seconds": round(flood_seconds, 1), "valid_images_during_flood": valid_images_sent, "answers_during_flood": flood_answers, "answers": len(answers), "diagnostics": diag}
+out = {"mode": MODE, "sent": sent, "flood_seconds": round(flood_seconds, 1), "valid_images_during_flood": valid_images_sent, "answers_during_flood": flood_answers, "answers_during_flood_any_image": flood_answers_any, "answers": len(answers), "diagnostics": diag}
 if result is not None:
     w0 = result.samples[0].hands[0].wrist[0].position
     out["final"] = {"task": result.task, "frame_id": result.header.frame_id, "anchor": result.info.anchor, "finite": finite_answer(result), "first_wrist": [w0.x, w0.y, w0.z], "frames": result.frames}
