@@ -210,12 +210,14 @@ fn training_writes_a_checkpoint_log_and_resumes() {
     let f0 = &v["samples"][0]["hands"][0]["frames"][0];
     assert_eq!(f0["joints"].as_array().unwrap().len(), 21);
     assert_eq!(f0["joint_rotations"].as_array().unwrap().len(), 15);
+    // The model's 16 frames, resampled to the paper's horizon at the default --output-fps 30.
+    assert_eq!(v["frames"].as_u64(), Some(196));
     assert_eq!(
         v["samples"][0]["hands"][0]["frames"]
             .as_array()
             .unwrap()
             .len(),
-        16
+        196
     );
     assert!(dir.join("p.png").is_file());
     // Bad input to sample fails clearly.
