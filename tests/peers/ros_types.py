@@ -1,7 +1,7 @@
 """ROS 2 message types for Cyclone DDS (Python) peers, as IDL structs named the way ROS 2 names
 them on DDS (`pkg::msg::dds_::Type_`), plus a loopback-only Cyclone configuration.
 
-Used by hostile_peer.py (the fuzz test) and scripts/soak.py; import it before cyclonedds creates
+Used by dds_peer.py, markers_peer.py, hostile_peer.py (the fuzz test) and scripts/soak.py; import it before cyclonedds creates
 a participant (it sets CYCLONEDDS_URI).
 """
 import os
@@ -240,6 +240,68 @@ class DiagnosticStatus(IdlStruct, typename=ros("diagnostic_msgs/DiagnosticStatus
 class DiagnosticArray(IdlStruct, typename=ros("diagnostic_msgs/DiagnosticArray")):
     header: Header
     status: sequence[DiagnosticStatus]
+
+
+# --- visualization_msgs (the node's markers) ---
+@dataclass
+@annotate.final
+class Vector3(IdlStruct, typename=ros("geometry_msgs/Vector3")):
+    x: float64
+    y: float64
+    z: float64
+
+
+@dataclass
+@annotate.final
+class ColorRGBA(IdlStruct, typename=ros("std_msgs/ColorRGBA")):
+    r: float32
+    g: float32
+    b: float32
+    a: float32
+
+
+@dataclass
+@annotate.final
+class UVCoordinate(IdlStruct, typename=ros("visualization_msgs/UVCoordinate")):
+    u: float32
+    v: float32
+
+
+@dataclass
+@annotate.final
+class MeshFile(IdlStruct, typename=ros("visualization_msgs/MeshFile")):
+    filename: str
+    data: sequence[uint8]
+
+
+@dataclass
+@annotate.final
+class Marker(IdlStruct, typename=ros("visualization_msgs/Marker")):
+    header: Header
+    ns: str
+    id: int32
+    type: int32
+    action: int32
+    pose: Pose
+    scale: Vector3
+    color: ColorRGBA
+    lifetime: Duration
+    frame_locked: bool
+    points: sequence[Point]
+    colors: sequence[ColorRGBA]
+    texture_resource: str
+    texture: CompressedImage
+    uv_coordinates: sequence[UVCoordinate]
+    text: str
+    mesh_resource: str
+    mesh_file: MeshFile
+    mesh_use_embedded_materials: bool
+
+
+@dataclass
+@annotate.final
+class MarkerArray(IdlStruct, typename=ros("visualization_msgs/MarkerArray")):
+    markers: sequence[Marker]
 
 
 def blob_type(ros_name):
