@@ -17,12 +17,9 @@ from dataclasses import dataclass
 DOMAIN = int(sys.argv[1])
 REQUESTS = int(sys.argv[2])
 SIZE = int(sys.argv[3]) if len(sys.argv) > 3 else 256
-os.environ["CYCLONEDDS_URI"] = (
-    "<CycloneDDS><Domain id='any'><General><Interfaces><NetworkInterface name='lo'/></Interfaces>"
-    "<AllowMulticast>false</AllowMulticast></General><Discovery><ParticipantIndex>auto</ParticipantIndex>"
-    "<MaxAutoParticipantIndex>50</MaxAutoParticipantIndex>"
-    "<Peers><Peer address='127.0.0.1'/></Peers></Discovery></Domain></CycloneDDS>"
-)
+# The ROS 2 types as named on DDS; importing ros_types first also sets the loopback-only
+# Cyclone configuration (CYCLONEDDS_URI) before cyclonedds loads.
+from ros_types import *  # noqa: E402,F401,F403  (the ROS 2 types, named as on DDS)
 
 import cyclonedds.idl.annotations as annotate  # noqa: E402
 from cyclonedds.core import Policy, Qos  # noqa: E402
@@ -33,9 +30,6 @@ from cyclonedds.pub import DataWriter  # noqa: E402
 from cyclonedds.sub import DataReader  # noqa: E402
 from cyclonedds.topic import Topic  # noqa: E402
 from cyclonedds.util import duration  # noqa: E402
-
-
-from ros_types import *  # noqa: E402,F401,F403  (the ROS 2 types, named as on DDS)
 
 
 reliable = Qos(Policy.Reliability.Reliable(duration(seconds=1)), Policy.History.KeepLast(10), Policy.Durability.Volatile)
