@@ -1,14 +1,19 @@
-//! The guidance's first pass: posing the hand for every row without autograd, in plain f32 with
-//! sparse skinning weights, to find which hand vertices penetrate before anything is
-//! differentiated. Computes exactly what [`HandModel::forward`] computes.
+//! The guidance's hand in plain f32: posing the hand for every row without autograd, with sparse
+//! skinning weights, to find which hand vertices penetrate, and the backward pass of that posing
+//! (the analytic gradient, [`super::analytic`]). Computes exactly what [`HandModel::forward`]
+//! computes.
 
 use crate::hand::{HandModel, PARENTS};
 use crate::motion::HAND_JOINTS;
 use candle_core::{DType, Result, Tensor};
 
-type M3 = [f32; 9];
+/// A 3 x 3 matrix, row-major.
+pub type M3 = [f32; 9];
+/// A 3-vector.
+pub type V3 = [f32; 3];
 
-fn mul(a: &M3, b: &M3) -> M3 {
+/// `a b`.
+pub fn mul(a: &M3, b: &M3) -> M3 {
     let mut o = [0f32; 9];
     for r in 0..3 {
         for c in 0..3 {
@@ -18,7 +23,31 @@ fn mul(a: &M3, b: &M3) -> M3 {
     o
 }
 
-fn apply(a: &M3, v: [f32; 3]) -> [f32; 3] {
+/// `a b^T`.
+pub fn mul_nt(a: &M3, b: &M3) -> M3 {
+    let mut o = [0f32; 9];
+    for r in 0..3 {
+        for c in 0..3 {
+            o[r * 3 + c] =
+                a[r * 3] * b[c * 3] + a[r * 3 + 1] * b[c * 3 + 1] + a[r * 3 + 2] * b[c * 3 + 2];
+        }
+    }
+    o
+}
+
+/// `a^T b`.
+pub fn mul_tn(a: &M3, b: &M3) -> M3 {
+    let mut o = [0f32; 9];
+    for r in 0..3 {
+        for c in 0..3 {
+            o[r * 3 + c] = a[r] * b[c] + a[3 + r] * b[3 + c] + a[6 + r] * b[6 + c];
+        }
+    }
+    o
+}
+
+/// `a v`.
+pub fn apply(a: &M3, v: V3) -> V3 {
     [
         a[0] * v[0] + a[1] * v[1] + a[2] * v[2],
         a[3] * v[0] + a[4] * v[1] + a[5] * v[2],
@@ -26,16 +55,58 @@ fn apply(a: &M3, v: [f32; 3]) -> [f32; 3] {
     ]
 }
 
+/// `a^T v`.
+pub fn apply_t(a: &M3, v: V3) -> V3 {
+    [
+        a[0] * v[0] + a[3] * v[1] + a[6] * v[2],
+        a[1] * v[0] + a[4] * v[1] + a[7] * v[2],
+        a[2] * v[0] + a[5] * v[1] + a[8] * v[2],
+    ]
+}
+
+/// `m += s u v^T`.
+pub fn add_outer(m: &mut M3, s: f32, u: V3, v: V3) {
+    for r in 0..3 {
+        for c in 0..3 {
+            m[r * 3 + c] += s * u[r] * v[c];
+        }
+    }
+}
+
+/// One row's kinematic chain: per joint the global rotation, the global position and the
+/// skinning offset (`x -> G_rot x + off`, `off = G_pos - G_rot J_rest`).
+pub struct Chain {
+    /// Global joint rotations.
+    pub rot: [M3; HAND_JOINTS],
+    /// Global joint positions (before the wrist translation).
+    pub pos: [V3; HAND_JOINTS],
+    /// Skinning offsets.
+    pub off: [V3; HAND_JOINTS],
+}
+
+/// A penetrating vertex of one row, for the backward pass: its index, the loss's gradient w.r.t.
+/// its posed position, and its rest position with the pose blend shapes added.
+pub struct Hit {
+    /// Vertex index.
+    pub vertex: usize,
+    /// dL / d(posed vertex).
+    pub grad: V3,
+    /// The vertex before skinning (shaped, plus pose blend shapes).
+    pub rest: V3,
+}
+
 /// A hand model with fixed shape, ready for fast posing.
 pub struct FastHand {
     /// Shaped rest vertices.
-    verts: Vec<[f32; 3]>,
+    verts: Vec<V3>,
     /// Rest joints.
-    joints: [[f32; 3]; HAND_JOINTS],
+    joints: [V3; HAND_JOINTS],
     /// Per vertex, its joints with nonzero weight.
     weights: Vec<Vec<(usize, f32)>>,
     /// Pose blend shapes `(135, V * 3)`, if the model has them.
     posedirs: Option<Tensor>,
+    /// The same, as values (for the backward pass).
+    posedirs_values: Option<Vec<f32>>,
 }
 
 impl FastHand {
@@ -60,6 +131,10 @@ impl FastHand {
         for (k, jt) in joints.iter_mut().enumerate() {
             *jt = [j[k * 3], j[k * 3 + 1], j[k * 3 + 2]];
         }
+        let posedirs_values = match &hand.posedirs {
+            Some(pd) => Some(pd.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?),
+            None => None,
+        };
         Ok(FastHand {
             verts: v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
             joints,
@@ -74,95 +149,205 @@ impl FastHand {
                 })
                 .collect(),
             posedirs: hand.posedirs.clone(),
+            posedirs_values,
         })
+    }
+
+    /// Number of vertices.
+    pub fn num_vertices(&self) -> usize {
+        self.verts.len()
+    }
+
+    /// The rest position of the wrist joint.
+    pub fn wrist_rest(&self) -> V3 {
+        self.joints[0]
+    }
+
+    /// The pose blend shapes' offsets `[row][vertex * 3 + axis]` for local rotations `locals`
+    /// (row-major `[row][joint]`); None for a model without them.
+    pub fn blend(&self, locals: &[[M3; HAND_JOINTS]]) -> Result<Option<Vec<f32>>> {
+        let Some(pd) = &self.posedirs else {
+            return Ok(None);
+        };
+        let n = locals.len();
+        let mut feat = Vec::with_capacity(n * (HAND_JOINTS - 1) * 9);
+        for l in locals {
+            for m in &l[1..] {
+                for (i, x) in m.iter().enumerate() {
+                    feat.push(x - if i % 4 == 0 { 1.0 } else { 0.0 });
+                }
+            }
+        }
+        let feat = Tensor::from_vec(feat, (n, (HAND_JOINTS - 1) * 9), pd.device())?;
+        Ok(Some(
+            feat.matmul(&pd.to_dtype(DType::F32)?)?
+                .flatten_all()?
+                .to_vec1()?,
+        ))
+    }
+
+    /// The kinematic chain of one row's local rotations.
+    pub fn chain(&self, local: &[M3; HAND_JOINTS]) -> Chain {
+        let mut rot = [[0f32; 9]; HAND_JOINTS];
+        let mut pos = [[0f32; 3]; HAND_JOINTS];
+        for k in 0..HAND_JOINTS {
+            if k == 0 {
+                rot[0] = local[0];
+                pos[0] = self.joints[0];
+            } else {
+                let p = PARENTS[k];
+                let rel = sub(self.joints[k], self.joints[p]);
+                let m = apply(&rot[p], rel);
+                pos[k] = [m[0] + pos[p][0], m[1] + pos[p][1], m[2] + pos[p][2]];
+                rot[k] = mul(&rot[p], &local[k]);
+            }
+        }
+        let mut off = [[0f32; 3]; HAND_JOINTS];
+        for k in 0..HAND_JOINTS {
+            off[k] = sub(pos[k], apply(&rot[k], self.joints[k]));
+        }
+        Chain { rot, pos, off }
+    }
+
+    /// Vertex `vi`'s rest position with the blend offsets of its row (`blend`, when given).
+    pub fn rest(&self, vi: usize, blend: Option<&[f32]>) -> V3 {
+        let v0 = self.verts[vi];
+        match blend {
+            Some(b) => [
+                v0[0] + b[vi * 3],
+                v0[1] + b[vi * 3 + 1],
+                v0[2] + b[vi * 3 + 2],
+            ],
+            None => v0,
+        }
+    }
+
+    /// Vertex `vi` (rest position `v`) skinned by `chain`, then translated by `t`.
+    pub fn skin(&self, vi: usize, v: V3, chain: &Chain, t: V3) -> V3 {
+        let mut acc = t;
+        for &(k, wk) in &self.weights[vi] {
+            let m = apply(&chain.rot[k], v);
+            for c in 0..3 {
+                acc[c] += wk * (m[c] + chain.off[k][c]);
+            }
+        }
+        acc
+    }
+
+    /// The backward pass of one row's posing: from the loss's gradients w.r.t. posed vertices
+    /// (`hits`), its gradients w.r.t. the local joint rotations and the wrist position.
+    pub fn backward(
+        &self,
+        local: &[M3; HAND_JOINTS],
+        chain: &Chain,
+        hits: &[Hit],
+    ) -> ([M3; HAND_JOINTS], V3) {
+        let mut d_rot = [[0f32; 9]; HAND_JOINTS]; // d global rotations
+        let mut d_pos = [[0f32; 3]; HAND_JOINTS]; // d global positions
+        let mut d_wrist = [0f32; 3];
+        let nf = (HAND_JOINTS - 1) * 9;
+        let mut d_feat = vec![
+            0f32;
+            if self.posedirs_values.is_some() {
+                nf
+            } else {
+                0
+            }
+        ];
+        let nv3 = self.verts.len() * 3;
+        for h in hits {
+            let g = h.grad;
+            for c in 0..3 {
+                d_wrist[c] += g[c];
+            }
+            let mut d_rest = [0f32; 3];
+            for &(k, wk) in &self.weights[h.vertex] {
+                // v = t + sum_k w_k (G_k rest + G_pos_k - G_k J_k)
+                add_outer(&mut d_rot[k], wk, g, sub(h.rest, self.joints[k]));
+                for c in 0..3 {
+                    d_pos[k][c] += wk * g[c];
+                }
+                if self.posedirs_values.is_some() {
+                    let r = apply_t(&chain.rot[k], g);
+                    for c in 0..3 {
+                        d_rest[c] += wk * r[c];
+                    }
+                }
+            }
+            if let Some(pd) = &self.posedirs_values {
+                for (m, d) in d_feat.iter_mut().enumerate() {
+                    let row = &pd[m * nv3 + h.vertex * 3..m * nv3 + h.vertex * 3 + 3];
+                    *d += d_rest[0] * row[0] + d_rest[1] * row[1] + d_rest[2] * row[2];
+                }
+            }
+        }
+        // The chain backwards (children have larger indices than their parents).
+        let mut d_local = [[0f32; 9]; HAND_JOINTS];
+        for k in (1..HAND_JOINTS).rev() {
+            let p = PARENTS[k];
+            let rel = sub(self.joints[k], self.joints[p]);
+            // pos_k = G_p rel + pos_p; G_k = G_p R_k
+            let dp = d_pos[k];
+            add_outer(&mut d_rot[p], 1.0, dp, rel);
+            for c in 0..3 {
+                d_pos[p][c] += dp[c];
+            }
+            let dg = d_rot[k];
+            let a = mul_nt(&dg, &local[k]);
+            for (x, y) in d_rot[p].iter_mut().zip(a) {
+                *x += y;
+            }
+            d_local[k] = mul_tn(&chain.rot[p], &dg);
+        }
+        d_local[0] = d_rot[0];
+        if !d_feat.is_empty() {
+            for k in 1..HAND_JOINTS {
+                for i in 0..9 {
+                    d_local[k][i] += d_feat[(k - 1) * 9 + i];
+                }
+            }
+        }
+        (d_local, d_wrist)
     }
 
     /// Posed vertices `[row][vertex]` for local rotations `rot` `(N, 16, 3, 3)` and wrist joint
     /// positions `wrist` `(N, 3)`.
-    pub fn pose(&self, rot: &Tensor, wrist: &Tensor) -> Result<Vec<Vec<[f32; 3]>>> {
+    pub fn pose(&self, rot: &Tensor, wrist: &Tensor) -> Result<Vec<Vec<V3>>> {
         let n = rot.dim(0)?;
         let nv = self.verts.len();
         let r: Vec<f32> = rot.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
         let w: Vec<f32> = wrist.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
-        let blend: Option<Vec<f32>> = match &self.posedirs {
-            Some(pd) => {
-                let fingers = rot.narrow(1, 1, HAND_JOINTS - 1)?;
-                let eye = Tensor::eye(3, fingers.dtype(), fingers.device())?;
-                let feat = fingers
-                    .broadcast_sub(&eye)?
-                    .reshape((n, (HAND_JOINTS - 1) * 9))?;
-                Some(
-                    feat.matmul(&pd.to_dtype(feat.dtype())?)?
-                        .to_dtype(DType::F32)?
-                        .flatten_all()?
-                        .to_vec1()?,
-                )
-            }
-            None => None,
-        };
+        let locals: Vec<[M3; HAND_JOINTS]> = (0..n)
+            .map(|row| {
+                std::array::from_fn(|k| {
+                    r[(row * HAND_JOINTS + k) * 9..(row * HAND_JOINTS + k + 1) * 9]
+                        .try_into()
+                        .expect("9 values")
+                })
+            })
+            .collect();
+        let blend = self.blend(&locals)?;
         let j0 = self.joints[0];
         let mut out = Vec::with_capacity(n);
-        for row in 0..n {
-            let local = |k: usize| -> M3 {
-                r[(row * HAND_JOINTS + k) * 9..(row * HAND_JOINTS + k + 1) * 9]
-                    .try_into()
-                    .expect("9 values")
-            };
-            let mut g_rot = [[0f32; 9]; HAND_JOINTS];
-            let mut g_pos = [[0f32; 3]; HAND_JOINTS];
-            for k in 0..HAND_JOINTS {
-                if k == 0 {
-                    g_rot[0] = local(0);
-                    g_pos[0] = j0;
-                } else {
-                    let p = PARENTS[k];
-                    let rel = [
-                        self.joints[k][0] - self.joints[p][0],
-                        self.joints[k][1] - self.joints[p][1],
-                        self.joints[k][2] - self.joints[p][2],
-                    ];
-                    let m = apply(&g_rot[p], rel);
-                    g_pos[k] = [m[0] + g_pos[p][0], m[1] + g_pos[p][1], m[2] + g_pos[p][2]];
-                    g_rot[k] = mul(&g_rot[p], &local(k));
-                }
-            }
-            // Skinning transform x -> G_rot x + (G_pos - G_rot J_rest), then the translation that
-            // puts the wrist joint at the wrist position.
-            let mut off = [[0f32; 3]; HAND_JOINTS];
-            for k in 0..HAND_JOINTS {
-                let m = apply(&g_rot[k], self.joints[k]);
-                off[k] = [g_pos[k][0] - m[0], g_pos[k][1] - m[1], g_pos[k][2] - m[2]];
-            }
-            let t = [
-                w[row * 3] - j0[0],
-                w[row * 3 + 1] - j0[1],
-                w[row * 3 + 2] - j0[2],
-            ];
-            let mut vs = Vec::with_capacity(nv);
-            for (vi, v0) in self.verts.iter().enumerate() {
-                let v = match &blend {
-                    Some(b) => [
-                        v0[0] + b[row * nv * 3 + vi * 3],
-                        v0[1] + b[row * nv * 3 + vi * 3 + 1],
-                        v0[2] + b[row * nv * 3 + vi * 3 + 2],
-                    ],
-                    None => *v0,
-                };
-                let mut acc = t;
-                for &(k, wk) in &self.weights[vi] {
-                    let m = apply(&g_rot[k], v);
-                    for c in 0..3 {
-                        acc[c] += wk * (m[c] + off[k][c]);
-                    }
-                }
-                vs.push(acc);
-            }
-            out.push(vs);
+        for (row, local) in locals.iter().enumerate() {
+            let chain = self.chain(local);
+            // The translation that puts the wrist joint at the wrist position.
+            let t = sub([w[row * 3], w[row * 3 + 1], w[row * 3 + 2]], j0);
+            let b = blend.as_ref().map(|b| &b[row * nv * 3..(row + 1) * nv * 3]);
+            out.push(
+                (0..nv)
+                    .map(|vi| self.skin(vi, self.rest(vi, b), &chain, t))
+                    .collect(),
+            );
         }
         Ok(out)
     }
 }
 
+/// `a - b`.
+pub fn sub(a: V3, b: V3) -> V3 {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1,6 +1,8 @@
 //! Penetration guidance: the loss and its sampler hook ([`penetration`]), the signed-distance
-//! grid fast path ([`sdf`]) and autograd-free hand posing for finding penetrating vertices ([`fast`]).
+//! grid fast path ([`sdf`]), autograd-free hand posing ([`fast`]) and the loss's analytic gradient
+//! ([`analytic`]).
 
+pub mod analytic;
 pub mod fast;
 pub mod penetration;
 pub mod sdf;

@@ -7,7 +7,6 @@
 //! model's prediction x0_hat. Inside tests and nearest vertices come from each part's
 //! [`SdfGrid`](super::sdf::SdfGrid) and are constants of the step (as the paper's min is).
 
-use super::fast::FastHand;
 use super::sdf::SdfGrid;
 use crate::diffusion::sampler::Guidance;
 use crate::geometry::inside::Solid;
@@ -17,7 +16,7 @@ use crate::motion::normalize::NormStats;
 use crate::motion::pack::{Layout, SLOT};
 use crate::motion::rotation::rot6d_to_matrix;
 use crate::motion::{BETAS, HAND_JOINTS, Side};
-use candle_core::{DType, Result, Tensor, Var};
+use candle_core::{DType, Result, Tensor};
 use kiddo::{KdTree, SquaredEuclidean};
 use nalgebra::Vector3;
 
@@ -26,6 +25,10 @@ use nalgebra::Vector3;
 pub trait Inside {
     /// The nearest mesh vertex of a point inside the part; None outside.
     fn inside_nearest(&self, p: &Vector3<f64>) -> Option<Vector3<f64>>;
+    /// False when the point certainly tests outside (a cheap cull before [`Self::inside_nearest`]).
+    fn may_contain(&self, _p: &[f32; 3]) -> bool {
+        true
+    }
 }
 
 impl Inside for SdfGrid {
@@ -35,6 +38,9 @@ impl Inside for SdfGrid {
         } else {
             None
         }
+    }
+    fn may_contain(&self, p: &[f32; 3]) -> bool {
+        SdfGrid::may_contain(self, p)
     }
 }
 
@@ -158,7 +164,7 @@ impl PenetrationGuidance {
     }
 
     /// The inside queries per part: the exact ones when given, else the grids.
-    fn parts(&self) -> Vec<&dyn Inside> {
+    pub(super) fn parts(&self) -> Vec<&dyn Inside> {
         match self.exact.is_empty() {
             true => self.grids.iter().map(|g| g as &dyn Inside).collect(),
             false => self.exact.iter().map(|e| e as &dyn Inside).collect(),
@@ -243,103 +249,10 @@ impl PenetrationGuidance {
         Ok((total, inside))
     }
 
-    /// The gradient of [`PenetrationGuidance::loss`] w.r.t. `x`, computed fast: a forward pass
-    /// without autograd ([`FastHand`]) finds the penetrating (row, vertex) pairs and their nearest mesh vertices
-    /// (constants of the step, as the paper's min); the differentiated pass then covers only the
-    /// rows and vertices that penetrate. None when nothing penetrates.
+    /// The gradient of [`PenetrationGuidance::loss`] w.r.t. `x`: the analytic one
+    /// ([`Self::analytic_gradient`]); None when nothing penetrates.
     pub fn loss_gradient(&self, x: &Tensor) -> Result<Option<Tensor>> {
-        let (k, f, feats) = x.dims3()?;
-        let rows = x.detach().reshape((k * f, feats))?;
-        let d = self.decode(&rows)?;
-        let mut sum: Option<Tensor> = None;
-        // Each hand's penetration is a separate sum of the loss: its gradients add up.
-        for h in 0..self.hands.len() {
-            if let Some(g) = self.hand_gradient(&rows, &d, h)? {
-                sum = Some(match sum {
-                    None => g,
-                    Some(s) => (s + g)?,
-                });
-            }
-        }
-        sum.map(|g| g.reshape((k, f, feats))).transpose()
-    }
-
-    /// The gradient `(rows, feats)` of hand `h`'s share of the loss (see [`Self::loss_gradient`]).
-    fn hand_gradient(&self, rows: &Tensor, d: &Decoded, h: usize) -> Result<Option<Tensor>> {
-        let x = rows;
-        let (kf, feats) = rows.dims2()?;
-        let betas = Tensor::from_vec(
-            self.betas.map(|b| b as f32).to_vec(),
-            (1, BETAS),
-            x.device(),
-        )?;
-        let (rot, wrist) = &d.hands[h];
-        let verts = FastHand::new(&self.hands[h], &betas)?.pose(rot, wrist)?;
-        let nv = verts.first().map_or(0, Vec::len);
-        let mut hits: Vec<(usize, usize, usize, [f32; 3])> = Vec::new(); // (row, vertex, part, nearest)
-        for (pi, ((r_o, t_o), grid)) in d.parts.iter().zip(self.parts()).enumerate() {
-            let r: Vec<f32> = r_o.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
-            let t: Vec<f32> = t_o.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
-            // Hand vertices in the part's frame: R^T (v - t).
-            let mut local = Vec::with_capacity(verts.len() * nv * 3);
-            for (row, vs) in verts.iter().enumerate() {
-                let (m, o) = (&r[row * 9..row * 9 + 9], &t[row * 3..row * 3 + 3]);
-                for v in vs {
-                    let q = [v[0] - o[0], v[1] - o[1], v[2] - o[2]];
-                    local.extend([
-                        m[0] * q[0] + m[3] * q[1] + m[6] * q[2],
-                        m[1] * q[0] + m[4] * q[1] + m[7] * q[2],
-                        m[2] * q[0] + m[5] * q[1] + m[8] * q[2],
-                    ]);
-                }
-            }
-            hits.extend(
-                inside_points(&local, grid)
-                    .into_iter()
-                    .map(|(i, q)| (i / nv, i % nv, pi, q)),
-            );
-        }
-        if hits.is_empty() {
-            return Ok(None);
-        }
-        let mut sel_rows: Vec<u32> = hits.iter().map(|h| h.0 as u32).collect();
-        let mut sel_verts: Vec<u32> = hits.iter().map(|h| h.1 as u32).collect();
-        sel_rows.sort_unstable();
-        sel_rows.dedup();
-        sel_verts.sort_unstable();
-        sel_verts.dedup();
-        let (nr, nu) = (sel_rows.len(), sel_verts.len());
-        let dev = x.device();
-        let mut mask = vec![vec![0f32; nr * nu]; d.parts.len()];
-        let mut near = vec![vec![0f32; nr * nu * 3]; d.parts.len()];
-        for (r, v, p, q) in &hits {
-            let i = sel_rows.binary_search(&(*r as u32)).expect("selected") * nu
-                + sel_verts.binary_search(&(*v as u32)).expect("selected");
-            mask[*p][i] = 1.0;
-            near[*p][i * 3..i * 3 + 3].copy_from_slice(q);
-        }
-        let row_ids = Tensor::from_vec(sel_rows, nr, dev)?;
-        let vert_ids = Tensor::from_vec(sel_verts, nu, dev)?;
-        let sub = Var::from_tensor(&rows.index_select(&row_ids, 0)?)?;
-        let ds = self.decode(sub.as_tensor())?;
-        let (betas, trans) = self.hand_inputs(&ds, h)?;
-        let v = self.hands[h].forward_vertices(&ds.hands[h].0, &betas, &trans, &vert_ids)?; // (R, U, 3)
-        let mut total = Tensor::zeros((), x.dtype(), dev)?;
-        for (p, (r_o, t_o)) in ds.parts.iter().enumerate() {
-            let local = v.broadcast_sub(&t_o.unsqueeze(1)?)?.matmul(r_o)?;
-            let m = Tensor::from_vec(std::mem::take(&mut mask[p]), (nr, nu, 1), dev)?
-                .to_dtype(x.dtype())?;
-            let q = Tensor::from_vec(std::mem::take(&mut near[p]), (nr, nu, 3), dev)?
-                .to_dtype(x.dtype())?;
-            total = (total + (local - q)?.sqr()?.broadcast_mul(&m)?.sum_all()?)?;
-        }
-        let g = total.backward()?;
-        let Some(g) = g.get(sub.as_tensor()) else {
-            return Ok(None);
-        };
-        Ok(Some(
-            Tensor::zeros((kf, feats), x.dtype(), dev)?.index_add(&row_ids, g, 0)?,
-        ))
+        self.analytic_gradient(&x.detach())
     }
 }
 
@@ -372,7 +285,7 @@ mod tests {
     use super::*;
     use crate::geometry::tube::slab;
     use crate::motion::pack::Layout;
-    use candle_core::Device;
+    use candle_core::{Device, Var};
 
     fn cube() -> crate::geometry::mesh::Mesh {
         // 10 cm cube centred at the origin (its ends along x are rounded caps).

@@ -10,6 +10,7 @@ use crate::geometry::mesh::Mesh;
 use anyhow::{Result, anyhow};
 use kiddo::{KdTree, SquaredEuclidean};
 use nalgebra::Vector3;
+use std::sync::OnceLock;
 
 type V3 = Vector3<f64>;
 
@@ -28,6 +29,9 @@ pub struct SdfGrid {
     pub nearest: Vec<u32>,
     /// The mesh vertices, metres.
     pub vertices: Vec<V3>,
+    /// The box outside which no point can test inside, computed on first use (see
+    /// [`SdfGrid::may_contain`]).
+    pub inside_box: OnceLock<Option<[[f32; 3]; 2]>>,
 }
 
 impl SdfGrid {
@@ -70,6 +74,7 @@ impl SdfGrid {
             distance,
             nearest,
             vertices: mesh.vertices.clone(),
+            inside_box: OnceLock::new(),
         })
     }
 
@@ -98,6 +103,42 @@ impl SdfGrid {
             }
         }
         acc
+    }
+
+    /// False when `p` certainly tests outside ([`SdfGrid::signed_distance`] >= 0): outside the box
+    /// of the cells that have a grid point with negative distance as a corner (with 0.1 mm to
+    /// spare for rounding). A cull before the trilinear lookup, exact by construction.
+    pub fn may_contain(&self, p: &[f32; 3]) -> bool {
+        let b = self.inside_box.get_or_init(|| {
+            let mut lo = [usize::MAX; 3];
+            let mut hi = [0usize; 3];
+            let mut any = false;
+            for (i, d) in self.distance.iter().enumerate() {
+                if *d < 0.0 {
+                    any = true;
+                    let ijk = [
+                        i % self.dims[0],
+                        (i / self.dims[0]) % self.dims[1],
+                        i / (self.dims[0] * self.dims[1]),
+                    ];
+                    for a in 0..3 {
+                        lo[a] = lo[a].min(ijk[a]);
+                        hi[a] = hi[a].max(ijk[a]);
+                    }
+                }
+            }
+            any.then(|| {
+                let at = |a: usize, g: f64, pad: f64| (self.origin[a] + g * self.cell + pad) as f32;
+                [
+                    [0, 1, 2].map(|a| at(a, lo[a] as f64 - 1.0, -1e-4)),
+                    [0, 1, 2].map(|a| at(a, hi[a] as f64 + 1.0, 1e-4)),
+                ]
+            })
+        });
+        match b {
+            None => false,
+            Some([lo, hi]) => (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a]),
+        }
     }
 
     /// The mesh vertex nearest to the grid point nearest to `p` (None outside the grid).
@@ -129,7 +170,7 @@ mod tests {
         let grid = SdfGrid::build(&mesh, cell, 0.01).unwrap();
         let solid = Solid::new(&mesh).unwrap();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-        let (mut checked, mut inside) = (0, 0);
+        let (mut checked, mut inside, mut culled) = (0, 0, 0);
         for _ in 0..4000 {
             let p = V3::new(
                 rng.random_range(-0.07..0.07),
@@ -137,6 +178,13 @@ mod tests {
                 rng.random_range(-0.02..0.15),
             );
             let exact_in = solid.contains(&p);
+            // The cull never drops a point the grid calls inside.
+            let pf = [p.x as f32, p.y as f32, p.z as f32];
+            culled += !grid.may_contain(&pf) as usize;
+            assert!(
+                grid.may_contain(&pf) || grid.signed_distance(&pf.map(|v| v as f64).into()) >= 0.0,
+                "the cull drops {p:?}, which is inside"
+            );
             let d = solid.signed_distance(&p).abs();
             if d < cell * 3f64.sqrt() {
                 continue; // within about one cell of the surface
@@ -150,8 +198,8 @@ mod tests {
             );
         }
         assert!(
-            checked > 2000 && inside > 200,
-            "{checked} checked, {inside} inside"
+            checked > 2000 && inside > 200 && culled > 500,
+            "{checked} checked, {inside} inside, {culled} culled"
         );
         // The nearest vertex is a mesh vertex close to the true nearest one.
         let p = V3::new(0.0, 0.0, 0.06);

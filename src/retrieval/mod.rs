@@ -547,6 +547,7 @@ impl Database {
                 distance: dist.flatten_all()?.to_vec1()?,
                 nearest,
                 vertices,
+                inside_box: Default::default(),
             });
         }
         Ok(out)
