@@ -42,6 +42,10 @@ pub struct BenchArgs {
     /// guidance (benches/torch/peer.py, its own venv) beside sight's, at F = 48 and 196.
     #[arg(long, value_parser = ["torch"])]
     pub peer: Option<String>,
+    /// Time only the node's configured request (guided DDIM-10 by default) and where its time
+    /// goes: each phase of the answer, the sampling loop and what lies outside it.
+    #[arg(long)]
+    pub request: bool,
     /// Interleaved rounds of the peer comparison.
     #[arg(long, default_value_t = 5)]
     pub peer_rounds: usize,
@@ -271,6 +275,82 @@ fn set_frames(p: &mut Pipeline, frames: Option<usize>) -> Result<()> {
     Ok(())
 }
 
+/// `sight bench --request`: the configured request, one warm-up then `--requests` timed, with
+/// the median of each phase of the answer ([`crate::ros::pipeline::Output::phases`]).
+fn request(a: &BenchArgs, params: &crate::ros::params::Params, input: &Input) -> Result<()> {
+    use crate::ros::pipeline::SAMPLING_LOOP;
+    let mut pipeline = Pipeline::load(params)?;
+    set_frames(&mut pipeline, a.frames)?;
+    let run = || {
+        pipeline.answer(
+            &Input {
+                received: Instant::now(),
+                ..input.clone()
+            },
+            0,
+        )
+    };
+    let first = run()?;
+    let pb = crate::util::progress(a.requests as u64, "requests");
+    let mut totals = Vec::with_capacity(a.requests);
+    let mut phases: Vec<(&'static str, Vec<f64>)> =
+        first.phases.iter().map(|(n, _)| (*n, Vec::new())).collect();
+    let mut outside = Vec::with_capacity(a.requests);
+    for _ in 0..a.requests {
+        let t = Instant::now();
+        let out = run()?;
+        let total = t.elapsed().as_secs_f64() * 1e3;
+        totals.push(total);
+        for ((_, v), (_, ms)) in phases.iter_mut().zip(&out.phases) {
+            v.push(*ms);
+        }
+        let lp: f64 = out
+            .phases
+            .iter()
+            .filter(|p| p.0 == SAMPLING_LOOP)
+            .map(|p| p.1)
+            .sum();
+        outside.push(total - lp);
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    let p50 = percentile(&mut totals, 0.5);
+    let info = &first.trajectories.info;
+    println!(
+        "Machine: {} cores; {} requests after one warm-up; {} {} steps, guidance {}; sampled F = {}, answered {} frames at {:.1} fps; task '{}'\n",
+        std::thread::available_parallelism().map_or(0, |n| n.get()),
+        a.requests,
+        info.sampler,
+        info.steps,
+        info.guidance,
+        pipeline.model.cfg.frames,
+        first.trajectories.frames,
+        1.0 / (first.trajectories.frame_period.sec as f64
+            + first.trajectories.frame_period.nanosec as f64 * 1e-9),
+        input.task
+    );
+    println!("| request | p50 (ms) | p95 (ms) | share of p50 |\n|---|---|---|---|");
+    println!(
+        "| total | {p50:.1} | {:.1} | 100% |",
+        percentile(&mut totals, 0.95)
+    );
+    let o50 = percentile(&mut outside, 0.5);
+    println!(
+        "| outside the sampling loop | {o50:.1} | {:.1} | {:.1}% |",
+        percentile(&mut outside, 0.95),
+        100.0 * o50 / p50
+    );
+    for (name, v) in &mut phases {
+        let m = percentile(v, 0.5);
+        println!(
+            "| {name} | {m:.2} | {:.2} | {:.1}% |",
+            percentile(v, 0.95),
+            100.0 * m / p50
+        );
+    }
+    Ok(())
+}
+
 /// Runs `sight bench`.
 pub fn run(a: &BenchArgs) -> Result<()> {
     if a.requests == 0 {
@@ -284,6 +364,9 @@ pub fn run(a: &BenchArgs) -> Result<()> {
         return super::bench_peer::run(&r.params, a.peer_rounds, &a.peer_script);
     }
     let input = crate::bag::replay::first_request(&a.bag)?;
+    if a.request {
+        return request(a, &r.params, &input);
+    }
     let (image, task) = (input.image.clone(), input.task.clone());
     let mut rows = Vec::new();
     let settings: Vec<(&str, &str, u32)> = [

@@ -348,6 +348,66 @@ impl FastHand {
 pub fn sub(a: V3, b: V3) -> V3 {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 }
+
+/// The deepest penetration of any hand vertex into any object part of motion `m`, metres (0 when
+/// nothing penetrates or there is no object): the answer's `max_penetration` figure. The hands
+/// are posed in f32 ([`FastHand`]) and only vertices that may test inside a part's grid are looked
+/// up ([`SdfGrid::may_contain`]).
+pub fn max_penetration(
+    m: &crate::motion::Motion,
+    grids: &[super::sdf::SdfGrid],
+    right: &HandModel,
+    left: &HandModel,
+) -> Result<f64> {
+    let Some(obj) = &m.object else {
+        return Ok(0.0);
+    };
+    let mut depth: f64 = 0.0;
+    for h in &m.hands {
+        let model = if h.side == crate::motion::Side::Right {
+            right
+        } else {
+            left
+        };
+        let dev = model.weights.device();
+        let betas = Tensor::from_slice(&h.betas, (1, crate::motion::BETAS), dev)?
+            .to_dtype(model.weights.dtype())?;
+        let fast = FastHand::new(model, &betas)?;
+        let n = h.wrist.len();
+        let mut rot = Vec::with_capacity(n * HAND_JOINTS * 9);
+        for f in &h.rotations {
+            for r in f {
+                rot.extend(r.matrix().transpose().iter().map(|v| *v as f32)); // row-major
+            }
+        }
+        let wrist: Vec<f32> = h
+            .wrist
+            .iter()
+            .flat_map(|w| w.iter().map(|v| *v as f32))
+            .collect();
+        let verts = fast.pose(
+            &Tensor::from_vec(rot, (n, HAND_JOINTS, 3, 3), dev)?,
+            &Tensor::from_vec(wrist, (n, 3), dev)?,
+        )?;
+        for (f, vs) in verts.iter().enumerate() {
+            for (part, grid) in obj.parts.iter().zip(grids) {
+                let inv = part[f].inverse();
+                let r = inv.rotation.to_rotation_matrix();
+                let rm: M3 = std::array::from_fn(|i| r[(i / 3, i % 3)] as f32);
+                let t: V3 = std::array::from_fn(|i| inv.translation.vector[i] as f32);
+                for v in vs {
+                    let l = apply(&rm, *v);
+                    let l = [l[0] + t[0], l[1] + t[1], l[2] + t[2]];
+                    if grid.may_contain(&l) {
+                        let p = nalgebra::Vector3::new(l[0] as f64, l[1] as f64, l[2] as f64);
+                        depth = depth.max(-grid.signed_distance(&p));
+                    }
+                }
+            }
+        }
+    }
+    Ok(depth)
+}
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -404,5 +464,68 @@ mod tests {
                 .fold(0f32, f32::max);
             assert!(worst < 1e-5, "blend {blend}: differs by {worst} m");
         }
+    }
+
+    /// The penetration figure equals the one from the f64 hand meshes (the preview's posing) and
+    /// every vertex looked up in the grid, on a two-hand grasp of a box over a few frames.
+    #[test]
+    fn max_penetration_matches_the_f64_meshes_and_full_lookup() {
+        use crate::motion::{HandTrack, Motion, ObjectTrack};
+        use nalgebra::{Isometry3, Rotation3, Translation3, UnitQuaternion, Vector3};
+        let (right, left) = (
+            crate::hand::builtin::builtin(Side::Right),
+            crate::hand::builtin::builtin(Side::Left),
+        );
+        let mesh = crate::geometry::tube::slab(
+            Vector3::new(-0.05, 0.0, 0.0),
+            Vector3::new(0.05, 0.0, 0.0),
+            0.05,
+            0.05,
+            Vector3::z(),
+            4,
+        );
+        let grid = super::super::sdf::SdfGrid::build(&mesh, 0.004, 0.02).unwrap();
+        let frames = 4;
+        let track = |side, y: f64| HandTrack {
+            side,
+            rotations: (0..frames)
+                .map(|f| {
+                    std::array::from_fn(|j| {
+                        Rotation3::from_euler_angles(0.05 * f as f64, 0.1 * (j % 3) as f64, 0.0)
+                    })
+                })
+                .collect(),
+            wrist: (0..frames)
+                .map(|f| Vector3::new(0.0, y, 0.004 * f as f64))
+                .collect(),
+            betas: [0.0; crate::motion::BETAS],
+        };
+        let m = Motion {
+            fps: 30.0,
+            hands: vec![track(Side::Right, 0.0), track(Side::Left, 0.15)],
+            object: Some(ObjectTrack {
+                parts: vec![
+                    (0..frames)
+                        .map(|f| {
+                            Isometry3::from_parts(
+                                Translation3::new(0.05, 0.06 + 0.003 * f as f64, 0.0),
+                                UnitQuaternion::from_euler_angles(0.0, 0.0, 0.1),
+                            )
+                        })
+                        .collect(),
+                ],
+            }),
+        };
+        let fast = max_penetration(&m, std::slice::from_ref(&grid), &right, &left).unwrap();
+        let meshes = crate::render::preview::hand_meshes(&m, None, &right, &left).unwrap();
+        let mut full: f64 = 0.0;
+        for (f, hands) in meshes.iter().enumerate() {
+            let inv = m.object.as_ref().unwrap().parts[0][f].inverse();
+            for v in hands.iter().flat_map(|h| &h.vertices) {
+                full = full.max(-grid.signed_distance(&(inv * nalgebra::Point3::from(*v)).coords));
+            }
+        }
+        assert!(full > 0.005, "the hands penetrate ({full} m)");
+        assert!((fast - full).abs() < 1e-5, "{fast} vs {full} m");
     }
 }

@@ -322,6 +322,36 @@ impl HandModel {
         h: &crate::motion::HandTrack,
         frames: Option<&[usize]>,
     ) -> Result<HandOutput> {
+        let (m, rot, betas, trans) = self.track_inputs(h, frames)?;
+        m.forward(&rot, &betas, &trans)
+    }
+
+    /// The 21 OpenPose-order joints `(B, 21, 3)` of [`HandModel::forward_track`], computed without
+    /// skinning every vertex: the kinematic chain and the five fingertip vertices only.
+    pub fn forward_track_joints(
+        &self,
+        h: &crate::motion::HandTrack,
+        frames: Option<&[usize]>,
+    ) -> Result<Tensor> {
+        let (m, rot, betas, trans) = self.track_inputs(h, frames)?;
+        let v_shaped = m.shaped_vertices(&betas)?;
+        let joints = m.j_regressor.broadcast_matmul(&v_shaped)?;
+        let (a, g_pos) = m.chain(&rot, &joints)?;
+        let mano_joints = g_pos.broadcast_add(&trans.unsqueeze(1)?)?;
+        let ids = Tensor::new(&m.tips.map(|x| x as u32), rot.device())?;
+        let v_posed = m.pose_blend(&rot, v_shaped.index_select(&ids, 1)?, Some(&ids))?;
+        let tips = skin(&a, &v_posed, &m.weights.index_select(&ids, 0)?, &trans)?;
+        let order = Tensor::new(&OPENPOSE_ORDER.map(|x| x as u32), rot.device())?;
+        Tensor::cat(&[&mano_joints, &tips], 1)?.index_select(&order, 1)
+    }
+
+    /// [`HandModel::forward_track`]'s f64 model and inputs: rotations `(B, 16, 3, 3)`, betas
+    /// `(B, 10)` and the translation `(B, 3)` that puts the wrist joint at the track's wrist.
+    fn track_inputs(
+        &self,
+        h: &crate::motion::HandTrack,
+        frames: Option<&[usize]>,
+    ) -> Result<(HandModel, Tensor, Tensor, Tensor)> {
         let all: Vec<usize> = (0..h.wrist.len()).collect();
         let frames = frames.unwrap_or(&all);
         let m = self.to(DType::F64, &Device::Cpu)?;
@@ -336,11 +366,12 @@ impl HandModel {
             }
             trans.extend((0..3).map(|k| h.wrist[f][k] - j0[k]));
         }
-        m.forward(
-            &Tensor::from_vec(rot, (b, HAND_JOINTS, 3, 3), &Device::Cpu)?,
-            &betas.repeat((b, 1))?,
-            &Tensor::from_vec(trans, (b, 3), &Device::Cpu)?,
-        )
+        Ok((
+            m,
+            Tensor::from_vec(rot, (b, HAND_JOINTS, 3, 3), &Device::Cpu)?,
+            betas.repeat((b, 1))?,
+            Tensor::from_vec(trans, (b, 3), &Device::Cpu)?,
+        ))
     }
 }
 

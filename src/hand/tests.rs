@@ -427,3 +427,30 @@ fn a_batch_gives_the_same_result_as_one_at_a_time() {
         }
     }
 }
+
+#[test]
+fn track_joints_without_skinning_equal_the_full_forward() {
+    use nalgebra::{Rotation3, Vector3};
+    // A MANO-format model (pose blend shapes, dense weights) and the built-in hand.
+    for m in [fake_mano(Side::Right), builtin(Side::Left)] {
+        let track = crate::motion::HandTrack {
+            side: m.side,
+            rotations: (0..3)
+                .map(|f| {
+                    std::array::from_fn(|j| {
+                        Rotation3::from_euler_angles(0.1 * f as f64, 0.2 * (j % 4) as f64, -0.1)
+                    })
+                })
+                .collect(),
+            wrist: (0..3)
+                .map(|f| Vector3::new(0.01 * f as f64, 0.2, -0.1))
+                .collect(),
+            betas: [0.5, -0.3, 0.2, 0.0, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0],
+        };
+        let full = m.forward_track(&track, None).unwrap().joints;
+        let fast = m.forward_track_joints(&track, None).unwrap();
+        assert_eq!(full.dims(), fast.dims());
+        let d = max_diff(&full, &fast);
+        assert!(d < 1e-12, "{}: joints differ by {d} m", m.side);
+    }
+}

@@ -106,6 +106,18 @@ impl SightModel {
         guidance: &[Option<&dyn Guidance>],
         on_step: &mut dyn FnMut(usize, usize),
     ) -> Result<Vec<Vec<Motion>>> {
+        self.generate_batch_with(reqs, guidance, on_step, &mut || {})
+    }
+
+    /// [`SightModel::generate_batch`], calling `on_loop` once the conditions are encoded, just
+    /// before the first denoising step (so callers can time the sampling loop on its own).
+    pub fn generate_batch_with(
+        &self,
+        reqs: &[Request],
+        guidance: &[Option<&dyn Guidance>],
+        on_step: &mut dyn FnMut(usize, usize),
+        on_loop: &mut dyn FnMut(),
+    ) -> Result<Vec<Vec<Motion>>> {
         let Some(first) = reqs.first() else {
             return Ok(Vec::new());
         };
@@ -199,6 +211,7 @@ impl SightModel {
             _ if guidance.iter().all(Option::is_none) => None,
             _ => Some(&rows_of),
         };
+        on_loop();
         let x = sample(
             &self.schedule,
             &[k, f, feats],

@@ -107,8 +107,7 @@ pub fn hand_joints(
     for h in &m.hands {
         let model = if h.side == Side::Right { right } else { left };
         let v: Vec<f64> = model
-            .forward_track(h, None)?
-            .joints
+            .forward_track_joints(h, None)?
             .flatten_all()?
             .to_vec1()?;
         out.push(

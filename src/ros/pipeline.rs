@@ -51,7 +51,12 @@ pub struct Output {
     pub motions: Vec<Motion>,
     /// Parts of the retrieved mesh (empty without retrieval).
     pub mesh: Vec<Mesh>,
+    /// Where the answer's time went, in order: (phase, milliseconds).
+    pub phases: Vec<(&'static str, f64)>,
 }
+
+/// The name of the sampling loop's phase in [`Output::phases`].
+pub const SAMPLING_LOOP: &str = "sampling loop (denoiser + guidance)";
 
 /// Model, database and hand models, loaded once.
 pub struct Pipeline {
@@ -171,28 +176,6 @@ pub fn guided_hands(hands: &HandPair, two_hands: bool) -> Vec<HandModel> {
         out.push(hands.left.clone());
     }
     out
-}
-
-/// Largest penetration depth (metres) of hand vertices into the parts, by their grids.
-fn max_penetration(
-    m: &Motion,
-    grids: &[SdfGrid],
-    right: &HandModel,
-    left: &HandModel,
-) -> Result<f64> {
-    let Some(obj) = &m.object else { return Ok(0.0) };
-    let hands = crate::render::preview::hand_meshes(m, None, right, left)?;
-    let mut depth: f64 = 0.0;
-    for (f, meshes) in hands.iter().enumerate() {
-        for (part, grid) in obj.parts.iter().zip(grids) {
-            let inv = part[f].inverse();
-            for v in meshes.iter().flat_map(|h| &h.vertices) {
-                depth =
-                    depth.max(-grid.signed_distance(&(inv * nalgebra::Point3::from(*v)).coords));
-            }
-        }
-    }
-    Ok(depth)
 }
 
 /// The wrist pixel from the best-scoring detection whose class is `class` (any when empty); an
@@ -330,6 +313,8 @@ impl Pipeline {
 
     /// Answers one request; `dropped` is the node's count of superseded images so far.
     pub fn answer(&self, input: &Input, dropped: u64) -> Result<Output> {
+        let start = Instant::now();
+        let mut marks: Vec<(&'static str, Instant)> = Vec::new();
         let p = &self.params;
         let task = super::guard::check_task(&input.task, p.max_task_chars)?;
         if let Some(w) = &input.wrist_position {
@@ -389,11 +374,26 @@ impl Pipeline {
         req.cfg_scale = self.cfg_scale();
         req.two_hands = p.two_hands;
         let mut steps = 0u32;
-        let mut motions = self.model.generate(
-            &req,
-            guidance.as_ref().map(|g| g as &dyn Guidance),
-            &mut |_, _| steps += 1,
-        )?;
+        marks.push(("checks, retrieval, grids", Instant::now()));
+        let mut loop_start = None;
+        let mut last_step = None;
+        let mut motions = self
+            .model
+            .generate_batch_with(
+                std::slice::from_ref(&req),
+                &[guidance.as_ref().map(|g| g as &dyn Guidance)],
+                &mut |_, _| {
+                    steps += 1;
+                    last_step = Some(Instant::now());
+                },
+                &mut || loop_start = Some(Instant::now()),
+            )?
+            .remove(0);
+        if let (Some(a), Some(b)) = (loop_start, last_step) {
+            marks.push(("crop, encoders", a));
+            marks.push((SAMPLING_LOOP, b));
+        }
+        marks.push(("decoding the sample", Instant::now()));
         // The paper's horizon at the planner's rate (docs/speed.md: why this interpolation).
         if p.output_fps > 0.0 {
             let n = crate::motion::resample::horizon_frames(p.output_fps);
@@ -422,6 +422,7 @@ impl Pipeline {
             }
             None => (p.wrist_origin_frame.clone(), "wrist_origin"),
         };
+        marks.push(("resampling to output_fps", Instant::now()));
         let json = to_json(
             &motions,
             task,
@@ -435,6 +436,7 @@ impl Pipeline {
             anyhow::Error::new(crate::model::sanity::Implausible(format!("{e:#}")))
         };
         crate::model::sanity::check_trajectories(&json).map_err(implausible)?;
+        marks.push(("JSON (poses the joints), sanity check", Instant::now()));
         let mut samples = samples_msg(&json);
         for (s, m) in samples.iter_mut().zip(&motions) {
             if let (Some(hit), Some(db)) = (&hit, &self.db) {
@@ -453,8 +455,12 @@ impl Pipeline {
                 }
             }
             if !grids.is_empty() {
-                s.max_penetration =
-                    max_penetration(m, &grids, &self.hands.right, &self.hands.left)? as f32;
+                s.max_penetration = crate::guidance::fast::max_penetration(
+                    m,
+                    &grids,
+                    &self.hands.right,
+                    &self.hands.left,
+                )? as f32;
             }
         }
         for (i, s) in samples.iter().enumerate() {
@@ -466,6 +472,7 @@ impl Pipeline {
                 )));
             }
         }
+        marks.push(("message, penetration figure", Instant::now()));
         let fps = motions.first().map_or(30.0, |m| m.fps);
         let header = Header {
             stamp: input.header.stamp.clone(),
@@ -532,11 +539,19 @@ impl Pipeline {
                 anchor: anchor.into(),
             },
         };
+        marks.push(("markers", Instant::now()));
+        let mut phases = Vec::with_capacity(marks.len());
+        let mut prev = start;
+        for (name, t) in marks {
+            phases.push((name, t.duration_since(prev).as_secs_f64() * 1e3));
+            prev = t;
+        }
         Ok(Output {
             trajectories,
             markers,
             motions,
             mesh,
+            phases,
         })
     }
 }
