@@ -67,6 +67,19 @@ pub fn keep_workers_spinning() {
     }
 }
 
+/// Runs candle's barrier pool (the fused sampling step's row splits and candle's element-wise
+/// work) on the calling thread alone, unless the user set `CANDLE_NUM_THREADS`: for the commands
+/// that answer requests (node, replay, demo, sample, bench). On a shared machine a second,
+/// spinning pool thread made every split wait for a descheduled thread: a guided DDIM-10 request
+/// at F = 196 took 1472 ms p50 with it and 203 ms without, interleaved under load 14
+/// (docs/speed.md). Must run before the first tensor operation, while the process has one thread.
+pub fn one_pool_thread_for_requests() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // SAFETY: called in main before any tensor operation, before any thread exists.
+        unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
+    }
+}
+
 /// Encodes `img` as PNG and writes it atomically; the error names the file.
 pub fn write_png(path: &Path, img: &image::RgbImage) -> anyhow::Result<()> {
     let mut bytes = Vec::new();

@@ -276,13 +276,20 @@ fn set_frames(p: &mut Pipeline, frames: Option<usize>) -> Result<()> {
 }
 
 /// `sight bench --request`: the configured request, one warm-up then `--requests` timed, with
-/// the median of each phase of the answer ([`crate::ros::pipeline::Output::phases`]).
+/// the median of each phase of the answer ([`crate::ros::pipeline::Output::phases`]); the same
+/// request without penetration guidance alternates with it, for the guided / unguided ratio of
+/// the sampling loop.
 fn request(a: &BenchArgs, params: &crate::ros::params::Params, input: &Input) -> Result<()> {
     use crate::ros::pipeline::SAMPLING_LOOP;
     let mut pipeline = Pipeline::load(params)?;
     set_frames(&mut pipeline, a.frames)?;
-    let run = || {
-        pipeline.answer(
+    let mut plain = Pipeline::load(&crate::ros::params::Params {
+        guidance: false,
+        ..params.clone()
+    })?;
+    set_frames(&mut plain, a.frames)?;
+    let run = |p: &Pipeline| {
+        p.answer(
             &Input {
                 received: Instant::now(),
                 ..input.clone()
@@ -290,35 +297,43 @@ fn request(a: &BenchArgs, params: &crate::ros::params::Params, input: &Input) ->
             0,
         )
     };
-    let first = run()?;
+    let loop_ms = |o: &crate::ros::pipeline::Output| -> f64 {
+        o.phases
+            .iter()
+            .filter(|p| p.0 == SAMPLING_LOOP)
+            .map(|p| p.1)
+            .sum()
+    };
+    let first = run(&pipeline)?;
+    run(&plain)?;
     let pb = crate::util::progress(a.requests as u64, "requests");
     let mut totals = Vec::with_capacity(a.requests);
     let mut phases: Vec<(&'static str, Vec<f64>)> =
         first.phases.iter().map(|(n, _)| (*n, Vec::new())).collect();
-    let mut outside = Vec::with_capacity(a.requests);
+    let (mut outside, mut ratio, mut plain_total) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..a.requests {
         let t = Instant::now();
-        let out = run()?;
+        let out = run(&pipeline)?;
         let total = t.elapsed().as_secs_f64() * 1e3;
         totals.push(total);
         for ((_, v), (_, ms)) in phases.iter_mut().zip(&out.phases) {
             v.push(*ms);
         }
-        let lp: f64 = out
-            .phases
-            .iter()
-            .filter(|p| p.0 == SAMPLING_LOOP)
-            .map(|p| p.1)
-            .sum();
+        let lp = loop_ms(&out);
         outside.push(total - lp);
+        let t = Instant::now();
+        let un = run(&plain)?;
+        plain_total.push(t.elapsed().as_secs_f64() * 1e3);
+        ratio.push(lp / loop_ms(&un));
         pb.inc(1);
     }
     pb.finish_and_clear();
     let p50 = percentile(&mut totals, 0.5);
     let info = &first.trajectories.info;
     println!(
-        "Machine: {} cores; {} requests after one warm-up; {} {} steps, guidance {}; sampled F = {}, answered {} frames at {:.1} fps; task '{}'\n",
+        "Machine: {} cores, {} thread(s) in candle's pool (CANDLE_NUM_THREADS); {} requests after one warm-up; {} {} steps, guidance {}; sampled F = {}, answered {} frames at {:.1} fps; task '{}'\n",
         std::thread::available_parallelism().map_or(0, |n| n.get()),
+        candle_core::utils::barrier_pool().n_workers() + 1,
         a.requests,
         info.sampler,
         info.steps,
@@ -348,6 +363,13 @@ fn request(a: &BenchArgs, params: &crate::ros::params::Params, input: &Input) ->
             100.0 * m / p50
         );
     }
+    let guided = params.steps as f64 - (params.guidance_start * params.steps as f64).ceil();
+    println!(
+        "\nThe same request unguided, alternating with it: p50 {:.1} ms. Sampling loop guided / unguided (median of per-pair ratios; {guided} of {} steps guided): {:.2}x",
+        percentile(&mut plain_total, 0.5),
+        params.steps,
+        percentile(&mut ratio, 0.5)
+    );
     Ok(())
 }
 

@@ -66,6 +66,16 @@ pub enum Command {
 pub fn main() -> ExitCode {
     init_logging();
     let cli = Cli::parse();
+    if matches!(
+        cli.command,
+        Command::Node(_)
+            | Command::Replay(_)
+            | Command::Demo(_)
+            | Command::Sample(_)
+            | Command::Bench(_)
+    ) {
+        crate::util::one_pool_thread_for_requests();
+    }
     let result = match cli.command {
         Command::Hand(a) => hand::run(&a),
         Command::Synth(a) => synth::run(&a),

@@ -6,7 +6,9 @@
 //! that penetrate; no autograd graph. The same gradient as autograd through
 //! [`PenetrationGuidance::loss`] (tests below).
 
-use super::fast::{FastHand, Hit, M3, V3, add_outer, apply, apply_t, mul, mul_nt, mul_tn, sub};
+use super::fast::{
+    FastHand, Hit, M3, PartFrame, V3, add_outer, apply, apply_t, mul, mul_nt, mul_tn, sub,
+};
 use super::penetration::PenetrationGuidance;
 use crate::motion::pack::SLOT;
 use crate::motion::{BETAS, HAND_JOINTS, Side};
@@ -228,30 +230,30 @@ impl PenetrationGuidance {
                 let t = sub(v3(&r[hs + 6..hs + 9]), j0);
                 let b = blend.as_ref().map(|b| &b[row * nv * 3..(row + 1) * nv * 3]);
                 hits.clear();
-                for vi in 0..nv {
-                    let rest = fh.rest(vi, b);
-                    let v = fh.skin(vi, rest, &chain, t);
+                let frames: Vec<PartFrame> = (0..np)
+                    .map(|pi| PartFrame {
+                        r: poses[row * np + pi].r,
+                        t: poses[row * np + pi].t,
+                        inside: parts[pi].inside_box(),
+                    })
+                    .collect();
+                let d_row = &mut d_parts[row * np..(row + 1) * np];
+                fh.visit(&chain, t, b, &frames, |vi, rest, _, near| {
                     let mut grad = [0f32; 3];
                     let mut hit = false;
-                    for (pi, part) in parts.iter().take(np).enumerate() {
-                        let pose = &poses[row * np + pi];
-                        // The vertex in the part's frame: R^T (v - t).
-                        let q = sub(v, pose.t);
-                        let local = apply_t(&pose.r, q);
-                        if !part.may_contain(&local) {
-                            continue;
-                        }
+                    for &(pi, q, local) in near {
                         let p = Vector3::new(local[0] as f64, local[1] as f64, local[2] as f64);
-                        let Some(near) = part.inside_nearest(&p) else {
+                        let Some(near) = parts[pi].inside_nearest(&p) else {
                             continue;
                         };
                         let near = [near.x as f32, near.y as f32, near.z as f32];
                         // L += |local - near|^2
+                        let r = &frames[pi].r;
                         let gl = scale(sub(local, near), 2.0);
-                        grad = add(grad, apply(&pose.r, gl));
-                        let (dr, dt) = &mut d_parts[row * np + pi];
+                        grad = add(grad, apply(r, gl));
+                        let (dr, dt) = &mut d_row[pi];
                         add_outer(dr, 1.0, q, gl);
-                        *dt = sub(*dt, apply(&pose.r, gl));
+                        *dt = sub(*dt, apply(r, gl));
                         hit = true;
                     }
                     if hit {
@@ -261,7 +263,7 @@ impl PenetrationGuidance {
                             rest,
                         });
                     }
-                }
+                });
                 if hits.is_empty() {
                     continue;
                 }

@@ -95,8 +95,29 @@ pub struct Hit {
     pub rest: V3,
 }
 
+/// Vertices that share their skinning joints, with how far each can lie from each joint.
+struct Cluster {
+    verts: Vec<u32>,
+    /// Per joint that moves a vertex of the cluster: the joint, and the largest distance of such a
+    /// vertex from that joint's posed position in any pose (rest offset plus pose blend shapes).
+    reach: Vec<(usize, f32)>,
+}
+
+/// An object part's frame for [`FastHand::visit`]: its rotation and position in the hands'
+/// frame, and the box (part frame) outside which no point tests inside.
+pub struct PartFrame {
+    /// Rotation part -> hands' frame.
+    pub r: M3,
+    /// Position of the part's origin.
+    pub t: V3,
+    /// The box's min and max corners.
+    pub inside: [V3; 2],
+}
+
 /// A hand model with fixed shape, ready for fast posing.
 pub struct FastHand {
+    /// The vertices in groups that can be culled together ([`FastHand::visit`]).
+    clusters: Vec<Cluster>,
     /// Shaped rest vertices.
     verts: Vec<V3>,
     /// Rest joints.
@@ -135,22 +156,82 @@ impl FastHand {
             Some(pd) => Some(pd.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?),
             None => None,
         };
+        let verts: Vec<V3> = v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+        let weights: Vec<Vec<(usize, f32)>> = w
+            .chunks_exact(HAND_JOINTS)
+            .map(|r| {
+                r.iter()
+                    .enumerate()
+                    .filter(|(_, w)| **w != 0.0)
+                    .map(|(k, w)| (k, *w))
+                    .collect()
+            })
+            .collect();
+        let clusters = clusters(&verts, &joints, &weights, posedirs_values.as_deref());
         Ok(FastHand {
-            verts: v.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+            clusters,
+            verts,
             joints,
-            weights: w
-                .chunks_exact(HAND_JOINTS)
-                .map(|r| {
-                    r.iter()
-                        .enumerate()
-                        .filter(|(_, w)| **w != 0.0)
-                        .map(|(k, w)| (k, *w))
-                        .collect()
-                })
-                .collect(),
+            weights,
             posedirs: hand.posedirs.clone(),
             posedirs_values,
         })
+    }
+
+    /// Calls `f(vertex, rest, posed, near)` for every vertex of one row (chain, translation `t`,
+    /// blend offsets) that lies inside the box of at least one of `parts`, with `near` listing
+    /// those parts as (part, posed - part position, position in the part's frame). Whole groups
+    /// of vertices are skipped when a bound on where they can be (from their joints' posed
+    /// positions) misses every box; what is skipped could not have been inside.
+    pub fn visit(
+        &self,
+        chain: &Chain,
+        t: V3,
+        blend: Option<&[f32]>,
+        parts: &[PartFrame],
+        mut f: impl FnMut(usize, V3, V3, &[(usize, V3, V3)]),
+    ) {
+        let mut near: Vec<(usize, V3, V3)> = Vec::with_capacity(parts.len());
+        let mut live: Vec<usize> = Vec::with_capacity(parts.len());
+        for c in &self.clusters {
+            live.clear();
+            for (pi, p) in parts.iter().enumerate() {
+                let [lo, hi] = p.inside;
+                let mut blo = [f32::INFINITY; 3];
+                let mut bhi = [f32::NEG_INFINITY; 3];
+                for &(k, reach) in &c.reach {
+                    let centre = apply_t(&p.r, sub(add3(chain.pos[k], t), p.t));
+                    for a in 0..3 {
+                        blo[a] = blo[a].min(centre[a] - reach);
+                        bhi[a] = bhi[a].max(centre[a] + reach);
+                    }
+                }
+                if (0..3).all(|a| bhi[a] >= lo[a] && blo[a] <= hi[a]) {
+                    live.push(pi);
+                }
+            }
+            if live.is_empty() {
+                continue;
+            }
+            for &vi in &c.verts {
+                let vi = vi as usize;
+                let rest = self.rest(vi, blend);
+                let v = self.skin(vi, rest, chain, t);
+                near.clear();
+                for &pi in &live {
+                    let p = &parts[pi];
+                    let q = sub(v, p.t);
+                    let local = apply_t(&p.r, q);
+                    let [lo, hi] = p.inside;
+                    if (0..3).all(|a| local[a] >= lo[a] && local[a] <= hi[a]) {
+                        near.push((pi, q, local));
+                    }
+                }
+                if !near.is_empty() {
+                    f(vi, rest, v, &near);
+                }
+            }
+        }
     }
 
     /// Number of vertices.
@@ -344,6 +425,80 @@ impl FastHand {
     }
 }
 
+fn add3(a: V3, b: V3) -> V3 {
+    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
+}
+
+/// Groups vertices by the joints that move them (at most 64 groups; past that by their heaviest
+/// joint), with each group's reach from each of its joints. A vertex skinned by convex weights
+/// lies in the convex hull of its joints' rigid motions of it, each within |rest - J_k| (plus the
+/// largest pose blend offset, |R - I| entries being at most 2) of joint k's posed position; for
+/// weights that are not convex, one group that is never culled.
+fn clusters(
+    verts: &[V3],
+    joints: &[V3; HAND_JOINTS],
+    weights: &[Vec<(usize, f32)>],
+    posedirs: Option<&[f32]>,
+) -> Vec<Cluster> {
+    let convex = weights.iter().all(|w| {
+        w.iter().all(|(_, x)| *x >= 0.0)
+            && (w.iter().map(|(_, x)| x).sum::<f32>() - 1.0).abs() < 1e-4
+    });
+    if !convex {
+        return vec![Cluster {
+            verts: (0..verts.len() as u32).collect(),
+            reach: (0..HAND_JOINTS).map(|k| (k, f32::INFINITY)).collect(),
+        }];
+    }
+    let nv3 = verts.len() * 3;
+    let blend_bound = |vi: usize| -> f32 {
+        posedirs.map_or(0.0, |pd| {
+            (0..(HAND_JOINTS - 1) * 9)
+                .map(|m| {
+                    let r = &pd[m * nv3 + vi * 3..m * nv3 + vi * 3 + 3];
+                    (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt()
+                })
+                .sum::<f32>()
+                * 2.0
+        })
+    };
+    let support = |w: &Vec<(usize, f32)>| -> u32 { w.iter().fold(0u32, |m, (k, _)| m | 1 << k) };
+    let mut keys: Vec<u32> = weights.iter().map(support).collect();
+    let mut distinct = keys.clone();
+    distinct.sort_unstable();
+    distinct.dedup();
+    if distinct.len() > 64 {
+        keys = weights
+            .iter()
+            .map(|w| {
+                let top = w
+                    .iter()
+                    .max_by(|a, b| a.1.total_cmp(&b.1))
+                    .map_or(0, |x| x.0);
+                1u32 << top
+            })
+            .collect();
+    }
+    let mut groups: std::collections::BTreeMap<u32, Cluster> = Default::default();
+    for (vi, key) in keys.iter().enumerate() {
+        let c = groups.entry(*key).or_insert(Cluster {
+            verts: Vec::new(),
+            reach: Vec::new(),
+        });
+        c.verts.push(vi as u32);
+        let b = blend_bound(vi);
+        for &(k, _) in &weights[vi] {
+            let d = sub(verts[vi], joints[k]);
+            let r = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt() * 1.0001 + b + 1e-5;
+            match c.reach.iter_mut().find(|x| x.0 == k) {
+                Some(x) => x.1 = x.1.max(r),
+                None => c.reach.push((k, r)),
+            }
+        }
+    }
+    groups.into_values().collect()
+}
+
 /// `a - b`.
 pub fn sub(a: V3, b: V3) -> V3 {
     [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
@@ -352,7 +507,7 @@ pub fn sub(a: V3, b: V3) -> V3 {
 /// The deepest penetration of any hand vertex into any object part of motion `m`, metres (0 when
 /// nothing penetrates or there is no object): the answer's `max_penetration` figure. The hands
 /// are posed in f32 ([`FastHand`]) and only vertices that may test inside a part's grid are looked
-/// up ([`SdfGrid::may_contain`]).
+/// up ([`FastHand::visit`]).
 pub fn max_penetration(
     m: &crate::motion::Motion,
     grids: &[super::sdf::SdfGrid],
@@ -385,25 +540,35 @@ pub fn max_penetration(
             .iter()
             .flat_map(|w| w.iter().map(|v| *v as f32))
             .collect();
-        let verts = fast.pose(
-            &Tensor::from_vec(rot, (n, HAND_JOINTS, 3, 3), dev)?,
-            &Tensor::from_vec(wrist, (n, 3), dev)?,
-        )?;
-        for (f, vs) in verts.iter().enumerate() {
-            for (part, grid) in obj.parts.iter().zip(grids) {
-                let inv = part[f].inverse();
-                let r = inv.rotation.to_rotation_matrix();
-                let rm: M3 = std::array::from_fn(|i| r[(i / 3, i % 3)] as f32);
-                let t: V3 = std::array::from_fn(|i| inv.translation.vector[i] as f32);
-                for v in vs {
-                    let l = apply(&rm, *v);
-                    let l = [l[0] + t[0], l[1] + t[1], l[2] + t[2]];
-                    if grid.may_contain(&l) {
-                        let p = nalgebra::Vector3::new(l[0] as f64, l[1] as f64, l[2] as f64);
-                        depth = depth.max(-grid.signed_distance(&p));
+        let locals: Vec<[M3; HAND_JOINTS]> = rot
+            .chunks_exact(HAND_JOINTS * 9)
+            .map(|r| std::array::from_fn(|k| r[k * 9..k * 9 + 9].try_into().expect("9 values")))
+            .collect();
+        let blend = fast.blend(&locals)?;
+        let nv = fast.num_vertices();
+        let j0 = fast.wrist_rest();
+        for (f, local) in locals.iter().enumerate() {
+            let frames: Vec<PartFrame> = obj
+                .parts
+                .iter()
+                .zip(grids)
+                .map(|(part, grid)| {
+                    let r = part[f].rotation.to_rotation_matrix();
+                    PartFrame {
+                        r: std::array::from_fn(|i| r[(i / 3, i % 3)] as f32),
+                        t: std::array::from_fn(|i| part[f].translation.vector[i] as f32),
+                        inside: grid.inside_box(),
                     }
+                })
+                .collect();
+            let t = sub([wrist[f * 3], wrist[f * 3 + 1], wrist[f * 3 + 2]], j0);
+            let b = blend.as_ref().map(|b| &b[f * nv * 3..(f + 1) * nv * 3]);
+            fast.visit(&fast.chain(local), t, b, &frames, |_, _, _, near| {
+                for (pi, _, l) in near {
+                    let p = nalgebra::Vector3::new(l[0] as f64, l[1] as f64, l[2] as f64);
+                    depth = depth.max(-grids[*pi].signed_distance(&p));
                 }
-            }
+            });
         }
     }
     Ok(depth)

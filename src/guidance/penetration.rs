@@ -25,9 +25,10 @@ use nalgebra::Vector3;
 pub trait Inside {
     /// The nearest mesh vertex of a point inside the part; None outside.
     fn inside_nearest(&self, p: &Vector3<f64>) -> Option<Vector3<f64>>;
-    /// False when the point certainly tests outside (a cheap cull before [`Self::inside_nearest`]).
-    fn may_contain(&self, _p: &[f32; 3]) -> bool {
-        true
+    /// A box (min and max corners, part frame) outside which no point tests inside: a cheap cull
+    /// before [`Self::inside_nearest`]. Unbounded unless known.
+    fn inside_box(&self) -> [[f32; 3]; 2] {
+        [[f32::NEG_INFINITY; 3], [f32::INFINITY; 3]]
     }
 }
 
@@ -39,8 +40,8 @@ impl Inside for SdfGrid {
             None
         }
     }
-    fn may_contain(&self, p: &[f32; 3]) -> bool {
-        SdfGrid::may_contain(self, p)
+    fn inside_box(&self) -> [[f32; 3]; 2] {
+        SdfGrid::inside_box(self)
     }
 }
 

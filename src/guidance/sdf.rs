@@ -31,7 +31,7 @@ pub struct SdfGrid {
     pub vertices: Vec<V3>,
     /// The box outside which no point can test inside, computed on first use (see
     /// [`SdfGrid::may_contain`]).
-    pub inside_box: OnceLock<Option<[[f32; 3]; 2]>>,
+    pub inside_box: OnceLock<[[f32; 3]; 2]>,
 }
 
 impl SdfGrid {
@@ -105,11 +105,12 @@ impl SdfGrid {
         acc
     }
 
-    /// False when `p` certainly tests outside ([`SdfGrid::signed_distance`] >= 0): outside the box
-    /// of the cells that have a grid point with negative distance as a corner (with 0.1 mm to
-    /// spare for rounding). A cull before the trilinear lookup, exact by construction.
-    pub fn may_contain(&self, p: &[f32; 3]) -> bool {
-        let b = self.inside_box.get_or_init(|| {
+    /// The box (part frame, metres: min and max corners) outside which no point tests inside
+    /// ([`SdfGrid::signed_distance`] < 0): the cells that have a grid point with negative distance
+    /// as a corner, with 0.1 mm to spare for rounding; empty (min > max) when no grid point is
+    /// inside. Computed on first use. A cull before the trilinear lookup, exact by construction.
+    pub fn inside_box(&self) -> [[f32; 3]; 2] {
+        *self.inside_box.get_or_init(|| {
             let mut lo = [usize::MAX; 3];
             let mut hi = [0usize; 3];
             let mut any = false;
@@ -127,18 +128,21 @@ impl SdfGrid {
                     }
                 }
             }
-            any.then(|| {
-                let at = |a: usize, g: f64, pad: f64| (self.origin[a] + g * self.cell + pad) as f32;
-                [
-                    [0, 1, 2].map(|a| at(a, lo[a] as f64 - 1.0, -1e-4)),
-                    [0, 1, 2].map(|a| at(a, hi[a] as f64 + 1.0, 1e-4)),
-                ]
-            })
-        });
-        match b {
-            None => false,
-            Some([lo, hi]) => (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a]),
-        }
+            if !any {
+                return [[f32::INFINITY; 3], [f32::NEG_INFINITY; 3]];
+            }
+            let at = |a: usize, g: f64, pad: f64| (self.origin[a] + g * self.cell + pad) as f32;
+            [
+                [0, 1, 2].map(|a| at(a, lo[a] as f64 - 1.0, -1e-4)),
+                [0, 1, 2].map(|a| at(a, hi[a] as f64 + 1.0, 1e-4)),
+            ]
+        })
+    }
+
+    /// False when `p` certainly tests outside: it lies outside [`SdfGrid::inside_box`].
+    pub fn may_contain(&self, p: &[f32; 3]) -> bool {
+        let [lo, hi] = self.inside_box();
+        (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a])
     }
 
     /// The mesh vertex nearest to the grid point nearest to `p` (None outside the grid).

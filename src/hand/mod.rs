@@ -326,23 +326,71 @@ impl HandModel {
         m.forward(&rot, &betas, &trans)
     }
 
-    /// The 21 OpenPose-order joints `(B, 21, 3)` of [`HandModel::forward_track`], computed without
-    /// skinning every vertex: the kinematic chain and the five fingertip vertices only.
-    pub fn forward_track_joints(
-        &self,
-        h: &crate::motion::HandTrack,
-        frames: Option<&[usize]>,
-    ) -> Result<Tensor> {
-        let (m, rot, betas, trans) = self.track_inputs(h, frames)?;
-        let v_shaped = m.shaped_vertices(&betas)?;
-        let joints = m.j_regressor.broadcast_matmul(&v_shaped)?;
-        let (a, g_pos) = m.chain(&rot, &joints)?;
-        let mano_joints = g_pos.broadcast_add(&trans.unsqueeze(1)?)?;
-        let ids = Tensor::new(&m.tips.map(|x| x as u32), rot.device())?;
-        let v_posed = m.pose_blend(&rot, v_shaped.index_select(&ids, 1)?, Some(&ids))?;
-        let tips = skin(&a, &v_posed, &m.weights.index_select(&ids, 0)?, &trans)?;
-        let order = Tensor::new(&OPENPOSE_ORDER.map(|x| x as u32), rot.device())?;
-        Tensor::cat(&[&mano_joints, &tips], 1)?.index_select(&order, 1)
+    /// The 21 OpenPose-order joints `[frame][joint]` of [`HandModel::forward_track`] (all frames),
+    /// computed in plain f64 without skinning every vertex: the kinematic chain per frame and the
+    /// five fingertip vertices only (the answer's JSON needs just these).
+    pub fn forward_track_joints(&self, h: &crate::motion::HandTrack) -> Result<Vec<Vec<[f64; 3]>>> {
+        use nalgebra::{Matrix3, Vector3};
+        let m = self.to(DType::F64, &Device::Cpu)?;
+        let betas = Tensor::from_slice(&h.betas, (1, BETAS), &Device::Cpu)?;
+        let v_shaped = m.shaped_vertices(&betas)?.squeeze(0)?; // (V, 3)
+        let j: Vec<f64> = m.rest_joints(&betas)?.flatten_all()?.to_vec1()?;
+        let rest: Vec<Vector3<f64>> = j.chunks_exact(3).map(Vector3::from_column_slice).collect();
+        let ids = Tensor::new(&m.tips.map(|x| x as u32), &Device::Cpu)?;
+        let tip_rest: Vec<f64> = v_shaped.index_select(&ids, 0)?.flatten_all()?.to_vec1()?;
+        let tip_w: Vec<f64> = m.weights.index_select(&ids, 0)?.flatten_all()?.to_vec1()?;
+        // Pose blend shapes of the tips: (135, 5 * 3).
+        let nf = (HAND_JOINTS - 1) * 9;
+        let tip_pd: Option<Vec<f64>> = match &m.posedirs {
+            Some(pd) => Some(
+                pd.reshape((nf, m.num_vertices(), 3))?
+                    .index_select(&ids, 1)?
+                    .flatten_all()?
+                    .to_vec1()?,
+            ),
+            None => None,
+        };
+        let mut out = Vec::with_capacity(h.wrist.len());
+        for (rots, wrist) in h.rotations.iter().zip(&h.wrist) {
+            let trans = wrist - rest[0];
+            let mut g_rot = [Matrix3::<f64>::identity(); HAND_JOINTS];
+            let mut g_pos = [Vector3::<f64>::zeros(); HAND_JOINTS];
+            for k in 0..HAND_JOINTS {
+                let r = *rots[k].matrix();
+                if k == 0 {
+                    g_rot[0] = r;
+                    g_pos[0] = rest[0];
+                } else {
+                    let p = PARENTS[k];
+                    g_pos[k] = g_rot[p] * (rest[k] - rest[p]) + g_pos[p];
+                    g_rot[k] = g_rot[p] * r;
+                }
+            }
+            let mut all: Vec<[f64; 3]> = g_pos.iter().map(|p| (p + trans).into()).collect();
+            for t in 0..5 {
+                let mut v = Vector3::from_column_slice(&tip_rest[t * 3..t * 3 + 3]);
+                if let Some(pd) = &tip_pd {
+                    for (k, r) in rots.iter().enumerate().skip(1) {
+                        let r = r.matrix() - Matrix3::identity();
+                        for i in 0..9 {
+                            let f = r[(i / 3, i % 3)];
+                            let row = ((k - 1) * 9 + i) * 15 + t * 3;
+                            v += Vector3::from_column_slice(&pd[row..row + 3]) * f;
+                        }
+                    }
+                }
+                let mut acc = trans;
+                for k in 0..HAND_JOINTS {
+                    let w = tip_w[t * HAND_JOINTS + k];
+                    if w != 0.0 {
+                        acc += (g_rot[k] * (v - rest[k]) + g_pos[k]) * w;
+                    }
+                }
+                all.push(acc.into());
+            }
+            out.push(OPENPOSE_ORDER.iter().map(|&i| all[i]).collect());
+        }
+        Ok(out)
     }
 
     /// [`HandModel::forward_track`]'s f64 model and inputs: rotations `(B, 16, 3, 3)`, betas

@@ -447,10 +447,20 @@ fn track_joints_without_skinning_equal_the_full_forward() {
                 .collect(),
             betas: [0.5, -0.3, 0.2, 0.0, 0.1, 0.0, 0.0, 0.0, 0.0, 0.0],
         };
-        let full = m.forward_track(&track, None).unwrap().joints;
-        let fast = m.forward_track_joints(&track, None).unwrap();
-        assert_eq!(full.dims(), fast.dims());
-        let d = max_diff(&full, &fast);
+        let full = vec_of(&m.forward_track(&track, None).unwrap().joints);
+        let fast: Vec<f64> = m
+            .forward_track_joints(&track)
+            .unwrap()
+            .into_iter()
+            .flatten()
+            .flatten()
+            .collect();
+        assert_eq!(full.len(), fast.len());
+        let d = full
+            .iter()
+            .zip(&fast)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
         assert!(d < 1e-12, "{}: joints differ by {d} m", m.side);
     }
 }

@@ -106,15 +106,7 @@ pub fn hand_joints(
     let mut out = Vec::new();
     for h in &m.hands {
         let model = if h.side == Side::Right { right } else { left };
-        let v: Vec<f64> = model
-            .forward_track_joints(h, None)?
-            .flatten_all()?
-            .to_vec1()?;
-        out.push(
-            v.chunks_exact(21 * 3)
-                .map(|fr| fr.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
-                .collect(),
-        );
+        out.push(model.forward_track_joints(h)?);
     }
     Ok(out)
 }
