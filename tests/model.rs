@@ -755,6 +755,7 @@ fn the_default_model_does_what_the_task_says_for_objects_it_never_saw() {
         4,
         &settings,
         None,
+        Default::default(),
     )
     .unwrap();
     let report: Vec<String> = rows

@@ -115,6 +115,10 @@ pub enum EvalCommand {
         /// Classifier-free guidance scale (default: the model's).
         #[arg(long)]
         cfg_scale: Option<f64>,
+        /// How samples are resampled to the data's frames when the model has fewer (as the
+        /// suite's `--interp`).
+        #[arg(long, value_enum, default_value_t = crate::motion::resample::Interp::default())]
+        interp: crate::motion::resample::Interp,
         /// Also write the table to this Markdown file.
         #[arg(long)]
         out: Option<PathBuf>,
@@ -484,6 +488,7 @@ pub fn run(a: &EvalArgs) -> Result<()> {
             steps,
             seed,
             cfg_scale,
+            interp,
             out,
         } => {
             let split = parse_split(split)?;
@@ -514,8 +519,9 @@ pub fn run(a: &EvalArgs) -> Result<()> {
                     )
                 }
             };
-            let rows =
-                crate::eval::tasks::evaluate(&model, &ds, split, *per_task, &settings, *cfg_scale)?;
+            let rows = crate::eval::tasks::evaluate(
+                &model, &ds, split, *per_task, &settings, *cfg_scale, *interp,
+            )?;
             text += &crate::eval::tasks::markdown(&rows);
             print!("{text}");
             if let Some(p) = out {

@@ -72,7 +72,8 @@ fn add(a: &mut TaskStats, b: &TaskStats, w: f64) {
 
 /// For up to `per_task` sequences of each task in `split`, samples one motion from the sequence's
 /// image and task (with `cfg_scale`, default the model's) and compares statistics with the ground
-/// truth. Reports progress per sequence.
+/// truth; samples shorter than the data are resampled to its frames with `interp`. Reports progress
+/// per sequence.
 pub fn evaluate(
     model: &SightModel,
     ds: &Dataset,
@@ -80,6 +81,7 @@ pub fn evaluate(
     per_task: usize,
     settings: &SampleSettings,
     cfg_scale: Option<f64>,
+    interp: crate::motion::resample::Interp,
 ) -> Result<BTreeMap<String, TaskRow>> {
     let chosen = super::pick_per_task(ds, split, per_task);
     let total: usize = chosen.values().map(Vec::len).sum();
@@ -106,12 +108,8 @@ pub fn evaluate(
             add(&mut row.truth, &stats(&gt), w);
             // A model trained on fewer frames than the data is read at the data's frames, as the
             // node resamples its answers (motion::resample).
-            let generated = crate::motion::resample::resample(
-                &sampled[0],
-                gt.frames(),
-                gt.fps,
-                crate::motion::resample::Interp::default(),
-            );
+            let generated =
+                crate::motion::resample::resample(&sampled[0], gt.frames(), gt.fps, interp);
             add(&mut row.generated, &stats(&generated), w);
             pb.inc(1);
         }
