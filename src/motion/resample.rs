@@ -18,15 +18,18 @@ use serde::{Deserialize, Serialize};
 pub const HORIZON_SECS: f64 = 196.0 / 30.0;
 
 /// How translations are interpolated between source frames (rotations are always slerped).
+/// The default is linear: at 196 frames from the 48-frame default it has the same FID and action
+/// accuracy as Catmull-Rom and 17% less guided interpenetration volume (0.77 vs 0.93 cm^3, same
+/// samples), at a sub-millimetre larger path error (docs/speed.md).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Interp {
     /// The nearest source frame (a step function; the reference for what interpolation buys).
     Nearest,
     /// Straight lines between source frames.
+    #[default]
     Linear,
     /// Uniform Catmull-Rom through the source frames (ends continued linearly).
-    #[default]
     #[value(name = "catmull-rom")]
     #[serde(rename = "catmull-rom")]
     CatmullRom,
