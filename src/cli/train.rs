@@ -23,12 +23,16 @@ pub struct TrainArgs {
     /// Override: batch size.
     #[arg(long)]
     pub batch: Option<usize>,
-    /// Override: network family (sight, mdm, motiondiffuse, remodiffuse).
+    /// Override: network family (sight, mdm, motiondiffuse, remodiffuse, text2hoi).
     #[arg(long, value_enum)]
     pub arch: Option<crate::denoiser::Arch>,
     /// Condition a baseline on the crop image as well (the paper's "-I" variants).
     #[arg(long)]
     pub image_cond: bool,
+    /// Conditions to train on: both (text and image), text or image (one model per row of the
+    /// paper's Table 3).
+    #[arg(long, value_enum)]
+    pub cond: Option<crate::train::CondSet>,
     /// Override: size preset (small or paper).
     #[arg(long)]
     pub preset: Option<String>,
@@ -66,6 +70,9 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     }
     if a.image_cond {
         tc.image_cond = true;
+    }
+    if let Some(c) = a.cond {
+        tc.cond = c;
     }
     if let Some(p) = &a.preset {
         tc.preset = p.clone();

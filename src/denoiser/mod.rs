@@ -17,6 +17,7 @@
 mod fast;
 pub mod gelu;
 pub mod layers;
+pub mod text2hoi;
 
 use candle_core::{D, DType, Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder, linear};
@@ -51,6 +52,10 @@ pub enum Arch {
     /// ReMoDiffuse: the decoder with two retrieved training motions as condition tokens.
     #[value(name = "remodiffuse")]
     ReMoDiffuse,
+    /// Text2HOI: contact estimation on the object's point cloud, then a transformer encoder over
+    /// per-frame hand and object tokens conditioned on text, object geometry and contact.
+    #[value(name = "text2hoi")]
+    Text2Hoi,
 }
 
 impl Arch {
@@ -61,6 +66,7 @@ impl Arch {
             Arch::Mdm => "MDM",
             Arch::MotionDiffuse => "MotionDiffuse",
             Arch::ReMoDiffuse => "ReMoDiffuse",
+            Arch::Text2Hoi => "Text2HOI",
         }
     }
 
@@ -92,6 +98,8 @@ enum Body {
         ca: Vec<EfficientAttention>,
         ffn: Vec<Ffn>,
     },
+    /// Text2HOI: per-frame hand and object tokens, softmax encoder ([`text2hoi::Body`]).
+    Text2Hoi(text2hoi::Body),
 }
 
 /// Sizes of the denoiser.
@@ -192,6 +200,11 @@ pub struct Conditions {
     pub image_mask: Tensor,
     /// Retrieved standardised motions `(B, R, F, feats)` (ReMoDiffuse only); dropped with the text.
     pub retrieved: Option<Tensor>,
+    /// The object's canonical point cloud `(B, P, 4)` (Text2HOI only; [`text2hoi::POINTS`]); the
+    /// image mask gates it, as Text2HOI's condition masking drops it.
+    pub object: Option<Tensor>,
+    /// The ground-truth contact map `(B, P)` to condition on instead of the estimate (training).
+    pub contact: Option<Tensor>,
 }
 
 /// Sinusoidal embedding `(B, dim)` of timesteps `(B,)`.
@@ -223,6 +236,7 @@ pub struct Denoiser {
     joint_embed: Linear,
     pos: Tensor,
     retrieved_embed: Option<Linear>,
+    object: Option<text2hoi::ObjectBranch>,
     body: Body,
     out: Linear,
 }
@@ -300,6 +314,24 @@ impl Denoiser {
                     .collect::<Result<_>>()?;
                 Body::SelfCross { sa, ca, ffn }
             }
+            Arch::Text2Hoi => {
+                let hand = crate::motion::HAND_JOINTS * crate::motion::pack::SLOT;
+                if feats < 2 * hand + 1 {
+                    candle_core::bail!(
+                        "Text2HOI needs both hands and an object in the layout ({feats} values per frame)"
+                    );
+                }
+                Body::Text2Hoi(text2hoi::Body::new(
+                    c,
+                    cfg.heads,
+                    cfg.ff,
+                    cfg.layers,
+                    e,
+                    hand,
+                    feats - 2 * hand,
+                    vb.pp("texthom"),
+                )?)
+            }
         };
         Ok(Denoiser {
             cfg: cfg.clone(),
@@ -316,6 +348,15 @@ impl Denoiser {
             pos,
             retrieved_embed: if arch == Arch::ReMoDiffuse {
                 Some(linear(feats, c, vb.pp("retrieved_embed"))?)
+            } else {
+                None
+            },
+            object: if arch == Arch::Text2Hoi {
+                Some(text2hoi::ObjectBranch::new(
+                    cfg.text_latent,
+                    e,
+                    vb.pp("object"),
+                )?)
             } else {
                 None
             },
@@ -337,17 +378,23 @@ impl Denoiser {
     /// Condition tokens `(B, N, C)`, their mask `(B, N)` and the condition part of the embedding
     /// `(B, E)`. Depends only on the conditions, so samplers compute it once per request.
     pub fn encode_conditions(&self, c: &Conditions) -> Result<(Tensor, Tensor, Tensor)> {
-        let mut t = self.text_in.forward(&c.text)?;
-        for l in &self.text_layers {
-            t = l.forward(&t, &c.text_mask)?;
-        }
-        let m = c.text_mask.unsqueeze(D::Minus1)?;
-        let count = m.sum(1)?.clamp(1.0, f64::MAX)?;
-        let pooled = t.broadcast_mul(&m)?.sum(1)?.broadcast_div(&count)?; // masked mean
+        let (t, pooled) = self.text_features(c)?;
         let has_text = c.text_mask.max(D::Minus1)?.unsqueeze(1)?;
         let im = c.image_mask.unsqueeze(1)?;
+        let second = match &self.object {
+            // Text2HOI conditions on the object's geometry and contact, not on the image.
+            Some(branch) => {
+                let points = c.object.as_ref().ok_or_else(|| {
+                    candle_core::Error::Msg(
+                        "Text2HOI needs the object's point cloud (its mesh)".into(),
+                    )
+                })?;
+                branch.embedding(points, &pooled, c.contact.as_ref())?
+            }
+            None => self.image_emb.forward(&c.image)?,
+        };
         let emb = (self.text_emb.forward(&pooled)?.broadcast_mul(&has_text)?
-            + self.image_emb.forward(&c.image)?.broadcast_mul(&im)?)?;
+            + second.broadcast_mul(&im)?)?;
         let mut tokens = vec![
             self.text_tokens.forward(&t)?,
             self.image_token.forward(&c.image)?.unsqueeze(1)?,
@@ -369,6 +416,28 @@ impl Denoiser {
             tokens.push(tok);
         }
         Ok((Tensor::cat(&tokens, 1)?, Tensor::cat(&mask, 1)?, emb))
+    }
+
+    /// Text2HOI's estimated contact map `(B, P)` for the conditions' object (None for other
+    /// families).
+    pub fn contact_map(&self, c: &Conditions) -> Result<Option<Tensor>> {
+        let (Some(branch), Some(points)) = (&self.object, &c.object) else {
+            return Ok(None);
+        };
+        let (_, pooled) = self.text_features(c)?;
+        Ok(Some(branch.contact_map(points, &pooled)?))
+    }
+
+    /// The text encoder's tokens `(B, L, Dt)` and their masked mean `(B, Dt)`.
+    fn text_features(&self, c: &Conditions) -> Result<(Tensor, Tensor)> {
+        let mut t = self.text_in.forward(&c.text)?;
+        for l in &self.text_layers {
+            t = l.forward(&t, &c.text_mask)?;
+        }
+        let m = c.text_mask.unsqueeze(D::Minus1)?;
+        let count = m.sum(1)?.clamp(1.0, f64::MAX)?;
+        let pooled = t.broadcast_mul(&m)?.sum(1)?.broadcast_div(&count)?; // masked mean
+        Ok((t, pooled))
     }
 
     /// Predicts x0 `(B, F, feats)` from noisy `x` `(B, F, feats)` at timesteps `t` `(B,)`, with
@@ -393,6 +462,9 @@ impl Denoiser {
                 .forward(&timestep_embedding(t, self.cfg.latent)?)?,
         )?)?;
         let emb = (te + &cond.2)?;
+        if let Body::Text2Hoi(body) = &self.body {
+            return body.forward(x, &emb, frame_mask);
+        }
         let mut h = self
             .joint_embed
             .forward(x)?
@@ -427,6 +499,7 @@ impl Denoiser {
                     h = ff.forward(&h, &emb)?;
                 }
             }
+            Body::Text2Hoi(_) => unreachable!("returned above"),
         }
         self.out.forward(&h)
     }

@@ -206,6 +206,8 @@ struct SeqCtx<'a> {
     truth_geom: SequenceGeometry,
     hit: Option<Hit>,
     class: usize,
+    /// The object's canonical point cloud (Text2HOI's input).
+    points: Vec<f32>,
 }
 
 fn scores_of(
@@ -310,7 +312,9 @@ pub fn run(
         let class = classifier
             .class_of(&s.task)
             .ok_or_else(|| anyhow!("the classifier does not know task '{}'", s.task))?;
+        let points = crate::train::text2hoi::canonical_points(&mesh)?;
         ctx.push(SeqCtx {
+            points,
             info: s,
             truth,
             image,
@@ -412,6 +416,7 @@ pub fn run(
                     };
                     req.drop_text = m.drop_text;
                     req.drop_image = m.drop_image;
+                    req.object = Some(&c.points);
                     reqs.push(req);
                 }
                 let hook_refs: Vec<Option<&dyn Guidance>> = hooks

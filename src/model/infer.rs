@@ -34,6 +34,9 @@ pub struct Request<'a> {
     pub drop_text: bool,
     /// Condition on the text only (the image is dropped).
     pub drop_image: bool,
+    /// The object's canonical point cloud (Text2HOI's input; see
+    /// [`crate::train::text2hoi::canonical_points`]).
+    pub object: Option<&'a [f32]>,
 }
 
 impl<'a> Request<'a> {
@@ -62,6 +65,7 @@ impl<'a> Request<'a> {
             articulated: None,
             drop_text: false,
             drop_image: false,
+            object: None,
         }
     }
 }
@@ -152,6 +156,33 @@ impl SightModel {
             ));
         }
         let mut cond = self.conditions(&texts, &Tensor::cat(&crops, 0)?)?;
+        if self.cfg.arch == crate::denoiser::Arch::Text2Hoi {
+            let mut pts = Vec::new();
+            for (r, &n) in reqs.iter().zip(&ks) {
+                let p = r.object.ok_or_else(|| {
+                    anyhow!("a Text2HOI model needs the object's point cloud (its mesh)")
+                })?;
+                let want = crate::denoiser::text2hoi::POINTS * crate::denoiser::text2hoi::POINT_DIM;
+                if p.len() != want {
+                    return Err(anyhow!(
+                        "object point cloud has {} values; Text2HOI takes {want}",
+                        p.len()
+                    ));
+                }
+                for _ in 0..n {
+                    pts.extend_from_slice(p);
+                }
+            }
+            cond.object = Some(Tensor::from_vec(
+                pts,
+                (
+                    k,
+                    crate::denoiser::text2hoi::POINTS,
+                    crate::denoiser::text2hoi::POINT_DIM,
+                ),
+                &self.device,
+            )?);
+        }
         cond.text_mask =
             cond.text_mask
                 .broadcast_mul(&Tensor::from_vec(keep_text, (k, 1), &self.device)?)?;
@@ -169,6 +200,12 @@ impl SightModel {
                     .as_ref()
                     .map(|r| Tensor::cat(&[r, r], 0))
                     .transpose()?,
+                object: cond
+                    .object
+                    .as_ref()
+                    .map(|o| Tensor::cat(&[o, o], 0))
+                    .transpose()?,
+                contact: None,
             };
             self.denoiser.encode_conditions(&both)?
         } else {

@@ -65,6 +65,10 @@ pub struct ModelConfig {
     /// Whether the crop image conditions the model (false for the text-only baselines).
     #[serde(default = "yes")]
     pub image_cond: bool,
+    /// Whether the task text conditions the model (false for a model trained on the image alone,
+    /// Table 3's "Img." rows).
+    #[serde(default = "yes")]
+    pub text_cond: bool,
     /// ReMoDiffuse's retrieval bank: per task, the training sequences whose motions it holds.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub bank: Vec<BankTask>,
@@ -116,11 +120,14 @@ pub struct BankTask {
 impl ModelConfig {
     /// The name of the model in tables: the family's, with "-I" for an image-conditioned baseline.
     pub fn label(&self) -> String {
-        match (self.arch, self.image_cond) {
-            (Arch::Sight, true) => Arch::Sight.label().into(),
-            (Arch::Sight, false) => "SIGHT-Fusion (text only)".into(),
-            (a, true) => format!("{}-I", a.label()),
-            (a, false) => a.label().into(),
+        match (self.arch, self.image_cond, self.text_cond) {
+            (Arch::Text2Hoi, ..) => Arch::Text2Hoi.label().into(),
+            (Arch::Sight, true, true) => Arch::Sight.label().into(),
+            (Arch::Sight, false, _) => "SIGHT-Fusion (text only)".into(),
+            (Arch::Sight, true, false) => "SIGHT-Fusion (image only)".into(),
+            (a, true, false) => format!("{} (image only)", a.label()),
+            (a, true, true) => format!("{}-I", a.label()),
+            (a, false, _) => a.label().into(),
         }
     }
 
@@ -246,10 +253,21 @@ impl SightModel {
         let retrieved = self.retrieve(texts, &[], None)?;
         Ok(Conditions {
             text: t.tokens,
-            text_mask: t.mask,
+            text_mask: self.text_mask(t.mask)?,
             image,
             image_mask: self.image_mask(texts.len())?,
             retrieved,
+            object: None,
+            contact: None,
+        })
+    }
+
+    /// The text mask as the model uses it: as encoded, or zeros for a model trained without text.
+    pub fn text_mask(&self, mask: Tensor) -> Result<Tensor> {
+        Ok(if self.cfg.text_cond {
+            mask
+        } else {
+            mask.zeros_like()?
         })
     }
 

@@ -129,10 +129,18 @@ pub fn canary(model: &SightModel) -> Result<()> {
     if tasks.is_empty() {
         tasks.push(("pour kettle", false));
     }
+    // A canned object for Text2HOI (others ignore it): a 4 x 4 x 4 grid, 10 cm on a side.
+    let object: Vec<f32> = (0..crate::denoiser::text2hoi::POINTS)
+        .flat_map(|i| {
+            let c = |k: usize| ((i / 4usize.pow(k as u32)) % 4) as f32 * 0.033 - 0.05;
+            [c(0), c(1), c(2), 0.0]
+        })
+        .collect();
     let reqs: Vec<Request> = tasks
         .iter()
         .map(|&(t, articulated)| {
             let mut r = Request::new(model, &img, None, t);
+            r.object = Some(&object);
             r.settings = SampleSettings {
                 kind: SamplerKind::Ddim { steps: 3, eta: 0.0 },
                 seed: 0,

@@ -4,6 +4,7 @@
 pub mod adamw;
 pub mod ckpt;
 pub mod data;
+pub mod text2hoi;
 
 use crate::data::format::{Dataset, Split};
 use crate::denoiser::{Arch, Conditions, DenoiserConfig};
@@ -36,6 +37,8 @@ pub struct TrainConfig {
     pub arch: Arch,
     /// Condition a baseline on the crop image too (the paper's "-I" variants); SIGHT-Fusion always is.
     pub image_cond: bool,
+    /// Which conditions the model is trained on (Table 3 trains one model per set).
+    pub cond: CondSet,
     /// Training motions per task in ReMoDiffuse's retrieval bank.
     pub bank_per_task: usize,
     /// Size preset of the denoiser: "small" (CPU) or "paper" (per family, as FACTS.md lists).
@@ -87,6 +90,7 @@ impl Default for TrainConfig {
         TrainConfig {
             arch: Arch::Sight,
             image_cond: false,
+            cond: CondSet::Both,
             bank_per_task: 8,
             preset: "small".into(),
             denoiser: None,
@@ -118,6 +122,8 @@ impl Default for TrainConfig {
 pub struct FrozenFeatures {
     image: Option<HashMap<String, Tensor>>,
     text: Option<HashMap<String, (Tensor, Tensor)>>,
+    /// Text2HOI's object point clouds and ground-truth contact maps, by sequence id.
+    objects: Option<HashMap<String, text2hoi::ObjectInputs>>,
 }
 
 impl FrozenFeatures {
@@ -134,6 +140,7 @@ impl FrozenFeatures {
             return Ok(FrozenFeatures {
                 image: None,
                 text: None,
+                objects: None,
             });
         }
         let key = serde_json::to_string(&(&model.cfg.encoders, &model.cfg.crop))?;
@@ -184,6 +191,7 @@ impl FrozenFeatures {
         Ok(FrozenFeatures {
             image: frozen_image.then_some(image),
             text: frozen_text.then_some(text),
+            objects: None,
         })
     }
 
@@ -217,12 +225,21 @@ impl FrozenFeatures {
         };
         let ids: Vec<&str> = ex.iter().map(|e| e.info.id.as_str()).collect();
         let retrieved = model.retrieve(texts, &ids, rng)?;
+        let (object, contact) = match &self.objects {
+            Some(o) => {
+                let (p, c) = text2hoi::batch(o, &ids, &model.device)?;
+                (Some(p), Some(c))
+            }
+            None => (None, None),
+        };
         Ok(Conditions {
             text: tokens,
-            text_mask: mask,
+            text_mask: model.text_mask(mask)?,
             image,
             image_mask: model.image_mask(b)?,
             retrieved,
+            object,
+            contact,
         })
     }
 }
@@ -256,6 +273,19 @@ impl TrainConfig {
         }
         Ok(d)
     }
+}
+
+/// The conditions a model is trained on.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum CondSet {
+    /// Text and image (SIGHT-Fusion's; baselines add the image only with `image_cond`).
+    #[default]
+    Both,
+    /// The task text alone.
+    Text,
+    /// The image alone (the text is never seen).
+    Image,
 }
 
 /// Per-epoch figures, as logged.
@@ -338,12 +368,14 @@ fn batch_loss(
         return Ok(crate::diffusion::loss(&out, &noise, &mask, 0.0)?);
     }
     let x0_hat = model.x0_from_output(&xt, ts, out)?;
-    Ok(crate::diffusion::loss(
-        &x0_hat,
-        &x0,
-        &mask,
-        model.cfg.diffusion.lambda_vel,
-    )?)
+    let (total, rec, vel) =
+        crate::diffusion::loss(&x0_hat, &x0, &mask, model.cfg.diffusion.lambda_vel)?;
+    // Text2HOI trains its contact estimator alongside (BCE + Dice against the true map).
+    if let (Some(pred), Some(truth)) = (model.denoiser.contact_map(&c)?, &c.contact) {
+        let contact = crate::denoiser::text2hoi::contact_loss(&pred, truth)?;
+        return Ok(((total + contact)?, rec, vel));
+    }
+    Ok((total, rec, vel))
 }
 
 /// Fills ReMoDiffuse's retrieval bank with the first `per_task` training motions of each task.
@@ -382,6 +414,7 @@ pub fn validation_loss(
         &FrozenFeatures {
             image: None,
             text: None,
+            objects: None,
         },
         val,
         batch_size,
@@ -530,7 +563,13 @@ pub fn train(
             format: MODEL_FORMAT.into(),
             version: MODEL_VERSION,
             arch: tc.arch,
-            image_cond: tc.arch == Arch::Sight || tc.image_cond,
+            image_cond: match tc.arch {
+                // Text2HOI's second condition is the object geometry, gated like the image.
+                Arch::Text2Hoi => true,
+                Arch::Sight => tc.cond != CondSet::Text,
+                _ => (tc.image_cond || tc.cond == CondSet::Image) && tc.cond != CondSet::Text,
+            },
+            text_cond: tc.cond != CondSet::Image,
             bank: Vec::new(),
             denoiser: tc.denoiser_config(frames)?,
             diffusion: tc.diffusion.clone(),
@@ -581,7 +620,13 @@ pub fn train(
         (model, opt)
     };
     let mut model = model;
-    let frozen = FrozenFeatures::prepare(&model, &[&train_ex, &val_ex], &data_dir.join("cache"))?;
+    let mut frozen =
+        FrozenFeatures::prepare(&model, &[&train_ex, &val_ex], &data_dir.join("cache"))?;
+    if model.cfg.arch == Arch::Text2Hoi {
+        let hands = crate::hand::pair::for_run(None, None, Some(&ds))?;
+        let seqs = train_ex.iter().chain(&val_ex).map(|e| &e.info);
+        frozen.objects = Some(text2hoi::prepare(&ds, seqs, &hands)?);
+    }
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     crate::util::write_atomic(
         &out.join("train.json"),
