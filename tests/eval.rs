@@ -230,6 +230,62 @@ fn the_suite_writes_a_report_for_a_tiny_run() {
         let img = image::open(rep.join(png)).unwrap();
         assert!(img.width() > 100 && img.height() > 100, "{png}");
     }
+    // Every cell carries a bootstrap interval that holds its mean (the intervals are centred).
+    for t in tables {
+        for row in t[1].as_array().unwrap() {
+            let runs = row["runs"].as_array().unwrap();
+            let mean = runs.iter().map(|r| r["fid"].as_f64().unwrap()).sum::<f64>() / 2.0;
+            let ci = row["ci"]["fid"].as_array().unwrap();
+            let (lo, hi) = (ci[0].as_f64().unwrap(), ci[1].as_f64().unwrap());
+            assert!(lo <= mean + 1e-9 && mean <= hi + 1e-9, "{lo} {mean} {hi}");
+        }
+    }
+    // Table 3 the paper's way: one model per condition set, in the order text, image, both.
+    let cfg = tiny_config(&dir, 1);
+    let mut per_cond = Vec::new();
+    for cond in ["text", "image"] {
+        let ck = dir.join(format!("cond-{cond}"));
+        ok(&sight(&[
+            "train",
+            "--data",
+            d,
+            "--out",
+            ck.to_str().unwrap(),
+            "--config",
+            cfg.to_str().unwrap(),
+            "--cond",
+            cond,
+        ]));
+        per_cond.push(ck.to_str().unwrap().to_string());
+    }
+    per_cond.push(c.to_string());
+    let mut args2: Vec<String> = args.iter().map(|s| s.to_string()).collect();
+    let at = args2.iter().position(|a| a == "--runs").unwrap();
+    args2.splice(
+        at..at,
+        ["--cond-checkpoints".to_string(), per_cond.join(",")],
+    );
+    let rep2 = dir.join("report2");
+    *args2.last_mut().unwrap() = rep2.to_str().unwrap().to_string();
+    ok(&sight(
+        &args2.iter().map(String::as_str).collect::<Vec<_>>(),
+    ));
+    let md = std::fs::read_to_string(rep2.join("report.md")).unwrap();
+    for needle in [
+        "one model per condition set",
+        "| Text (1 ep) |",
+        "| Object Img. (1 ep) |",
+        "| Text + Object Img. (1 ep) + Guidance |",
+    ] {
+        assert!(md.contains(needle), "report.md lacks '{needle}':\n{md}");
+    }
+    // In the wrong order the checkpoints are refused, naming the one that does not fit.
+    per_cond.swap(0, 1);
+    args2[at + 1] = per_cond.join(",");
+    let e = sight(&args2.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(!e.status.success());
+    let msg = String::from_utf8_lossy(&e.stderr);
+    assert!(msg.contains("cond-image") && msg.contains("order"), "{msg}");
 }
 
 /// A guidance hook that records the batch it was given and pushes every value down by 0.1.

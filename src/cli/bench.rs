@@ -146,6 +146,7 @@ fn quality(
         batch: usize::MAX,
         example_tasks: Vec::new(),
         interp: Default::default(),
+        bootstrap: 1,
     };
     let rep = crate::eval::suite::run(
         &[&q.model],

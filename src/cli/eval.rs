@@ -43,6 +43,14 @@ pub struct SuiteArgs {
     /// A model trained on scene crops (`models/train_scene.json`) for Table 3's scene-image rows.
     #[arg(long)]
     pub scene_checkpoint: Option<PathBuf>,
+    /// Table 3 the paper's way: three checkpoints trained on the text alone, the image alone and
+    /// both with the same recipe (`sight train --cond text|image|both`), in that order,
+    /// comma-separated. Without it, Table 3 drops conditions at sampling from --checkpoint.
+    #[arg(long, value_delimiter = ',')]
+    pub cond_checkpoints: Vec<PathBuf>,
+    /// Bootstrap replicates of the confidence intervals (over sequences and seeds).
+    #[arg(long, default_value_t = 200)]
+    pub bootstrap: usize,
     /// Evaluations with different seeds (the paper: 20 for HOI4D, 5 for H2O).
     #[arg(long, default_value_t = 5)]
     pub runs: usize,
@@ -212,6 +220,7 @@ fn run_guidance(a: &GuidanceArgs) -> Result<()> {
 }
 
 const T3: &str = "Table 3: conditioning (wrist-crop rows: one model, conditions dropped at sampling; scene rows: a model trained on scene crops)";
+const T3_PER_MODEL: &str = "Table 3: conditioning (one model per condition set, same recipe)";
 
 fn label_of(m: &SightModel) -> String {
     format!("{} ({} ep)", m.cfg.label(), m.cfg.epoch)
@@ -264,9 +273,38 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
     {
         crate::hand::pair::for_run(a.mano.as_deref(), Some((p, m)), Some(&ds))?;
     }
+    if !a.cond_checkpoints.is_empty() && a.cond_checkpoints.len() != 3 {
+        bail!(
+            "--cond-checkpoints takes three checkpoints (text, image, both), got {}",
+            a.cond_checkpoints.len()
+        );
+    }
+    let per_cond: Vec<SightModel> = a
+        .cond_checkpoints
+        .iter()
+        .map(|p| SightModel::load(p, &PretrainedPaths::default()))
+        .collect::<Result<_>>()?;
+    for ((p, m), (text, image)) in
+        a.cond_checkpoints
+            .iter()
+            .zip(&per_cond)
+            .zip([(true, false), (false, true), (true, true)])
+    {
+        crate::hand::pair::for_run(a.mano.as_deref(), Some((p, m)), Some(&ds))?;
+        if (m.cfg.text_cond, m.cfg.image_cond) != (text, image) {
+            bail!(
+                "--cond-checkpoints {}: trained on text {} and image {}, expected text {text} and image {image} (order: text, image, both)",
+                p.display(),
+                m.cfg.text_cond,
+                m.cfg.image_cond
+            );
+        }
+    }
     let mut models: Vec<&SightModel> = vec![&main];
     models.extend(baselines.iter());
     models.extend(scene.iter());
+    let first_cond = models.len();
+    models.extend(per_cond.iter());
     let ours = label_of(&main);
     let guided = if db.is_some() {
         MeshSource::Retrieved
@@ -297,78 +335,21 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
         title: title.into(),
         methods: t1,
     }];
-    let text_only = Method {
-        drop_image: true,
-        ..Method::new("Text", 0, MeshSource::None)
-    };
-    let image_only = Method {
-        drop_text: true,
-        ..Method::new("Object Img.", 0, MeshSource::None)
-    };
-    let mut t3 = vec![text_only];
-    if let Some(s) = &scene {
-        let i = models.len() - 1;
-        let ep = s.cfg.epoch;
-        t3.push(Method {
-            drop_text: true,
-            ..Method::new(format!("Scene Img. ({ep} ep)"), i, MeshSource::None)
-        });
-        t3.push(image_only);
-        t3.push(Method::new(
-            format!("Text + Scene Img. ({ep} ep)"),
-            i,
-            MeshSource::None,
-        ));
-    } else {
-        t3.push(image_only);
-    }
-    t3.push(Method::new("Text + Object Img.", 0, MeshSource::None));
-    if db.is_some() {
-        t3.push(Method::new(
-            "Text + Object Img. + Guidance (ours)",
-            0,
-            MeshSource::Retrieved,
-        ));
-        // The node crops at a detection box centre, not at the true wrist pixel.
-        t3.push(
-            Method::new(
-                "Text + Object Img. + Guidance, detector-jittered wrist (sigma 5% of the image side)",
-                0,
-                MeshSource::Retrieved,
-            )
-            .with_jitter(0.05),
-        );
+    let mut t3 = table3(&models, first_cond, scene.as_ref(), db.is_some());
+    if per_cond.is_empty() {
+        t3 = table3_dropped(&models, scene.as_ref(), db.is_some());
     }
     tables.push(Table {
-        title: T3.into(),
+        title: if per_cond.is_empty() {
+            T3
+        } else {
+            T3_PER_MODEL
+        }
+        .into(),
         methods: t3,
     });
     if db.is_some() {
-        tables.push(Table {
-            title: "Table 4: guidance mesh".into(),
-            methods: vec![
-                Method::new("True mesh", 0, MeshSource::Truth),
-                Method::new("No guidance", 0, MeshSource::None),
-                Method::new("Rand. mesh in category", 0, MeshSource::Random),
-                Method::new("Retrieved mesh (ours)", 0, MeshSource::Retrieved),
-                Method::new(
-                    match target {
-                        GuidanceTarget::PredictedX0 => {
-                            "Retrieved mesh, gradient on the posterior mean"
-                        }
-                        GuidanceTarget::PosteriorMean => {
-                            "Retrieved mesh, gradient on the predicted x0"
-                        }
-                    },
-                    0,
-                    MeshSource::Retrieved,
-                )
-                .with_target(match target {
-                    GuidanceTarget::PredictedX0 => GuidanceTarget::PosteriorMean,
-                    GuidanceTarget::PosteriorMean => GuidanceTarget::PredictedX0,
-                }),
-            ],
-        });
+        tables.push(table4(target));
     }
     let mut settings = super::sample::settings(&a.sampler, a.steps, 0.0, a.seed)?;
     settings.target = target;
@@ -394,8 +375,10 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
             .filter(|t| !t.is_empty())
             .collect(),
         interp: a.interp,
+        bootstrap: a.bootstrap.max(1),
     };
-    let rep = crate::eval::suite::run(
+    finish_suite(
+        a,
         &models,
         &ds,
         db.as_ref(),
@@ -403,7 +386,151 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
         &tables,
         &hands,
         &cfg,
-    )?;
+    )
+}
+
+/// Table 3 from one model per condition set (`models[first..first + 3]`: text, image, both),
+/// then the shipped model's guided rows for reference.
+fn table3(
+    models: &[&SightModel],
+    first: usize,
+    scene: Option<&SightModel>,
+    guided: bool,
+) -> Vec<crate::eval::suite::Method> {
+    use crate::eval::guidance::MeshSource;
+    use crate::eval::suite::Method;
+    if models.len() < first + 3 {
+        return Vec::new();
+    }
+    let ep = |i: usize| models[i].cfg.epoch;
+    let mut t3 = vec![
+        Method::new(format!("Text ({} ep)", ep(first)), first, MeshSource::None),
+        Method::new(
+            format!("Object Img. ({} ep)", ep(first + 1)),
+            first + 1,
+            MeshSource::None,
+        ),
+        Method::new(
+            format!("Text + Object Img. ({} ep)", ep(first + 2)),
+            first + 2,
+            MeshSource::None,
+        ),
+    ];
+    let _ = scene; // scene rows need their own per-condition models; not in this table
+    if guided {
+        t3.push(Method::new(
+            format!("Text + Object Img. ({} ep) + Guidance", ep(first + 2)),
+            first + 2,
+            MeshSource::Retrieved,
+        ));
+        t3.extend(guided_rows(models));
+    }
+    t3
+}
+
+/// The shipped model's guided row and its detector-jittered variant.
+fn guided_rows(models: &[&SightModel]) -> Vec<crate::eval::suite::Method> {
+    use crate::eval::guidance::MeshSource;
+    use crate::eval::suite::Method;
+    vec![
+        Method::new(
+            format!(
+                "Text + Object Img. + Guidance (ours, {} ep)",
+                models[0].cfg.epoch
+            ),
+            0,
+            MeshSource::Retrieved,
+        ),
+        // The node crops at a detection box centre, not at the true wrist pixel.
+        Method::new(
+            "Text + Object Img. + Guidance, detector-jittered wrist (sigma 5% of the image side)",
+            0,
+            MeshSource::Retrieved,
+        )
+        .with_jitter(0.05),
+    ]
+}
+
+/// Table 3 by dropping conditions at sampling from the shipped model (and the scene model).
+fn table3_dropped(
+    models: &[&SightModel],
+    scene: Option<&SightModel>,
+    guided: bool,
+) -> Vec<crate::eval::suite::Method> {
+    use crate::eval::guidance::MeshSource;
+    use crate::eval::suite::Method;
+    let text_only = Method {
+        drop_image: true,
+        ..Method::new("Text", 0, MeshSource::None)
+    };
+    let image_only = Method {
+        drop_text: true,
+        ..Method::new("Object Img.", 0, MeshSource::None)
+    };
+    let mut t3 = vec![text_only];
+    if let Some(s) = scene {
+        let i = models.iter().position(|m| std::ptr::eq(*m, s)).unwrap_or(0);
+        let ep = s.cfg.epoch;
+        t3.push(Method {
+            drop_text: true,
+            ..Method::new(format!("Scene Img. ({ep} ep)"), i, MeshSource::None)
+        });
+        t3.push(image_only);
+        t3.push(Method::new(
+            format!("Text + Scene Img. ({ep} ep)"),
+            i,
+            MeshSource::None,
+        ));
+    } else {
+        t3.push(image_only);
+    }
+    t3.push(Method::new("Text + Object Img.", 0, MeshSource::None));
+    if guided {
+        t3.extend(guided_rows(models));
+    }
+    t3
+}
+
+/// Table 4: guidance with each mesh source, plus the retrieved mesh with the other target.
+fn table4(target: GuidanceTarget) -> crate::eval::suite::Table {
+    use crate::eval::guidance::MeshSource;
+    use crate::eval::suite::{Method, Table};
+    Table {
+        title: "Table 4: guidance mesh".into(),
+        methods: vec![
+            Method::new("True mesh", 0, MeshSource::Truth),
+            Method::new("No guidance", 0, MeshSource::None),
+            Method::new("Rand. mesh in category", 0, MeshSource::Random),
+            Method::new("Retrieved mesh (ours)", 0, MeshSource::Retrieved),
+            Method::new(
+                match target {
+                    GuidanceTarget::PredictedX0 => "Retrieved mesh, gradient on the posterior mean",
+                    GuidanceTarget::PosteriorMean => "Retrieved mesh, gradient on the predicted x0",
+                },
+                0,
+                MeshSource::Retrieved,
+            )
+            .with_target(match target {
+                GuidanceTarget::PredictedX0 => GuidanceTarget::PosteriorMean,
+                GuidanceTarget::PosteriorMean => GuidanceTarget::PredictedX0,
+            }),
+        ],
+    }
+}
+
+/// Runs the suite and writes the report.
+#[allow(clippy::too_many_arguments)]
+fn finish_suite(
+    a: &SuiteArgs,
+    models: &[&SightModel],
+    ds: &Dataset,
+    db: Option<&crate::retrieval::Database>,
+    classifier: &crate::eval::classifier::Classifier,
+    tables: &[crate::eval::suite::Table],
+    hands: &crate::hand::pair::HandPair,
+    cfg: &crate::eval::suite::SuiteConfig,
+) -> Result<()> {
+    let rep = crate::eval::suite::run(models, ds, db, classifier, tables, hands, cfg)?;
     let machine = format!(
         "{} CPU threads, {}",
         std::thread::available_parallelism().map_or(0, |n| n.get()),
@@ -421,7 +548,7 @@ Machine: {machine}. Classifier: `{}` ({} classes; ground-truth accuracy train {:
         classifier.cfg.accuracy.0,
         classifier.cfg.accuracy.1
     );
-    crate::eval::report::write(&rep, &ds, &hands, &a.out, &header)?;
+    crate::eval::report::write(&rep, ds, hands, &a.out, &header)?;
     print!("{}", crate::eval::report::markdown(&rep, &header));
     eprintln!("report written to {}", a.out.display());
     Ok(())

@@ -30,8 +30,12 @@ fn sqrt_psd(m: &DMatrix<f64>) -> DMatrix<f64> {
 
 /// Frechet distance `|mu1 - mu2|^2 + Tr(S1 + S2 - 2 sqrt(S1 S2))` between two feature sets.
 /// `Tr sqrt(S1 S2)` is computed as `Tr sqrt(sqrt(S1) S2 sqrt(S1))`, which is symmetric, so no
-/// imaginary part arises; 1e-6 I is added to both covariances if the result is not finite.
+/// imaginary part arises; 1e-6 I is added to both covariances if the result is not finite;
+/// NaN when either set is empty.
 pub fn fid(a: &[Vec<f64>], b: &[Vec<f64>]) -> f64 {
+    if a.is_empty() || b.is_empty() {
+        return f64::NAN;
+    }
     let (m1, s1) = mean_cov(a);
     let (m2, s2) = mean_cov(b);
     let trace_sqrt = |s1: &DMatrix<f64>, s2: &DMatrix<f64>| {

@@ -7,6 +7,7 @@ pub mod geometry;
 pub mod guidance;
 pub mod metrics;
 pub mod report;
+pub mod stats;
 pub mod suite;
 pub mod tasks;
 

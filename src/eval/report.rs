@@ -1,6 +1,7 @@
 //! The evaluation report: Markdown tables shaped like the paper's, a JSON file with every number
 //! (per run), a per-action accuracy chart and generated-vs-ground-truth trajectory strips.
 
+use super::stats::Intervals;
 use super::suite::{MethodResult, Report, Scores};
 use crate::data::format::Dataset;
 use crate::render::text::{draw_text, grid};
@@ -8,36 +9,45 @@ use anyhow::{Context, Result};
 use image::{Rgb, RgbImage};
 use std::path::Path;
 
-fn cell(r: &MethodResult, f: impl Fn(&Scores) -> f64) -> String {
-    let (m, ci) = r.stat(f);
-    format!("{m:.3} ± {ci:.3}")
+fn cell(
+    r: &MethodResult,
+    f: impl Fn(&Scores) -> f64,
+    g: impl Fn(&Intervals) -> (f64, f64),
+) -> String {
+    let (m, lo, hi) = r.stat(f, g);
+    format!("{m:.3} [{lo:.3}, {hi:.3}]")
 }
 
 fn row(r: &MethodResult) -> String {
     format!(
         "| {} | {} | {} | {} | {} | {} | {} | {} |\n",
         r.label,
-        cell(r, |s| s.acc),
-        cell(r, |s| s.div_halves),
-        cell(r, |s| s.div_pairs),
-        cell(r, |s| s.fid),
-        cell(r, |s| s.id_cm),
-        cell(r, |s| s.iv_cm3),
-        cell(r, |s| s.cr)
+        cell(r, |s| s.acc, |i| i.acc),
+        cell(r, |s| s.div_halves, |i| i.div_halves),
+        cell(r, |s| s.div_pairs, |i| i.div_pairs),
+        cell(r, |s| s.fid, |i| i.fid),
+        cell(r, |s| s.id_cm, |i| i.id_cm),
+        cell(r, |s| s.iv_cm3, |i| i.iv_cm3),
+        cell(r, |s| s.cr, |i| i.cr)
     )
 }
 
-/// The report's tables as Markdown (every cell: mean ± 95% half-width over the runs).
+/// The report's tables as Markdown (every cell: mean over the runs [bootstrap 95% interval]).
 pub fn markdown(rep: &Report, header: &str) -> String {
     let mut s = String::from(header);
     s += &format!(
-        "\n{} sequences per run, {} runs, sampler {}; guidance on the predicted x0, scale {} from {:.0}% of the steps. Each cell: mean ± 95% confidence half-width (1.96 std / sqrt(runs)).\n\
-         DIV (halves) is the paper's wording, the FID between two random halves of the samples; DIV (pairs) is action2motion's, the mean feature distance over 200 random pairs; for both, closer to the ground truth is better. The ground truth's FID compares its test motions with as many train motions.\n",
+        "\n{} sequences per run, {} runs, sampler {}; guidance on the {}, scale {} from {:.0}% of the steps. Each cell: the mean over the runs [the 2.5 and 97.5 percentiles of {} bootstrap replicates that resample the sequences and, per drawn sequence, the run (seed)].\n\
+         FID is held out: each task's test sequences are split into two alternating halves, and the samples of one half are compared with the ground truth of the other (never a sample with its own sequence); the ground-truth row is computed the same way with the ground-truth motions as samples, so it is the floor of two independent draws. DIV (halves) is the paper's wording, the FID between two random halves of the samples; DIV (pairs) is action2motion's, the mean feature distance over 200 random pairs; for both, closer to the ground truth is better.\n",
         rep.sequences,
         rep.config.runs,
         rep.config.sampler,
+        match rep.config.settings.target {
+            crate::diffusion::sampler::GuidanceTarget::PredictedX0 => "predicted x0",
+            crate::diffusion::sampler::GuidanceTarget::PosteriorMean => "posterior mean",
+        },
         rep.config.scale,
-        rep.config.start * 100.0
+        rep.config.start * 100.0,
+        rep.config.bootstrap
     );
     for (t, rows) in &rep.tables {
         s += &format!(

@@ -5,9 +5,10 @@
 //! Supp. table. Methods shared by several tables are sampled once.
 
 use super::classifier::Classifier;
-use super::geometry::{GeometryMetrics, ObjectGeometry, SequenceGeometry, aggregate, chamfer};
+use super::geometry::{ObjectGeometry, SequenceGeometry, chamfer};
 use super::guidance::{GuidanceBuilder, MeshSource, metrics_of};
-use super::metrics::{div_halves, div_pairs, fid, mean_ci};
+use super::metrics::mean_ci;
+use super::stats::{Intervals, Reference, RunData, bootstrap, halves, mean_scores, score_run};
 use crate::data::format::{Dataset, ObjectMesh, SequenceInfo, Split};
 use crate::diffusion::sampler::{Guidance, GuidanceTarget, SampleSettings};
 use crate::model::SightModel;
@@ -124,6 +125,8 @@ pub struct SuiteConfig {
     pub example_tasks: Vec<String>,
     /// How samples are resampled to the ground truth's frames when the model's count differs.
     pub interp: crate::motion::resample::Interp,
+    /// Bootstrap replicates of the confidence intervals ([`super::stats::bootstrap`]).
+    pub bootstrap: usize,
 }
 
 /// The metrics of one run of one method.
@@ -154,15 +157,26 @@ pub struct MethodResult {
     pub runs: Vec<Scores>,
     /// Per task, the accuracy of each run.
     pub per_action_acc: BTreeMap<String, Vec<f64>>,
+    /// Bootstrap 95% intervals over sequences and runs.
+    pub ci: Intervals,
+    /// Per run, per sequence: features, predictions and geometry (what the scores come from).
+    #[serde(skip)]
+    pub data: Vec<RunData>,
     /// First-run samples of the example sequences (see [`Report::examples`]).
     #[serde(skip)]
     pub examples: Vec<Motion>,
 }
 
 impl MethodResult {
-    /// Mean and 95% half-width of a metric over the runs.
-    pub fn stat(&self, f: impl Fn(&Scores) -> f64) -> (f64, f64) {
-        mean_ci(&self.runs.iter().map(f).collect::<Vec<_>>())
+    /// The mean of a metric over the runs and its bootstrap 95% interval (low, high).
+    pub fn stat(
+        &self,
+        f: impl Fn(&Scores) -> f64,
+        g: impl Fn(&Intervals) -> (f64, f64),
+    ) -> (f64, f64, f64) {
+        let v: Vec<f64> = self.runs.iter().map(f).collect();
+        let (lo, hi) = g(&self.ci);
+        (v.iter().sum::<f64>() / v.len().max(1) as f64, lo, hi)
     }
 }
 
@@ -184,7 +198,8 @@ pub struct Report {
     pub config: SuiteConfig,
     /// Sequences evaluated per run.
     pub sequences: usize,
-    /// Ground-truth row (FID: ground-truth test against as many train motions).
+    /// Ground-truth row, scored as a method whose samples are the ground-truth motions (FID:
+    /// held-out halves, see [`super::stats`]).
     pub truth: MethodResult,
     /// The tables with their results, rows in table order.
     pub tables: Vec<(Table, Vec<MethodResult>)>,
@@ -208,29 +223,6 @@ struct SeqCtx<'a> {
     class: usize,
     /// The object's canonical point cloud (Text2HOI's input).
     points: Vec<f32>,
-}
-
-fn scores_of(
-    classifier: &Classifier,
-    motions: &[Motion],
-    labels: &[usize],
-    truth_feats: &[Vec<f64>],
-    geo: &GeometryMetrics,
-    rng: &mut impl Rng,
-) -> Result<(Scores, Vec<usize>)> {
-    let (feats, preds) = classifier.features(motions)?;
-    let acc = preds.iter().zip(labels).filter(|(a, b)| a == b).count() as f64
-        / labels.len().max(1) as f64;
-    let s = Scores {
-        acc,
-        fid: fid(&feats, truth_feats),
-        div_halves: div_halves(&feats, rng),
-        div_pairs: div_pairs(&feats, 200, rng),
-        id_cm: geo.id_cm,
-        iv_cm3: geo.iv_cm3,
-        cr: geo.cr,
-    };
-    Ok((s, preds))
 }
 
 fn per_action(acc: &mut BTreeMap<String, Vec<f64>>, ctx: &[SeqCtx], preds: &[usize]) {
@@ -338,39 +330,38 @@ pub fn run(
         examples.push(0);
     }
     let labels: Vec<usize> = ctx.iter().map(|c| c.class).collect();
+    let half = halves(&labels);
     let truth_motions: Vec<Motion> = ctx.iter().map(|c| c.truth.clone()).collect();
     let (truth_feats, truth_preds) = classifier.features(&truth_motions)?;
-    // Ground-truth row. Its FID compares test motions with as many train motions.
-    let train_motions: Vec<Motion> = ds
-        .sequences(Some(Split::Train))
-        .take(ctx.len())
-        .map(|s| ds.load_motion(s))
-        .collect::<Result<_>>()?;
-    let (train_feats, _) = classifier.features(&train_motions)?;
-    let truth_geo = aggregate(&ctx.iter().map(|c| c.truth_geom).collect::<Vec<_>>());
+    let reference = Reference {
+        labels: &labels,
+        truth: &truth_feats,
+        half: &half,
+    };
+    // Ground-truth row: the ground-truth motions scored as a method's samples are.
+    let truth_data = vec![RunData {
+        feats: truth_feats.clone(),
+        preds: truth_preds.clone(),
+        geos: ctx.iter().map(|c| c.truth_geom).collect(),
+    }];
     let mut truth = MethodResult {
         label: "Ground truth".into(),
         ..Default::default()
     };
     for r in 0..cfg.runs {
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1000 + r as u64);
-        let acc = truth_preds
-            .iter()
-            .zip(&labels)
-            .filter(|(a, b)| a == b)
-            .count() as f64
-            / labels.len() as f64;
-        truth.runs.push(Scores {
-            acc,
-            fid: fid(&truth_feats, &train_feats),
-            div_halves: div_halves(&truth_feats, &mut rng),
-            div_pairs: div_pairs(&truth_feats, 200, &mut rng),
-            id_cm: truth_geo.id_cm,
-            iv_cm3: truth_geo.iv_cm3,
-            cr: truth_geo.cr,
-        });
+        truth
+            .runs
+            .push(score_run(&truth_data, 0, &reference, 1000 + r as u64));
         per_action(&mut truth.per_action_acc, &ctx, &truth_preds);
     }
+    truth.ci = bootstrap(
+        &truth_data,
+        &reference,
+        &mean_scores(&truth.runs),
+        cfg.bootstrap,
+        77,
+    );
+    truth.data = truth_data;
     truth.examples = examples.iter().map(|&i| ctx[i].truth.clone()).collect();
 
     let pb = crate::util::progress((unique.len() * cfg.runs * ctx.len()) as u64, "eval");
@@ -438,21 +429,22 @@ pub fn run(
                     pb.inc(1);
                 }
             }
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1000 + r as u64);
-            let (scores, preds) = scores_of(
-                classifier,
-                &motions,
-                &labels,
-                &truth_feats,
-                &aggregate(&geos),
-                &mut rng,
-            )?;
-            res.runs.push(scores);
+            let (feats, preds) = classifier.features(&motions)?;
             per_action(&mut res.per_action_acc, &ctx, &preds);
+            res.data.push(RunData { feats, preds, geos });
+            res.runs
+                .push(score_run(&res.data, r, &reference, 1000 + r as u64));
             if r == 0 {
                 res.examples = examples.iter().map(|&i| motions[i].clone()).collect();
             }
         }
+        res.ci = bootstrap(
+            &res.data,
+            &reference,
+            &mean_scores(&res.runs),
+            cfg.bootstrap,
+            77,
+        );
         results.push(res);
     }
     pb.finish_and_clear();
