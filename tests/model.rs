@@ -397,6 +397,8 @@ fn a_fresh_denoiser_predicts_zero_and_has_the_documented_shapes() {
             image_mask: Tensor::new(&[1f32, 0.0, 1.0], &dev).unwrap(),
             retrieved: (arch == Arch::ReMoDiffuse)
                 .then(|| Tensor::rand(-1f32, 1f32, (3, 2, 20, 27), &dev).unwrap()),
+            object: None,
+            contact: None,
         };
         let x = Tensor::rand(-1f32, 1f32, (3, 20, 27), &dev).unwrap();
         let t = Tensor::new(&[0f32, 10.0, 999.0], &dev).unwrap();

@@ -303,8 +303,17 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
     let mut models: Vec<&SightModel> = vec![&main];
     models.extend(baselines.iter());
     models.extend(scene.iter());
-    let first_cond = models.len();
-    models.extend(per_cond.iter());
+    // A condition checkpoint that is also a baseline is sampled once, under the baseline's index.
+    let mut cond_idx = [0usize; 3];
+    for (k, (p, m)) in a.cond_checkpoints.iter().zip(&per_cond).enumerate() {
+        cond_idx[k] = match a.baselines.iter().position(|b| same_path(b, p)) {
+            Some(i) => i + 1,
+            None => {
+                models.push(m);
+                models.len() - 1
+            }
+        };
+    }
     let ours = label_of(&main);
     let guided = if db.is_some() {
         MeshSource::Retrieved
@@ -335,7 +344,7 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
         title: title.into(),
         methods: t1,
     }];
-    let mut t3 = table3(&models, first_cond, scene.as_ref(), db.is_some());
+    let mut t3 = table3(&models, cond_idx, db.is_some());
     if per_cond.is_empty() {
         t3 = table3_dropped(&models, scene.as_ref(), db.is_some());
     }
@@ -389,38 +398,39 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
     )
 }
 
-/// Table 3 from one model per condition set (`models[first..first + 3]`: text, image, both),
-/// then the shipped model's guided rows for reference.
+/// Whether two paths name the same file or directory.
+fn same_path(a: &std::path::Path, b: &std::path::Path) -> bool {
+    match (a.canonicalize(), b.canonicalize()) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => a == b,
+    }
+}
+
+/// Table 3 from one model per condition set (`models[idx[k]]`: text, image, both), then the
+/// shipped model's guided rows for reference. The scene-crop rows need per-condition scene models
+/// and are not in this table.
 fn table3(
     models: &[&SightModel],
-    first: usize,
-    scene: Option<&SightModel>,
+    idx: [usize; 3],
     guided: bool,
 ) -> Vec<crate::eval::suite::Method> {
     use crate::eval::guidance::MeshSource;
     use crate::eval::suite::Method;
-    if models.len() < first + 3 {
-        return Vec::new();
-    }
     let ep = |i: usize| models[i].cfg.epoch;
+    let [t, i, b] = idx;
     let mut t3 = vec![
-        Method::new(format!("Text ({} ep)", ep(first)), first, MeshSource::None),
+        Method::new(format!("Text ({} ep)", ep(t)), t, MeshSource::None),
+        Method::new(format!("Object Img. ({} ep)", ep(i)), i, MeshSource::None),
         Method::new(
-            format!("Object Img. ({} ep)", ep(first + 1)),
-            first + 1,
-            MeshSource::None,
-        ),
-        Method::new(
-            format!("Text + Object Img. ({} ep)", ep(first + 2)),
-            first + 2,
+            format!("Text + Object Img. ({} ep)", ep(b)),
+            b,
             MeshSource::None,
         ),
     ];
-    let _ = scene; // scene rows need their own per-condition models; not in this table
     if guided {
         t3.push(Method::new(
-            format!("Text + Object Img. ({} ep) + Guidance", ep(first + 2)),
-            first + 2,
+            format!("Text + Object Img. ({} ep) + Guidance", ep(b)),
+            b,
             MeshSource::Retrieved,
         ));
         t3.extend(guided_rows(models));
