@@ -10,6 +10,7 @@ mod eval;
 mod hand;
 mod node;
 mod sample;
+mod security;
 mod synth;
 mod train;
 
@@ -60,6 +61,9 @@ pub enum Command {
     Demo(demo::DemoArgs),
     /// Latency figures of the pipeline on this machine (samplers, guidance, parts).
     Bench(bench::BenchArgs),
+    /// Make SROS2 keystores and enclaves (the layout `ros2 security` makes).
+    #[command(subcommand)]
+    Security(security::SecurityCommand),
 }
 
 /// Runs the command line and maps errors to exit code 1 with a one-paragraph message.
@@ -80,6 +84,7 @@ pub fn main() -> ExitCode {
         Command::Bag(c) => node::run_bag(&c),
         Command::Demo(a) => demo::run(&a),
         Command::Bench(a) => bench::run(&a),
+        Command::Security(c) => security::run(&c),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,15 +1,18 @@
 //! ROS 2: message types mirroring msg/ and the standard interfaces, parameters, the pipeline
 //! shared by the node, replay and the demo, markers, the node itself, the checks it applies to
-//! what peers send and what it answers (`guard`) and log hygiene (`logsafe`).
+//! what peers send and what it answers (`guard`) log hygiene (`logsafe`) and SROS2 (`security`, `keystore`).
 
 pub mod defs;
 pub mod guard;
 pub mod image;
+#[cfg(feature = "security")]
+pub mod keystore;
 pub mod logsafe;
 pub mod markers;
 pub mod node;
 pub mod params;
 pub mod pipeline;
+pub mod security;
 pub mod types;
 
 pub use logsafe::printable;

@@ -17,12 +17,13 @@ use super::image::{from_compressed_limited, from_image_limited, probe_compressed
 use super::logsafe::{RateLimited, printable};
 use super::params::Resolved;
 use super::pipeline::{Input, Pipeline};
+use super::security::{self, Plan};
 use super::types::*;
 use anyhow::{Result, anyhow};
 use ros2_client::qos::{Durability, History, WhenFull};
 use ros2_client::{
-    Context, ContextOptions, MessageTypeName, Name, Node, NodeName, NodeOptions, Publisher,
-    QosProfile, Subscription,
+    Context, MessageTypeName, Name, Node, NodeName, NodeOptions, Publisher, QosProfile,
+    Subscription,
 };
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
@@ -105,19 +106,39 @@ struct Mailbox {
     stop: bool,
 }
 
-/// Creates a DDS context for `domain`, on 127.0.0.1 only when `loopback`.
+/// Creates a plain DDS context for `domain`, on 127.0.0.1 only when `loopback`.
 pub fn context(domain: u16, loopback: bool) -> Result<Context> {
+    secure_context(domain, loopback, &Plan::Plain)
+}
+
+/// Creates a DDS context for `domain` (on 127.0.0.1 only when `loopback`), with DDS Security
+/// from the enclave when `plan` says so.
+pub fn secure_context(domain: u16, loopback: bool, plan: &Plan) -> Result<Context> {
+    let mut b = rustdds::DomainParticipantBuilder::new(domain);
     if loopback {
-        let dp = rustdds::DomainParticipantBuilder::new(domain)
-            .with_only_networks([std::net::IpAddr::from([127, 0, 0, 1])])
-            .build()
-            .map_err(|e| anyhow!("cannot join DDS domain {domain} on loopback: {e:?}"))?;
-        Context::from_domain_participant(dp)
-            .map_err(|e| anyhow!("cannot create ROS 2 context: {e:?}"))
-    } else {
-        Context::with_options(ContextOptions::new().domain_id(domain))
-            .map_err(|e| anyhow!("cannot join DDS domain {domain}: {e:?}"))
+        b = b.with_only_networks([std::net::IpAddr::from([127, 0, 0, 1])]);
     }
+    let what = if loopback { " on loopback" } else { "" };
+    let dp = match plan {
+        Plan::Plain => b
+            .build()
+            .map_err(|e| anyhow!("cannot join DDS domain {domain}{what}: {e:?}"))?,
+        #[cfg(feature = "security")]
+        Plan::Secure { enclave, dir } => b
+            .builtin_security(super::security::config_files(dir))
+            .build()
+            .map_err(|e| {
+                anyhow!(
+                    "cannot join DDS domain {domain}{what} with DDS Security: the enclave {enclave} ({}) was refused: {e:?}",
+                    dir.display()
+                )
+            })?,
+        #[cfg(not(feature = "security"))]
+        Plan::Secure { .. } => {
+            anyhow::bail!("this sight was built without the `security` feature")
+        }
+    };
+    Context::from_domain_participant(dp).map_err(|e| anyhow!("cannot create ROS 2 context: {e:?}"))
 }
 
 /// Sensor-data QoS (rclcpp's SensorDataQoS: best effort, volatile, keep last 5), for camera
@@ -248,8 +269,16 @@ pub fn run(
     mut on_answer: Option<AnswerCallback>,
 ) -> Result<Counters> {
     let p = r.params.clone();
+    // Security first: a node that must not join unprotected refuses before loading its model.
+    let fqn = format!("/{}", super::params::NODE_NAME);
+    let plan = security::plan(
+        &r.security,
+        r.enclave.as_deref(),
+        &fqn,
+        cfg!(feature = "security"),
+    )?;
     let pipeline = Pipeline::load(&p)?;
-    let ctx = context(p.domain_id, p.loopback_only)?;
+    let ctx = secure_context(p.domain_id, p.loopback_only, &plan)?;
     let mut node = ctx
         .new_node(
             NodeName::new("/", super::params::NODE_NAME).map_err(|e| anyhow!("{e:?}"))?,
@@ -283,9 +312,13 @@ pub fn run(
     let diag_pub =
         advertise::<DiagnosticArray>(&mut node, &r.topic(&p.diagnostics_topic), reliable_qos())?;
     tracing::info!(
-        "sight_node on domain {}{}: images on {}, task on {}, answers on {}",
+        "sight_node on domain {}{}{}: images on {}, task on {}, answers on {}",
         p.domain_id,
         if p.loopback_only { " (loopback)" } else { "" },
+        match &plan {
+            Plan::Plain => String::new(),
+            Plan::Secure { enclave, .. } => format!(" with DDS Security (enclave {enclave})"),
+        },
         r.topic(&p.image_topic),
         r.topic(&p.task_topic),
         r.topic(&p.trajectories_topic)

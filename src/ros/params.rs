@@ -137,6 +137,10 @@ pub struct Resolved {
     pub params: Params,
     /// `FROM -> TO` topic remappings.
     pub remap: BTreeMap<String, String>,
+    /// `--enclave` / `-e`: the SROS2 enclave (`ROS_SECURITY_ENCLAVE_OVERRIDE` wins over it).
+    pub enclave: Option<String>,
+    /// The `ROS_SECURITY_*` variables.
+    pub security: super::security::SecurityEnv,
 }
 
 impl Resolved {
@@ -259,7 +263,10 @@ pub fn resolve_with_env(
     ros_args: &[String],
     var: &dyn Fn(&str) -> Option<String>,
 ) -> Result<Resolved> {
-    let mut r = Resolved::default();
+    let mut r = Resolved {
+        security: super::security::SecurityEnv::read(var),
+        ..Resolved::default()
+    };
     apply_env(&mut r.params, var)?;
     if let Some(f) = params_file {
         apply_file(&mut r.params, f)?;
@@ -284,13 +291,20 @@ pub fn resolve_with_env(
                 }
                 r.remap.insert(from.to_string(), to.to_string());
             }
+            "-e" | "--enclave" => {
+                let e = it
+                    .next()
+                    .ok_or_else(|| anyhow!("{w} needs an enclave name"))?;
+                super::security::check_enclave_name(e)?;
+                r.enclave = Some(e.to_string());
+            }
             "--params-file" => {
                 let f = it
                     .next()
                     .ok_or_else(|| anyhow!("--params-file needs a file"))?;
                 apply_file(&mut r.params, Path::new(f))?;
             }
-            other => bail!("unsupported ROS argument '{other}' (-p, -r, --params-file)"),
+            other => bail!("unsupported ROS argument '{other}' (-p, -r, -e, --params-file)"),
         }
     }
     check(&r.params)?;
