@@ -6,6 +6,14 @@
 // The same protocol and JSON output as tests/peers/cyclone_c/peer.c: on loopback only, wait for
 // the sight node's endpoints, publish a task, then REQUESTS 256 x 256 rgb8 images one at a time,
 // and collect the trajectories, markers and diagnostics answering each one.
+//
+// For tests/security.rs (SROS2), from the environment:
+//   SIGHT_PEER_ENCLAVE=DIR  join with DDS Security (builtin PKI-DH, Access-Permissions,
+//                           AES-GCM-GMAC) from an SROS2 enclave directory (cert.pem, key.pem, ...)
+//   SIGHT_PEER_TASK=TEXT    the task to send (default "pour kettle")
+//   SIGHT_PEER_REFUSED=1    a peer the node must refuse: wait 15 s for the match, then send the
+//                           task and each image anyway (2 s apart), and report what came back
+//                           ("matched" says which endpoints matched) instead of failing.
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -47,7 +55,7 @@ constexpr int SIZE = 256;
 constexpr int STAMP_SEC = 1700000100;
 // See peer.c: how long the rest of an answer may lag its diagnostics, and the image resends.
 constexpr double GRACE_S = 10.0;
-constexpr double RESEND_S = 20.0;
+double RESEND_S = 20.0;
 constexpr int RESENDS = 2;
 
 double now_s() {
@@ -258,6 +266,26 @@ int main(int argc, char** argv) {
   peer.kind = LOCATOR_KIND_UDPv4;
   IPLocator::setIPv4(peer, 127, 0, 0, 1);
   pq.wire_protocol().builtin.initialPeersList.push_back(peer);
+  const char* enclave = std::getenv("SIGHT_PEER_ENCLAVE");
+  const char* task_env = std::getenv("SIGHT_PEER_TASK");
+  const std::string task_text = task_env ? task_env : "pour kettle";
+  const bool refused = std::getenv("SIGHT_PEER_REFUSED") && std::string(std::getenv("SIGHT_PEER_REFUSED")) == "1";
+  if (refused) RESEND_S = 2.0;
+  if (enclave) {
+    // Fast DDS's builtin security plugins, configured as rmw_fastrtps does from an enclave.
+    const std::string d = std::string("file://") + enclave + "/";
+    auto& props = pq.properties().properties();
+    auto prop = [&](const char* k, const std::string& v) { props.emplace_back(k, v); };
+    prop("dds.sec.auth.plugin", "builtin.PKI-DH");
+    prop("dds.sec.auth.builtin.PKI-DH.identity_ca", d + "identity_ca.cert.pem");
+    prop("dds.sec.auth.builtin.PKI-DH.identity_certificate", d + "cert.pem");
+    prop("dds.sec.auth.builtin.PKI-DH.private_key", d + "key.pem");
+    prop("dds.sec.access.plugin", "builtin.Access-Permissions");
+    prop("dds.sec.access.builtin.Access-Permissions.permissions_ca", d + "permissions_ca.cert.pem");
+    prop("dds.sec.access.builtin.Access-Permissions.governance", d + "governance.p7s");
+    prop("dds.sec.access.builtin.Access-Permissions.permissions", d + "permissions.p7s");
+    prop("dds.sec.crypto.plugin", "builtin.AES-GCM-GMAC");
+  }
   auto* dp = must(DomainParticipantFactory::get_instance()->create_participant(domain, pq), "participant");
 
   TypeSupport ts_task(new std_msgs::msg::dds_::String_PubSubType());
@@ -313,22 +341,31 @@ int main(int argc, char** argv) {
     return s.current_count > 0;
   };
   double t0 = now_s();
-  while (!(wmatched(task_w) && wmatched(img_w) && rmatched(traj_r) && rmatched(mark_r) && rmatched(diag_r))) {
-    if (now_s() - t0 > 60.0) {
+  auto all_matched = [&]() {
+    return wmatched(task_w) && wmatched(img_w) && rmatched(traj_r) && rmatched(mark_r) && rmatched(diag_r);
+  };
+  std::ostringstream matched;
+  while (!all_matched()) {
+    if (now_s() - t0 > (refused ? 15.0 : 60.0)) {
       std::ostringstream o;
       o << "no match with the node's endpoints within 60 s (task " << wmatched(task_w) << " image "
         << wmatched(img_w) << " traj " << rmatched(traj_r) << " markers " << rmatched(mark_r) << " diag "
         << rmatched(diag_r) << ")";
-      fail(o.str());
+      if (!refused) fail(o.str());
+      break;
     }
     std::this_thread::sleep_for(std::chrono::milliseconds(50));
   }
+  matched << std::boolalpha << "{\"task\":" << wmatched(task_w) << ",\"image\":" << wmatched(img_w) << ",\"trajectories\":"
+          << rmatched(traj_r) << ",\"markers\":" << rmatched(mark_r) << ",\"diagnostics\":" << rmatched(diag_r)
+          << "}";
   double match_s = now_s() - t0;
 
   std_msgs::msg::dds_::String_ task;
-  task.data_("pour kettle");
+  task.data_(task_text);
   if (task_w->write(&task) != true) fail("cannot write the task");
-  if (task_w->wait_for_acknowledgments(eprosima::fastrtps::Duration_t(10, 0)) != ReturnCode_t::RETCODE_OK)
+  if (task_w->wait_for_acknowledgments(eprosima::fastrtps::Duration_t(10, 0)) != ReturnCode_t::RETCODE_OK &&
+      !refused)
     fail("the node did not acknowledge the task within 10 s");
 
   sensor_msgs::msg::dds_::Image_ img;
@@ -405,7 +442,8 @@ int main(int argc, char** argv) {
   for (double end = now_s() + 1.0; now_s() < end;) wait();  // late or duplicate messages count too
 
   std::ostringstream o;
-  o << std::fixed << std::setprecision(6) << "{\"peer\":\"fastdds-cpp 2.9\",\"match_s\":" << match_s
+  o << std::fixed << std::setprecision(6) << "{\"peer\":\"fastdds-cpp 2.9\",\"secure\":"
+    << (enclave ? "true" : "false") << ",\"matched\":" << matched.str() << ",\"match_s\":" << match_s
     << ",\"unexpected\":" << unexpected << ",\"requests\":[";
   for (int i = 0; i < nreq; i++) {
     const Request& r = req[i];
