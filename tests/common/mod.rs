@@ -111,3 +111,34 @@ pub fn tiny_trained(
     );
     (data, dir, ck)
 }
+
+/// Builds the peer (incrementally; `.ci/run` did the first build) and returns its binary.
+pub fn peer_binary(dir: &str, name: &str) -> PathBuf {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let src = root.join("tests/peers").join(dir);
+    let build = root.join("target/peers").join(dir);
+    let cmake = |args: &[&str]| {
+        let out = Command::new("cmake").args(args).output().unwrap_or_else(|e| {
+            panic!("cannot run cmake ({e}): run .ci/run once, it installs cmake and the DDS packages")
+        });
+        assert!(
+            out.status.success(),
+            "building the {name} peer failed (are the Debian packages of .ci/run installed?):\n{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    if !build.join("CMakeCache.txt").exists() {
+        cmake(&[
+            "-S",
+            src.to_str().unwrap(),
+            "-B",
+            build.to_str().unwrap(),
+            "-DCMAKE_BUILD_TYPE=Release",
+        ]);
+    }
+    cmake(&["--build", build.to_str().unwrap()]);
+    let bin = build.join(format!("sight_peer_{name}"));
+    assert!(bin.exists(), "{} was not built", bin.display());
+    bin
+}
