@@ -90,7 +90,7 @@ fn scenario(
     let ck = root().join("models/default");
     let mut script = format!(
         "ip link set lo up || exit 97\n\
-         tcpdump -i lo -U -s 0 -w {pcap} udp 2> {dir}/tcpdump.log &\n\
+         tcpdump -Z root -i lo -U -s 0 -w {pcap} udp 2> {dir}/tcpdump.log &\n\
          tcp=$!\n\
          for i in $(seq 50); do grep -q listening {dir}/tcpdump.log && break; sleep 0.1; done\n\
          {node_envs} RUST_LOG=info {sight} node --ros-args -p domain_id:={domain} \
