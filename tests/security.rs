@@ -245,11 +245,16 @@ fn enforce_serves_its_enclave_refuses_the_rest_and_encrypts() {
     {
         bad.push("the node's log does not say it runs with DDS Security".into());
     }
-    // Every answer the node gave was the valid peer's: no intruder's task or image reached it.
+    // Every answer the node gave was the valid peer's (it counts duplicates and answers to
+    // resent images too): no intruder's task or image reached the node.
     let answers = o.node_log.matches("answered '").count();
     let received = o.peers[0]["requests"]
         .as_array()
-        .map(|r| r.iter().filter(|q| !q["trajectories"].is_null()).count())
+        .map(|r| {
+            r.iter()
+                .map(|q| q["trajectories"]["count"].as_u64().unwrap_or(0) as usize)
+                .sum()
+        })
         .unwrap_or(0);
     if o.node_log.contains("intruder") || answers != received {
         bad.push(format!(
