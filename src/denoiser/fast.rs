@@ -421,6 +421,11 @@ pub(super) fn forward(
     {
         return Ok(None);
     }
+    // The cited code's variants (the `paper` preset) take the candle graph: the fused pass
+    // implements the shipped default's shared key / value projection and tanh GELU only.
+    if d.cfg.split_kv || d.cfg.gelu != super::gelu::GeluKind::Tanh {
+        return Ok(None);
+    }
     let (b, f, feats) = x.dims3()?;
     let c = d.cfg.latent;
     if f > d.cfg.max_frames {

@@ -81,6 +81,27 @@ impl CustomOp1 for Gelu {
     }
 }
 
+/// Which GELU a network applies.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum GeluKind {
+    /// The tanh approximation, vectorised ([`gelu_tanh`]).
+    #[default]
+    Tanh,
+    /// The exact form `x Phi(x)` (PyTorch's `F.gelu` default, which the cited code uses).
+    Erf,
+}
+
+impl GeluKind {
+    /// Applies this GELU to `x`.
+    pub fn apply(self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            GeluKind::Tanh => gelu_tanh(x),
+            GeluKind::Erf => x.gelu_erf(),
+        }
+    }
+}
+
 /// GELU with the tanh approximation; f32 CPU tensors take the fast path, others `Tensor::gelu`.
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
     if x.dtype() != DType::F32 || !x.device().is_cpu() {

@@ -2,6 +2,7 @@
 //! `remodiffuse` and `motiondiffuse` transformers): stylization blocks, efficient attention over
 //! condition and motion tokens, the FFN, and a small pre-norm transformer encoder for text tokens.
 
+use super::gelu::GeluKind;
 use candle_core::{D, Module, Result, Tensor};
 use candle_nn::{LayerNorm, Linear, VarBuilder, layer_norm, linear};
 
@@ -56,19 +57,37 @@ pub struct EfficientAttention {
     pub(super) query: Linear,
     pub(super) key: Linear,
     pub(super) value: Linear,
+    /// Key and value projections of the condition tokens of their own (ReMoDiffuse's
+    /// `key_text` / `value_text`); None: `key` and `value` serve condition and motion tokens.
+    pub(super) cond_kv: Option<(Linear, Linear)>,
     pub(super) heads: usize,
     pub(super) style: Stylization,
 }
 
 impl EfficientAttention {
-    /// A block of width `latent` with `heads` heads.
-    pub fn new(latent: usize, heads: usize, time_dim: usize, vb: VarBuilder) -> Result<Self> {
+    /// A block of width `latent` with `heads` heads; `split_kv` gives the condition tokens key
+    /// and value projections of their own.
+    pub fn new(
+        latent: usize,
+        heads: usize,
+        time_dim: usize,
+        split_kv: bool,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         Ok(EfficientAttention {
             norm: layer_norm(latent, 1e-5, vb.pp("norm"))?,
             cond_norm: layer_norm(latent, 1e-5, vb.pp("cond_norm"))?,
             query: linear(latent, latent, vb.pp("query"))?,
             key: linear(latent, latent, vb.pp("key"))?,
             value: linear(latent, latent, vb.pp("value"))?,
+            cond_kv: if split_kv {
+                Some((
+                    linear(latent, latent, vb.pp("cond_key"))?,
+                    linear(latent, latent, vb.pp("cond_value"))?,
+                ))
+            } else {
+                None
+            },
             heads,
             style: Stylization::new(latent, time_dim, vb.pp("proj_out"))?,
         })
@@ -85,9 +104,19 @@ impl EfficientAttention {
         emb: &Tensor,
     ) -> Result<Tensor> {
         let xn = self.norm.forward(x)?;
-        let kv_in = Tensor::cat(&[self.cond_norm.forward(cond)?, xn.clone()], 1)?; // (B, N+T, C)
+        let cn = self.cond_norm.forward(cond)?;
         let mask = Tensor::cat(&[cond_mask, x_mask], 1)?.unsqueeze(D::Minus1)?; // (B, N+T, 1)
-        self.attend(x, &xn, &kv_in, &mask, emb)
+        let (k, v) = match &self.cond_kv {
+            Some((kc, vc)) => (
+                Tensor::cat(&[kc.forward(&cn)?, self.key.forward(&xn)?], 1)?,
+                Tensor::cat(&[vc.forward(&cn)?, self.value.forward(&xn)?], 1)?,
+            ),
+            None => {
+                let kv_in = Tensor::cat(&[cn, xn.clone()], 1)?; // (B, N+T, C)
+                (self.key.forward(&kv_in)?, self.value.forward(&kv_in)?)
+            }
+        };
+        self.attend(x, &xn, k, v, &mask, emb)
     }
 
     /// Cross-attention only (MotionDiffuse): motion queries over the condition tokens alone.
@@ -99,39 +128,35 @@ impl EfficientAttention {
         emb: &Tensor,
     ) -> Result<Tensor> {
         let xn = self.norm.forward(x)?;
-        self.attend(
-            x,
-            &xn,
-            &self.cond_norm.forward(cond)?,
-            &cond_mask.unsqueeze(D::Minus1)?,
-            emb,
-        )
+        let cn = self.cond_norm.forward(cond)?;
+        let (k, v) = match &self.cond_kv {
+            Some((kc, vc)) => (kc.forward(&cn)?, vc.forward(&cn)?),
+            None => (self.key.forward(&cn)?, self.value.forward(&cn)?),
+        };
+        self.attend(x, &xn, k, v, &cond_mask.unsqueeze(D::Minus1)?, emb)
     }
 
+    /// The attention of `xn`'s queries over keys `k` and values `v` `(B, N, C)` with `mask`
+    /// `(B, N, 1)`, added to `x` through the stylization block.
     fn attend(
         &self,
         x: &Tensor,
         xn: &Tensor,
-        kv_in: &Tensor,
+        k: Tensor,
+        v: Tensor,
         mask: &Tensor,
         emb: &Tensor,
     ) -> Result<Tensor> {
         let (b, t, c) = x.dims3()?;
         let h = self.heads;
         let dh = c / h;
-        let n = kv_in.dim(1)?;
+        let n = k.dim(1)?;
         let q = self.query.forward(xn)?.reshape((b, t, h, dh))?;
         // Absent tokens: key += -1e6 before the softmax over the sequence, value *= 0.
-        let k = self
-            .key
-            .forward(kv_in)?
+        let k = k
             .broadcast_add(&((mask.clone() - 1.0)? * 1e6)?)?
             .reshape((b, n, h, dh))?;
-        let v = self
-            .value
-            .forward(kv_in)?
-            .broadcast_mul(mask)?
-            .reshape((b, n, h, dh))?;
+        let v = v.broadcast_mul(mask)?.reshape((b, n, h, dh))?;
         let q = candle_nn::ops::softmax_last_dim(&q)?; // over the head's features
         let k = candle_nn::ops::softmax(&k, 1)?; // over the sequence
         // attention = k^T v per head: (B, H, dh, dh); y = q attention: (B, H, T, dh).
@@ -207,29 +232,50 @@ impl TemporalConv {
 pub struct Ffn {
     pub(super) l1: Linear,
     pub(super) l2: Linear,
+    pub(super) gelu: GeluKind,
     pub(super) style: Stylization,
 }
 
 impl Ffn {
-    /// An FFN of width `latent` with hidden width `ff`.
-    pub fn new(latent: usize, ff: usize, time_dim: usize, vb: VarBuilder) -> Result<Self> {
+    /// An FFN of width `latent` with hidden width `ff` and activation `gelu`.
+    pub fn new(
+        latent: usize,
+        ff: usize,
+        time_dim: usize,
+        gelu: GeluKind,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         Ok(Ffn {
             l1: linear(latent, ff, vb.pp("linear1"))?,
             l2: zero_linear(ff, latent, vb.pp("linear2"))?,
+            gelu,
             style: Stylization::new(latent, time_dim, vb.pp("proj_out"))?,
         })
     }
 
     /// `x` `(B, T, C)` -> `x` plus the FFN branch.
     pub fn forward(&self, x: &Tensor, emb: &Tensor) -> Result<Tensor> {
-        let y = self
-            .l2
-            .forward(&super::gelu::gelu_tanh(&self.l1.forward(x)?)?)?;
+        let y = self.l2.forward(&self.gelu.apply(&self.l1.forward(x)?)?)?;
         x + self.style.forward(&y, emb)?
     }
 }
 
-/// A pre-norm transformer encoder layer (softmax attention + GELU FFN) for text tokens.
+/// How a transformer encoder layer is arranged. The default is this project's pre-norm layer;
+/// PyTorch's `nn.TransformerEncoderLayer`, which the cited code uses, is post-norm with an exact
+/// GELU and dropout.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct EncoderStyle {
+    /// `x = LN(x + f(x))` (PyTorch's default) instead of `x = x + f(LN(x))`.
+    pub post_norm: bool,
+    /// The FFN's activation.
+    pub gelu: GeluKind,
+    /// Dropout on the attention weights, the attention output, the FFN's hidden layer and its
+    /// output, in training only.
+    pub dropout: f32,
+}
+
+/// A transformer encoder layer (softmax attention + GELU FFN), pre- or post-norm
+/// ([`EncoderStyle`]).
 pub struct EncoderLayer {
     norm1: LayerNorm,
     qkv: Linear,
@@ -238,11 +284,27 @@ pub struct EncoderLayer {
     ff1: Linear,
     ff2: Linear,
     heads: usize,
+    style: EncoderStyle,
+}
+
+/// Dropout with probability `p` in training, the identity otherwise.
+pub fn dropout(x: &Tensor, p: f32, train: bool) -> Result<Tensor> {
+    if train && p > 0.0 {
+        candle_nn::ops::dropout(x, p)
+    } else {
+        Ok(x.clone())
+    }
 }
 
 impl EncoderLayer {
-    /// A layer of width `dim`, `heads` heads, FFN width `ff`.
-    pub fn new(dim: usize, heads: usize, ff: usize, vb: VarBuilder) -> Result<Self> {
+    /// A layer of width `dim`, `heads` heads, FFN width `ff`, arranged as `style`.
+    pub fn new(
+        dim: usize,
+        heads: usize,
+        ff: usize,
+        style: EncoderStyle,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         Ok(EncoderLayer {
             norm1: layer_norm(dim, 1e-5, vb.pp("norm1"))?,
             qkv: linear(dim, 3 * dim, vb.pp("qkv"))?,
@@ -251,16 +313,38 @@ impl EncoderLayer {
             ff1: linear(dim, ff, vb.pp("ff1"))?,
             ff2: linear(ff, dim, vb.pp("ff2"))?,
             heads,
+            style,
         })
     }
 
-    /// `x` `(B, L, C)`, `mask` `(B, L)` -> `(B, L, C)`; masked tokens are not attended to.
-    pub fn forward(&self, x: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    /// `x` `(B, L, C)`, `mask` `(B, L)` -> `(B, L, C)`; masked tokens are not attended to;
+    /// `train` turns dropout on.
+    pub fn forward(&self, x: &Tensor, mask: &Tensor, train: bool) -> Result<Tensor> {
+        let p = self.style.dropout;
+        if self.style.post_norm {
+            let x = self
+                .norm1
+                .forward(&(x + dropout(&self.attention(x, mask, train)?, p, train)?)?)?;
+            let y = dropout(&self.ffn(&x, train)?, p, train)?;
+            self.norm2.forward(&(x + y)?)
+        } else {
+            let x = (x + dropout(
+                &self.attention(&self.norm1.forward(x)?, mask, train)?,
+                p,
+                train,
+            )?)?;
+            let y = dropout(&self.ffn(&self.norm2.forward(&x)?, train)?, p, train)?;
+            x + y
+        }
+    }
+
+    /// The attention branch on (normed or raw) `x`.
+    fn attention(&self, x: &Tensor, mask: &Tensor, train: bool) -> Result<Tensor> {
         let (b, l, c) = x.dims3()?;
         let (h, dh) = (self.heads, c / self.heads);
         let qkv = self
             .qkv
-            .forward(&self.norm1.forward(x)?)?
+            .forward(x)?
             .reshape((b, l, 3, h, dh))?
             .permute((2, 0, 3, 1, 4))?; // (3, B, H, L, dh)
         let (q, k, v) = (
@@ -271,16 +355,19 @@ impl EncoderLayer {
         let scores = (q.matmul(&k.transpose(2, 3)?.contiguous()?)? / (dh as f64).sqrt())?;
         let bias = ((mask.clone() - 1.0)? * 1e9)?.reshape((b, 1, 1, l))?;
         let att = candle_nn::ops::softmax_last_dim(&scores.broadcast_add(&bias)?)?;
+        let att = dropout(&att, self.style.dropout, train)?;
         let y = att
             .matmul(&v)?
             .permute((0, 2, 1, 3))?
             .contiguous()?
             .reshape((b, l, c))?;
-        let x = (x + self.out.forward(&y)?)?;
-        let y = self.ff2.forward(&super::gelu::gelu_tanh(
-            &self.ff1.forward(&self.norm2.forward(&x)?)?,
-        )?)?;
-        x + y
+        self.out.forward(&y)
+    }
+
+    /// The FFN branch on (normed or raw) `x`.
+    fn ffn(&self, x: &Tensor, train: bool) -> Result<Tensor> {
+        let hid = self.style.gelu.apply(&self.ff1.forward(x)?)?;
+        self.ff2.forward(&dropout(&hid, self.style.dropout, train)?)
     }
 }
 

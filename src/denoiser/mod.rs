@@ -21,8 +21,10 @@ pub mod text2hoi;
 
 use candle_core::{D, DType, Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder, linear};
-use layers::{EfficientAttention, EncoderLayer, Ffn, TemporalConv, zero_linear};
+use gelu::GeluKind;
+use layers::{EfficientAttention, EncoderLayer, EncoderStyle, Ffn, TemporalConv, zero_linear};
 use serde::{Deserialize, Serialize};
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// The network family of a model.
 #[derive(
@@ -136,6 +138,51 @@ pub struct DenoiserConfig {
     /// paper; [`layers::TemporalConv`]).
     #[serde(default)]
     pub temporal_kernel: usize,
+    /// Add the pooled text to the timestep embedding (the SIGHT paper's figure, MDM,
+    /// MotionDiffuse); ReMoDiffuse's public config (`use_text_proj=False`) does not.
+    #[serde(default = "yes")]
+    pub text_time: bool,
+    /// FFN width of the text encoder (0: twice its width; ReMoDiffuse: 2048).
+    #[serde(default)]
+    pub text_ff: usize,
+    /// A layer norm after the text encoder (ReMoDiffuse's `text_ln`).
+    #[serde(default)]
+    pub text_final_norm: bool,
+    /// Every softmax encoder layer (the text encoder; MDM's and Text2HOI's bodies) post-norm,
+    /// as PyTorch's `nn.TransformerEncoderLayer` in the cited code; else pre-norm.
+    #[serde(default)]
+    pub post_norm: bool,
+    /// Condition tokens get key and value projections of their own in the decoder's attention
+    /// (ReMoDiffuse's `key_text` / `value_text`); else one projection over [condition; motion].
+    #[serde(default)]
+    pub split_kv: bool,
+    /// The GELU of every FFN.
+    #[serde(default)]
+    pub gelu: GeluKind,
+    /// The motion tokens' position embedding.
+    #[serde(default)]
+    pub positions: Positions,
+    /// Dropout in training: in the softmax encoder layers and, for MDM, on the position-encoded
+    /// input (MDM: 0.1; ReMoDiffuse: 0).
+    #[serde(default)]
+    pub dropout: f64,
+}
+
+/// serde's default for flags that are on unless a file says otherwise.
+fn yes() -> bool {
+    true
+}
+
+/// A position embedding over frames.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Positions {
+    /// A learned table (ReMoDiffuse's `sequence_embedding`).
+    #[default]
+    Learned,
+    /// The fixed sinusoidal table of "Attention is all you need" (MDM's `PositionalEncoding`,
+    /// which also covers its condition token in front of the frames).
+    Sinusoidal,
 }
 
 /// The values [`DenoiserConfig::skip`] applies to.
@@ -150,8 +197,10 @@ pub enum SkipValues {
 }
 
 impl DenoiserConfig {
-    /// The paper's sizes (ReMoDiffuse's public config): latent 512, 4 layers, 8 heads, ff 1024,
-    /// timestep embedding 2048, text latent 256.
+    /// The paper's sizes and ReMoDiffuse's public config: latent 512, 4 layers, 8 heads, ff 1024,
+    /// timestep embedding 2048, text latent 256; its text encoder (post-norm, FFN 2048, a final
+    /// norm, no pooled text in the timestep embedding), separate condition key / value
+    /// projections and the exact GELU.
     pub fn paper() -> Self {
         DenoiserConfig {
             latent: 512,
@@ -166,6 +215,14 @@ impl DenoiserConfig {
             skip: false,
             skip_values: SkipValues::All,
             temporal_kernel: 0,
+            text_time: false,
+            text_ff: 2048,
+            text_final_norm: true,
+            post_norm: true,
+            split_kv: true,
+            gelu: GeluKind::Erf,
+            positions: Positions::Learned,
+            dropout: 0.0,
         }
     }
 
@@ -184,8 +241,41 @@ impl DenoiserConfig {
             skip: false,
             skip_values: SkipValues::All,
             temporal_kernel: 0,
+            text_time: true,
+            text_ff: 0,
+            text_final_norm: false,
+            post_norm: false,
+            split_kv: false,
+            gelu: GeluKind::Tanh,
+            positions: Positions::Learned,
+            dropout: 0.0,
         }
     }
+
+    /// The arrangement of its softmax encoder layers.
+    pub fn encoder_style(&self) -> EncoderStyle {
+        EncoderStyle {
+            post_norm: self.post_norm,
+            gelu: self.gelu,
+            dropout: self.dropout as f32,
+        }
+    }
+}
+
+/// The fixed sinusoidal position table `(rows, dim)`: `sin(p / 10000^(2i/dim))` at even and
+/// `cos` at odd channels.
+pub fn sinusoidal_positions(rows: usize, dim: usize) -> Vec<f32> {
+    let mut pe = vec![0f32; rows * dim];
+    for p in 0..rows {
+        for i in (0..dim).step_by(2) {
+            let arg = p as f64 * (-(10000f64.ln()) * i as f64 / dim as f64).exp();
+            pe[p * dim + i] = arg.sin() as f32;
+            if i + 1 < dim {
+                pe[p * dim + i + 1] = arg.cos() as f32;
+            }
+        }
+    }
+    pe
 }
 
 /// What the denoiser is conditioned on, for a batch of B.
@@ -230,11 +320,17 @@ pub struct Denoiser {
     text_in: Linear,
     text_layers: Vec<EncoderLayer>,
     text_tokens: Linear,
-    text_emb: Linear,
+    /// The pooled text's part of the embedding (None: [`DenoiserConfig::text_time`] off).
+    text_emb: Option<Linear>,
+    text_ln: Option<candle_nn::LayerNorm>,
     image_token: Linear,
     image_emb: Linear,
     joint_embed: Linear,
     pos: Tensor,
+    /// Row of `pos` the first frame takes (1 when MDM's sinusoidal table also covers its token).
+    pos_offset: usize,
+    /// Dropout is on (set by the trainer).
+    training: AtomicBool,
     retrieved_embed: Option<Linear>,
     object: Option<text2hoi::ObjectBranch>,
     body: Body,
@@ -253,24 +349,38 @@ impl Denoiser {
         vb: VarBuilder,
     ) -> Result<Self> {
         let (c, e) = (cfg.latent, cfg.time_embed);
+        let style = cfg.encoder_style();
+        let text_ff = match cfg.text_ff {
+            0 => cfg.text_latent * 2,
+            f => f,
+        };
         let text_layers = (0..cfg.text_layers)
             .map(|i| {
                 EncoderLayer::new(
                     cfg.text_latent,
                     4.min(cfg.text_latent / 16).max(1),
-                    cfg.text_latent * 2,
+                    text_ff,
+                    style,
                     vb.pp(format!("text_encoder.{i}")),
                 )
             })
             .collect::<Result<_>>()?;
-        let pos = vb.get_with_hints(
-            (cfg.max_frames, c),
-            "sequence_embedding",
-            candle_nn::Init::Randn {
-                mean: 0.0,
-                stdev: 1.0,
-            },
-        )?;
+        let pos_offset = usize::from(arch == Arch::Mdm && cfg.positions == Positions::Sinusoidal);
+        let pos = match cfg.positions {
+            Positions::Learned => vb.get_with_hints(
+                (cfg.max_frames, c),
+                "sequence_embedding",
+                candle_nn::Init::Randn {
+                    mean: 0.0,
+                    stdev: 1.0,
+                },
+            )?,
+            Positions::Sinusoidal => {
+                let rows = cfg.max_frames + pos_offset;
+                Tensor::from_vec(sinusoidal_positions(rows, c), (rows, c), vb.device())?
+                    .to_dtype(vb.dtype())?
+            }
+        };
         let decoder = |name: &str| -> Result<(Vec<EfficientAttention>, Vec<Ffn>)> {
             Ok((
                 (0..cfg.layers)
@@ -279,12 +389,13 @@ impl Denoiser {
                             c,
                             cfg.heads,
                             e,
+                            cfg.split_kv,
                             vb.pp(format!("decoder.{i}.{name}")),
                         )
                     })
                     .collect::<Result<_>>()?,
                 (0..cfg.layers)
-                    .map(|i| Ffn::new(c, cfg.ff, e, vb.pp(format!("decoder.{i}.ffn"))))
+                    .map(|i| Ffn::new(c, cfg.ff, e, cfg.gelu, vb.pp(format!("decoder.{i}.ffn"))))
                     .collect::<Result<_>>()?,
             ))
         };
@@ -302,14 +413,28 @@ impl Denoiser {
             Arch::Mdm => Body::Encoder {
                 token: linear(e, c, vb.pp("cond_token"))?,
                 layers: (0..cfg.layers)
-                    .map(|i| EncoderLayer::new(c, cfg.heads, cfg.ff, vb.pp(format!("encoder.{i}"))))
+                    .map(|i| {
+                        EncoderLayer::new(
+                            c,
+                            cfg.heads,
+                            cfg.ff,
+                            style,
+                            vb.pp(format!("encoder.{i}")),
+                        )
+                    })
                     .collect::<Result<_>>()?,
             },
             Arch::MotionDiffuse => {
                 let (sa, ffn) = decoder("sa")?;
                 let ca = (0..cfg.layers)
                     .map(|i| {
-                        EfficientAttention::new(c, cfg.heads, e, vb.pp(format!("decoder.{i}.ca")))
+                        EfficientAttention::new(
+                            c,
+                            cfg.heads,
+                            e,
+                            false,
+                            vb.pp(format!("decoder.{i}.ca")),
+                        )
                     })
                     .collect::<Result<_>>()?;
                 Body::SelfCross { sa, ca, ffn }
@@ -329,6 +454,7 @@ impl Denoiser {
                     e,
                     hand,
                     feats - 2 * hand,
+                    style,
                     vb.pp("texthom"),
                 )?)
             }
@@ -341,11 +467,26 @@ impl Denoiser {
             text_in: linear(text_dim, cfg.text_latent, vb.pp("text_pre_proj"))?,
             text_layers,
             text_tokens: linear(cfg.text_latent, c, vb.pp("text_proj"))?,
-            text_emb: linear(cfg.text_latent, e, vb.pp("text_emb"))?,
+            text_emb: if cfg.text_time {
+                Some(linear(cfg.text_latent, e, vb.pp("text_emb"))?)
+            } else {
+                None
+            },
+            text_ln: if cfg.text_final_norm {
+                Some(candle_nn::layer_norm(
+                    cfg.text_latent,
+                    1e-5,
+                    vb.pp("text_ln"),
+                )?)
+            } else {
+                None
+            },
             image_token: linear(image_dim, c, vb.pp("image_proj"))?,
             image_emb: linear(image_dim, e, vb.pp("image_emb"))?,
             joint_embed: linear(feats, c, vb.pp("joint_embed"))?,
             pos,
+            pos_offset,
+            training: AtomicBool::new(false),
             retrieved_embed: if arch == Arch::ReMoDiffuse {
                 Some(linear(feats, c, vb.pp("retrieved_embed"))?)
             } else {
@@ -375,6 +516,16 @@ impl Denoiser {
         self.arch
     }
 
+    /// Turns training behaviour (dropout) on or off.
+    pub fn set_training(&self, on: bool) {
+        self.training.store(on, Ordering::Relaxed);
+    }
+
+    /// Whether training behaviour (dropout) is on.
+    pub fn training(&self) -> bool {
+        self.training.load(Ordering::Relaxed)
+    }
+
     /// Condition tokens `(B, N, C)`, their mask `(B, N)` and the condition part of the embedding
     /// `(B, E)`. Depends only on the conditions, so samplers compute it once per request.
     pub fn encode_conditions(&self, c: &Conditions) -> Result<(Tensor, Tensor, Tensor)> {
@@ -393,8 +544,10 @@ impl Denoiser {
             }
             None => self.image_emb.forward(&c.image)?,
         };
-        let emb = (self.text_emb.forward(&pooled)?.broadcast_mul(&has_text)?
-            + second.broadcast_mul(&im)?)?;
+        let mut emb = second.broadcast_mul(&im)?;
+        if let Some(text_emb) = &self.text_emb {
+            emb = (emb + text_emb.forward(&pooled)?.broadcast_mul(&has_text)?)?;
+        }
         let mut tokens = vec![
             self.text_tokens.forward(&t)?,
             self.image_token.forward(&c.image)?.unsqueeze(1)?,
@@ -406,7 +559,10 @@ impl Denoiser {
             let idx: Vec<u32> = (0..f).step_by(stride).map(|i| i as u32).collect();
             let keep = Tensor::new(idx.as_slice(), r.device())?;
             let sub = r.index_select(&keep, 2)?; // (B, R, F', feats)
-            let pos = self.pos.index_select(&keep, 0)?; // (F', C)
+            let pos = self
+                .pos
+                .narrow(0, self.pos_offset, f)?
+                .index_select(&keep, 0)?; // (F', C)
             let tok = embed.forward(&sub)?.broadcast_add(&pos)?.reshape((
                 b,
                 n * idx.len(),
@@ -432,7 +588,10 @@ impl Denoiser {
     fn text_features(&self, c: &Conditions) -> Result<(Tensor, Tensor)> {
         let mut t = self.text_in.forward(&c.text)?;
         for l in &self.text_layers {
-            t = l.forward(&t, &c.text_mask)?;
+            t = l.forward(&t, &c.text_mask, self.training())?;
+        }
+        if let Some(ln) = &self.text_ln {
+            t = ln.forward(&t)?;
         }
         let m = c.text_mask.unsqueeze(D::Minus1)?;
         let count = m.sum(1)?.clamp(1.0, f64::MAX)?;
@@ -462,13 +621,14 @@ impl Denoiser {
                 .forward(&timestep_embedding(t, self.cfg.latent)?)?,
         )?)?;
         let emb = (te + &cond.2)?;
+        let train = self.training();
         if let Body::Text2Hoi(body) = &self.body {
-            return body.forward(x, &emb, frame_mask);
+            return body.forward(x, &emb, frame_mask, train);
         }
         let mut h = self
             .joint_embed
             .forward(x)?
-            .broadcast_add(&self.pos.narrow(0, 0, f)?.unsqueeze(0)?)?;
+            .broadcast_add(&self.pos.narrow(0, self.pos_offset, f)?.unsqueeze(0)?)?;
         match &self.body {
             Body::Decoder { attn, conv, ffn } => {
                 for (i, (a, ff)) in attn.iter().zip(ffn).enumerate() {
@@ -480,12 +640,16 @@ impl Denoiser {
                 }
             }
             Body::Encoder { token, layers } => {
-                let tok = token.forward(&emb)?.unsqueeze(1)?;
+                let mut tok = token.forward(&emb)?.unsqueeze(1)?;
+                if self.pos_offset == 1 {
+                    tok = tok.broadcast_add(&self.pos.narrow(0, 0, 1)?.unsqueeze(0)?)?;
+                }
                 let mut z = Tensor::cat(&[&tok, &h], 1)?;
+                z = self::layers::dropout(&z, self.cfg.dropout as f32, train)?;
                 let mask =
                     Tensor::cat(&[&frame_mask.narrow(1, 0, 1)?.ones_like()?, frame_mask], 1)?;
                 for l in layers {
-                    z = l.forward(&z, &mask)?;
+                    z = l.forward(&z, &mask, train)?;
                 }
                 h = z.narrow(1, 1, f)?;
             }

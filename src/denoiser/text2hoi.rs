@@ -15,7 +15,7 @@
 //! contact map (as `train_texthom.py` does) and trains the estimator alongside; sampling uses the
 //! estimated map. Simplifications are listed in `docs/deviations.md`.
 
-use super::layers::{EncoderLayer, zero_linear};
+use super::layers::{EncoderLayer, EncoderStyle, zero_linear};
 use super::timestep_embedding;
 use candle_core::{D, DType, Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder, linear};
@@ -167,6 +167,7 @@ impl Body {
         emb: usize,
         hand: usize,
         object: usize,
+        style: EncoderStyle,
         vb: VarBuilder,
     ) -> Result<Self> {
         Ok(Body {
@@ -175,7 +176,7 @@ impl Body {
             in_l: linear(hand, latent, vb.pp("init_fc_lhand"))?,
             in_o: linear(object, latent, vb.pp("init_fc_obj"))?,
             layers: (0..layers)
-                .map(|i| EncoderLayer::new(latent, heads, ff, vb.pp(format!("encoder.{i}"))))
+                .map(|i| EncoderLayer::new(latent, heads, ff, style, vb.pp(format!("encoder.{i}"))))
                 .collect::<Result<_>>()?,
             out_r: zero_linear(2 * latent, hand, vb.pp("out_fc_rhand"))?,
             out_l: zero_linear(2 * latent, hand, vb.pp("out_fc_lhand"))?,
@@ -186,8 +187,15 @@ impl Body {
         })
     }
 
-    /// x0 `(B, F, 2 hand + object)` from noisy `x`, the embedding `emb` `(B, E)` and a frame mask.
-    pub fn forward(&self, x: &Tensor, emb: &Tensor, frame_mask: &Tensor) -> Result<Tensor> {
+    /// x0 `(B, F, 2 hand + object)` from noisy `x`, the embedding `emb` `(B, E)` and a frame mask;
+    /// `train` turns the encoder's dropout on.
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        emb: &Tensor,
+        frame_mask: &Tensor,
+        train: bool,
+    ) -> Result<Tensor> {
         let (b, f, _) = x.dims3()?;
         let (c, h) = (self.latent, self.hand);
         let dev = x.device();
@@ -217,7 +225,7 @@ impl Body {
             .reshape((b, 3 * f))?;
         let mask = Tensor::cat(&[&Tensor::ones((b, 1), DType::F32, dev)?, &m], 1)?;
         for l in &self.layers {
-            z = l.forward(&z, &mask)?;
+            z = l.forward(&z, &mask, train)?;
         }
         let out = z.narrow(1, 1, 3 * f)?.reshape((b, f, 3, c))?;
         let (r, l, o) = (
@@ -267,11 +275,14 @@ mod tests {
         let v: Vec<f32> = map.flatten_all().unwrap().to_vec1().unwrap();
         assert!(v.iter().all(|x| *x > 0.0 && *x < 1.0));
         assert_eq!(br.embedding(&pts, &text, None).unwrap().dims(), &[2, 32]);
-        let body = Body::new(16, 2, 32, 2, 32, 5, 3, vb.pp("b")).unwrap();
+        let body = Body::new(16, 2, 32, 2, 32, 5, 3, EncoderStyle::default(), vb.pp("b")).unwrap();
         let x = Tensor::randn(0f32, 1.0, (2, 7, 13), &Device::Cpu).unwrap();
         let emb = Tensor::randn(0f32, 1.0, (2, 32), &Device::Cpu).unwrap();
         let m = Tensor::ones((2, 7), DType::F32, &Device::Cpu).unwrap();
-        assert_eq!(body.forward(&x, &emb, &m).unwrap().dims(), &[2, 7, 13]);
+        assert_eq!(
+            body.forward(&x, &emb, &m, false).unwrap().dims(),
+            &[2, 7, 13]
+        );
         // The loss is small for a matching map and large for an inverted one.
         let t = Tensor::new(&[[1f32, 0.0, 1.0, 0.0]], &Device::Cpu).unwrap();
         let good = contact_loss(

@@ -16,6 +16,18 @@ pub enum Variance {
     Large,
 }
 
+/// How the betas run over the T steps.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BetaSchedule {
+    /// `beta_start .. beta_end` linearly (DDPM; ReMoDiffuse, MotionDiffuse, the paper).
+    #[default]
+    Linear,
+    /// Nichol & Dhariwal's cosine alpha_bar (MDM's `get_named_beta_schedule("cosine")`);
+    /// `beta_start` and `beta_end` are not used.
+    Cosine,
+}
+
 /// Diffusion settings stored with a model (missing fields take the defaults).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -33,6 +45,8 @@ pub struct DiffusionConfig {
     /// Weight of the trajectory values (each hand's wrist slot and the object parts' slots) in
     /// both loss terms, relative to the finger joints' 1 (1 = the paper's unweighted mean).
     pub trajectory_weight: f64,
+    /// Shape of the beta schedule.
+    pub schedule: BetaSchedule,
 }
 
 impl Default for DiffusionConfig {
@@ -44,6 +58,7 @@ impl Default for DiffusionConfig {
             variance: Variance::Small,
             lambda_vel: 1.0,
             trajectory_weight: 1.0,
+            schedule: BetaSchedule::Linear,
         }
     }
 }
@@ -60,20 +75,34 @@ pub struct Schedule {
 }
 
 impl Schedule {
-    /// Linear betas `beta_start .. beta_end` scaled by 1000 / T.
+    /// The betas of `cfg.schedule`: linear `beta_start .. beta_end` scaled by 1000 / T, or the
+    /// cosine schedule (offset s = 0.008, betas clipped at 0.999 as in improved DDPM and MDM).
     pub fn new(cfg: &DiffusionConfig) -> Schedule {
         let t = cfg.steps.max(1);
-        let s = 1000.0 / t as f64;
-        let (b0, b1) = (cfg.beta_start * s, cfg.beta_end * s);
-        let betas: Vec<f64> = (0..t)
-            .map(|i| {
-                if t == 1 {
-                    b0
-                } else {
-                    b0 + (b1 - b0) * i as f64 / (t - 1) as f64
-                }
-            })
-            .collect();
+        let betas: Vec<f64> = match cfg.schedule {
+            BetaSchedule::Linear => {
+                let s = 1000.0 / t as f64;
+                let (b0, b1) = (cfg.beta_start * s, cfg.beta_end * s);
+                (0..t)
+                    .map(|i| {
+                        if t == 1 {
+                            b0
+                        } else {
+                            b0 + (b1 - b0) * i as f64 / (t - 1) as f64
+                        }
+                    })
+                    .collect()
+            }
+            BetaSchedule::Cosine => {
+                let ab = |i: usize| {
+                    let x = (i as f64 / t as f64 + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2;
+                    x.cos().powi(2)
+                };
+                (0..t)
+                    .map(|i| (1.0 - ab(i + 1) / ab(i)).min(0.999))
+                    .collect()
+            }
+        };
         let mut ac = Vec::with_capacity(t);
         let mut p = 1.0;
         for b in &betas {
@@ -216,6 +245,24 @@ mod tests {
                 .unwrap();
             assert!(err < 1e-2, "t = {t}: {err}");
         }
+    }
+
+    #[test]
+    fn the_cosine_schedule_follows_improved_ddpm() {
+        let s = Schedule::new(&DiffusionConfig {
+            schedule: BetaSchedule::Cosine,
+            ..Default::default()
+        });
+        // Values of improved-diffusion's `betas_for_alpha_bar` at T = 1000 (python, float64).
+        assert!((s.betas[0] - 4.128422e-5).abs() < 1e-10, "{}", s.betas[0]);
+        assert!(
+            (s.betas[500] - 3.155691e-3).abs() < 1e-8,
+            "{}",
+            s.betas[500]
+        );
+        assert_eq!(s.betas[999], 0.999, "the last beta is clipped");
+        assert!((s.ab(499) - 0.493844).abs() < 1e-6, "{}", s.ab(499));
+        assert!(s.betas.windows(2).all(|w| w[0] < w[1]));
     }
 
     #[test]

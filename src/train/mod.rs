@@ -8,7 +8,7 @@ pub mod text2hoi;
 
 use crate::data::format::{Dataset, Split};
 use crate::denoiser::{Arch, Conditions, DenoiserConfig};
-use crate::diffusion::DiffusionConfig;
+use crate::diffusion::{BetaSchedule, DiffusionConfig};
 use crate::encode::builtin::vocabulary;
 use crate::encode::cache::FeatureCache;
 use crate::encode::{EncoderSpec, ImageSpec, TextSpec};
@@ -77,8 +77,8 @@ pub struct TrainConfig {
     pub max_minutes: Option<f64>,
     /// Default classifier-free guidance scale stored with the model.
     pub cfg_scale: f64,
-    /// Diffusion settings.
-    pub diffusion: DiffusionConfig,
+    /// Diffusion settings (None: the defaults, with the preset's beta schedule).
+    pub diffusion: Option<DiffusionConfig>,
     /// The paper's frozen CLIP text encoder: a directory or hub name (None: built-in).
     pub clip: Option<String>,
     /// The paper's frozen SigLIP image encoder: a directory or hub name (None: built-in).
@@ -110,7 +110,7 @@ impl Default for TrainConfig {
             seed: 0,
             max_minutes: None,
             cfg_scale: 1.0,
-            diffusion: DiffusionConfig::default(),
+            diffusion: None,
             clip: None,
             siglip: None,
         }
@@ -246,9 +246,11 @@ impl FrozenFeatures {
 
 impl TrainConfig {
     /// The denoiser sizes: overrides, else the preset. The paper preset follows each family's
-    /// public config (MDM: 8 layers, 4 heads; MotionDiffuse: 8 layers); the small preset is the
-    /// same for all, so CPU comparisons cost the same. MotionDiffuse has no condition dropout
-    /// (it samples without classifier-free guidance).
+    /// public config (`DenoiserConfig::paper` is ReMoDiffuse's; MDM: 8 layers, 4 heads, pooled
+    /// text with no text encoder on top, sinusoidal positions, dropout 0.1; MotionDiffuse: 8
+    /// layers, pooled text in the timestep embedding; Text2HOI, MDM-based: dropout 0.1); the
+    /// small preset is the same for all, so CPU comparisons cost the same. MotionDiffuse has no
+    /// condition dropout (it samples without classifier-free guidance).
     pub fn denoiser_config(&self, frames: usize) -> Result<DenoiserConfig> {
         let mut d = match (&self.denoiser, self.preset.as_str()) {
             (Some(d), _) => d.clone(),
@@ -257,13 +259,23 @@ impl TrainConfig {
                 Arch::Mdm => DenoiserConfig {
                     layers: 8,
                     heads: 4,
+                    text_layers: 0,
+                    text_time: true,
+                    positions: crate::denoiser::Positions::Sinusoidal,
+                    dropout: 0.1,
                     ..DenoiserConfig::paper()
                 },
                 Arch::MotionDiffuse => DenoiserConfig {
                     layers: 8,
+                    text_time: true,
                     ..DenoiserConfig::paper()
                 },
-                _ => DenoiserConfig::paper(),
+                Arch::Text2Hoi => DenoiserConfig {
+                    text_time: true,
+                    dropout: 0.1,
+                    ..DenoiserConfig::paper()
+                },
+                Arch::Sight | Arch::ReMoDiffuse => DenoiserConfig::paper(),
             },
             (None, p) => bail!("unknown preset '{p}' (small or paper)"),
         };
@@ -272,6 +284,24 @@ impl TrainConfig {
             d.cond_drop = 0.0;
         }
         Ok(d)
+    }
+}
+
+impl TrainConfig {
+    /// The diffusion settings: as given, else the defaults with MDM's cosine schedule under the
+    /// paper preset (its public code) and linear betas otherwise.
+    pub fn diffusion_config(&self) -> DiffusionConfig {
+        match &self.diffusion {
+            Some(d) => d.clone(),
+            None => DiffusionConfig {
+                schedule: if self.preset == "paper" && self.arch == Arch::Mdm {
+                    BetaSchedule::Cosine
+                } else {
+                    BetaSchedule::Linear
+                },
+                ..DiffusionConfig::default()
+            },
+        }
     }
 }
 
@@ -362,7 +392,11 @@ fn batch_loss(
         &model.device,
     )?;
     let frame_mask = Tensor::ones((b, f), DType::F32, &model.device)?;
-    let out = model.denoiser.forward(&xt, &t, &c, &frame_mask)?;
+    // Dropout acts in training batches only; validation scores the deterministic network.
+    model.denoiser.set_training(weighted);
+    let out = model.denoiser.forward(&xt, &t, &c, &frame_mask);
+    model.denoiser.set_training(false);
+    let out = out?;
     if model.cfg.arch.predicts_noise() {
         // MotionDiffuse's objective: the masked MSE of the predicted noise.
         return Ok(crate::diffusion::loss(&out, &noise, &mask, 0.0)?);
@@ -572,7 +606,7 @@ pub fn train(
             text_cond: tc.cond != CondSet::Image,
             bank: Vec::new(),
             denoiser: tc.denoiser_config(frames)?,
-            diffusion: tc.diffusion.clone(),
+            diffusion: tc.diffusion_config(),
             layout: layout.clone(),
             frames,
             fps: ds.index.sequences[0].fps,
