@@ -324,10 +324,21 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
     } else {
         MeshSource::None
     };
-    let mut t1: Vec<Method> = baselines
+    // Rows of one family and budget (ablations of one recipe) are told apart by their directory.
+    let labels: Vec<String> = baselines.iter().map(label_of).collect();
+    let mut t1: Vec<Method> = labels
         .iter()
+        .zip(&a.baselines)
         .enumerate()
-        .map(|(i, b)| Method::new(label_of(b), i + 1, MeshSource::None))
+        .map(|(i, (l, p))| {
+            let label = if labels.iter().filter(|o| *o == l).count() > 1 {
+                let name = p.file_name().unwrap_or(p.as_os_str()).to_string_lossy();
+                format!("{l} [{name}]")
+            } else {
+                l.clone()
+            };
+            Method::new(label, i + 1, MeshSource::None)
+        })
         .collect();
     t1.push(Method::new(
         if db.is_some() {
