@@ -9,6 +9,7 @@
 //! wake-up of the worker thread; their overhead, not the 300 MFLOP, was most of the step
 //! (issue 18). Without autograd: the sampler's prediction is never differentiated.
 
+use super::fastexp::exp;
 use super::layers::{EfficientAttention, Ffn, Stylization, TemporalConv};
 use super::{Body, Denoiser};
 use candle_core::{CpuStorage, DType, Device, Result, Storage, Tensor, bail};
@@ -170,7 +171,22 @@ fn linear_new(l: &Linear, x: &[f32], rows: usize) -> Result<Vec<f32>> {
 
 #[inline(always)]
 fn silu(x: f32) -> f32 {
-    x / (1.0 + (-x).exp())
+    x / (1.0 + exp(-x))
+}
+
+/// Sum of `v` in eight lanes: an f32 iterator sum is sequential (IEEE order), so it does not
+/// vectorise; eight partial sums do (the order differs from a plain sum only by rounding).
+#[inline(always)]
+fn lane_sum(v: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut acc = [0f32; 8];
+    let chunks = v.chunks_exact(8);
+    let rest = chunks.remainder();
+    for ch in chunks {
+        for (a, x) in acc.iter_mut().zip(ch) {
+            *a += f(*x);
+        }
+    }
+    acc.iter().sum::<f32>() + rest.iter().map(|x| f(*x)).sum::<f32>()
 }
 
 /// Layer norm of each `c`-wide row into `out`, then `post(row index, out row)`.
@@ -193,8 +209,8 @@ fn norm_rows(
                     .zip(o.chunks_exact_mut(c))
                     .enumerate()
                 {
-                    let mean = xr.iter().sum::<f32>() / c as f32;
-                    let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / c as f32;
+                    let mean = lane_sum(xr, |v| v) / c as f32;
+                    let var = lane_sum(xr, |v| (v - mean) * (v - mean)) / c as f32;
                     let inv = 1.0 / (var + eps).sqrt();
                     for j in 0..c {
                         orow[j] = (xr[j] - mean) * inv * g[j] + b[j];
@@ -270,7 +286,7 @@ fn attention(
             let mx = head.iter().copied().fold(f32::NEG_INFINITY, f32::max);
             let mut sum = 0.0;
             head.iter_mut().for_each(|x| {
-                *x = (*x - mx).exp();
+                *x = exp(*x - mx);
                 sum += *x;
             });
             head.iter_mut().for_each(|x| *x /= sum);
@@ -288,7 +304,7 @@ fn attention(
         let mut sum = vec![0f32; c];
         for row in kb.chunks_exact_mut(c) {
             for j in 0..c {
-                row[j] = (row[j] - mx[j]).exp();
+                row[j] = exp(row[j] - mx[j]);
                 sum[j] += row[j];
             }
         }

@@ -15,6 +15,7 @@
 //! ReMoDiffuse's decoder with retrieved training motions as extra condition tokens.
 
 mod fast;
+pub mod fastexp;
 pub mod gelu;
 pub mod layers;
 pub mod text2hoi;
