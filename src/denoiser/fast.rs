@@ -45,6 +45,40 @@ unsafe impl Sync for Shared {}
 /// 15 against 0.48 s with every pass on the calling thread (`CANDLE_NUM_THREADS=1`).
 const PAR_MIN: usize = 2_000_000;
 
+/// Whether the CPU has AVX2 and FMA (checked once).
+fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        static YES: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *YES.get_or_init(|| {
+            std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+        })
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// Runs `f` compiled for AVX2 where the CPU has it. The crate is built for the x86-64 baseline
+/// (SSE2, 4 lanes), so the element-wise loops of the step (layer norms, softmaxes, GELU, SiLU,
+/// the convolution's taps) vectorise 4-wide; inlined into this function they vectorise 8-wide.
+/// No FMA contraction happens (Rust never fuses a * b + c on its own), so results are the same.
+#[inline(always)]
+fn wide<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2,fma")]
+        fn run<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        if has_avx2() {
+            // SAFETY: the CPU has the features `run` is compiled for (checked above).
+            return unsafe { run(f) };
+        }
+    }
+    f()
+}
+
 /// Calls `f(rows, out_rows)` over `rows` rows of `out` (each `width` wide), split between the
 /// calling thread and candle's workers when the work (`cost` per row) is large enough.
 fn par_rows(
@@ -189,6 +223,22 @@ fn lane_sum(v: &[f32], f: impl Fn(f32) -> f32) -> f32 {
     acc.iter().sum::<f32>() + rest.iter().map(|x| f(*x)).sum::<f32>()
 }
 
+/// Maximum of `v` in eight lanes (as [`lane_sum`]; a NaN-aware fold does not vectorise).
+#[inline(always)]
+fn lane_max(v: &[f32]) -> f32 {
+    let mut acc = [f32::NEG_INFINITY; 8];
+    let chunks = v.chunks_exact(8);
+    let rest = chunks.remainder();
+    for ch in chunks {
+        for (a, x) in acc.iter_mut().zip(ch) {
+            *a = if *x > *a { *x } else { *a };
+        }
+    }
+    acc.iter()
+        .chain(rest)
+        .fold(f32::NEG_INFINITY, |a, &x| if x > a { x } else { a })
+}
+
 /// Layer norm of each `c`-wide row into `out`, then `post(row index, out row)`.
 fn norm_rows(
     ln: &LayerNorm,
@@ -204,19 +254,24 @@ fn norm_rows(
     view(ln.weight(), |g| {
         view(bias, |b| {
             par_rows(x.len() / c, c, 8 * c, out, |r, o| {
-                for (i, (xr, orow)) in x[r.start * c..r.end * c]
-                    .chunks_exact(c)
-                    .zip(o.chunks_exact_mut(c))
-                    .enumerate()
-                {
-                    let mean = lane_sum(xr, |v| v) / c as f32;
-                    let var = lane_sum(xr, |v| (v - mean) * (v - mean)) / c as f32;
-                    let inv = 1.0 / (var + eps).sqrt();
-                    for j in 0..c {
-                        orow[j] = (xr[j] - mean) * inv * g[j] + b[j];
-                    }
-                    post(r.start + i, orow);
-                }
+                wide(
+                    #[inline(always)]
+                    || {
+                        for (i, (xr, orow)) in x[r.start * c..r.end * c]
+                            .chunks_exact(c)
+                            .zip(o.chunks_exact_mut(c))
+                            .enumerate()
+                        {
+                            let mean = lane_sum(xr, |v| v) / c as f32;
+                            let var = lane_sum(xr, |v| (v - mean) * (v - mean)) / c as f32;
+                            let inv = 1.0 / (var + eps).sqrt();
+                            for j in 0..c {
+                                orow[j] = (xr[j] - mean) * inv * g[j] + b[j];
+                            }
+                            post(r.start + i, orow);
+                        }
+                    },
+                )
             });
             Ok(())
         })
@@ -236,12 +291,19 @@ fn style(s: &Stylization, st: &Step, y: &[f32], h: &mut [f32]) -> Result<()> {
     let (c, f) = (st.c, st.f);
     let mod_ = linear_new(&s.emb, &st.silu_emb, st.b)?; // (B, 2C): scale, shift
     let mut z = vec![0f32; y.len()];
-    norm_rows(&s.norm, y, c, &mut z, |row, z| {
-        let m = &mod_[(row / f) * 2 * c..(row / f + 1) * 2 * c];
-        for j in 0..c {
-            z[j] = silu(z[j] * (1.0 + m[j]) + m[c + j]);
-        }
-    })?;
+    norm_rows(
+        &s.norm,
+        y,
+        c,
+        &mut z,
+        #[inline(always)]
+        |row, z| {
+            let m = &mod_[(row / f) * 2 * c..(row / f + 1) * 2 * c];
+            for j in 0..c {
+                z[j] = silu(z[j] * (1.0 + m[j]) + m[c + j]);
+            }
+        },
+    )?;
     linear(&s.out, &z, y.len() / c, h, true)
 }
 
@@ -282,15 +344,17 @@ fn attention(
     }
     // Queries: softmax over each head's features.
     par_rows(b * f, c, 4 * c, &mut q, |_, rows| {
-        for head in rows.chunks_exact_mut(dh) {
-            let mx = head.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let mut sum = 0.0;
-            head.iter_mut().for_each(|x| {
-                *x = exp(*x - mx);
-                sum += *x;
-            });
-            head.iter_mut().for_each(|x| *x /= sum);
-        }
+        wide(
+            #[inline(always)]
+            || {
+                for head in rows.chunks_exact_mut(dh) {
+                    let mx = lane_max(head);
+                    head.iter_mut().for_each(|x| *x = exp(*x - mx));
+                    let inv = 1.0 / lane_sum(head, |v| v);
+                    head.iter_mut().for_each(|x| *x *= inv);
+                }
+            },
+        )
     });
     let mut y = vec![0f32; b * f * c];
     let mut attn = vec![0f32; dh * dh];
@@ -302,12 +366,17 @@ fn attention(
             mx.iter_mut().zip(row).for_each(|(m, x)| *m = m.max(*x));
         }
         let mut sum = vec![0f32; c];
-        for row in kb.chunks_exact_mut(c) {
-            for j in 0..c {
-                row[j] = exp(row[j] - mx[j]);
-                sum[j] += row[j];
-            }
-        }
+        wide(
+            #[inline(always)]
+            || {
+                for row in kb.chunks_exact_mut(c) {
+                    for j in 0..c {
+                        row[j] = exp(row[j] - mx[j]);
+                        sum[j] += row[j];
+                    }
+                }
+            },
+        );
         let vb = &v[i * s * c..(i + 1) * s * c];
         for hd in 0..heads {
             let o = hd * dh;
@@ -380,24 +449,29 @@ fn conv(cv: &TemporalConv, st: &Step, fmask: &[f32], h: &mut [f32]) -> Result<()
     view(&cv.weight, |w| {
         view(&cv.bias, |bias| {
             par_rows(st.b * f, c, kn * c, &mut y, |r, out| {
-                for (row, o) in r.clone().zip(out.chunks_exact_mut(c)) {
-                    let (i, t) = (row / f, row % f);
-                    o.copy_from_slice(bias);
-                    for k in 0..kn {
-                        let Some(src) = (t + k).checked_sub(pad).filter(|&x| x < f) else {
-                            continue;
-                        };
-                        let m = fmask[i * f + src];
-                        if m == 0.0 {
-                            continue;
+                wide(
+                    #[inline(always)]
+                    || {
+                        for (row, o) in r.clone().zip(out.chunks_exact_mut(c)) {
+                            let (i, t) = (row / f, row % f);
+                            o.copy_from_slice(bias);
+                            for k in 0..kn {
+                                let Some(src) = (t + k).checked_sub(pad).filter(|&x| x < f) else {
+                                    continue;
+                                };
+                                let m = fmask[i * f + src];
+                                if m == 0.0 {
+                                    continue;
+                                }
+                                let xr = &hs[(i * f + src) * c..(i * f + src + 1) * c];
+                                let wk = &w[k * c..(k + 1) * c];
+                                for j in 0..c {
+                                    o[j] += wk[j] * xr[j] * m;
+                                }
+                            }
                         }
-                        let xr = &hs[(i * f + src) * c..(i * f + src + 1) * c];
-                        let wk = &w[k * c..(k + 1) * c];
-                        for j in 0..c {
-                            o[j] += wk[j] * xr[j] * m;
-                        }
-                    }
-                }
+                    },
+                )
             });
             Ok(())
         })
@@ -410,7 +484,10 @@ fn ffn(ff: &Ffn, st: &Step, h: &mut [f32]) -> Result<()> {
     let mut a = linear_new(&ff.l1, h, rows)?;
     let width = a.len() / rows;
     par_rows(rows, width, 16 * width, &mut a, |_, o| {
-        o.iter_mut().for_each(|x| *x = super::gelu::gelu(*x))
+        wide(
+            #[inline(always)]
+            || o.iter_mut().for_each(|x| *x = super::gelu::gelu(*x)),
+        )
     });
     let y = linear_new(&ff.l2, &a, rows)?;
     style(&ff.style, st, &y, h)
