@@ -8,14 +8,6 @@ use sight::data::format::{Dataset, Split};
 use sight::model::SightModel;
 use sight::model::infer::Request;
 
-fn ok(out: &std::process::Output) {
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-}
-
 fn train(data: &std::path::Path, ck: &std::path::Path, cfg: &std::path::Path, extra: &[&str]) {
     let mut args = vec![
         "train",

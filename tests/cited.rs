@@ -403,11 +403,7 @@ fn a_model_with_every_cited_option_trains_samples_deterministically_and_round_tr
             "--arch",
             arch,
         ]);
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        ok(&out);
         let model =
             sight::model::SightModel::load(&ck, &sight::model::PretrainedPaths::default()).unwrap();
         assert_eq!(model.cfg.denoiser.dropout, 0.1, "{arch}: options stored");
@@ -438,11 +434,7 @@ fn a_model_with_every_cited_option_trains_samples_deterministically_and_round_tr
                 "--out",
                 path.to_str().unwrap(),
             ]);
-            assert!(
-                out.status.success(),
-                "{}",
-                String::from_utf8_lossy(&out.stderr)
-            );
+            ok(&out);
             let json: serde_json::Value =
                 serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
             json["samples"].clone()

@@ -5,14 +5,6 @@
 mod common;
 use common::*;
 
-fn ok(out: &std::process::Output) {
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-}
-
 #[test]
 fn every_baseline_trains_samples_and_round_trips() {
     let data = tiny_dataset("arch");

@@ -4,6 +4,15 @@
 use std::path::PathBuf;
 use std::process::{Command, Output};
 
+/// Asserts that a command succeeded, showing its stderr if not.
+pub fn ok(out: &Output) {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
 /// A fresh scratch directory for one test.
 pub fn scratch(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("sight-it-{name}-{}", std::process::id()));
