@@ -45,33 +45,20 @@ unsafe impl Sync for Shared {}
 /// 15 against 0.48 s with every pass on the calling thread (`CANDLE_NUM_THREADS=1`).
 const PAR_MIN: usize = 2_000_000;
 
-/// Whether the CPU has AVX2 and FMA (checked once).
-fn has_avx2() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        static YES: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-        *YES.get_or_init(|| {
-            std::arch::is_x86_feature_detected!("avx2")
-                && std::arch::is_x86_feature_detected!("fma")
-        })
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    false
-}
-
 /// Runs `f` compiled for AVX2 where the CPU has it. The crate is built for the x86-64 baseline
 /// (SSE2, 4 lanes), so the element-wise loops of the step (layer norms, softmaxes, GELU, SiLU,
 /// the convolution's taps) vectorise 4-wide; inlined into this function they vectorise 8-wide.
-/// No FMA contraction happens (Rust never fuses a * b + c on its own), so results are the same.
+/// Only AVX2 is enabled, not FMA, so every a * b + c stays two roundings and results are the
+/// same bit for bit. (`is_x86_feature_detected!` caches its answer.)
 #[inline(always)]
 fn wide<R>(f: impl FnOnce() -> R) -> R {
     #[cfg(target_arch = "x86_64")]
     {
-        #[target_feature(enable = "avx2,fma")]
+        #[target_feature(enable = "avx2")]
         fn run<R>(f: impl FnOnce() -> R) -> R {
             f()
         }
-        if has_avx2() {
+        if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has the features `run` is compiled for (checked above).
             return unsafe { run(f) };
         }
