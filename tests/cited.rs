@@ -453,3 +453,28 @@ fn rand_tag() -> u64 {
     static N: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     N.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
 }
+
+#[test]
+fn the_sampling_pass_follows_weights_changed_after_it_ran() {
+    // The fused pass keeps transposed copies of the weights from its first call; a trainer that
+    // sets the weights afterwards (and says so, as the optimiser's step and a checkpoint load do)
+    // must get the new network's prediction, not the old one's.
+    let (x, t, m) = inputs();
+    let c = conditions(1.0);
+    let vm = VarMap::new();
+    let d = net(&small(), Arch::Sight, &vm);
+    randomise(&vm);
+    let enc = d.encode_conditions(&c).unwrap();
+    let before = d.forward_inference(&x, &t, &enc, &m).unwrap();
+    randomise(&vm);
+    d.weights_changed();
+    let enc = d.encode_conditions(&c).unwrap();
+    let graph = d.forward_encoded(&x, &t, &enc, &m).unwrap();
+    let after = d.forward_inference(&x, &t, &enc, &m).unwrap();
+    assert!(max_diff(&before, &graph) > 1e-2, "the new weights changed nothing");
+    assert!(
+        max_diff(&after, &graph) < 1e-4,
+        "sampling after new weights differs from the graph by {}",
+        max_diff(&after, &graph)
+    );
+}

@@ -12,9 +12,12 @@
 use super::fastexp::exp;
 use super::layers::{EfficientAttention, Ffn, Stylization, TemporalConv};
 use super::{Body, Denoiser};
+use candle_core::TensorId;
 use candle_core::{CpuStorage, DType, Device, Result, Storage, Tensor, bail};
 use candle_nn::{LayerNorm, Linear};
+use std::collections::HashMap;
 use std::ops::Range;
+use std::sync::Arc;
 
 /// Runs `f` on a contiguous f32 CPU tensor's values, in place (no copy).
 fn view<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
@@ -100,10 +103,22 @@ fn par_rows(
     });
 }
 
-/// `out[r, j] (+)= sum_k a[r, k] w[j, k]` for `rows` rows of `a` (`k` wide) and `w` `(n, k)`,
-/// both row-major, single-threaded (callers split rows).
-fn gemm_nt(a: &[f32], rows: usize, k: usize, w: &[f32], n: usize, out: &mut [f32], acc: bool) {
+/// `out[r, j] (+)= sum_k a[r, k] w[j, k]` for `rows` rows of `a` (`k` wide), row-major, with
+/// `w` either `(n, k)` row-major or, when `wt`, its transpose `(k, n)` row-major;
+/// single-threaded (callers split rows).
+#[allow(clippy::too_many_arguments)]
+fn gemm_nt(
+    a: &[f32],
+    rows: usize,
+    k: usize,
+    w: &[f32],
+    wt: bool,
+    n: usize,
+    out: &mut [f32],
+    acc: bool,
+) {
     assert!(a.len() >= rows * k && w.len() >= n * k && out.len() >= rows * n);
+    let (w_cs, w_rs) = if wt { (1, n as isize) } else { (k as isize, 1) };
     // SAFETY: the strides describe the slices' own row-major layouts, checked above.
     unsafe {
         gemm::gemm(
@@ -118,8 +133,8 @@ fn gemm_nt(a: &[f32], rows: usize, k: usize, w: &[f32], n: usize, out: &mut [f32
             1,
             k as isize,
             w.as_ptr(),
-            k as isize,
-            1,
+            w_cs,
+            w_rs,
             if acc { 1.0 } else { 0.0 },
             1.0,
             false,
@@ -130,18 +145,22 @@ fn gemm_nt(a: &[f32], rows: usize, k: usize, w: &[f32], n: usize, out: &mut [f32
     }
 }
 
-/// `out (+)= x W^T + b` over `rows` rows, split between the threads.
+/// `out (+)= x W^T + b` over `rows` rows, split between the threads (`w` as in [`gemm_nt`]).
 #[allow(clippy::too_many_arguments)]
 fn linear_raw(
     x: &[f32],
     rows: usize,
     k: usize,
     w: &[f32],
+    wt: bool,
     n: usize,
     b: Option<&[f32]>,
     out: &mut [f32],
     acc: bool,
 ) {
+    if rows <= MATVEC_ROWS && !wt {
+        return matvec(x, rows, k, w, n, b, out, acc);
+    }
     par_rows(rows, n, n * k, out, |r, o| {
         if let Some(b) = b {
             for row in o.chunks_exact_mut(n) {
@@ -157,6 +176,7 @@ fn linear_raw(
             r.len(),
             k,
             w,
+            wt,
             n,
             o,
             acc || b.is_some(),
@@ -164,29 +184,120 @@ fn linear_raw(
     })
 }
 
-/// `out (+)= x W^T + b` for a candle `Linear` over `rows` rows of `x`.
-fn linear(l: &Linear, x: &[f32], rows: usize, out: &mut [f32], acc: bool) -> Result<()> {
+/// Products with at most this many rows (the timestep embedding, the stylization blocks'
+/// modulation: one row per sample) take [`matvec`].
+const MATVEC_ROWS: usize = 4;
+
+/// `out (+)= x W^T + b` for a few rows of `x` and `w` `(n, k)` row-major, as dot products of
+/// contiguous rows in eight lanes. Why: gemm sends these shapes to a horizontal kernel that
+/// took 7% of a step at F = 196 for 0.6% of its multiply-adds; the product is bound by reading
+/// `w` once, which this does at memory speed.
+#[allow(clippy::too_many_arguments)]
+fn matvec(
+    x: &[f32],
+    rows: usize,
+    k: usize,
+    w: &[f32],
+    n: usize,
+    b: Option<&[f32]>,
+    out: &mut [f32],
+    acc: bool,
+) {
+    wide(
+        #[inline(always)]
+        || {
+            for (j, wj) in w.chunks_exact(k).take(n).enumerate() {
+                for r in 0..rows {
+                    let xr = &x[r * k..(r + 1) * k];
+                    let mut lanes = [0f32; 8];
+                    let (wc, xc) = (wj.chunks_exact(8), xr.chunks_exact(8));
+                    let tail: f32 = wc
+                        .remainder()
+                        .iter()
+                        .zip(xc.remainder())
+                        .map(|(a, b)| a * b)
+                        .sum();
+                    for (a, bb) in wc.zip(xc) {
+                        for ((l, a), bb) in lanes.iter_mut().zip(a).zip(bb) {
+                            *l += a * bb;
+                        }
+                    }
+                    let dot = lanes.iter().sum::<f32>() + tail + b.map_or(0.0, |b| b[j]);
+                    let o = &mut out[r * n + j];
+                    *o = if acc { *o + dot } else { dot };
+                }
+            }
+        },
+    )
+}
+
+/// Transposed copies `(k, n)` of the weights of the linear layers the fused pass applies to
+/// every frame, by tensor id. Why: gemm computes a row-major product as its transpose, which
+/// makes an `(n, k)` weight the operand it must pack on every call (9% of a step at F = 196);
+/// a `(k, n)` copy it reads in place. Built on the first fused pass and dropped by
+/// [`Denoiser::weights_changed`].
+pub(super) struct Weights(HashMap<TensorId, Vec<f32>>);
+
+impl Weights {
+    /// The transposed weights of `d`'s decoder body and frame-wise layers.
+    fn of(
+        d: &Denoiser,
+        attn: &[EfficientAttention],
+        convs: &[TemporalConv],
+        ffns: &[Ffn],
+    ) -> Result<Weights> {
+        let mut ls: Vec<&Linear> = vec![&d.joint_embed, &d.out];
+        for a in attn {
+            ls.extend([&a.query, &a.key, &a.value, &a.style.out]);
+        }
+        ls.extend(convs.iter().map(|c| &c.style.out));
+        for f in ffns {
+            ls.extend([&f.l1, &f.l2, &f.style.out]);
+        }
+        let mut map = HashMap::new();
+        for l in ls {
+            let t = l.weight().t()?.contiguous()?;
+            map.insert(l.weight().id(), values(&t)?);
+        }
+        Ok(Weights(map))
+    }
+}
+
+/// `out (+)= x W^T + b` for a candle `Linear` over `rows` rows of `x`, with its transposed
+/// weight from `wt` where that holds one.
+fn linear(
+    l: &Linear,
+    wt: &Weights,
+    x: &[f32],
+    rows: usize,
+    out: &mut [f32],
+    acc: bool,
+) -> Result<()> {
     let (n, k) = l.weight().dims2()?;
     if x.len() != rows * k || out.len() != rows * n {
         bail!("fused forward: a linear layer's input does not match its weight");
     }
-    view(l.weight(), |w| match l.bias() {
+    let mut run = |w: &[f32], t: bool| match l.bias() {
         Some(bt) => view(bt, |bs| {
-            linear_raw(x, rows, k, w, n, Some(bs), out, acc);
+            linear_raw(x, rows, k, w, t, n, Some(bs), out, acc);
             Ok(())
         }),
         None => {
-            linear_raw(x, rows, k, w, n, None, out, acc);
+            linear_raw(x, rows, k, w, t, n, None, out, acc);
             Ok(())
         }
-    })
+    };
+    match wt.0.get(&l.weight().id()) {
+        Some(w) => run(w, true),
+        None => view(l.weight(), |w| run(w, false)),
+    }
 }
 
 /// A fresh `rows x n` output of `l` applied to `x`.
-fn linear_new(l: &Linear, x: &[f32], rows: usize) -> Result<Vec<f32>> {
+fn linear_new(l: &Linear, wt: &Weights, x: &[f32], rows: usize) -> Result<Vec<f32>> {
     let n = l.weight().dim(0)?;
     let mut out = vec![0f32; rows * n];
-    linear(l, x, rows, &mut out, false)?;
+    linear(l, wt, x, rows, &mut out, false)?;
     Ok(out)
 }
 
@@ -252,8 +363,9 @@ fn norm_rows(
                             let mean = lane_sum(xr, |v| v) / c as f32;
                             let var = lane_sum(xr, |v| (v - mean) * (v - mean)) / c as f32;
                             let inv = 1.0 / (var + eps).sqrt();
-                            for j in 0..c {
-                                orow[j] = (xr[j] - mean) * inv * g[j] + b[j];
+                            // Zipped, not indexed: bounds checks would keep the loop scalar.
+                            for (((o, x), g), b) in orow.iter_mut().zip(xr).zip(g).zip(b) {
+                                *o = (x - mean) * inv * g + b;
                             }
                             post(r.start + i, orow);
                         }
@@ -266,7 +378,8 @@ fn norm_rows(
 }
 
 /// What every block of one step shares: sizes and `SiLU(emb)` per sample.
-struct Step {
+struct Step<'a> {
+    wt: &'a Weights,
     b: usize,
     f: usize,
     c: usize,
@@ -276,7 +389,7 @@ struct Step {
 /// `h += Stylization(y)`: `out(SiLU(LN(y) (1 + scale) + shift))`, the modulation from `emb`.
 fn style(s: &Stylization, st: &Step, y: &[f32], h: &mut [f32]) -> Result<()> {
     let (c, f) = (st.c, st.f);
-    let mod_ = linear_new(&s.emb, &st.silu_emb, st.b)?; // (B, 2C): scale, shift
+    let mod_ = linear_new(&s.emb, st.wt, &st.silu_emb, st.b)?; // (B, 2C): scale, shift
     let mut z = vec![0f32; y.len()];
     norm_rows(
         &s.norm,
@@ -285,13 +398,13 @@ fn style(s: &Stylization, st: &Step, y: &[f32], h: &mut [f32]) -> Result<()> {
         &mut z,
         #[inline(always)]
         |row, z| {
-            let m = &mod_[(row / f) * 2 * c..(row / f + 1) * 2 * c];
-            for j in 0..c {
-                z[j] = silu(z[j] * (1.0 + m[j]) + m[c + j]);
+            let (scale, shift) = mod_[(row / f) * 2 * c..(row / f + 1) * 2 * c].split_at(c);
+            for ((z, sc), sh) in z.iter_mut().zip(scale).zip(shift) {
+                *z = silu(*z * (1.0 + sc) + sh);
             }
         },
     )?;
-    linear(&s.out, &z, y.len() / c, h, true)
+    linear(&s.out, st.wt, &z, y.len() / c, h, true)
 }
 
 fn attention(
@@ -319,9 +432,9 @@ fn attention(
         mask.extend_from_slice(&cmask[i * n..(i + 1) * n]);
         mask.extend_from_slice(&fmask[i * f..(i + 1) * f]);
     }
-    let mut q = linear_new(&a.query, &xn, b * f)?;
-    let mut k = linear_new(&a.key, &kv, b * s)?;
-    let mut v = linear_new(&a.value, &kv, b * s)?;
+    let mut q = linear_new(&a.query, st.wt, &xn, b * f)?;
+    let mut k = linear_new(&a.key, st.wt, &kv, b * s)?;
+    let mut v = linear_new(&a.value, st.wt, &kv, b * s)?;
     // Absent tokens: key += -1e6 (before the softmax over the sequence), value *= 0.
     for (r, &m) in mask.iter().enumerate() {
         k[r * c..(r + 1) * c]
@@ -357,9 +470,9 @@ fn attention(
             #[inline(always)]
             || {
                 for row in kb.chunks_exact_mut(c) {
-                    for j in 0..c {
-                        row[j] = exp(row[j] - mx[j]);
-                        sum[j] += row[j];
+                    for ((x, m), s) in row.iter_mut().zip(&mx).zip(sum.iter_mut()) {
+                        *x = exp(*x - m);
+                        *s += *x;
                     }
                 }
             },
@@ -452,8 +565,8 @@ fn conv(cv: &TemporalConv, st: &Step, fmask: &[f32], h: &mut [f32]) -> Result<()
                                 }
                                 let xr = &hs[(i * f + src) * c..(i * f + src + 1) * c];
                                 let wk = &w[k * c..(k + 1) * c];
-                                for j in 0..c {
-                                    o[j] += wk[j] * xr[j] * m;
+                                for ((o, w), x) in o.iter_mut().zip(wk).zip(xr) {
+                                    *o += w * x * m;
                                 }
                             }
                         }
@@ -468,7 +581,7 @@ fn conv(cv: &TemporalConv, st: &Step, fmask: &[f32], h: &mut [f32]) -> Result<()
 
 fn ffn(ff: &Ffn, st: &Step, h: &mut [f32]) -> Result<()> {
     let rows = st.b * st.f;
-    let mut a = linear_new(&ff.l1, h, rows)?;
+    let mut a = linear_new(&ff.l1, st.wt, h, rows)?;
     let width = a.len() / rows;
     par_rows(rows, width, 16 * width, &mut a, |_, o| {
         wide(
@@ -476,7 +589,7 @@ fn ffn(ff: &Ffn, st: &Step, h: &mut [f32]) -> Result<()> {
             || o.iter_mut().for_each(|x| *x = super::gelu::gelu(*x)),
         )
     });
-    let y = linear_new(&ff.l2, &a, rows)?;
+    let y = linear_new(&ff.l2, st.wt, &a, rows)?;
     style(&ff.style, st, &y, h)
 }
 
@@ -506,6 +619,16 @@ pub(super) fn forward(
     if d.cfg.split_kv || d.cfg.gelu != super::gelu::GeluKind::Tanh {
         return Ok(None);
     }
+    let wt = {
+        let mut cache = d.fused.lock().unwrap_or_else(|e| e.into_inner());
+        match &*cache {
+            Some(w) => w.clone(),
+            None => cache
+                .insert(Arc::new(Weights::of(d, attn, convs, ffns)?))
+                .clone(),
+        }
+    };
+    let wt = &*wt;
     let (b, f, feats) = x.dims3()?;
     let c = d.cfg.latent;
     if f > d.cfg.max_frames {
@@ -522,11 +645,12 @@ pub(super) fn forward(
             sinus[i * c + half + j] = arg.sin();
         }
     }
-    let mut te = linear_new(&d.time1, &sinus, b)?;
+    let mut te = linear_new(&d.time1, wt, &sinus, b)?;
     te.iter_mut().for_each(|v| *v = silu(*v));
     let mut emb = values(&cond.2)?;
-    linear(&d.time2, &te, b, &mut emb, true)?;
+    linear(&d.time2, wt, &te, b, &mut emb, true)?;
     let st = Step {
+        wt,
         b,
         f,
         c,
@@ -537,7 +661,7 @@ pub(super) fn forward(
         bail!("fused forward: condition or frame mask shapes do not match x");
     }
     // Motion tokens: the joint embedding plus the position embedding.
-    let mut h = linear_new(&d.joint_embed, &values(x)?, b * f)?;
+    let mut h = linear_new(&d.joint_embed, wt, &values(x)?, b * f)?;
     view(&d.pos, |pos| {
         for row in 0..b * f {
             let p = &pos[(row % f) * c..(row % f + 1) * c];
@@ -555,6 +679,6 @@ pub(super) fn forward(
         }
         ffn(ff, &st, &mut h)?;
     }
-    let out = linear_new(&d.out, &h, b * f)?;
+    let out = linear_new(&d.out, wt, &h, b * f)?;
     Ok(Some(Tensor::from_vec(out, (b, f, feats), x.device())?))
 }

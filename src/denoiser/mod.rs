@@ -332,6 +332,8 @@ pub struct Denoiser {
     pos_offset: usize,
     /// Dropout is on (set by the trainer).
     training: AtomicBool,
+    /// The fused pass's transposed weights, built on its first call ([`fast::Weights`]).
+    fused: std::sync::Mutex<Option<std::sync::Arc<fast::Weights>>>,
     retrieved_embed: Option<Linear>,
     object: Option<text2hoi::ObjectBranch>,
     body: Body,
@@ -488,6 +490,7 @@ impl Denoiser {
             pos,
             pos_offset,
             training: AtomicBool::new(false),
+            fused: Default::default(),
             retrieved_embed: if arch == Arch::ReMoDiffuse {
                 Some(linear(feats, c, vb.pp("retrieved_embed"))?)
             } else {
@@ -517,9 +520,17 @@ impl Denoiser {
         self.arch
     }
 
-    /// Turns training behaviour (dropout) on or off.
+    /// Turns training behaviour (dropout) on or off (and drops the sampling pass's weight
+    /// copies: a trainer changes the weights).
     pub fn set_training(&self, on: bool) {
         self.training.store(on, Ordering::Relaxed);
+        self.weights_changed();
+    }
+
+    /// Drops the copies of the weights the fused sampling pass keeps; whoever sets a parameter
+    /// of a network that has sampled calls this (the optimiser's step, a checkpoint load).
+    pub fn weights_changed(&self) {
+        *self.fused.lock().unwrap_or_else(|e| e.into_inner()) = None;
     }
 
     /// Whether training behaviour (dropout) is on.

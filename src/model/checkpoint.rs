@@ -117,6 +117,7 @@ impl SightModel {
             }
             var.set(&t.to_dtype(var.dtype())?)?;
         }
+        model.denoiser.weights_changed();
         super::sanity::canary(&model).map_err(|e| anyhow!("{what}: {e:#}"))?;
         Ok(model)
     }

@@ -721,6 +721,7 @@ pub fn train(
             )?;
             let grads = loss.backward()?;
             let gnorm = opt.step_clipped(&grads, tc.grad_clip)?;
+            model.denoiser.weights_changed();
             let l = loss.to_scalar::<f32>()? as f64;
             if !l.is_finite() {
                 bail!(
