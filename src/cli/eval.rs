@@ -48,6 +48,11 @@ pub struct SuiteArgs {
     /// comma-separated. Without it, Table 3 drops conditions at sampling from --checkpoint.
     #[arg(long, value_delimiter = ',')]
     pub cond_checkpoints: Vec<PathBuf>,
+    /// With --cond-checkpoints, Table 3's scene rows the paper's way: two checkpoints trained on
+    /// scene crops with the same recipe (`models/train_small_scene.json`, `--cond image` and
+    /// `--cond both`), in that order, comma-separated.
+    #[arg(long, value_delimiter = ',')]
+    pub scene_cond_checkpoints: Vec<PathBuf>,
     /// Bootstrap replicates of the confidence intervals (over sequences and seeds).
     #[arg(long, default_value_t = 200)]
     pub bootstrap: usize,
@@ -304,9 +309,15 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
             );
         }
     }
+    let per_scene = scene_cond_models(a, &ds)?;
     let mut models: Vec<&SightModel> = vec![&main];
     models.extend(baselines.iter());
     models.extend(scene.iter());
+    let scene_idx = per_scene.iter().map(|m| {
+        models.push(m);
+        models.len() - 1
+    });
+    let scene_idx: Vec<usize> = scene_idx.collect();
     // A condition checkpoint that is also a baseline is sampled once, under the baseline's index.
     let mut cond_idx = [0usize; 3];
     for (k, (p, m)) in a.cond_checkpoints.iter().zip(&per_cond).enumerate() {
@@ -359,7 +370,7 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
         title: title.into(),
         methods: t1,
     }];
-    let mut t3 = table3(&models, cond_idx, db.is_some());
+    let mut t3 = table3(&models, cond_idx, &scene_idx, db.is_some());
     if per_cond.is_empty() {
         t3 = table3_dropped(&models, scene.as_ref(), db.is_some());
     }
@@ -413,6 +424,42 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
     )
 }
 
+/// The models of --scene-cond-checkpoints (none, or scene-image then text + scene), each
+/// checked to be trained on scene crops with the conditions its place says.
+fn scene_cond_models(a: &SuiteArgs, ds: &Dataset) -> Result<Vec<SightModel>> {
+    let paths = &a.scene_cond_checkpoints;
+    if paths.is_empty() {
+        return Ok(Vec::new());
+    }
+    if paths.len() != 2 || a.cond_checkpoints.is_empty() {
+        bail!(
+            "--scene-cond-checkpoints takes two checkpoints (scene image, text + scene image) beside --cond-checkpoints, got {}{}",
+            paths.len(),
+            if a.cond_checkpoints.is_empty() {
+                " without --cond-checkpoints"
+            } else {
+                ""
+            }
+        );
+    }
+    let mut out = Vec::new();
+    for (p, (text, image)) in paths.iter().zip([(false, true), (true, true)]) {
+        let m = SightModel::load(p, &PretrainedPaths::default())?;
+        crate::hand::pair::for_run(a.mano.as_deref(), Some((p, &m)), Some(ds))?;
+        if !m.cfg.crop.scene || (m.cfg.text_cond, m.cfg.image_cond) != (text, image) {
+            bail!(
+                "--scene-cond-checkpoints {}: trained on {} crops with text {} and image {}, expected scene crops with text {text} and image {image} (order: scene image, text + scene image)",
+                p.display(),
+                if m.cfg.crop.scene { "scene" } else { "wrist" },
+                m.cfg.text_cond,
+                m.cfg.image_cond
+            );
+        }
+        out.push(m);
+    }
+    Ok(out)
+}
+
 /// Whether two paths name the same file or directory.
 fn same_path(a: &std::path::Path, b: &std::path::Path) -> bool {
     match (a.canonicalize(), b.canonicalize()) {
@@ -421,27 +468,37 @@ fn same_path(a: &std::path::Path, b: &std::path::Path) -> bool {
     }
 }
 
-/// Table 3 from one model per condition set (`models[idx[k]]`: text, image, both), then the
-/// shipped model's guided rows for reference. The scene-crop rows need per-condition scene models
-/// and are not in this table.
+/// Table 3 from one model per condition set (`models[idx[k]]`: text, image, both; with
+/// `scene`, the scene-crop image and text + scene models), in the paper's row order, then the
+/// shipped model's guided rows for reference.
 fn table3(
     models: &[&SightModel],
     idx: [usize; 3],
+    scene: &[usize],
     guided: bool,
 ) -> Vec<crate::eval::suite::Method> {
     use crate::eval::guidance::MeshSource;
     use crate::eval::suite::Method;
-    let ep = |i: usize| models[i].cfg.epoch;
-    let [t, i, b] = idx;
-    let mut t3 = vec![
-        Method::new(format!("Text ({} ep)", ep(t)), t, MeshSource::None),
-        Method::new(format!("Object Img. ({} ep)", ep(i)), i, MeshSource::None),
+    let row = |name: &str, i: usize| {
         Method::new(
-            format!("Text + Object Img. ({} ep)", ep(b)),
-            b,
+            format!("{name} ({} ep)", models[i].cfg.epoch),
+            i,
             MeshSource::None,
-        ),
-    ];
+        )
+    };
+    let [t, i, b] = idx;
+    let mut t3 = vec![row("Text", t)];
+    if let [si, sb] = *scene {
+        t3.extend([
+            row("Scene Img.", si),
+            row("Object Img.", i),
+            row("Text + Scene Img.", sb),
+        ]);
+    } else {
+        t3.push(row("Object Img.", i));
+    }
+    t3.push(row("Text + Object Img.", b));
+    let ep = |i: usize| models[i].cfg.epoch;
     if guided {
         t3.push(Method::new(
             format!("Text + Object Img. ({} ep) + Guidance", ep(b)),
