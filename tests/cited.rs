@@ -471,7 +471,10 @@ fn the_sampling_pass_follows_weights_changed_after_it_ran() {
     let enc = d.encode_conditions(&c).unwrap();
     let graph = d.forward_encoded(&x, &t, &enc, &m).unwrap();
     let after = d.forward_inference(&x, &t, &enc, &m).unwrap();
-    assert!(max_diff(&before, &graph) > 1e-2, "the new weights changed nothing");
+    assert!(
+        max_diff(&before, &graph) > 1e-2,
+        "the new weights changed nothing"
+    );
     assert!(
         max_diff(&after, &graph) < 1e-4,
         "sampling after new weights differs from the graph by {}",

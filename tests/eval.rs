@@ -271,6 +271,67 @@ fn the_suite_writes_a_report_for_a_tiny_run() {
     ] {
         assert!(md.contains(needle), "report.md lacks '{needle}':\n{md}");
     }
+    // The scene rows the same way: two models trained on scene crops, in the paper's row order.
+    let scene_cfg = dir.join("train_scene.json");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&cfg).unwrap()).unwrap();
+    v["crop"]["scene"] = true.into();
+    v["crop"]["scale"] = 1.0.into();
+    std::fs::write(&scene_cfg, v.to_string()).unwrap();
+    let mut scene = Vec::new();
+    for cond in ["image", "both"] {
+        let ck = dir.join(format!("scene-{cond}"));
+        ok(&sight(&[
+            "train",
+            "--data",
+            d,
+            "--out",
+            ck.to_str().unwrap(),
+            "--config",
+            scene_cfg.to_str().unwrap(),
+            "--cond",
+            cond,
+        ]));
+        scene.push(ck.to_str().unwrap().to_string());
+    }
+    let mut args3 = args2.clone();
+    args3.splice(
+        at..at,
+        ["--scene-cond-checkpoints".to_string(), scene.join(",")],
+    );
+    let rep3 = dir.join("report3");
+    *args3.last_mut().unwrap() = rep3.to_str().unwrap().to_string();
+    ok(&sight(
+        &args3.iter().map(String::as_str).collect::<Vec<_>>(),
+    ));
+    let md = std::fs::read_to_string(rep3.join("report.md")).unwrap();
+    let rows = [
+        "| Text (1 ep) |",
+        "| Scene Img. (1 ep) |",
+        "| Object Img. (1 ep) |",
+        "| Text + Scene Img. (1 ep) |",
+        "| Text + Object Img. (1 ep) |",
+    ];
+    let at_row: Vec<usize> = rows
+        .iter()
+        .map(|r| {
+            md.find(r)
+                .unwrap_or_else(|| panic!("report.md lacks '{r}':\n{md}"))
+        })
+        .collect();
+    assert!(
+        at_row.windows(2).all(|w| w[0] < w[1]),
+        "rows out of the paper's order:\n{md}"
+    );
+    // A wrist-crop model in a scene place is refused, naming it.
+    args3[at + 1] = format!("{},{}", per_cond[1], scene[1]);
+    let e = sight(&args3.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(!e.status.success());
+    let msg = String::from_utf8_lossy(&e.stderr);
+    assert!(
+        msg.contains("cond-image") && msg.contains("wrist crops"),
+        "{msg}"
+    );
     // In the wrong order the checkpoints are refused, naming the one that does not fit.
     per_cond.swap(0, 1);
     args2[at + 1] = per_cond.join(",");
