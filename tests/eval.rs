@@ -234,9 +234,9 @@ fn the_suite_writes_a_report_for_a_tiny_run() {
     }
     // Table 3 the paper's way: one model per condition set, in the order text, image, both.
     let cfg = tiny_config(&dir, 1);
-    let mut per_cond = Vec::new();
-    for cond in ["text", "image"] {
-        let ck = dir.join(format!("cond-{cond}"));
+    // A model of `config` trained on condition set `cond` into `name`; its path.
+    let train = |name: &str, config: &std::path::Path, cond: &str| {
+        let ck = dir.join(name);
         ok(&sight(&[
             "train",
             "--data",
@@ -244,12 +244,16 @@ fn the_suite_writes_a_report_for_a_tiny_run() {
             "--out",
             ck.to_str().unwrap(),
             "--config",
-            cfg.to_str().unwrap(),
+            config.to_str().unwrap(),
             "--cond",
             cond,
         ]));
-        per_cond.push(ck.to_str().unwrap().to_string());
-    }
+        ck.to_str().unwrap().to_string()
+    };
+    let mut per_cond: Vec<String> = ["text", "image"]
+        .iter()
+        .map(|c| train(&format!("cond-{c}"), &cfg, c))
+        .collect();
     per_cond.push(c.to_string());
     let mut args2: Vec<String> = args.iter().map(|s| s.to_string()).collect();
     let at = args2.iter().position(|a| a == "--runs").unwrap();
@@ -278,22 +282,10 @@ fn the_suite_writes_a_report_for_a_tiny_run() {
     v["crop"]["scene"] = true.into();
     v["crop"]["scale"] = 1.0.into();
     std::fs::write(&scene_cfg, v.to_string()).unwrap();
-    let mut scene = Vec::new();
-    for cond in ["image", "both"] {
-        let ck = dir.join(format!("scene-{cond}"));
-        ok(&sight(&[
-            "train",
-            "--data",
-            d,
-            "--out",
-            ck.to_str().unwrap(),
-            "--config",
-            scene_cfg.to_str().unwrap(),
-            "--cond",
-            cond,
-        ]));
-        scene.push(ck.to_str().unwrap().to_string());
-    }
+    let scene: Vec<String> = ["image", "both"]
+        .iter()
+        .map(|c| train(&format!("scene-{c}"), &scene_cfg, c))
+        .collect();
     let mut args3 = args2.clone();
     args3.splice(
         at..at,
