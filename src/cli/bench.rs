@@ -181,9 +181,10 @@ pub struct StepCase {
     pub macs: u64,
     /// Rows per step: 2 for a classifier-free-guidance pair, else 1.
     pub rows: usize,
-    /// The matmul's `(rows, C)` operand; the other is `(C, C)`.
-    pub matmul_a: Tensor,
-    matmul_b: Tensor,
+    /// The matmul's shape `(rows, C)`: a `(rows, C)` by `(C, C)` product.
+    pub matmul_shape: (usize, usize),
+    matmul_a: Vec<f32>,
+    matmul_b: Vec<f32>,
 }
 
 impl StepCase {
@@ -210,8 +211,9 @@ impl StepCase {
             frame_mask: Tensor::ones((n, f), DType::F32, &Device::Cpu)?,
             macs,
             rows: n,
-            matmul_a: Tensor::randn(0f32, 1.0, (rows, c), &Device::Cpu)?,
-            matmul_b: Tensor::randn(0f32, 1.0, (c, c), &Device::Cpu)?,
+            matmul_shape: (rows, c),
+            matmul_a: Tensor::randn(0f32, 1.0, rows * c, &Device::Cpu)?.to_vec1()?,
+            matmul_b: Tensor::randn(0f32, 1.0, c * c, &Device::Cpu)?.to_vec1()?,
         })
     }
 
@@ -221,9 +223,45 @@ impl StepCase {
             .forward_inference(&self.x, &self.t, &self.enc, &self.frame_mask)?)
     }
 
-    /// The matmul of the same multiply-accumulates.
-    pub fn matmul(&self) -> Result<Tensor> {
-        Ok(self.matmul_a.matmul(&self.matmul_b)?)
+    /// The matmul of the same multiply-accumulates, with the gemm kernels candle multiplies
+    /// with, on as many threads as the step has (candle's pool: `CANDLE_NUM_THREADS`). Why not
+    /// `Tensor::matmul`: candle splits a matmul over rayon's pool (`RAYON_NUM_THREADS`, every
+    /// core by default), so a one-thread step was held to a two-thread bound whenever the other
+    /// core was free (one run: min 1.81, median 3.41 ms).
+    pub fn matmul(&self) -> Result<Vec<f32>> {
+        let (m, c) = self.matmul_shape;
+        let threads = candle_core::utils::barrier_pool().n_workers() + 1;
+        let par = if threads > 1 {
+            gemm::Parallelism::Rayon(threads)
+        } else {
+            gemm::Parallelism::None
+        };
+        let mut out = vec![0f32; m * c];
+        // SAFETY: row-major (m, c) x (c, c) -> (m, c), the strides of the vectors made in `new`.
+        unsafe {
+            gemm::gemm(
+                m,
+                c,
+                c,
+                out.as_mut_ptr(),
+                1,
+                c as isize,
+                false,
+                self.matmul_a.as_ptr(),
+                1,
+                c as isize,
+                self.matmul_b.as_ptr(),
+                1,
+                c as isize,
+                0.0,
+                1.0,
+                false,
+                false,
+                false,
+                par,
+            )
+        };
+        Ok(out)
     }
 }
 
@@ -454,7 +492,7 @@ pub fn run(a: &BenchArgs) -> Result<()> {
     let step_ms = percentile(&mut step, 0.5);
     let mut mm = time_ms(50, || case.matmul().map(|_| ()))?;
     let mm_ms = percentile(&mut mm, 0.5);
-    let (macs, (rows_m, c)) = (case.macs, case.matmul_a.dims2()?);
+    let (macs, (rows_m, c)) = (case.macs, case.matmul_shape);
     let gflops = |ms: f64| 2.0 * macs as f64 / (ms * 1e-3) / 1e9;
     let mut text = time_ms(50, || Ok(m.text.encode(&[task.as_str()]).map(|_| ())?))?;
     let mut imgenc = time_ms(50, || Ok(m.image.encode(&crop).map(|_| ())?))?;

@@ -172,7 +172,10 @@ pub fn run(params: &crate::ros::params::Params, rounds: usize, script: &Path) ->
         ("sight denoiser step", |r| r.sight),
         ("torch eager (inference mode)", |r| r.eager),
         ("torch.compile", |r| r.compiled),
-        ("matmul of the step's FLOPs, candle", |r| r.candle_matmul),
+        (
+            "matmul of the step's FLOPs, gemm (candle's kernels), the step's threads",
+            |r| r.candle_matmul,
+        ),
         ("matmul of the step's FLOPs, torch", |r| r.torch_matmul),
         ("sight guidance (one guided step's gradient)", |r| {
             r.sight_guidance
