@@ -161,8 +161,12 @@ fn each_option_changes_the_network_and_sampling_matches_training() {
         }
         randomise(&vm);
         let c = Conditions {
-            retrieved: (arch == Arch::ReMoDiffuse)
-                .then(|| Tensor::rand(-1f32, 1f32, (2, 2, 20, FEATS), &Device::Cpu).unwrap()),
+            retrieved: (arch == Arch::ReMoDiffuse).then(|| sight::denoiser::Retrieved {
+                motions: Tensor::rand(-1f32, 1f32, (2, 2, 20, FEATS), &Device::Cpu).unwrap(),
+                text: Tensor::zeros((2, 4, 8), DType::F32, &Device::Cpu).unwrap(),
+                text_mask: Tensor::zeros((2, 4), DType::F32, &Device::Cpu).unwrap(),
+                mask: Tensor::ones(2, DType::F32, &Device::Cpu).unwrap(),
+            }),
             ..conditions(1.0)
         };
         let y0 = base.forward(&x, &t, &c, &m).unwrap();
@@ -471,7 +475,10 @@ fn the_sampling_pass_follows_weights_changed_after_it_ran() {
     let enc = d.encode_conditions(&c).unwrap();
     let graph = d.forward_encoded(&x, &t, &enc, &m).unwrap();
     let after = d.forward_inference(&x, &t, &enc, &m).unwrap();
-    assert!(max_diff(&before, &graph) > 1e-2, "the new weights changed nothing");
+    assert!(
+        max_diff(&before, &graph) > 1e-2,
+        "the new weights changed nothing"
+    );
     assert!(
         max_diff(&after, &graph) < 1e-4,
         "sampling after new weights differs from the graph by {}",

@@ -58,6 +58,8 @@ fn every_baseline_trains_samples_and_round_trips() {
                     .all(|id| train_ids.contains(&id.as_str()))
             );
             assert_eq!(m.bank.len(), m.cfg.bank.len());
+            // New models take the official retrieval path (encoder, own dropout, four-way mix).
+            assert!(m.cfg.denoiser.retrieval.is_some());
         }
         let out = dir.join(format!("{arch}.json"));
         ok(&sight(&[

@@ -395,8 +395,13 @@ fn a_fresh_denoiser_predicts_zero_and_has_the_documented_shapes() {
             .unwrap(),
             image: Tensor::rand(0f32, 1f32, (3, 12), &dev).unwrap(),
             image_mask: Tensor::new(&[1f32, 0.0, 1.0], &dev).unwrap(),
-            retrieved: (arch == Arch::ReMoDiffuse)
-                .then(|| Tensor::rand(-1f32, 1f32, (3, 2, 20, 27), &dev).unwrap()),
+            // The raw-token path (no `retrieval` in the config) reads only the motions.
+            retrieved: (arch == Arch::ReMoDiffuse).then(|| sight::denoiser::Retrieved {
+                motions: Tensor::rand(-1f32, 1f32, (3, 2, 20, 27), &dev).unwrap(),
+                text: Tensor::zeros((3, 4, 8), DType::F32, &dev).unwrap(),
+                text_mask: Tensor::zeros((3, 4), DType::F32, &dev).unwrap(),
+                mask: Tensor::ones(3, DType::F32, &dev).unwrap(),
+            }),
             object: None,
             contact: None,
         };

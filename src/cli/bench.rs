@@ -175,7 +175,7 @@ fn quality(
 pub struct StepCase {
     x: Tensor,
     t: Tensor,
-    enc: (Tensor, Tensor, Tensor),
+    enc: crate::denoiser::Encoded,
     frame_mask: Tensor,
     /// Multiply-accumulates of the step (all its rows).
     pub macs: u64,
@@ -194,19 +194,30 @@ impl StepCase {
         let enc = m
             .denoiser
             .encode_conditions(&m.conditions(&[task], &crop)?)?;
-        let n = if crate::model::infer::uses_cfg_pair(cfg_scale) {
+        // ReMoDiffuse's four-way mix runs two rows per sample at most steps (t > T / 10).
+        let n = if crate::model::infer::uses_cfg_pair(cfg_scale) || m.condition_mix().is_some() {
             2
         } else {
             1
         };
-        let macs = n as u64 * m.denoiser.macs(feats, f, enc.0.dim(1)?);
+        // The retrieved tokens count as condition tokens (approximate: their keys are 2C wide).
+        let retrieved = enc.3.as_ref().map_or(Ok(0), |r| r.0.dim(1))?;
+        let macs = n as u64 * m.denoiser.macs(feats, f, enc.0.dim(1)? + retrieved);
         let rep = |t: &Tensor| Tensor::cat(&vec![t; n], 0);
         let c = m.denoiser.config().latent;
         let rows = ((macs as f64 / (c * c) as f64).ceil() as usize).max(1);
         Ok(StepCase {
             x: Tensor::randn(0f32, 1.0, (n, f, feats), &Device::Cpu)?,
             t: Tensor::full(500f32, n, &Device::Cpu)?,
-            enc: (rep(&enc.0)?, rep(&enc.1)?, rep(&enc.2)?),
+            enc: (
+                rep(&enc.0)?,
+                rep(&enc.1)?,
+                rep(&enc.2)?,
+                enc.3
+                    .as_ref()
+                    .map(|r| Ok::<_, candle_core::Error>((rep(&r.0)?, rep(&r.1)?, rep(&r.2)?)))
+                    .transpose()?,
+            ),
             frame_mask: Tensor::ones((n, f), DType::F32, &Device::Cpu)?,
             macs,
             rows: n,

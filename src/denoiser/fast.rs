@@ -599,7 +599,7 @@ pub(super) fn forward(
     d: &Denoiser,
     x: &Tensor,
     t: &Tensor,
-    cond: &(Tensor, Tensor, Tensor),
+    cond: &super::Encoded,
     frame_mask: &Tensor,
 ) -> Result<Option<Tensor>> {
     let Body::Decoder {
@@ -616,7 +616,12 @@ pub(super) fn forward(
     }
     // The cited code's variants (the `paper` preset) take the candle graph: the fused pass
     // implements the shipped default's shared key / value projection and tanh GELU only.
-    if d.cfg.split_kv || d.cfg.gelu != super::gelu::GeluKind::Tanh {
+    // Nor ReMoDiffuse's retrieval path (its encoder and retrieval keys and values).
+    if d.cfg.split_kv
+        || d.cfg.gelu != super::gelu::GeluKind::Tanh
+        || d.retrieval.is_some()
+        || cond.3.is_some()
+    {
         return Ok(None);
     }
     let wt = {

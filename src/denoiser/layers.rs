@@ -3,6 +3,7 @@
 //! condition and motion tokens, the FFN, and a small pre-norm transformer encoder for text tokens.
 
 use super::gelu::GeluKind;
+use super::retrieval::{RetrInputs, RetrKv};
 use candle_core::{D, Module, Result, Tensor};
 use candle_nn::{LayerNorm, Linear, VarBuilder, layer_norm, linear};
 
@@ -60,18 +61,22 @@ pub struct EfficientAttention {
     /// Key and value projections of the condition tokens of their own (ReMoDiffuse's
     /// `key_text` / `value_text`); None: `key` and `value` serve condition and motion tokens.
     pub(super) cond_kv: Option<(Linear, Linear)>,
+    /// Key and value projections of the retrieved motions' tokens (ReMoDiffuse's retrieval
+    /// path); None: no such tokens.
+    pub(super) retr: Option<RetrKv>,
     pub(super) heads: usize,
     pub(super) style: Stylization,
 }
 
 impl EfficientAttention {
     /// A block of width `latent` with `heads` heads; `split_kv` gives the condition tokens key
-    /// and value projections of their own.
+    /// and value projections of their own, `retr` the retrieved motions' tokens theirs.
     pub fn new(
         latent: usize,
         heads: usize,
         time_dim: usize,
         split_kv: bool,
+        retr: bool,
         vb: VarBuilder,
     ) -> Result<Self> {
         Ok(EfficientAttention {
@@ -88,24 +93,31 @@ impl EfficientAttention {
             } else {
                 None
             },
+            retr: if retr {
+                Some(RetrKv::new(latent, vb.pp("retr"))?)
+            } else {
+                None
+            },
             heads,
             style: Stylization::new(latent, time_dim, vb.pp("proj_out"))?,
         })
     }
 
     /// `x` `(B, T, C)` motion tokens with mask `x_mask` `(B, T)`; `cond` `(B, N, C)` with mask
-    /// `cond_mask` `(B, N)` (0 = absent); `emb` `(B, E)`. Returns `x` plus the attention branch.
+    /// `cond_mask` `(B, N)` (0 = absent); the retrieved tokens `retr` from
+    /// [`super::retrieval::RetrievalEncoder`] when the block has their projections; `emb`
+    /// `(B, E)`. Returns `x` plus the attention branch.
     pub fn forward(
         &self,
         x: &Tensor,
         x_mask: &Tensor,
         cond: &Tensor,
         cond_mask: &Tensor,
+        retr: Option<&RetrInputs>,
         emb: &Tensor,
     ) -> Result<Tensor> {
         let xn = self.norm.forward(x)?;
         let cn = self.cond_norm.forward(cond)?;
-        let mask = Tensor::cat(&[cond_mask, x_mask], 1)?.unsqueeze(D::Minus1)?; // (B, N+T, 1)
         let (k, v) = match &self.cond_kv {
             Some((kc, vc)) => (
                 Tensor::cat(&[kc.forward(&cn)?, self.key.forward(&xn)?], 1)?,
@@ -116,7 +128,25 @@ impl EfficientAttention {
                 (self.key.forward(&kv_in)?, self.value.forward(&kv_in)?)
             }
         };
-        self.attend(x, &xn, k, v, &mask, emb)
+        let (k, v, mask) = match (&self.retr, retr) {
+            (None, None) => (k, v, Tensor::cat(&[cond_mask, x_mask], 1)?),
+            // SMA's token order [text; retrieved; motion]: a masked retrieved token gets key
+            // -1e6 and value 0 in `attend`, as `retr_cond` and `re_mask` do there (L66, L75).
+            (Some(p), Some(r)) => {
+                let (n, t) = (cond.dim(1)?, x.dim(1)?);
+                let (kr, vr) = p.project(r)?;
+                (
+                    Tensor::cat(&[&k.narrow(1, 0, n)?, &kr, &k.narrow(1, n, t)?], 1)?,
+                    Tensor::cat(&[&v.narrow(1, 0, n)?, &vr, &v.narrow(1, n, t)?], 1)?,
+                    Tensor::cat(&[cond_mask, &r.2, x_mask], 1)?,
+                )
+            }
+            (Some(_), None) => candle_core::bail!("this network needs the retrieved motions"),
+            (None, Some(_)) => {
+                candle_core::bail!("retrieved tokens for a block without their projections")
+            }
+        };
+        self.attend(x, &xn, k, v, &mask.unsqueeze(D::Minus1)?, emb) // mask (B, N+M+T, 1)
     }
 
     /// Cross-attention only (MotionDiffuse): motion queries over the condition tokens alone.
@@ -147,30 +177,42 @@ impl EfficientAttention {
         mask: &Tensor,
         emb: &Tensor,
     ) -> Result<Tensor> {
-        let (b, t, c) = x.dims3()?;
-        let h = self.heads;
-        let dh = c / h;
-        let n = k.dim(1)?;
-        let q = self.query.forward(xn)?.reshape((b, t, h, dh))?;
-        // Absent tokens: key += -1e6 before the softmax over the sequence, value *= 0.
-        let k = k
-            .broadcast_add(&((mask.clone() - 1.0)? * 1e6)?)?
-            .reshape((b, n, h, dh))?;
-        let v = v.broadcast_mul(mask)?.reshape((b, n, h, dh))?;
-        let q = candle_nn::ops::softmax_last_dim(&q)?; // over the head's features
-        let k = candle_nn::ops::softmax(&k, 1)?; // over the sequence
-        // attention = k^T v per head: (B, H, dh, dh); y = q attention: (B, H, T, dh).
-        let k = k.permute((0, 2, 3, 1))?.contiguous()?; // (B, H, dh, N)
-        let v = v.permute((0, 2, 1, 3))?.contiguous()?; // (B, H, N, dh)
-        let attn = k.matmul(&v)?;
-        let q = q.permute((0, 2, 1, 3))?.contiguous()?; // (B, H, T, dh)
-        let y = q
-            .matmul(&attn)?
-            .permute((0, 2, 1, 3))?
-            .contiguous()?
-            .reshape((b, t, c))?;
+        let y = linear_attention(self.query.forward(xn)?, k, v, mask, self.heads)?;
         x + self.style.forward(&y, emb)?
     }
+}
+
+/// Efficient attention `(B, T, C)` of queries `q` `(B, T, C)` (before their softmax) over keys
+/// `k` and values `v` `(B, N, C)` with `mask` `(B, N, 1)`, in `heads` heads: shared by the
+/// decoder and the retrieved-motion encoder ([`super::retrieval`]).
+pub(super) fn linear_attention(
+    q: Tensor,
+    k: Tensor,
+    v: Tensor,
+    mask: &Tensor,
+    heads: usize,
+) -> Result<Tensor> {
+    let (b, t, c) = q.dims3()?;
+    let h = heads;
+    let dh = c / h;
+    let n = k.dim(1)?;
+    let q = q.reshape((b, t, h, dh))?;
+    // Absent tokens: key += -1e6 before the softmax over the sequence, value *= 0.
+    let k = k
+        .broadcast_add(&((mask.clone() - 1.0)? * 1e6)?)?
+        .reshape((b, n, h, dh))?;
+    let v = v.broadcast_mul(mask)?.reshape((b, n, h, dh))?;
+    let q = candle_nn::ops::softmax_last_dim(&q)?; // over the head's features
+    let k = candle_nn::ops::softmax(&k, 1)?; // over the sequence
+    // attention = k^T v per head: (B, H, dh, dh); y = q attention: (B, H, T, dh).
+    let k = k.permute((0, 2, 3, 1))?.contiguous()?; // (B, H, dh, N)
+    let v = v.permute((0, 2, 1, 3))?.contiguous()?; // (B, H, N, dh)
+    let attn = k.matmul(&v)?;
+    let q = q.permute((0, 2, 1, 3))?.contiguous()?; // (B, H, T, dh)
+    q.matmul(&attn)?
+        .permute((0, 2, 1, 3))?
+        .contiguous()?
+        .reshape((b, t, c))
 }
 
 /// A depthwise convolution over frames (zero-padded, `kernel` taps per channel), then a

@@ -12,18 +12,22 @@
 //! The baselines of the paper's Table 1 share the condition path and differ in the body
 //! ([`Arch`]): MDM's softmax transformer encoder over [condition token; motion tokens],
 //! MotionDiffuse's efficient self-attention + cross-attention (predicting the noise), and
-//! ReMoDiffuse's decoder with retrieved training motions as extra condition tokens.
+//! ReMoDiffuse's decoder with retrieved training motions: through its retrieved-motion encoder
+//! and retrieval keys and values in the decoder's attention ([`retrieval`]), or, in checkpoints
+//! from before that path, as extra condition tokens.
 
 mod fast;
 pub mod fastexp;
 pub mod gelu;
 pub mod layers;
+pub mod retrieval;
 pub mod text2hoi;
 
 use candle_core::{D, DType, Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder, linear};
 use gelu::GeluKind;
 use layers::{EfficientAttention, EncoderLayer, EncoderStyle, Ffn, TemporalConv, zero_linear};
+pub use retrieval::{Mix, RetrInputs, RetrievalConfig, Retrieved};
 use serde::{Deserialize, Serialize};
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -52,7 +56,7 @@ pub enum Arch {
     /// MotionDiffuse: efficient self-attention, cross-attention to the text, FFN; predicts noise.
     #[value(name = "motiondiffuse")]
     MotionDiffuse,
-    /// ReMoDiffuse: the decoder with two retrieved training motions as condition tokens.
+    /// ReMoDiffuse: the decoder conditioned on two retrieved training motions too.
     #[value(name = "remodiffuse")]
     ReMoDiffuse,
     /// Text2HOI: contact estimation on the object's point cloud, then a transformer encoder over
@@ -167,6 +171,10 @@ pub struct DenoiserConfig {
     /// input (MDM: 0.1; ReMoDiffuse: 0).
     #[serde(default)]
     pub dropout: f64,
+    /// ReMoDiffuse's retrieval path as its official code has it (None: the retrieved motions
+    /// are raw condition tokens, as in checkpoints from before it; ignored by other families).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub retrieval: Option<RetrievalConfig>,
 }
 
 /// serde's default for flags that are on unless a file says otherwise.
@@ -224,6 +232,7 @@ impl DenoiserConfig {
             gelu: GeluKind::Erf,
             positions: Positions::Learned,
             dropout: 0.0,
+            retrieval: None,
         }
     }
 
@@ -250,6 +259,7 @@ impl DenoiserConfig {
             gelu: GeluKind::Tanh,
             positions: Positions::Learned,
             dropout: 0.0,
+            retrieval: None,
         }
     }
 
@@ -289,14 +299,20 @@ pub struct Conditions {
     pub image: Tensor,
     /// Image mask `(B,)`, f32; zero drops the image.
     pub image_mask: Tensor,
-    /// Retrieved standardised motions `(B, R, F, feats)` (ReMoDiffuse only); dropped with the text.
-    pub retrieved: Option<Tensor>,
+    /// Retrieved motions and their text (ReMoDiffuse only). The raw-token path drops them with
+    /// the text; the retrieval path by their own mask.
+    pub retrieved: Option<Retrieved>,
     /// The object's canonical point cloud `(B, P, 4)` (Text2HOI only; [`text2hoi::POINTS`]); the
     /// image mask gates it, as Text2HOI's condition masking drops it.
     pub object: Option<Tensor>,
     /// The ground-truth contact map `(B, P)` to condition on instead of the estimate (training).
     pub contact: Option<Tensor>,
 }
+
+/// Encoded conditions ([`Denoiser::encode_conditions`]): condition tokens `(B, N, C)`, their
+/// mask `(B, N)`, the condition part of the embedding `(B, E)` and, on the retrieval path, the
+/// retrieved tokens.
+pub type Encoded = (Tensor, Tensor, Tensor, Option<RetrInputs>);
 
 /// Sinusoidal embedding `(B, dim)` of timesteps `(B,)`.
 pub fn timestep_embedding(t: &Tensor, dim: usize) -> Result<Tensor> {
@@ -335,6 +351,8 @@ pub struct Denoiser {
     /// The fused pass's transposed weights, built on its first call ([`fast::Weights`]).
     fused: std::sync::Mutex<Option<std::sync::Arc<fast::Weights>>>,
     retrieved_embed: Option<Linear>,
+    /// The retrieved-motion encoder (ReMoDiffuse with [`DenoiserConfig::retrieval`]).
+    retrieval: Option<retrieval::RetrievalEncoder>,
     object: Option<text2hoi::ObjectBranch>,
     body: Body,
     out: Linear,
@@ -384,7 +402,9 @@ impl Denoiser {
                     .to_dtype(vb.dtype())?
             }
         };
-        let decoder = |name: &str| -> Result<(Vec<EfficientAttention>, Vec<Ffn>)> {
+        // New variables only when the option is on, so checkpoints from before it still load.
+        let retr = arch == Arch::ReMoDiffuse && cfg.retrieval.is_some();
+        let decoder = |name: &str, retr: bool| -> Result<(Vec<EfficientAttention>, Vec<Ffn>)> {
             Ok((
                 (0..cfg.layers)
                     .map(|i| {
@@ -393,6 +413,7 @@ impl Denoiser {
                             cfg.heads,
                             e,
                             cfg.split_kv,
+                            retr,
                             vb.pp(format!("decoder.{i}.{name}")),
                         )
                     })
@@ -404,7 +425,7 @@ impl Denoiser {
         };
         let body = match arch {
             Arch::Sight | Arch::ReMoDiffuse => {
-                let (attn, ffn) = decoder("sa")?;
+                let (attn, ffn) = decoder("sa", retr)?;
                 let conv = match cfg.temporal_kernel {
                     0 => Vec::new(),
                     k => (0..cfg.layers)
@@ -428,13 +449,14 @@ impl Denoiser {
                     .collect::<Result<_>>()?,
             },
             Arch::MotionDiffuse => {
-                let (sa, ffn) = decoder("sa")?;
+                let (sa, ffn) = decoder("sa", false)?;
                 let ca = (0..cfg.layers)
                     .map(|i| {
                         EfficientAttention::new(
                             c,
                             cfg.heads,
                             e,
+                            false,
                             false,
                             vb.pp(format!("decoder.{i}.ca")),
                         )
@@ -491,10 +513,24 @@ impl Denoiser {
             pos_offset,
             training: AtomicBool::new(false),
             fused: Default::default(),
-            retrieved_embed: if arch == Arch::ReMoDiffuse {
+            retrieved_embed: if arch == Arch::ReMoDiffuse && !retr {
                 Some(linear(feats, c, vb.pp("retrieved_embed"))?)
             } else {
                 None
+            },
+            retrieval: match (&cfg.retrieval, retr) {
+                (Some(rc), true) => Some(retrieval::RetrievalEncoder::new(
+                    rc,
+                    c,
+                    cfg.heads,
+                    cfg.ff,
+                    cfg.gelu,
+                    cfg.max_frames,
+                    feats,
+                    text_dim,
+                    vb.pp("retrieval"),
+                )?),
+                _ => None,
             },
             object: if arch == Arch::Text2Hoi {
                 Some(text2hoi::ObjectBranch::new(
@@ -538,9 +574,10 @@ impl Denoiser {
         self.training.load(Ordering::Relaxed)
     }
 
-    /// Condition tokens `(B, N, C)`, their mask `(B, N)` and the condition part of the embedding
-    /// `(B, E)`. Depends only on the conditions, so samplers compute it once per request.
-    pub fn encode_conditions(&self, c: &Conditions) -> Result<(Tensor, Tensor, Tensor)> {
+    /// Condition tokens `(B, N, C)`, their mask `(B, N)`, the condition part of the embedding
+    /// `(B, E)` and the retrieved tokens ([`Encoded`]). Depends only on the conditions, so
+    /// samplers compute it once per request.
+    pub fn encode_conditions(&self, c: &Conditions) -> Result<Encoded> {
         let (t, pooled) = self.text_features(c)?;
         let has_text = c.text_mask.max(D::Minus1)?.unsqueeze(1)?;
         let im = c.image_mask.unsqueeze(1)?;
@@ -565,7 +602,14 @@ impl Denoiser {
             self.image_token.forward(&c.image)?.unsqueeze(1)?,
         ];
         let mut mask = vec![c.text_mask.clone(), c.image_mask.unsqueeze(1)?];
-        if let (Some(r), Some(embed)) = (&c.retrieved, &self.retrieved_embed) {
+        let mut retr = None;
+        if let Some(enc) = &self.retrieval {
+            let r = c.retrieved.as_ref().ok_or_else(|| {
+                candle_core::Error::Msg("this ReMoDiffuse network needs retrieved motions".into())
+            })?;
+            retr = Some(enc.forward(r, c.text.dim(0)?)?);
+        } else if let (Some(r), Some(embed)) = (&c.retrieved, &self.retrieved_embed) {
+            let r = &r.motions;
             let (b, n, f, _) = r.dims4()?;
             let stride = f.div_ceil(RETRIEVED_TOKENS).max(1);
             let idx: Vec<u32> = (0..f).step_by(stride).map(|i| i as u32).collect();
@@ -583,7 +627,7 @@ impl Denoiser {
             mask.push(has_text.broadcast_as((b, n * idx.len()))?.contiguous()?);
             tokens.push(tok);
         }
-        Ok((Tensor::cat(&tokens, 1)?, Tensor::cat(&mask, 1)?, emb))
+        Ok((Tensor::cat(&tokens, 1)?, Tensor::cat(&mask, 1)?, emb, retr))
     }
 
     /// Text2HOI's estimated contact map `(B, P)` for the conditions' object (None for other
@@ -617,7 +661,7 @@ impl Denoiser {
         &self,
         x: &Tensor,
         t: &Tensor,
-        cond: &(Tensor, Tensor, Tensor),
+        cond: &Encoded,
         frame_mask: &Tensor,
     ) -> Result<Tensor> {
         let (_, f, _) = x.dims3()?;
@@ -644,7 +688,7 @@ impl Denoiser {
         match &self.body {
             Body::Decoder { attn, conv, ffn } => {
                 for (i, (a, ff)) in attn.iter().zip(ffn).enumerate() {
-                    h = a.forward(&h, frame_mask, &cond.0, &cond.1, &emb)?;
+                    h = a.forward(&h, frame_mask, &cond.0, &cond.1, cond.3.as_ref(), &emb)?;
                     if let Some(cv) = conv.get(i) {
                         h = cv.forward(&h, frame_mask, &emb)?;
                     }
@@ -670,7 +714,7 @@ impl Denoiser {
                 let none = Tensor::zeros((b, 0, c), h.dtype(), h.device())?;
                 let none_mask = Tensor::zeros((b, 0), DType::F32, h.device())?;
                 for ((s, x), ff) in sa.iter().zip(ca).zip(ffn) {
-                    h = s.forward(&h, frame_mask, &none, &none_mask, &emb)?;
+                    h = s.forward(&h, frame_mask, &none, &none_mask, None, &emb)?;
                     h = x.cross(&h, &cond.0, &cond.1, &emb)?;
                     h = ff.forward(&h, &emb)?;
                 }
@@ -686,7 +730,7 @@ impl Denoiser {
         &self,
         x: &Tensor,
         t: &Tensor,
-        cond: &(Tensor, Tensor, Tensor),
+        cond: &Encoded,
         frame_mask: &Tensor,
     ) -> Result<Tensor> {
         if std::env::var_os("SIGHT_UNFUSED").is_none()

@@ -2,6 +2,7 @@
 //! optional guidance hook, in the normalised wrist frame (see the module doc of [`crate::model`]).
 
 use super::SightModel;
+use crate::denoiser::Conditions;
 use crate::diffusion::sampler::{Guidance, GuidanceTarget, SampleSettings, SamplerKind, sample};
 use crate::motion::normalize::{Normalized, denormalize};
 use crate::motion::pack::{SLOT, UnpackInfo, unpack};
@@ -10,6 +11,7 @@ use crate::vision::crop;
 use anyhow::{Result, anyhow};
 use candle_core::{DType, Tensor};
 use nalgebra::Vector3;
+use rand::{Rng, SeedableRng};
 
 /// One request.
 #[derive(Clone, Debug)]
@@ -24,7 +26,8 @@ pub struct Request<'a> {
     pub samples: usize,
     /// Sampler settings.
     pub settings: SampleSettings,
-    /// Classifier-free guidance scale (1 = conditional only).
+    /// Classifier-free guidance scale (1 = conditional only); unused by a ReMoDiffuse model
+    /// with a four-way mix ([`SightModel::condition_mix`]), whose coefficients stand for it.
     pub cfg_scale: f64,
     /// Generate both hands (else the right hand only).
     pub two_hands: bool,
@@ -195,52 +198,18 @@ impl SightModel {
                 &self.device,
             )?);
         }
-        cond.text_mask =
-            cond.text_mask
-                .broadcast_mul(&Tensor::from_vec(keep_text, (k, 1), &self.device)?)?;
+        let keep_text = Tensor::from_vec(keep_text, k, &self.device)?;
+        cond.text_mask = cond.text_mask.broadcast_mul(&keep_text.unsqueeze(1)?)?;
         cond.image_mask = (cond.image_mask * Tensor::from_vec(keep_image, k, &self.device)?)?;
-        let guided = uses_cfg_pair(first.cfg_scale);
-        // Conditional and unconditional halves share one batched forward pass per step.
-        let enc = if guided {
-            let both = crate::denoiser::Conditions {
-                text: Tensor::cat(&[&cond.text, &cond.text], 0)?,
-                text_mask: Tensor::cat(&[&cond.text_mask, &cond.text_mask.zeros_like()?], 0)?,
-                image: Tensor::cat(&[&cond.image, &cond.image], 0)?,
-                image_mask: Tensor::cat(&[&cond.image_mask, &cond.image_mask.zeros_like()?], 0)?,
-                retrieved: cond
-                    .retrieved
-                    .as_ref()
-                    .map(|r| Tensor::cat(&[r, r], 0))
-                    .transpose()?,
-                object: cond
-                    .object
-                    .as_ref()
-                    .map(|o| Tensor::cat(&[o, o], 0))
-                    .transpose()?,
-                contact: None,
-            };
-            self.denoiser.encode_conditions(&both)?
-        } else {
-            self.denoiser.encode_conditions(&cond)?
-        };
+        if let Some(r) = cond.retrieved.as_mut() {
+            // The retrieval is picked by the text: a request that drops the text drops it too
+            // (the raw-token path drops it with the text anyway).
+            r.mask = (&r.mask * &keep_text)?;
+        }
         let (f, feats) = (self.cfg.frames, self.cfg.features());
-        let rows = if guided { 2 * k } else { k };
-        let frame_mask = Tensor::ones((rows, f), DType::F32, &self.device)?;
-        let scale = first.cfg_scale;
-        let mut model = |x: &Tensor, t: usize| -> candle_core::Result<Tensor> {
-            let tt = Tensor::full(t as f32, rows, x.device())?;
-            let xin = if guided {
-                Tensor::cat(&[x, x], 0)?
-            } else {
-                x.clone()
-            };
-            let out = self.predict_x0(&xin, t, &tt, &enc, &frame_mask)?;
-            if guided {
-                let (c, u) = (out.narrow(0, 0, k)?, out.narrow(0, k, k)?);
-                &u + ((c - &u)? * scale)?
-            } else {
-                Ok(out)
-            }
+        let mut model: StepModel<'_> = match self.condition_mix() {
+            Some(mix) => self.four_way_model(&cond, k, mix, first.settings.seed)?,
+            None => self.pair_model(&cond, k, first.cfg_scale)?,
         };
         let rows_of = RowGuidance::new(&ks, guidance);
         let hook: Option<&dyn Guidance> = match guidance {
@@ -254,7 +223,7 @@ impl SightModel {
             &[k, f, feats],
             &self.device,
             &first.settings,
-            &mut model,
+            &mut *model,
             hook,
             on_step,
         )?;
@@ -274,6 +243,114 @@ impl SightModel {
         Ok(out)
     }
 
+    /// ReMoDiffuse's four-way condition mix, if the model samples with it (the retrieval path
+    /// with a [`crate::denoiser::Mix`]); else classifier-free guidance at the request's scale.
+    pub fn condition_mix(&self) -> Option<crate::denoiser::Mix> {
+        match self.cfg.arch {
+            crate::denoiser::Arch::ReMoDiffuse => self.cfg.denoiser.retrieval.as_ref()?.mix,
+            _ => None,
+        }
+    }
+
+    /// The sampler's model for classifier-free guidance at `scale` over `cond` (k rows): one
+    /// conditional pass, or conditional and unconditional halves in one batched pass per step.
+    fn pair_model<'s>(&'s self, cond: &Conditions, k: usize, scale: f64) -> Result<StepModel<'s>> {
+        let guided = uses_cfg_pair(scale);
+        let enc = if guided {
+            // The unconditional half drops text, image and retrieval.
+            let zero = [1f32, 0.0];
+            self.denoiser.encode_conditions(&Conditions {
+                text: cat2(&cond.text)?,
+                text_mask: Tensor::cat(&[&cond.text_mask, &cond.text_mask.zeros_like()?], 0)?,
+                image: cat2(&cond.image)?,
+                image_mask: Tensor::cat(&[&cond.image_mask, &cond.image_mask.zeros_like()?], 0)?,
+                retrieved: cond
+                    .retrieved
+                    .as_ref()
+                    .map(|r| r.repeat_masked(&zero))
+                    .transpose()?,
+                object: cond.object.as_ref().map(cat2).transpose()?,
+                contact: None,
+            })?
+        } else {
+            self.denoiser.encode_conditions(cond)?
+        };
+        let rows = if guided { 2 * k } else { k };
+        let frame_mask = Tensor::ones((rows, self.cfg.frames), DType::F32, &self.device)?;
+        Ok(Box::new(move |x: &Tensor, t: usize| {
+            let tt = Tensor::full(t as f32, rows, x.device())?;
+            let xin = if guided {
+                Tensor::cat(&[x, x], 0)?
+            } else {
+                x.clone()
+            };
+            let out = self.predict_x0(&xin, t, &tt, &enc, &frame_mask)?;
+            if guided {
+                let (c, u) = (out.narrow(0, 0, k)?, out.narrow(0, k, k)?);
+                &u + ((c - &u)? * scale)?
+            } else {
+                Ok(out)
+            }
+        }))
+    }
+
+    /// The sampler's model for ReMoDiffuse's four-way mix over `cond` (k rows): the condition
+    /// sets [both, retrieval only, text only, none] in one encoding; a coarse step (t > T / 10)
+    /// runs only the pair a coin (seeded by `seed`) picks, as the official code uses only that
+    /// pair's outputs, and a fine step all four.
+    fn four_way_model<'s>(
+        &'s self,
+        cond: &Conditions,
+        k: usize,
+        mix: crate::denoiser::Mix,
+        seed: u64,
+    ) -> Result<StepModel<'s>> {
+        let enc4 = self.denoiser.encode_conditions(&four_way(cond)?)?;
+        let narrow = |start: usize| -> candle_core::Result<crate::denoiser::Encoded> {
+            let n = |t: &Tensor| t.narrow(0, start, 2 * k);
+            Ok((
+                n(&enc4.0)?,
+                n(&enc4.1)?,
+                n(&enc4.2)?,
+                enc4.3
+                    .as_ref()
+                    .map(|r| Ok::<_, candle_core::Error>((n(&r.0)?, n(&r.1)?, n(&r.2)?)))
+                    .transpose()?,
+            ))
+        };
+        let (both_retr, text_none) = (narrow(0)?, narrow(2 * k)?);
+        let f = self.cfg.frames;
+        let (fm2, fm4) = (
+            Tensor::ones((2 * k, f), DType::F32, &self.device)?,
+            Tensor::ones((4 * k, f), DType::F32, &self.device)?,
+        );
+        let steps = self.schedule.steps();
+        // The official coin is Python's `random`, unseeded; ours follows the request's seed so
+        // that a seed reproduces its samples.
+        let mut coin_rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x9E37_79B9_7F4A_7C15);
+        Ok(Box::new(move |x: &Tensor, t: usize| {
+            let u = t as f64 / steps as f64;
+            let rows = |n: usize| Tensor::full(t as f32, n * k, x.device());
+            if u > 0.1 {
+                let coin = coin_rng.random_bool(0.5);
+                let w = mix.weights(u, coin); // [both, text, retr, none]
+                let (enc, (wa, wb)) = if coin {
+                    (&both_retr, (w[0], w[2]))
+                } else {
+                    (&text_none, (w[1], w[3]))
+                };
+                let o = self.predict_x0(&Tensor::cat(&[x, x], 0)?, t, &rows(2)?, enc, &fm2)?;
+                (o.narrow(0, 0, k)? * wa)? + (o.narrow(0, k, k)? * wb)?
+            } else {
+                let o =
+                    self.predict_x0(&Tensor::cat(&[x, x, x, x], 0)?, t, &rows(4)?, &enc4, &fm4)?;
+                let g = |i: usize| o.narrow(0, i * k, k);
+                let w = mix.weights(u, false);
+                (((g(0)? * w[0])? + (g(2)? * w[1])?)? + (g(1)? * w[2])?)? + (g(3)? * w[3])?
+            }
+        }))
+    }
+
     /// The denoiser's x0 prediction for `x` at step `t` (`tt` the `(B,)` tensor of it); a
     /// noise-predicting network's output is turned into x0 with the schedule.
     pub fn predict_x0(
@@ -281,7 +358,7 @@ impl SightModel {
         x: &Tensor,
         t: usize,
         tt: &Tensor,
-        enc: &(Tensor, Tensor, Tensor),
+        enc: &crate::denoiser::Encoded,
         frame_mask: &Tensor,
     ) -> candle_core::Result<Tensor> {
         let out = self.denoiser.forward_inference(x, tt, enc, frame_mask)?;
@@ -348,6 +425,37 @@ impl SightModel {
             })
             .collect()
     }
+}
+
+/// The sampler's model: x_t and the step t to the (guided) x0 prediction.
+type StepModel<'a> = Box<dyn FnMut(&Tensor, usize) -> candle_core::Result<Tensor> + 'a>;
+
+/// `t` twice along the batch.
+fn cat2(t: &Tensor) -> candle_core::Result<Tensor> {
+    Tensor::cat(&[t, t], 0)
+}
+
+/// ReMoDiffuse's four condition sets of `cond` (k rows) as 4k rows, in the order [both,
+/// retrieval only, text only, none]: the text (and the image, which "-I" counts with the text)
+/// kept in the first and third, the retrieval in the first two.
+pub fn four_way(cond: &Conditions) -> candle_core::Result<Conditions> {
+    let r = cond.retrieved.as_ref().ok_or_else(|| {
+        candle_core::Error::Msg("the four-way mix needs retrieved motions".into())
+    })?;
+    let keep = |m: &Tensor| -> candle_core::Result<Tensor> {
+        let z = m.zeros_like()?;
+        Tensor::cat(&[m, &z, m, &z], 0)
+    };
+    let cat4 = |t: &Tensor| Tensor::cat(&[t, t, t, t], 0);
+    Ok(Conditions {
+        text: cat4(&cond.text)?,
+        text_mask: keep(&cond.text_mask)?,
+        image: cat4(&cond.image)?,
+        image_mask: keep(&cond.image_mask)?,
+        retrieved: Some(r.repeat_masked(&[1.0, 1.0, 0.0, 0.0])?),
+        object: cond.object.as_ref().map(cat4).transpose()?,
+        contact: None,
+    })
 }
 
 /// Whether classifier-free guidance at `scale` needs the unconditional half (at 1 the

@@ -250,7 +250,8 @@ impl SightModel {
     pub fn conditions(&self, texts: &[&str], crops: &Tensor) -> Result<Conditions> {
         let t = self.text.encode(texts)?;
         let image = self.image.encode(crops)?;
-        let retrieved = self.retrieve(texts, &[], None)?;
+        // Before `text_mask` consumes the mask: the retrieved text is the raw encoder output.
+        let retrieved = self.retrieve(texts, &t.tokens, &t.mask, &[], None)?;
         Ok(Conditions {
             text: t.tokens,
             text_mask: self.text_mask(t.mask)?,
@@ -280,16 +281,21 @@ impl SightModel {
         )?)
     }
 
-    /// ReMoDiffuse's retrieved motions `(B, 2, F, feats)` for tasks (None for other families).
-    /// The bank entry is the task's own, else the one whose text feature is closest in cosine.
-    /// Training passes each example's id in `exclude` (its own motion is not retrieved) and an
-    /// `rng` to draw two of the entry's motions; inference takes the first two.
+    /// ReMoDiffuse's retrieved motions `(B, 2, F, feats)` for tasks (None for other families),
+    /// with their entry's text: the query's own `tokens` / `mask` (raw encoder output) where the
+    /// entry is the task's, else the entry's task encoded. The bank entry is the task's own, else
+    /// the one whose text feature is closest in cosine. Training passes each example's id in
+    /// `exclude` (its own motion is not retrieved) and an `rng` to draw two of the entry's
+    /// motions (distinct on the retrieval path, as the official top-2); inference takes the
+    /// first two.
     pub fn retrieve(
         &self,
         texts: &[&str],
+        tokens: &Tensor,
+        mask: &Tensor,
         exclude: &[&str],
         mut rng: Option<&mut dyn rand::RngCore>,
-    ) -> Result<Option<Tensor>> {
+    ) -> Result<Option<crate::denoiser::Retrieved>> {
         if self.cfg.arch != Arch::ReMoDiffuse {
             return Ok(None);
         }
@@ -298,30 +304,73 @@ impl SightModel {
                 "this ReMoDiffuse model has an empty retrieval bank"
             ));
         }
-        let mut rows = Vec::with_capacity(texts.len());
+        if tokens.dim(0)? != texts.len() || mask.dim(0)? != texts.len() {
+            return Err(anyhow!(
+                "{} texts with {} token rows",
+                texts.len(),
+                tokens.dim(0)?
+            ));
+        }
+        let encoder = self.cfg.denoiser.retrieval.is_some();
+        let (mut rows, mut text, mut text_mask) = (Vec::new(), Vec::new(), Vec::new());
         for (i, task) in texts.iter().enumerate() {
             let e = match self.cfg.bank.iter().position(|b| b.task == *task) {
                 Some(e) => e,
                 None => self.nearest_bank_task(task)?,
             };
             let ids = &self.cfg.bank[e].ids;
-            let pool: Vec<usize> = (0..ids.len())
+            let mut pool: Vec<usize> = (0..ids.len())
                 .filter(|&k| exclude.get(i).is_none_or(|x| ids[k] != *x))
                 .collect();
-            let pool = if pool.is_empty() {
-                (0..ids.len()).collect()
-            } else {
-                pool
-            };
+            if pool.is_empty() {
+                pool = (0..ids.len()).collect();
+            }
             let pick: Vec<u32> = match rng.as_deref_mut() {
+                // A partial Fisher-Yates shuffle: two distinct motions unless the pool has one.
+                Some(r) if encoder => {
+                    let n = pool.len().min(2);
+                    for j in 0..n {
+                        let s = rand::Rng::random_range(r, j..pool.len());
+                        pool.swap(j, s);
+                    }
+                    (0..2).map(|k| pool[k % n] as u32).collect()
+                }
+                // The raw-token path keeps its draws with replacement (and so its seeds' runs).
                 Some(r) => (0..2)
                     .map(|_| pool[rand::Rng::random_range(r, 0..pool.len())] as u32)
                     .collect(),
                 None => (0..2).map(|k| pool[k % pool.len()] as u32).collect(),
             };
             rows.push(self.bank[e].index_select(&Tensor::new(pick.as_slice(), &self.device)?, 0)?);
+            if !encoder {
+                continue;
+            }
+            if self.cfg.bank[e].task == *task {
+                text.push(tokens.get(i)?);
+                text_mask.push(mask.get(i)?);
+            } else {
+                let f = self.text.encode(&[self.cfg.bank[e].task.as_str()])?;
+                text.push(f.tokens.squeeze(0)?);
+                text_mask.push(f.mask.squeeze(0)?);
+            }
         }
-        Ok(Some(Tensor::stack(&rows, 0)?))
+        let b = texts.len();
+        let (text, text_mask) = if encoder {
+            // A model trained without text sees none through the retrieval either.
+            (
+                Tensor::stack(&text, 0)?,
+                self.text_mask(Tensor::stack(&text_mask, 0)?)?,
+            )
+        } else {
+            // The raw-token path reads only the motions.
+            (tokens.clone(), mask.clone())
+        };
+        Ok(Some(crate::denoiser::Retrieved {
+            motions: Tensor::stack(&rows, 0)?,
+            text,
+            text_mask,
+            mask: Tensor::ones(b, DType::F32, &self.device)?,
+        }))
     }
 
     fn nearest_bank_task(&self, task: &str) -> Result<usize> {

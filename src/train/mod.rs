@@ -41,6 +41,9 @@ pub struct TrainConfig {
     pub cond: CondSet,
     /// Training motions per task in ReMoDiffuse's retrieval bank.
     pub bank_per_task: usize,
+    /// ReMoDiffuse's retrieval path (motion encoder, retrieval keys, own dropout, four-way mix;
+    /// [`crate::denoiser::RetrievalConfig`]); false: retrieved motions as raw condition tokens.
+    pub retrieval_encoder: bool,
     /// Size preset of the denoiser: "small" (CPU) or "paper" (per family, as FACTS.md lists).
     pub preset: String,
     /// Overrides of the preset's sizes.
@@ -92,6 +95,7 @@ impl Default for TrainConfig {
             image_cond: false,
             cond: CondSet::Both,
             bank_per_task: 8,
+            retrieval_encoder: true,
             preset: "small".into(),
             denoiser: None,
             epochs: 250,
@@ -224,7 +228,7 @@ impl FrozenFeatures {
             None => model.image.encode(crops)?,
         };
         let ids: Vec<&str> = ex.iter().map(|e| e.info.id.as_str()).collect();
-        let retrieved = model.retrieve(texts, &ids, rng)?;
+        let retrieved = model.retrieve(texts, &tokens, &mask, &ids, rng)?;
         let (object, contact) = match &self.objects {
             Some(o) => {
                 let (p, c) = text2hoi::batch(o, &ids, &model.device)?;
@@ -280,6 +284,10 @@ impl TrainConfig {
             (None, p) => bail!("unknown preset '{p}' (small or paper)"),
         };
         d.max_frames = d.max_frames.max(frames);
+        d.retrieval = match (self.arch, self.retrieval_encoder) {
+            (Arch::ReMoDiffuse, true) => Some(d.retrieval.take().unwrap_or_default()),
+            _ => None,
+        };
         if self.arch == Arch::MotionDiffuse {
             d.cond_drop = 0.0;
         }
@@ -385,6 +393,11 @@ fn batch_loss(
             c.text_mask
                 .broadcast_mul(&Tensor::from_vec(keep_t, (b, 1), &model.device)?)?;
         c.image_mask = (c.image_mask * Tensor::from_vec(keep_i, b, &model.device)?)?;
+    }
+    // The retrieval's own dropout, independent of the text's (remodiffuse.py L320-327), in
+    // training batches only; other paths draw nothing, so their seeds' runs are unchanged.
+    if let (true, Some(rc), Some(r)) = (weighted, &model.cfg.denoiser.retrieval, &mut c.retrieved) {
+        r.drop_rows(rc.drop, rng)?;
     }
     let t = Tensor::from_vec(
         ts.iter().map(|&t| t as f32).collect::<Vec<_>>(),
