@@ -161,8 +161,12 @@ fn each_option_changes_the_network_and_sampling_matches_training() {
         }
         randomise(&vm);
         let c = Conditions {
-            retrieved: (arch == Arch::ReMoDiffuse)
-                .then(|| Tensor::rand(-1f32, 1f32, (2, 2, 20, FEATS), &Device::Cpu).unwrap()),
+            retrieved: (arch == Arch::ReMoDiffuse).then(|| sight::denoiser::Retrieved {
+                motions: Tensor::rand(-1f32, 1f32, (2, 2, 20, FEATS), &Device::Cpu).unwrap(),
+                text: Tensor::zeros((2, 4, 8), DType::F32, &Device::Cpu).unwrap(),
+                text_mask: Tensor::zeros((2, 4), DType::F32, &Device::Cpu).unwrap(),
+                mask: Tensor::ones(2, DType::F32, &Device::Cpu).unwrap(),
+            }),
             ..conditions(1.0)
         };
         let y0 = base.forward(&x, &t, &c, &m).unwrap();
