@@ -187,6 +187,27 @@ pub fn load_tensors(path: &Path, format: &str) -> anyhow::Result<TensorFile> {
     Ok((out, meta))
 }
 
+/// Runs `f` compiled for AVX2 where the CPU has it. The crate is built for the x86-64 baseline
+/// (SSE2, 4 lanes), so element-wise loops (the denoiser step's layer norms, softmaxes, GELU and
+/// SiLU; the guidance's skinning) vectorise 4-wide; inlined into this function, 8-wide.
+/// Only AVX2 is enabled, not FMA, so every a * b + c stays two roundings and results are the
+/// same bit for bit. (`is_x86_feature_detected!` caches its answer.)
+#[inline(always)]
+pub fn wide<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2")]
+        fn run<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has the features `run` is compiled for (checked above).
+            return unsafe { run(f) };
+        }
+    }
+    f()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

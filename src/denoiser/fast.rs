@@ -12,6 +12,7 @@
 use super::fastexp::exp;
 use super::layers::{EfficientAttention, Ffn, Stylization, TemporalConv};
 use super::{Body, Denoiser};
+use crate::util::wide;
 use candle_core::TensorId;
 use candle_core::{CpuStorage, DType, Device, Result, Storage, Tensor, bail};
 use candle_nn::{LayerNorm, Linear};
@@ -47,27 +48,6 @@ unsafe impl Sync for Shared {}
 /// scheduled: with 100,000 here a 100-step DDIM sample at F = 48 took 4.9-11 s under load
 /// 15 against 0.48 s with every pass on the calling thread (`CANDLE_NUM_THREADS=1`).
 const PAR_MIN: usize = 2_000_000;
-
-/// Runs `f` compiled for AVX2 where the CPU has it. The crate is built for the x86-64 baseline
-/// (SSE2, 4 lanes), so the element-wise loops of the step (layer norms, softmaxes, GELU, SiLU,
-/// the convolution's taps) vectorise 4-wide; inlined into this function they vectorise 8-wide.
-/// Only AVX2 is enabled, not FMA, so every a * b + c stays two roundings and results are the
-/// same bit for bit. (`is_x86_feature_detected!` caches its answer.)
-#[inline(always)]
-fn wide<R>(f: impl FnOnce() -> R) -> R {
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2")]
-        fn run<R>(f: impl FnOnce() -> R) -> R {
-            f()
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has the features `run` is compiled for (checked above).
-            return unsafe { run(f) };
-        }
-    }
-    f()
-}
 
 /// Calls `f(rows, out_rows)` over `rows` rows of `out` (each `width` wide), split between the
 /// calling thread and candle's workers when the work (`cost` per row) is large enough.

@@ -101,6 +101,9 @@ struct Cluster {
     /// Per joint that moves a vertex of the cluster: the joint, and the largest distance of such a
     /// vertex from that joint's posed position in any pose (rest offset plus pose blend shapes).
     reach: Vec<(usize, f32)>,
+    /// The cluster's joints in ascending order, and per joint the weight of each of `verts` (0
+    /// where it does not move one): the skinning weights laid out for loops over the vertices.
+    skin: Vec<(usize, Vec<f32>)>,
 }
 
 /// An object part's frame for [`FastHand::visit`]: its rotation and position in the hands'
@@ -193,6 +196,8 @@ impl FastHand {
     ) {
         let mut near: Vec<(usize, V3, V3)> = Vec::with_capacity(parts.len());
         let mut live: Vec<usize> = Vec::with_capacity(parts.len());
+        let (mut rest, mut posed): ([Vec<f32>; 3], [Vec<f32>; 3]) = Default::default();
+        let mut hit: Vec<bool> = Vec::new();
         for c in &self.clusters {
             live.clear();
             for (pi, p) in parts.iter().enumerate() {
@@ -213,10 +218,15 @@ impl FastHand {
             if live.is_empty() {
                 continue;
             }
-            for &vi in &c.verts {
+            self.skin_cluster(c, chain, t, blend, &mut rest, &mut posed);
+            any_inside(&posed, &live, parts, &mut hit);
+            for (i, &vi) in c.verts.iter().enumerate() {
+                if !hit[i] {
+                    continue;
+                }
                 let vi = vi as usize;
-                let rest = self.rest(vi, blend);
-                let v = self.skin(vi, rest, chain, t);
+                let v = [posed[0][i], posed[1][i], posed[2][i]];
+                let rest = [rest[0][i], rest[1][i], rest[2][i]];
                 near.clear();
                 for &pi in &live {
                     let p = &parts[pi];
@@ -232,6 +242,47 @@ impl FastHand {
                 }
             }
         }
+    }
+
+    /// The rest (blend offsets added) and posed positions of cluster `c`'s vertices, one array
+    /// per axis: [`FastHand::rest`] and [`FastHand::skin`] over the cluster at once. Why: per
+    /// vertex, the skinning was 15% of a guided request's samples in scalar code; over arrays of
+    /// vertices and with the joints outermost, it vectorises. The sums run in the same order
+    /// (joints ascending, the products as `apply`'s), so the positions are the same bit for bit.
+    fn skin_cluster(
+        &self,
+        c: &Cluster,
+        chain: &Chain,
+        t: V3,
+        blend: Option<&[f32]>,
+        rest: &mut [Vec<f32>; 3],
+        posed: &mut [Vec<f32>; 3],
+    ) {
+        let n = c.verts.len();
+        for a in 0..3 {
+            rest[a].clear();
+            rest[a].extend(c.verts.iter().map(|&vi| {
+                let vi = vi as usize;
+                self.verts[vi][a] + blend.map_or(0.0, |b| b[vi * 3 + a])
+            }));
+            posed[a].clear();
+            posed[a].resize(n, t[a]);
+        }
+        let [rx, ry, rz] = &*rest;
+        crate::util::wide(
+            #[inline(always)]
+            || {
+                for (k, w) in &c.skin {
+                    let (r, o) = (&chain.rot[*k], &chain.off[*k]);
+                    for (a, out) in posed.iter_mut().enumerate() {
+                        let (m0, m1, m2, oa) = (r[a * 3], r[a * 3 + 1], r[a * 3 + 2], o[a]);
+                        for ((((p, w), x), y), z) in out.iter_mut().zip(w).zip(rx).zip(ry).zip(rz) {
+                            *p += w * ((m0 * x + m1 * y + m2 * z) + oa);
+                        }
+                    }
+                }
+            },
+        )
     }
 
     /// Number of vertices.
@@ -445,10 +496,13 @@ fn clusters(
             && (w.iter().map(|(_, x)| x).sum::<f32>() - 1.0).abs() < 1e-4
     });
     if !convex {
-        return vec![Cluster {
+        let mut c = Cluster {
             verts: (0..verts.len() as u32).collect(),
             reach: (0..HAND_JOINTS).map(|k| (k, f32::INFINITY)).collect(),
-        }];
+            skin: Vec::new(),
+        };
+        c.skin = skin_weights(&c.verts, weights);
+        return vec![c];
     }
     let nv3 = verts.len() * 3;
     let blend_bound = |vi: usize| -> f32 {
@@ -484,6 +538,7 @@ fn clusters(
         let c = groups.entry(*key).or_insert(Cluster {
             verts: Vec::new(),
             reach: Vec::new(),
+            skin: Vec::new(),
         });
         c.verts.push(vi as u32);
         let b = blend_bound(vi);
@@ -496,7 +551,68 @@ fn clusters(
             }
         }
     }
-    groups.into_values().collect()
+    groups
+        .into_values()
+        .map(|mut c| {
+            c.skin = skin_weights(&c.verts, weights);
+            c
+        })
+        .collect()
+}
+
+/// Whether each of the `posed` points (one array per axis) lies inside the box of any of the
+/// `live` parts: the test of [`FastHand::visit`] over arrays, which vectorises, with the same
+/// arithmetic (so the same answer) as its per-vertex form, which then runs on the hits alone.
+fn any_inside(posed: &[Vec<f32>; 3], live: &[usize], parts: &[PartFrame], hit: &mut Vec<bool>) {
+    let [px, py, pz] = posed;
+    hit.clear();
+    hit.resize(px.len(), false);
+    crate::util::wide(
+        #[inline(always)]
+        || {
+            for &pi in live {
+                let p = &parts[pi];
+                let (r, [lo, hi]) = (&p.r, p.inside);
+                for (((h, x), y), z) in hit.iter_mut().zip(px).zip(py).zip(pz) {
+                    let q = [x - p.t[0], y - p.t[1], z - p.t[2]];
+                    let l0 = r[0] * q[0] + r[3] * q[1] + r[6] * q[2];
+                    let l1 = r[1] * q[0] + r[4] * q[1] + r[7] * q[2];
+                    let l2 = r[2] * q[0] + r[5] * q[1] + r[8] * q[2];
+                    let inside = (l0 >= lo[0])
+                        & (l0 <= hi[0])
+                        & (l1 >= lo[1])
+                        & (l1 <= hi[1])
+                        & (l2 >= lo[2])
+                        & (l2 <= hi[2]);
+                    *h |= inside;
+                }
+            }
+        },
+    )
+}
+
+/// The weights of `verts` per joint that moves any of them, joints ascending ([`Cluster::skin`]).
+fn skin_weights(verts: &[u32], weights: &[Vec<(usize, f32)>]) -> Vec<(usize, Vec<f32>)> {
+    let mut ks: Vec<usize> = verts
+        .iter()
+        .flat_map(|&vi| weights[vi as usize].iter().map(|x| x.0))
+        .collect();
+    ks.sort_unstable();
+    ks.dedup();
+    ks.into_iter()
+        .map(|k| {
+            let w = verts
+                .iter()
+                .map(|&vi| {
+                    weights[vi as usize]
+                        .iter()
+                        .find(|x| x.0 == k)
+                        .map_or(0.0, |x| x.1)
+                })
+                .collect();
+            (k, w)
+        })
+        .collect()
 }
 
 /// `a - b`.
