@@ -3,6 +3,7 @@
 //! ([`analytic`]).
 
 pub mod analytic;
+mod cluster;
 pub mod fast;
 pub mod penetration;
 pub mod sdf;
