@@ -126,3 +126,32 @@ pub fn batch(
         examples.iter().map(|e| e.info.task.clone()).collect(),
     ))
 }
+
+/// Fills ReMoDiffuse's retrieval bank with the first `per_task` training motions of each task.
+pub(super) fn build_bank(
+    model: &mut crate::model::SightModel,
+    train_ex: &[Example],
+    per_task: usize,
+) -> Result<()> {
+    let mut by_task: std::collections::BTreeMap<&str, Vec<&Example>> = Default::default();
+    for e in train_ex {
+        let v = by_task.entry(e.info.task.as_str()).or_default();
+        if v.len() < per_task.max(1) {
+            v.push(e);
+        }
+    }
+    for (task, ex) in by_task {
+        let (x0, ..) = batch(
+            &ex,
+            &model.stats,
+            model.cfg.encoders.crop_size(),
+            &model.device,
+        )?;
+        model.cfg.bank.push(crate::model::BankTask {
+            task: task.to_string(),
+            ids: ex.iter().map(|e| e.info.id.clone()).collect(),
+        });
+        model.bank.push(x0);
+    }
+    Ok(())
+}

@@ -425,31 +425,6 @@ fn batch_loss(
     Ok((total, rec, vel))
 }
 
-/// Fills ReMoDiffuse's retrieval bank with the first `per_task` training motions of each task.
-fn build_bank(model: &mut SightModel, train_ex: &[Example], per_task: usize) -> Result<()> {
-    let mut by_task: BTreeMap<&str, Vec<&Example>> = BTreeMap::new();
-    for e in train_ex {
-        let v = by_task.entry(e.info.task.as_str()).or_default();
-        if v.len() < per_task.max(1) {
-            v.push(e);
-        }
-    }
-    for (task, ex) in by_task {
-        let (x0, ..) = batch(
-            &ex,
-            &model.stats,
-            model.cfg.encoders.crop_size(),
-            &model.device,
-        )?;
-        model.cfg.bank.push(crate::model::BankTask {
-            task: task.to_string(),
-            ids: ex.iter().map(|e| e.info.id.clone()).collect(),
-        });
-        model.bank.push(x0);
-    }
-    Ok(())
-}
-
 /// Validation loss over `val` at fixed timesteps and noise (no dropout), so epochs compare.
 pub fn validation_loss(
     model: &SightModel,
@@ -650,7 +625,7 @@ pub fn train(
         };
         let mut model = SightModel::new(cfg, stats, &paths)?;
         if model.cfg.arch == Arch::ReMoDiffuse {
-            build_bank(&mut model, &train_ex, tc.bank_per_task)?;
+            data::build_bank(&mut model, &train_ex, tc.bank_per_task)?;
         }
         let opt = AdamW::new(
             model
