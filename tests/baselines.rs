@@ -62,6 +62,9 @@ fn text2hoi_trains_samples_from_the_object_and_round_trips() {
     let mut json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&cfg).unwrap()).unwrap();
     json["lr"] = serde_json::json!(2e-3);
+    // The second stage, cut to a few steps on few-step first-stage samples.
+    json["refiner"] =
+        serde_json::json!({"iterations": 24, "batch": 4, "sample_steps": 2, "lr": 2e-3});
     std::fs::write(&cfg, json.to_string()).unwrap();
     train(&data, &ck, &cfg, &["--arch", "text2hoi", "--batch", "4"]);
     let (total, rec) = (losses(&ck, 3), losses(&ck, 4));
@@ -74,6 +77,25 @@ fn text2hoi_trains_samples_from_the_object_and_round_trips() {
     let m = SightModel::load(&ck, &Default::default()).unwrap();
     assert_eq!(m.cfg.arch, sight::denoiser::Arch::Text2Hoi);
     assert_eq!(m.cfg.label(), "Text2HOI");
+    // The refiner trained its steps, and its loss (L2 to the truth dominating) fell from the
+    // first stage's samples as they came (its offsets start at zero).
+    assert_eq!(m.cfg.refiner.as_ref().map(|r| r.trained), Some(24));
+    let log: Vec<Vec<f64>> = std::fs::read_to_string(ck.join("refiner_log.csv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(log.len(), 24);
+    assert!(
+        log.iter().flatten().all(|v| v.is_finite() && *v >= 0.0),
+        "{log:?}"
+    );
+    let mean = |r: &[Vec<f64>]| r.iter().map(|l| l[1]).sum::<f64>() / r.len() as f64;
+    assert!(
+        mean(&log[18..]) < 0.9 * mean(&log[..6]),
+        "the refiner's loss did not fall: {log:?}"
+    );
     let ds = Dataset::open(&data).unwrap();
     let s = ds.sequences(Some(Split::Test)).next().unwrap();
     let img = ds.load_image(s).unwrap();
@@ -99,6 +121,26 @@ fn text2hoi_trains_samples_from_the_object_and_round_trips() {
     req.object = Some(&points);
     let a = m.generate(&req, None, &mut |_, _| {}).unwrap();
     assert_eq!(a.len(), 2);
+    // The refiner moves the hands of the first stage's samples and leaves the object alone.
+    let first = m
+        .generate(
+            &Request {
+                refine: false,
+                ..req.clone()
+            },
+            None,
+            &mut |_, _| {},
+        )
+        .unwrap();
+    let wrists = |m: &sight::motion::Motion| {
+        flat(&sight::motion::Motion {
+            object: None,
+            ..m.clone()
+        })
+    };
+    assert_ne!(wrists(&a[0]), wrists(&first[0]));
+    let obj = |m: &sight::motion::Motion| m.object.as_ref().unwrap().parts[0][5].translation.vector;
+    assert!((obj(&a[0]) - obj(&first[0])).norm() < 1e-5);
     for motion in &a {
         assert_eq!(motion.frames(), m.cfg.frames);
         assert_eq!(motion.hands.len(), if req.two_hands { 2 } else { 1 });

@@ -351,6 +351,19 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
             Method::new(label, i + 1, MeshSource::None)
         })
         .collect();
+    // A Text2HOI model with its refiner also gets the first stage's row, to show what refining
+    // changes.
+    for (i, b) in baselines.iter().enumerate().rev() {
+        if b.refiner.is_some() {
+            let row = t1[i].clone();
+            let first = Method {
+                label: format!("{}, first stage", row.label),
+                ..row.first_stage()
+            };
+            t1.insert(i, first);
+        }
+    }
+
     t1.push(Method::new(
         if db.is_some() {
             format!("{ours} + guidance")

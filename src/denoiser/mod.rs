@@ -20,6 +20,7 @@ mod fast;
 pub mod fastexp;
 pub mod gelu;
 pub mod layers;
+pub mod refiner;
 pub mod retrieval;
 pub mod text2hoi;
 

@@ -39,6 +39,8 @@ pub struct Method {
     /// Standard deviation of the crop centre's offset from the ground-truth wrist pixel, as a
     /// fraction of the image's shorter side (0: the ground-truth pixel). See [`jittered_centre`].
     pub jitter: f64,
+    /// Run Text2HOI's refiner when the model has one (false: its first stage alone).
+    pub refine: bool,
 }
 
 fn ser_split<S: serde::Serializer>(m: &Split, s: S) -> std::result::Result<S::Ok, S::Error> {
@@ -60,7 +62,14 @@ impl Method {
             guide,
             target: None,
             jitter: 0.0,
+            refine: true,
         }
+    }
+
+    /// The same row without Text2HOI's refiner (its first stage alone).
+    pub fn first_stage(mut self) -> Method {
+        self.refine = false;
+        self
     }
 
     /// The same row with its crop centred where a hand detector would put it (see [`jittered_centre`]).
@@ -75,7 +84,17 @@ impl Method {
         self
     }
 
-    fn key(&self) -> (usize, bool, bool, MeshSource, Option<GuidanceTarget>, u64) {
+    fn key(
+        &self,
+    ) -> (
+        usize,
+        bool,
+        bool,
+        MeshSource,
+        Option<GuidanceTarget>,
+        u64,
+        bool,
+    ) {
         let j = self.jitter.to_bits();
         (
             self.model,
@@ -84,6 +103,7 @@ impl Method {
             self.guide,
             self.target,
             j,
+            self.refine,
         )
     }
 }
@@ -408,6 +428,7 @@ pub fn run(
                     req.drop_text = m.drop_text;
                     req.drop_image = m.drop_image;
                     req.object = Some(&c.points);
+                    req.refine = m.refine;
                     reqs.push(req);
                 }
                 let hook_refs: Vec<Option<&dyn Guidance>> = hooks

@@ -180,6 +180,12 @@ pub fn for_run(
     for (what, id) in ck.iter().chain(&ds) {
         pair.require(what, id)?;
     }
+    if let Some((_, m)) = model
+        && m.refiner.is_some()
+    {
+        // Text2HOI's refiner poses the hands of the run.
+        m.set_hands(&pair)?;
+    }
     Ok(pair)
 }
 

@@ -40,6 +40,9 @@ pub struct Request<'a> {
     /// The object's canonical point cloud (Text2HOI's input; see
     /// [`crate::train::text2hoi::canonical_points`]).
     pub object: Option<&'a [f32]>,
+    /// Run Text2HOI's refiner on the samples when the model has one (false: its first stage
+    /// alone).
+    pub refine: bool,
 }
 
 impl<'a> Request<'a> {
@@ -69,6 +72,7 @@ impl<'a> Request<'a> {
             drop_text: false,
             drop_image: false,
             object: None,
+            refine: true,
         }
     }
 }
@@ -142,9 +146,10 @@ impl SightModel {
             if r.settings.kind != first.settings.kind
                 || r.settings.target != first.settings.target
                 || (r.cfg_scale - first.cfg_scale).abs() > 1e-12
+                || r.refine != first.refine
             {
                 return Err(anyhow!(
-                    "requests batched together must share sampler and guidance scale"
+                    "requests batched together must share sampler, guidance scale and refinement"
                 ));
             }
         }
@@ -227,6 +232,21 @@ impl SightModel {
             hook,
             on_step,
         )?;
+        let x = match (&self.refiner, &cond.object, first.refine) {
+            (Some(_), Some(points), true) => {
+                let contact = self
+                    .denoiser
+                    .contact_map(&cond)?
+                    .ok_or_else(|| anyhow!("the refiner needs Text2HOI's contact estimate"))?;
+                let left: Vec<bool> = reqs
+                    .iter()
+                    .zip(&ks)
+                    .flat_map(|(r, &n)| std::iter::repeat_n(r.two_hands, n))
+                    .collect();
+                self.refine(&x, points, &contact, &left)?
+            }
+            _ => x,
+        };
         let mut out = Vec::with_capacity(reqs.len());
         let mut at = 0;
         for (r, &n) in reqs.iter().zip(&ks) {
@@ -241,6 +261,32 @@ impl SightModel {
             at += n;
         }
         Ok(out)
+    }
+
+    /// Standardised samples `(K, F, feats)` for encoded-ready conditions of K rows, unguided, at
+    /// classifier-free guidance `scale` (the first stage of Text2HOI's refiner training).
+    pub fn sample_conditions(
+        &self,
+        cond: &Conditions,
+        settings: &SampleSettings,
+        scale: f64,
+    ) -> Result<Tensor> {
+        let k = cond.text.dim(0)?;
+        let mut model = match self.condition_mix() {
+            Some(mix) => self.four_way_model(cond, k, mix, settings.seed)?,
+            None => self.pair_model(cond, k, scale)?,
+        };
+        let shape = [k, self.cfg.frames, self.cfg.features()];
+        let x = sample(
+            &self.schedule,
+            &shape,
+            &self.device,
+            settings,
+            &mut *model,
+            None,
+            &mut |_, _| {},
+        )?;
+        Ok(x.detach())
     }
 
     /// ReMoDiffuse's four-way condition mix, if the model samples with it (the retrieval path

@@ -7,6 +7,7 @@
 pub mod checkpoint;
 pub mod infer;
 pub mod output;
+pub mod refine;
 pub mod sanity;
 
 use crate::denoiser::{Arch, Conditions, Denoiser, DenoiserConfig};
@@ -101,6 +102,9 @@ pub struct ModelConfig {
     pub epoch: usize,
     /// Completed optimiser steps.
     pub step: usize,
+    /// Text2HOI's second stage, when trained (`train::refiner`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refiner: Option<crate::denoiser::refiner::RefinerConfig>,
 }
 
 fn yes() -> bool {
@@ -171,6 +175,10 @@ pub struct SightModel {
     pub device: Device,
     /// ReMoDiffuse's retrieval bank: per entry of `cfg.bank`, standardised motions `(n, F, feats)`.
     pub bank: Vec<Tensor>,
+    /// Text2HOI's refiner (its variables are in `varmap` under `refiner.`).
+    pub refiner: Option<crate::denoiser::refiner::Refiner>,
+    /// The hands the refiner poses (f32); the built-in pair unless set ([`SightModel::set_hands`]).
+    pub hands: std::sync::OnceLock<crate::hand::pair::HandPair>,
 }
 
 impl SightModel {
@@ -232,6 +240,11 @@ impl SightModel {
             vb.pp("denoiser"),
         )?;
         let schedule = Schedule::new(&cfg.diffusion);
+        let refiner = cfg
+            .refiner
+            .as_ref()
+            .map(|r| crate::denoiser::refiner::Refiner::new(r, vb.pp("refiner")))
+            .transpose()?;
         Ok(SightModel {
             cfg,
             varmap,
@@ -242,6 +255,8 @@ impl SightModel {
             schedule,
             device,
             bank: Vec::new(),
+            refiner,
+            hands: std::sync::OnceLock::new(),
         })
     }
 

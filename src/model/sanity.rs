@@ -147,6 +147,8 @@ pub fn canary(model: &SightModel) -> Result<()> {
                 target: GuidanceTarget::PredictedX0,
             };
             r.articulated = Some(articulated);
+            // The refiner needs the model's hands, which a MANO model gets only after loading.
+            r.refine = model.cfg.hand_model() == crate::hand::model_id::HandModelId::Builtin;
             r
         })
         .collect();

@@ -4,6 +4,7 @@
 pub mod adamw;
 pub mod ckpt;
 pub mod data;
+pub mod refiner;
 pub mod text2hoi;
 
 use crate::data::format::{Dataset, Split};
@@ -86,6 +87,8 @@ pub struct TrainConfig {
     pub clip: Option<String>,
     /// The paper's frozen SigLIP image encoder: a directory or hub name (None: built-in).
     pub siglip: Option<String>,
+    /// Text2HOI's second stage, trained after the first (other families ignore it).
+    pub refiner: refiner::RefinerTrain,
 }
 
 impl Default for TrainConfig {
@@ -117,6 +120,7 @@ impl Default for TrainConfig {
             diffusion: None,
             clip: None,
             siglip: None,
+            refiner: refiner::RefinerTrain::default(),
         }
     }
 }
@@ -520,6 +524,7 @@ pub fn train(
                 .lock()
                 .expect("no poisoned lock")
                 .iter()
+                .filter(|(k, _)| !k.starts_with("refiner."))
                 .map(|(k, v)| (k.clone(), v.clone()))
                 .collect(),
             tc.lr,
@@ -618,6 +623,7 @@ pub fn train(
             hand_model: Some(ds.index.hand_model()),
             epoch: 0,
             step: 0,
+            refiner: None,
         };
         let paths = PretrainedPaths {
             clip: tc.clip.clone().or(pretrained.clip.clone()),
@@ -634,6 +640,7 @@ pub fn train(
                 .lock()
                 .expect("no poisoned lock")
                 .iter()
+                .filter(|(k, _)| !k.starts_with("refiner."))
                 .map(|(k, v)| (k.clone(), v.clone()))
                 .collect(),
             tc.lr,
@@ -789,5 +796,8 @@ pub fn train(
         }
     }
     pb.finish_and_clear();
+    if model.cfg.arch == Arch::Text2Hoi && model.cfg.epoch >= tc.epochs {
+        refiner::train_refiner(&mut model, &frozen, &train_ex, tc, out)?;
+    }
     Ok(logs)
 }
