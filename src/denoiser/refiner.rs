@@ -22,6 +22,12 @@ pub struct RefinerConfig {
     pub layers: usize,
     /// Dropout in training (Text2HOI: 0.1).
     pub dropout: f32,
+    /// Post-norm layers (PyTorch's, which Text2HOI uses), as the first stage has them.
+    #[serde(default)]
+    pub post_norm: bool,
+    /// The FFN's GELU, as the first stage has it.
+    #[serde(default)]
+    pub gelu: super::gelu::GeluKind,
     /// Input values per hand token.
     pub input: usize,
     /// Pose values per hand (the offsets' width).
@@ -46,8 +52,9 @@ impl Refiner {
     /// an untrained refiner returns its input pose.
     pub fn new(cfg: &RefinerConfig, vb: VarBuilder) -> Result<Self> {
         let style = EncoderStyle {
+            post_norm: cfg.post_norm,
+            gelu: cfg.gelu,
             dropout: cfg.dropout,
-            ..Default::default()
         };
         Ok(Refiner {
             in_l: linear(cfg.input, cfg.latent, vb.pp("init_fc_lhand"))?,

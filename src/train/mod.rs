@@ -429,6 +429,20 @@ fn batch_loss(
     Ok((total, rec, vel))
 }
 
+/// AdamW over every variable but Text2HOI's refiner's, which its own stage trains.
+fn first_stage_optimizer(model: &SightModel, tc: &TrainConfig) -> Result<AdamW> {
+    let vars = model
+        .varmap
+        .data()
+        .lock()
+        .expect("no poisoned lock")
+        .iter()
+        .filter(|(k, _)| !k.starts_with("refiner."))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    AdamW::new(vars, tc.lr, tc.weight_decay)
+}
+
 /// Validation loss over `val` at fixed timesteps and noise (no dropout), so epochs compare.
 pub fn validation_loss(
     model: &SightModel,
@@ -517,19 +531,7 @@ pub fn train(
                 &ds.index.hand_model(),
             ),
         )?;
-        let mut opt = AdamW::new(
-            model
-                .varmap
-                .data()
-                .lock()
-                .expect("no poisoned lock")
-                .iter()
-                .filter(|(k, _)| !k.starts_with("refiner."))
-                .map(|(k, v)| (k.clone(), v.clone()))
-                .collect(),
-            tc.lr,
-            tc.weight_decay,
-        )?;
+        let mut opt = first_stage_optimizer(&model, tc)?;
         ckpt::resume(out, &model, &mut opt)?;
         tracing::info!(
             "resuming from epoch {} (step {})",
@@ -633,19 +635,7 @@ pub fn train(
         if model.cfg.arch == Arch::ReMoDiffuse {
             data::build_bank(&mut model, &train_ex, tc.bank_per_task)?;
         }
-        let opt = AdamW::new(
-            model
-                .varmap
-                .data()
-                .lock()
-                .expect("no poisoned lock")
-                .iter()
-                .filter(|(k, _)| !k.starts_with("refiner."))
-                .map(|(k, v)| (k.clone(), v.clone()))
-                .collect(),
-            tc.lr,
-            tc.weight_decay,
-        )?;
+        let opt = first_stage_optimizer(&model, tc)?;
         (model, opt)
     };
     let mut model = model;

@@ -24,7 +24,8 @@ use std::path::Path;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct RefinerTrain {
-    /// Optimiser steps (Text2HOI: 3000; 0 trains no refiner).
+    /// Optimiser steps (Text2HOI: 3000; 0 trains no refiner). Each step samples the first stage
+    /// for its whole batch, which makes this stage's cost (about 2 s a step here).
     pub iterations: usize,
     /// AdamW learning rate (Text2HOI: 1e-4).
     pub lr: f64,
@@ -39,9 +40,9 @@ pub struct RefinerTrain {
 impl Default for RefinerTrain {
     fn default() -> Self {
         RefinerTrain {
-            iterations: 300,
+            iterations: 200,
             lr: 1e-4,
-            batch: None,
+            batch: Some(16),
             sample_steps: 10,
             dropout: 0.1,
         }
@@ -61,6 +62,8 @@ fn add_refiner(model: &mut SightModel, rt: &RefinerTrain) -> Result<Vec<(String,
         ff: d.ff,
         layers: d.layers,
         dropout: rt.dropout,
+        post_norm: d.post_norm,
+        gelu: d.gelu,
         input: input_width(hand),
         hand,
         trained: 0,
@@ -151,9 +154,12 @@ pub fn train_refiner(
         };
         // The first stage samples from the ground-truth contact map, as `train_refiner.py`
         // feeds `cov_map`; the refiner sees that map too.
+        let t0 = std::time::Instant::now();
         let coarse =
             model.sample_conditions(&cond, &settings(rng.random()), model.cfg.cfg_scale)?;
+        let t1 = t0.elapsed().as_secs_f64();
         let geo = model.refiner_geometry(&coarse, &points, &contact)?;
+        let t2 = t0.elapsed().as_secs_f64();
         let valid = validity(model, &ex);
         let (b, f) = (ex.len(), model.cfg.frames);
         let masks = [
@@ -163,12 +169,21 @@ pub fn train_refiner(
         let refined = model.refined(&coarse, &geo, &masks, true)?;
         let [simple, pen, cont] = model.refiner_losses(&refined, &x0, &mask, &geo, &valid)?;
         let loss = (((&simple * LAMBDAS[0])? + (&pen * LAMBDAS[1])?)? + (&cont * LAMBDAS[2])?)?;
+        let t3 = t0.elapsed().as_secs_f64();
         let l = loss.to_scalar::<f32>()? as f64;
         if !l.is_finite() {
             bail!("refiner training diverged at step {} (loss {l})", it + 1);
         }
         let grads = loss.backward()?;
         opt.step_clipped(&grads, tc.grad_clip)?;
+        // Where a step's time goes (the first-stage sampling dominates).
+        tracing::debug!(
+            sample = t1,
+            geometry = t2 - t1,
+            losses = t3 - t2,
+            backward = t0.elapsed().as_secs_f64() - t3,
+            "refiner step"
+        );
         let v = |t: &Tensor| -> Result<f32> { Ok(t.to_scalar::<f32>()?) };
         log.push_str(&format!(
             "{},{l:.6},{:.6},{:.6},{:.6}\n",
@@ -179,6 +194,12 @@ pub fn train_refiner(
         ));
         pb.set_message(format!("loss {l:.4}"));
         pb.inc(1);
+        if (it + 1) % 50 == 0 {
+            crate::util::say(
+                &pb,
+                &format!("refiner step {:>5}/{}: loss {l:.4}", it + 1, rt.iterations),
+            );
+        }
     }
     pb.finish_and_clear();
     model
