@@ -361,7 +361,11 @@ impl SightModel {
         for (h, side) in SIDES.into_iter().enumerate() {
             let s = self.cfg.layout.hand_slot(side).expect("posed") * SLOT;
             let m = mask.narrow(2, s, hand_w)?;
-            let d = (refined.narrow(2, s, hand_w)? - x0.narrow(2, s, hand_w)?)?;
+            // On raw values (6D rotations, metres), as Text2HOI's L2 is on raw MANO parameters:
+            // on standardised ones it would outweigh the penetration and contact terms 100-fold.
+            let std = Tensor::from_slice(&self.stats.std[s..s + hand_w], (1, 1, hand_w), dev)?;
+            let d =
+                (refined.narrow(2, s, hand_w)? - x0.narrow(2, s, hand_w)?)?.broadcast_mul(&std)?;
             let denom = m.sum_all()?.to_scalar::<f32>()?;
             if denom > 0.0 {
                 simple = (simple + ((d.sqr()? * &m)?.sum_all()? / denom as f64)?)?;
