@@ -487,6 +487,8 @@ mod tests {
             "origin normal {:?}",
             &n[0..3]
         );
-        assert_eq!(nearest(&[0.9, 0.1, 0.0], &v), (1, 0.02000001));
+        let (k, d2) = nearest(&[0.9, 0.1, 0.0], &v);
+        assert_eq!(k, 1);
+        assert!((d2 - 0.02).abs() < 1e-6, "{d2}");
     }
 }
