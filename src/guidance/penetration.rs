@@ -12,10 +12,9 @@ use crate::diffusion::sampler::Guidance;
 use crate::geometry::inside::Solid;
 use crate::geometry::mesh::Mesh;
 use crate::hand::HandModel;
+use crate::motion::BETAS;
 use crate::motion::normalize::NormStats;
 use crate::motion::pack::{Layout, SLOT};
-use crate::motion::rotation::rot6d_to_matrix;
-use crate::motion::{BETAS, HAND_JOINTS, Side};
 use candle_core::{DType, Result, Tensor};
 use kiddo::{KdTree, SquaredEuclidean};
 use nalgebra::Vector3;
@@ -175,40 +174,16 @@ impl PenetrationGuidance {
     /// Decodes standardised rows `(N, feats)` (one per sample and frame).
     fn decode(&self, rows: &Tensor) -> Result<Decoded> {
         let n = rows.dim(0)?;
-        let j = self.layout.joints();
-        let raw = self.stats.invert_tensor(rows)?.reshape((n, j, SLOT))?;
-        let slot_of = |side: Side| {
-            self.layout.hand_slot(side).ok_or_else(|| {
-                candle_core::Error::Msg(format!("layout has no {side} hand to guide"))
-            })
-        };
-        let hand_at = |hs: usize| -> Result<(Tensor, Tensor)> {
-            let hand = raw.narrow(1, hs, HAND_JOINTS)?;
-            let rot = rot6d_to_matrix(&hand.narrow(2, 0, 6)?.contiguous()?)?; // (N, 16, 3, 3)
-            let wrist = raw.narrow(1, hs, 1)?.narrow(2, 6, 3)?.squeeze(1)?; // (N, 3)
-            Ok((rot, wrist))
-        };
+        let raw = self
+            .stats
+            .invert_tensor(rows)?
+            .reshape((n, self.layout.joints(), SLOT))?;
         let hands = self
             .hands
             .iter()
-            .map(|h| hand_at(slot_of(h.side)?))
+            .map(|h| self.layout.hand_rows(&raw, h.side))
             .collect::<Result<Vec<_>>>()?;
-        // Object parts are stored relative to the right wrist (the reference hand).
-        let (rot, wrist) = hand_at(slot_of(Side::Right)?)?;
-        let r_w = rot.narrow(1, 0, 1)?.squeeze(1)?; // global wrist rotation (N, 3, 3)
-        let mut parts = Vec::new();
-        for p in 0..self.parts().len() {
-            let Some(s) = self.layout.part_slot(p) else {
-                break;
-            };
-            let slot = raw.narrow(1, s, 1)?.squeeze(1)?; // (N, 9)
-            let r_rel = rot6d_to_matrix(&slot.narrow(1, 0, 6)?.contiguous()?)?;
-            let t_rel = slot.narrow(1, 6, 3)?;
-            // The part's pose in the wrist frame: R = R_w R_rel, t = R_w t_rel + wrist.
-            let r_o = r_w.matmul(&r_rel)?;
-            let t_o = (r_w.matmul(&t_rel.unsqueeze(2)?)?.squeeze(2)? + &wrist)?;
-            parts.push((r_o, t_o));
-        }
+        let parts = self.layout.part_poses(&raw, self.parts().len())?;
         Ok(Decoded { hands, parts })
     }
 
@@ -222,11 +197,8 @@ impl PenetrationGuidance {
             (1, BETAS),
             rot.device(),
         )?;
-        let j0 = self.hands[h]
-            .rest_joints(&betas)?
-            .narrow(1, 0, 1)?
-            .squeeze(1)?; // (1, 3)
-        Ok((betas.repeat((n, 1))?, wrist.broadcast_sub(&j0)?))
+        let trans = self.hands[h].wrist_translation(&betas, wrist)?;
+        Ok((betas.repeat((n, 1))?, trans))
     }
 
     /// `L_pen` summed over samples and frames of standardised motions `x` `(K, F, feats)`, with the
@@ -286,6 +258,7 @@ mod tests {
     use super::*;
     use crate::geometry::tube::slab;
     use crate::motion::pack::Layout;
+    use crate::motion::{HAND_JOINTS, Side};
     use candle_core::{Device, Var};
 
     fn cube() -> crate::geometry::mesh::Mesh {

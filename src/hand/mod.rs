@@ -143,6 +143,13 @@ impl HandModel {
             .broadcast_matmul(&self.shaped_vertices(betas)?)
     }
 
+    /// The translation `(N, 3)` that puts the wrist joint of a hand of shape `betas` `(1, 10)` at
+    /// `wrist` `(N, 3)`.
+    pub fn wrist_translation(&self, betas: &Tensor, wrist: &Tensor) -> Result<Tensor> {
+        let j0 = self.rest_joints(betas)?.narrow(1, 0, 1)?.squeeze(1)?;
+        wrist.broadcast_sub(&j0)
+    }
+
     /// Forward pass from axis-angle pose `(B, 48)` (global rotation, then 15 finger joints), as MANO's
     /// `pose` parameter; `hands_mean` is added to the fingers unless `flat_hand_mean`.
     pub fn forward_axis_angle(

@@ -10,9 +10,7 @@
 
 use super::SightModel;
 use crate::denoiser::text2hoi::{POINT_DIM, POINTS};
-use crate::hand::HandModel;
 use crate::motion::pack::SLOT;
-use crate::motion::rotation::rot6d_to_matrix;
 use crate::motion::{BETAS, HAND_JOINTS, Side};
 use anyhow::{Result, anyhow, bail};
 use candle_core::{DType, Tensor};
@@ -71,39 +69,18 @@ impl SightModel {
         Ok(())
     }
 
-    /// Hand `side`'s local rotations `(N, 16, 3, 3)` and model translation `(N, 3)` from
-    /// de-standardised rows `raw` `(N, J, 9)`.
-    fn hand_pose(&self, raw: &Tensor, side: Side, model: &HandModel) -> Result<(Tensor, Tensor)> {
-        let s = self
-            .cfg
-            .layout
-            .hand_slot(side)
-            .ok_or_else(|| anyhow!("the layout has no {side} hand"))?;
-        let hand = raw.narrow(1, s, HAND_JOINTS)?;
-        let rot = rot6d_to_matrix(&hand.narrow(2, 0, 6)?.contiguous()?)?;
-        let wrist = hand.narrow(1, 0, 1)?.narrow(2, 6, 3)?.squeeze(1)?;
-        let j0 = model
-            .rest_joints(&self.betas_tensor(1)?)?
-            .narrow(1, 0, 1)?
-            .squeeze(1)?;
-        Ok((rot, wrist.broadcast_sub(&j0)?))
-    }
-
     fn betas_tensor(&self, n: usize) -> Result<Tensor> {
         let b: Vec<f32> = self.cfg.betas.iter().map(|&b| b as f32).collect();
         Ok(Tensor::from_vec(b, (1, BETAS), &self.device)?.repeat((n, 1))?)
     }
 
-    /// Posed hand `side` of standardised rows `x` `(N, feats)`: vertices `(N, V, 3)` and joints
-    /// `(N, 21, 3)`, differentiable in `x`.
-    fn posed_hand(&self, x: &Tensor, side: Side) -> Result<(Tensor, Tensor)> {
-        let n = x.dim(0)?;
-        let raw = self
-            .stats
-            .invert_tensor(x)?
-            .reshape((n, self.cfg.layout.joints(), SLOT))?;
+    /// Posed hand `side` of de-standardised rows `raw` `(N, J, 9)`: vertices `(N, V, 3)` and
+    /// joints `(N, 21, 3)`, differentiable in `raw`.
+    fn posed_hand(&self, raw: &Tensor, side: Side) -> Result<(Tensor, Tensor)> {
+        let n = raw.dim(0)?;
         let model = self.refiner_hands()?.side(side);
-        let (rot, trans) = self.hand_pose(&raw, side, model)?;
+        let (rot, wrist) = self.cfg.layout.hand_rows(raw, side)?;
+        let trans = model.wrist_translation(&self.betas_tensor(1)?, &wrist)?;
         let out = model.forward(&rot, &self.betas_tensor(n)?, &trans)?;
         Ok((out.vertices, out.joints))
     }
@@ -117,36 +94,12 @@ impl SightModel {
             .reshape((b * f, self.cfg.layout.joints(), SLOT))?)
     }
 
-    /// The right wrist's rotation `(N, 3, 3)` and position `(N, 3)` of raw rows `(N, J, 9)`.
-    fn right_wrist(&self, raw: &Tensor) -> Result<(Tensor, Tensor)> {
-        let rs = self
+    /// Per object part, its pose (R `(N, 3, 3)`, t `(N, 3)`) in the frame of raw rows `(N, J, 9)`.
+    fn object_poses(&self, raw: &Tensor) -> Result<Vec<(Tensor, Tensor)>> {
+        Ok(self
             .cfg
             .layout
-            .hand_slot(Side::Right)
-            .ok_or_else(|| anyhow!("the layout has no right hand"))?;
-        let w = raw.narrow(1, rs, 1)?.squeeze(1)?;
-        Ok((
-            rot6d_to_matrix(&w.narrow(1, 0, 6)?.contiguous()?)?,
-            w.narrow(1, 6, 3)?,
-        ))
-    }
-
-    /// Per object part, its pose (R `(N, 3, 3)`, t `(N, 3)`) in the frame of raw rows `(N, J,
-    /// 9)`, from its slot relative to the right wrist: R = R_w R_rel, t = R_w t_rel + wrist.
-    fn object_poses(&self, raw: &Tensor) -> Result<Vec<(Tensor, Tensor)>> {
-        let (r_w, wrist) = self.right_wrist(raw)?;
-        let layout = &self.cfg.layout;
-        (0..layout.object_parts)
-            .map(|p| {
-                let slot = raw
-                    .narrow(1, layout.part_slot(p).expect("p < parts"), 1)?
-                    .squeeze(1)?;
-                let r_rel = rot6d_to_matrix(&slot.narrow(1, 0, 6)?.contiguous()?)?;
-                let t_rel = slot.narrow(1, 6, 3)?;
-                let t = (r_w.matmul(&t_rel.unsqueeze(2)?)?.squeeze(2)? + &wrist)?;
-                Ok((r_w.matmul(&r_rel)?, t))
-            })
-            .collect()
+            .part_poses(raw, self.cfg.layout.object_parts)?)
     }
 
     /// `refined` `(B, F, feats)` (standardised) with its object slots re-expressed relative to
@@ -156,7 +109,8 @@ impl SightModel {
         let (b, f, feats) = refined.dims3()?;
         let poses = self.object_poses(&self.raw_rows(coarse)?)?;
         let raw = self.raw_rows(refined)?;
-        let (r_w, wrist) = self.right_wrist(&raw)?;
+        let (rot, wrist) = self.cfg.layout.hand_rows(&raw, Side::Right)?;
+        let r_w = rot.narrow(1, 0, 1)?.squeeze(1)?;
         let r_t = r_w.t()?.contiguous()?;
         let layout = &self.cfg.layout;
         let mut slots: Vec<Tensor> = (0..layout.joints())
@@ -175,13 +129,13 @@ impl SightModel {
         Ok(self.stats.apply_tensor(&raw)?.reshape((b, f, feats))?)
     }
 
-    /// The object's points `(B, P, 4)` posed by standardised rows `x` `(B, F, feats)`: `B * F * P
-    /// * 3` values.
-    fn posed_points(&self, x: &Tensor, points: &Tensor) -> Result<Vec<f32>> {
-        let (b, f, _) = x.dims3()?;
-        let n = b * f;
+    /// The object's points `(B, P, 4)` posed by de-standardised rows `raw` `(B * F, J, 9)`:
+    /// `B * F * P * 3` values.
+    fn posed_points(&self, raw: &Tensor, points: &Tensor) -> Result<Vec<f32>> {
+        let n = raw.dim(0)?;
+        let f = n / points.dim(0)?;
         let poses: Vec<(Vec<f32>, Vec<f32>)> = self
-            .object_poses(&self.raw_rows(x)?)?
+            .object_poses(raw)?
             .iter()
             .map(|(r, t)| {
                 Ok((
@@ -227,7 +181,8 @@ impl SightModel {
             );
         }
         let x = x.detach();
-        let posed = self.posed_points(&x, points)?;
+        let raw = self.raw_rows(&x)?;
+        let posed = self.posed_points(&raw, points)?;
         let norms: Vec<f32> = posed
             .chunks(3)
             .map(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt())
@@ -239,7 +194,7 @@ impl SightModel {
         let mut targets = Vec::new();
         let mut nears = Vec::new();
         for side in SIDES {
-            let (_, joints) = self.posed_hand(&rows, side)?;
+            let (_, joints) = self.posed_hand(&raw, side)?;
             let joints: Vec<f32> = joints.flatten_all()?.to_vec1()?;
             let s = self.cfg.layout.hand_slot(side).expect("posed above") * SLOT;
             let pose: Vec<f32> = rows.narrow(1, s, hand_w)?.flatten_all()?.to_vec1()?;
@@ -349,14 +304,14 @@ impl SightModel {
         geo: &Geometry,
         valid: &[Vec<f32>; 2],
     ) -> Result<[Tensor; 3]> {
-        let (b, f, feats) = refined.dims3()?;
+        let (b, f, _) = refined.dims3()?;
         let n = b * f;
         let hand_w = HAND_JOINTS * SLOT;
         let dev = &self.device;
         let mut simple = Tensor::zeros((), DType::F32, dev)?;
         let mut pen = Tensor::zeros((), DType::F32, dev)?;
         let mut cont = Tensor::zeros((), DType::F32, dev)?;
-        let rows = refined.reshape((n, feats))?;
+        let raw = self.raw_rows(refined)?;
         let np = POINTS;
         for (h, side) in SIDES.into_iter().enumerate() {
             let s = self.cfg.layout.hand_slot(side).expect("posed") * SLOT;
@@ -373,7 +328,7 @@ impl SightModel {
             if valid[h].iter().all(|&v| v == 0.0) {
                 continue;
             }
-            let (verts, joints) = self.posed_hand(&rows, side)?;
+            let (verts, joints) = self.posed_hand(&raw, side)?;
             // Penetration: object points inside the hand, at their distance to the nearest
             // hand vertex (`get_penet_hand_obj_loss`); the inside test uses the vertex normal.
             let v = verts.dim(1)?;

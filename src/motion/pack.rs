@@ -8,7 +8,7 @@
 //! object in an articulated layout) holds the identity rotation and zero translation and is marked
 //! absent in [`Packed::present`], so losses can mask it.
 
-use super::rotation::{rot6d_from_rotation, rotation_from_rot6d};
+use super::rotation::{rot6d_from_rotation, rot6d_to_matrix, rotation_from_rot6d};
 use super::{BETAS, HAND_JOINTS, HandTrack, Motion, ObjectTrack, Side};
 use candle_core::{Device, Tensor};
 use nalgebra::{Isometry3, Rotation3, Translation3, UnitQuaternion, Vector3};
@@ -64,6 +64,42 @@ impl Layout {
     /// The slot of object part `p`.
     pub fn part_slot(&self, p: usize) -> Option<usize> {
         (p < self.object_parts).then(|| self.hands.len() * HAND_JOINTS + p)
+    }
+
+    /// Hand `side`'s local joint rotations `(N, 16, 3, 3)` and wrist position `(N, 3)` in
+    /// de-standardised rows `raw` `(N, J, 9)`.
+    pub fn hand_rows(&self, raw: &Tensor, side: Side) -> candle_core::Result<(Tensor, Tensor)> {
+        let s = self
+            .hand_slot(side)
+            .ok_or_else(|| candle_core::Error::Msg(format!("the layout has no {side} hand")))?;
+        let hand = raw.narrow(1, s, HAND_JOINTS)?;
+        let rot = rot6d_to_matrix(&hand.narrow(2, 0, 6)?.contiguous()?)?;
+        let wrist = hand.narrow(1, 0, 1)?.narrow(2, 6, 3)?.squeeze(1)?;
+        Ok((rot, wrist))
+    }
+
+    /// The first `parts` object parts' rotations `(N, 3, 3)` and positions `(N, 3)` in the frame
+    /// of de-standardised rows `raw` `(N, J, 9)`. In a model's rows (a normalised motion, see
+    /// [`super::normalize`]) part slots hold the pose relative to the right wrist (the reference
+    /// hand): R = R_w R_rel, t = R_w t_rel + wrist.
+    pub fn part_poses(
+        &self,
+        raw: &Tensor,
+        parts: usize,
+    ) -> candle_core::Result<Vec<(Tensor, Tensor)>> {
+        let (rot, wrist) = self.hand_rows(raw, Side::Right)?;
+        let r_w = rot.narrow(1, 0, 1)?.squeeze(1)?;
+        (0..parts.min(self.object_parts))
+            .map(|p| {
+                let slot = raw
+                    .narrow(1, self.part_slot(p).expect("p < parts"), 1)?
+                    .squeeze(1)?;
+                let r_rel = rot6d_to_matrix(&slot.narrow(1, 0, 6)?.contiguous()?)?;
+                let t_rel = slot.narrow(1, 6, 3)?;
+                let t = (r_w.matmul(&t_rel.unsqueeze(2)?)?.squeeze(2)? + &wrist)?;
+                Ok((r_w.matmul(&r_rel)?, t))
+            })
+            .collect()
     }
 
     /// Per value `(features,)`: whether it belongs to a trajectory slot (each hand's wrist, every
@@ -294,6 +330,69 @@ pub(crate) mod tests {
     }
 
     use super::*;
+
+    #[test]
+    fn hand_rows_and_part_poses_decode_packed_rows() {
+        let m = test_motion(&[Side::Right, Side::Left], 2, 3);
+        let layout = Layout::full();
+        let raw = pack(&m, &layout).unwrap().to_tensor(&Device::Cpu).unwrap();
+        let close = |t: &Tensor, want: &[f64], what: &str| {
+            let got: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+            assert_eq!(got.len(), want.len(), "{what}");
+            for (g, w) in got.iter().zip(want) {
+                assert!((*g as f64 - w).abs() < 1e-5, "{what}: {got:?} vs {want:?}");
+            }
+        };
+        for (h, side) in [(0, Side::Right), (1, Side::Left)] {
+            let (rot, wrist) = layout.hand_rows(&raw, side).unwrap();
+            let track = &m.hands[h];
+            let want: Vec<f64> = (0..3)
+                .flat_map(|f| {
+                    track.rotations[f]
+                        .iter()
+                        .flat_map(|r| r.matrix().transpose().iter().copied().collect::<Vec<_>>())
+                })
+                .collect();
+            close(&rot, &want, "rotations");
+            let want: Vec<f64> = (0..3)
+                .flat_map(|f| track.wrist[f].iter().copied())
+                .collect();
+            close(&wrist, &want, "wrist");
+        }
+        // The object slots read as poses relative to the right wrist.
+        let poses = layout.part_poses(&raw, 5).unwrap();
+        assert_eq!(poses.len(), 2, "capped at the layout's parts");
+        let right = &m.hands[0];
+        for (p, (r, t)) in poses.iter().enumerate() {
+            let world: Vec<Isometry3<f64>> = (0..3)
+                .map(|f| {
+                    let w = Isometry3::from_parts(
+                        Translation3::from(right.wrist[f]),
+                        UnitQuaternion::from_rotation_matrix(&right.rotations[f][0]),
+                    );
+                    w * m.object.as_ref().unwrap().parts[p][f]
+                })
+                .collect();
+            let want: Vec<f64> = world
+                .iter()
+                .flat_map(|i| {
+                    let m = i.rotation.to_rotation_matrix();
+                    m.matrix().transpose().iter().copied().collect::<Vec<_>>()
+                })
+                .collect();
+            close(r, &want, "part rotation");
+            let want: Vec<f64> = world
+                .iter()
+                .flat_map(|i| i.translation.vector.iter().copied())
+                .collect();
+            close(t, &want, "part position");
+        }
+        let one = Layout {
+            hands: vec![Side::Left],
+            object_parts: 1,
+        };
+        assert!(one.hand_rows(&raw, Side::Right).is_err());
+    }
 
     /// A deterministic motion with the given hands and object parts, for tests across the crate.
     pub fn test_motion(sides: &[Side], parts: usize, frames: usize) -> Motion {
