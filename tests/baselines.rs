@@ -8,20 +8,6 @@ use sight::data::format::{Dataset, Split};
 use sight::model::SightModel;
 use sight::model::infer::Request;
 
-fn train(data: &std::path::Path, ck: &std::path::Path, cfg: &std::path::Path, extra: &[&str]) {
-    let mut args = vec![
-        "train",
-        "--data",
-        data.to_str().unwrap(),
-        "--out",
-        ck.to_str().unwrap(),
-        "--config",
-        cfg.to_str().unwrap(),
-    ];
-    args.extend_from_slice(extra);
-    ok(&sight(&args));
-}
-
 fn ddim(steps: usize, seed: u64) -> sight::diffusion::sampler::SampleSettings {
     sight::diffusion::sampler::SampleSettings {
         kind: sight::diffusion::sampler::SamplerKind::Ddim { steps, eta: 0.0 },

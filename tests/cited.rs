@@ -396,18 +396,7 @@ fn a_model_with_every_cited_option_trains_samples_deterministically_and_round_tr
             "epochs": 2, "batch": 8, "text_dim": 8, "image_dim": 8,
             "crop": {"scale": 0.6, "size": 16}, "val_every": 1, "warmup": 0});
         std::fs::write(&cfg, json.to_string()).unwrap();
-        let out = sight(&[
-            "train",
-            "--data",
-            data.to_str().unwrap(),
-            "--out",
-            ck.to_str().unwrap(),
-            "--config",
-            cfg.to_str().unwrap(),
-            "--arch",
-            arch,
-        ]);
-        ok(&out);
+        train(&data, &ck, &cfg, &["--arch", arch]);
         let model =
             sight::model::SightModel::load(&ck, &sight::model::PretrainedPaths::default()).unwrap();
         assert_eq!(model.cfg.denoiser.dropout, 0.1, "{arch}: options stored");

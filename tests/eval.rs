@@ -21,21 +21,12 @@ fn every_baseline_trains_samples_and_round_trips() {
         ("remodiffuse", false),
     ] {
         let ck = dir.join(arch);
-        let mut args = vec![
-            "train",
-            "--data",
-            data.to_str().unwrap(),
-            "--out",
-            ck.to_str().unwrap(),
-            "--config",
-            cfg.to_str().unwrap(),
-            "--arch",
-            arch,
-        ];
-        if image {
-            args.push("--image-cond");
-        }
-        ok(&sight(&args));
+        let extra: &[&str] = if image {
+            &["--arch", arch, "--image-cond"]
+        } else {
+            &["--arch", arch]
+        };
+        common::train(&data, &ck, &cfg, extra);
         let m = sight::model::SightModel::load(&ck, &Default::default()).unwrap();
         assert_eq!(serde_json::to_value(m.cfg.arch).unwrap(), arch);
         assert_eq!(m.cfg.image_cond, image);
@@ -103,17 +94,7 @@ fn the_suite_writes_a_report_for_a_tiny_run() {
         dir.join("mdm"),
         dir.join("report"),
     );
-    ok(&sight(&[
-        "train",
-        "--data",
-        d,
-        "--out",
-        baseline.to_str().unwrap(),
-        "--config",
-        tiny_config(&dir, 1).to_str().unwrap(),
-        "--arch",
-        "mdm",
-    ]));
+    common::train(&data, &baseline, &tiny_config(&dir, 1), &["--arch", "mdm"]);
     ok(&sight(&[
         "db",
         "build",
@@ -239,17 +220,7 @@ fn the_suite_writes_a_report_for_a_tiny_run() {
     // A model of `config` trained on condition set `cond` into `name`; its path.
     let train = |name: &str, config: &std::path::Path, cond: &str| {
         let ck = dir.join(name);
-        ok(&sight(&[
-            "train",
-            "--data",
-            d,
-            "--out",
-            ck.to_str().unwrap(),
-            "--config",
-            config.to_str().unwrap(),
-            "--cond",
-            cond,
-        ]));
+        common::train(&data, &ck, config, &["--cond", cond]);
         ck.to_str().unwrap().to_string()
     };
     let mut per_cond: Vec<String> = ["text", "image"]

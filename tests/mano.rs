@@ -36,21 +36,11 @@ fn mano_trained(name: &str) -> (PathBuf, PathBuf, PathBuf, PathBuf) {
         String::from_utf8_lossy(&out.stderr)
     );
     let ck = dir.join("ck");
-    let out = sight(&[
-        "train",
-        "--data",
-        data.to_str().unwrap(),
-        "--out",
-        ck.to_str().unwrap(),
-        "--config",
-        tiny_config(&dir, 1).to_str().unwrap(),
-        "--mano",
-        mano.to_str().unwrap(),
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    train(
+        &data,
+        &ck,
+        &tiny_config(&dir, 1),
+        &["--mano", mano.to_str().unwrap()],
     );
     (dir, mano, data, ck)
 }

@@ -150,21 +150,7 @@ fn training_writes_a_checkpoint_log_and_resumes() {
     let m = SightModel::load(&ck, &PretrainedPaths::default()).unwrap();
     assert_eq!(m.cfg.epoch, 2);
     // Resume to 3 epochs: continues from 2, appends one line.
-    let out = sight(&[
-        "train",
-        "--data",
-        data.to_str().unwrap(),
-        "--out",
-        ck.to_str().unwrap(),
-        "--config",
-        tiny_config(&dir, 3).to_str().unwrap(),
-        "--resume",
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    train(&data, &ck, &tiny_config(&dir, 3), &["--resume"]);
     let log = std::fs::read_to_string(ck.join("train_log.csv")).unwrap();
     assert_eq!(log.lines().count(), 4, "{log}");
     assert!(log.lines().last().unwrap().starts_with("3,"), "{log}");
@@ -248,20 +234,7 @@ fn checkpoints_roundtrip_and_refuse_corruption_and_other_encoders() {
     let data = tiny_dataset("ckpt");
     let dir = data.parent().unwrap().to_path_buf();
     let ck = dir.join("ck");
-    let out = sight(&[
-        "train",
-        "--data",
-        data.to_str().unwrap(),
-        "--out",
-        ck.to_str().unwrap(),
-        "--config",
-        tiny_config(&dir, 1).to_str().unwrap(),
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    train(&data, &ck, &tiny_config(&dir, 1), &[]);
     let a = SightModel::load(&ck, &PretrainedPaths::default()).unwrap();
     // Save to another place and load again: same config, same outputs.
     let ck2 = dir.join("ck2");

@@ -380,17 +380,7 @@ fn a_trained_remodiffuse_uses_the_path_retrieves_distinct_motions_and_samples_re
         let path = dir.join(format!("{name}.json"));
         std::fs::write(&path, json.to_string()).unwrap();
         let ck = dir.join(name);
-        ok(&sight(&[
-            "train",
-            "--data",
-            data.to_str().unwrap(),
-            "--out",
-            ck.to_str().unwrap(),
-            "--config",
-            path.to_str().unwrap(),
-            "--arch",
-            "remodiffuse",
-        ]));
+        common::train(&data, &ck, &path, &["--arch", "remodiffuse"]);
         ck
     };
     let ck = train("new", &[]);

@@ -13,6 +13,26 @@ pub fn ok(out: &Output) {
     );
 }
 
+/// Runs `sight train --data DATA --out CK --config CONFIG EXTRA...` and asserts it succeeded.
+pub fn train(
+    data: &std::path::Path,
+    ck: &std::path::Path,
+    config: &std::path::Path,
+    extra: &[&str],
+) {
+    let mut args = vec![
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--out",
+        ck.to_str().unwrap(),
+        "--config",
+        config.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    ok(&sight(&args));
+}
+
 /// A fresh scratch directory for one test.
 pub fn scratch(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("sight-it-{name}-{}", std::process::id()));
@@ -104,20 +124,7 @@ pub fn tiny_trained(
     let data = tiny_dataset(name);
     let dir = data.parent().unwrap().to_path_buf();
     let ck = dir.join("ck");
-    let out = sight(&[
-        "train",
-        "--data",
-        data.to_str().unwrap(),
-        "--out",
-        ck.to_str().unwrap(),
-        "--config",
-        tiny_config(&dir, epochs).to_str().unwrap(),
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    train(&data, &ck, &tiny_config(&dir, epochs), &[]);
     (data, dir, ck)
 }
 
