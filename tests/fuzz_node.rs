@@ -9,7 +9,7 @@ mod common;
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -30,18 +30,8 @@ fn peak_rss(pid: u32) -> u64 {
     kb * 1024
 }
 
-/// The node under test, killed when dropped: a failing assertion must not leave it running
-/// (it would answer the next run's peers on the same domain).
-struct NodeProcess(Child);
-
-impl Drop for NodeProcess {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn start_node(domain: u32, log: &Path) -> NodeProcess {
+/// The node under test, killed when dropped ([`common::Killed`]).
+fn start_node(domain: u32, log: &Path) -> common::Killed {
     let model = root().join("models/default");
     Command::new(env!("CARGO_BIN_EXE_sight"))
         .current_dir(root())
@@ -59,7 +49,7 @@ fn start_node(domain: u32, log: &Path) -> NodeProcess {
         .stderr(std::fs::File::create(log).unwrap())
         .stdout(Stdio::null())
         .spawn()
-        .map(NodeProcess)
+        .map(common::Killed::new)
         .unwrap()
 }
 
@@ -130,7 +120,7 @@ fn node_survives_hostile_peers() {
     write_images(&dir);
     let log = dir.join("node.log");
     let mut node = start_node(domain, &log);
-    let pid = node.0.id();
+    let pid = node.child().id();
 
     let typed = peer("typed", domain, PER_TYPE, &dir);
     eprintln!("typed phase: {typed}");
@@ -140,7 +130,7 @@ fn node_survives_hostile_peers() {
     let check = peer("check", domain, 0, &dir);
     eprintln!("check: {check}");
     let hwm = peak_rss(pid);
-    let alive = node.0.try_wait().unwrap().is_none();
+    let alive = node.alive();
     drop(node);
     let mut text = String::new();
     std::fs::File::open(&log)

@@ -111,7 +111,7 @@ fn run(peer: &Path, domain: u16, samples: u32) -> Result<Run, String> {
     let bin = std::env::var_os("SIGHT_NODE_BIN")
         .map(PathBuf::from)
         .unwrap_or_else(|| PathBuf::from(env!("CARGO_BIN_EXE_sight")));
-    let mut node = Command::new(bin)
+    let node = Command::new(bin)
         .args([
             "node",
             "--ros-args",
@@ -135,6 +135,7 @@ fn run(peer: &Path, domain: u16, samples: u32) -> Result<Run, String> {
         .stderr(log)
         .spawn()
         .unwrap();
+    let mut node = common::Killed::new(node);
     // Files, not pipes: a peer logging every malformed datagram would fill a pipe and block.
     let (peer_out, peer_err) = (logs.join("peer.json"), logs.join("peer.log"));
     let mut child = Command::new(peer)
@@ -152,9 +153,8 @@ fn run(peer: &Path, domain: u16, samples: u32) -> Result<Run, String> {
     let status = child.wait().unwrap();
     let stdout = std::fs::read(&peer_out).unwrap_or_default();
     let stderr = std::fs::read_to_string(&peer_err).unwrap_or_default();
-    let alive = node.try_wait().unwrap().is_none();
-    let _ = node.kill();
-    let _ = node.wait();
+    let alive = node.alive();
+    drop(node);
     let node_log = std::fs::read_to_string(&log_path).unwrap_or_default();
     // The last lines of a log, each cut short: enough to see why, not the whole flood.
     let tail = |s: &str| {

@@ -237,7 +237,7 @@ fn sample_and_node_joints_are_the_configured_mano_hand() {
 
     // The node, over DDS on loopback (test domain 150), with -p mano:=M.
     let domain = "150";
-    let mut node = std::process::Command::new(env!("CARGO_BIN_EXE_sight"))
+    let node = std::process::Command::new(env!("CARGO_BIN_EXE_sight"))
         .args([
             "node",
             "--ros-args",
@@ -258,13 +258,13 @@ fn sample_and_node_joints_are_the_configured_mano_hand() {
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
+    let node = common::Killed::new(node);
     let out = std::process::Command::new(python())
         .arg(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/peers/dds_peer.py"))
         .args([domain])
         .output()
         .unwrap();
-    let _ = node.kill();
-    let node_out = node.wait_with_output().unwrap();
+    let node_out = node.finish();
     assert!(
         out.status.success(),
         "peer failed: {}\nnode: {}",

@@ -614,7 +614,7 @@ fn node_answers_an_independent_dds_implementation_on_loopback() {
     // Test-only domain id; every participant is bound to 127.0.0.1. The task topic is remapped.
     // 256 x 256 images and K = 2 samples: the image and every answer are fragmented on the wire.
     let domain = "110";
-    let mut node = std::process::Command::new(env!("CARGO_BIN_EXE_sight"))
+    let node = std::process::Command::new(env!("CARGO_BIN_EXE_sight"))
         .current_dir(root())
         .args([
             "node",
@@ -636,14 +636,14 @@ fn node_answers_an_independent_dds_implementation_on_loopback() {
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
+    let mut node = common::Killed::new(node);
     let out = std::process::Command::new(common::python())
         .arg(root().join("tests/peers/dds_peer.py"))
         .args([domain, "/test/task"])
         .output()
         .unwrap();
-    let alive = node.try_wait().unwrap().is_none();
-    let _ = node.kill();
-    let node_out = node.wait_with_output().unwrap();
+    let alive = node.alive();
+    let node_out = node.finish();
     let node_err = String::from_utf8_lossy(&node_out.stderr);
     assert!(
         out.status.success(),

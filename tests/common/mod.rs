@@ -2,7 +2,7 @@
 #![allow(dead_code)]
 
 use std::path::PathBuf;
-use std::process::{Command, Output};
+use std::process::{Child, Command, Output};
 
 /// Asserts that a command succeeded, showing its stderr if not.
 pub fn ok(out: &Output) {
@@ -31,6 +31,44 @@ pub fn train(
     ];
     args.extend_from_slice(extra);
     ok(&sight(&args));
+}
+
+/// A child process (a node under test, a peer) killed and reaped when dropped: a failing
+/// assertion or a peer that cannot start must not leave a node running (it would hold the test
+/// runner's output pipe open and answer the next run's peers on the same domain).
+pub struct Killed(Option<Child>);
+
+impl Killed {
+    /// Guards `child`.
+    pub fn new(child: Child) -> Killed {
+        Killed(Some(child))
+    }
+
+    /// The guarded process.
+    pub fn child(&mut self) -> &mut Child {
+        self.0.as_mut().expect("not finished")
+    }
+
+    /// Whether the process is still running.
+    pub fn alive(&mut self) -> bool {
+        self.child().try_wait().unwrap().is_none()
+    }
+
+    /// Kills the process and returns what it wrote to its piped stdout / stderr.
+    pub fn finish(mut self) -> Output {
+        let mut child = self.0.take().expect("not finished");
+        let _ = child.kill();
+        child.wait_with_output().expect("reap the child")
+    }
+}
+
+impl Drop for Killed {
+    fn drop(&mut self) {
+        if let Some(mut child) = self.0.take() {
+            let _ = child.kill();
+            let _ = child.wait();
+        }
+    }
 }
 
 /// A fresh scratch directory for one test.
