@@ -50,7 +50,7 @@ fn text2hoi_trains_samples_from_the_object_and_round_trips() {
     json["lr"] = serde_json::json!(2e-3);
     // The second stage, cut to a few steps on few-step first-stage samples.
     json["refiner"] =
-        serde_json::json!({"iterations": 24, "batch": 4, "sample_steps": 2, "lr": 2e-3});
+        serde_json::json!({"iterations": 40, "batch": 8, "sample_steps": 2, "lr": 2e-3});
     std::fs::write(&cfg, json.to_string()).unwrap();
     train(&data, &ck, &cfg, &["--arch", "text2hoi", "--batch", "4"]);
     let (total, rec) = (losses(&ck, 3), losses(&ck, 4));
@@ -63,25 +63,28 @@ fn text2hoi_trains_samples_from_the_object_and_round_trips() {
     let m = SightModel::load(&ck, &Default::default()).unwrap();
     assert_eq!(m.cfg.arch, sight::denoiser::Arch::Text2Hoi);
     assert_eq!(m.cfg.label(), "Text2HOI");
-    // The refiner trained its steps, and its loss (L2 to the truth dominating) fell from the
-    // first stage's samples as they came (its offsets start at zero).
-    assert_eq!(m.cfg.refiner.as_ref().map(|r| r.trained), Some(24));
+    // The refiner trained its steps, and its L2 to the truth fell from the first stage's samples
+    // as they came (its offsets start at zero). Each step scores fresh samples of a new batch, so
+    // the term is compared as means over the first and last ten steps.
+    assert_eq!(m.cfg.refiner.as_ref().map(|r| r.trained), Some(40));
     let log: Vec<Vec<f64>> = std::fs::read_to_string(ck.join("refiner_log.csv"))
         .unwrap()
         .lines()
         .skip(1)
         .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
         .collect();
-    assert_eq!(log.len(), 24);
+    assert_eq!(log.len(), 40);
     assert!(
         log.iter().flatten().all(|v| v.is_finite() && *v >= 0.0),
         "{log:?}"
     );
-    let mean = |r: &[Vec<f64>]| r.iter().map(|l| l[1]).sum::<f64>() / r.len() as f64;
+    let mean = |r: &[Vec<f64>]| r.iter().map(|l| l[2]).sum::<f64>() / r.len() as f64;
+    let (first, last) = (mean(&log[..10]), mean(&log[30..]));
     assert!(
-        mean(&log[18..]) < 0.9 * mean(&log[..6]),
-        "the refiner's loss did not fall: {log:?}"
+        last < 0.9 * first,
+        "the refiner's L2 to the truth did not fall: {first} -> {last}: {log:?}"
     );
+    eprintln!("refiner L2 {first} -> {last}");
     let ds = Dataset::open(&data).unwrap();
     let s = ds.sequences(Some(Split::Test)).next().unwrap();
     let img = ds.load_image(s).unwrap();
