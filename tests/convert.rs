@@ -535,17 +535,7 @@ fn a_tiny_train_and_eval_run_end_to_end_on_each_converted_fixture() {
             dir.join("report"),
         );
         let cfg = common::tiny_config(&dir, 1);
-        ok(&sight(&[
-            "train",
-            "--data",
-            d,
-            "--out",
-            ck.to_str().unwrap(),
-            "--config",
-            cfg.to_str().unwrap(),
-            "--mano",
-            m,
-        ]));
+        common::train(&data, &ck, &cfg, &["--mano", m]);
         ok(&sight(&[
             "db",
             "build",

@@ -67,15 +67,7 @@ fn fixture() -> &'static Fixture {
         v["denoiser"]["max_frames"] = FRAMES.into();
         std::fs::write(&cfg, v.to_string()).unwrap();
         let ck = dir.join("ck");
-        run(&[
-            "train",
-            "--data",
-            data.to_str().unwrap(),
-            "--out",
-            ck.to_str().unwrap(),
-            "--config",
-            cfg.to_str().unwrap(),
-        ]);
+        common::train(&data, &ck, &cfg, &[]);
         let db = dir.join("db");
         run(&[
             "db",

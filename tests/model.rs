@@ -514,20 +514,7 @@ fn training_with_frozen_clip_and_siglip_caches_their_features() {
     };
     write_cfg(1);
     let ck = dir.join("ck");
-    let out = sight(&[
-        "train",
-        "--data",
-        data.to_str().unwrap(),
-        "--out",
-        ck.to_str().unwrap(),
-        "--config",
-        cfg.to_str().unwrap(),
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    common::train(&data, &ck, &cfg, &[]);
     let caches: Vec<_> = std::fs::read_dir(data.join("cache"))
         .unwrap()
         .map(|e| e.unwrap().path())
@@ -535,21 +522,7 @@ fn training_with_frozen_clip_and_siglip_caches_their_features() {
     assert_eq!(caches.len(), 1, "one feature cache for this encoder pair");
     let before = std::fs::read(&caches[0]).unwrap();
     write_cfg(2);
-    let out = sight(&[
-        "train",
-        "--data",
-        data.to_str().unwrap(),
-        "--out",
-        ck.to_str().unwrap(),
-        "--config",
-        cfg.to_str().unwrap(),
-        "--resume",
-    ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    common::train(&data, &ck, &cfg, &["--resume"]);
     assert_eq!(
         std::fs::read(&caches[0]).unwrap(),
         before,
