@@ -326,3 +326,28 @@ pub fn script(
         resting,
     }
 }
+
+/// `alt`'s future continued from `now`'s first frame: the base moves as `alt`'s moves relative
+/// to its own first pose, and the hinge turns by `alt`'s change of angle (within `hinge_range`).
+/// The present is `now`'s, the random draws of what follows are `alt`'s.
+pub fn rebase(now: &Script, alt: &Script, hinge_range: [f64; 2]) -> Script {
+    let (b0, a0) = (now.base[0], now.angle[0]);
+    let inv = alt.base[0].inverse();
+    let (lo, hi) = (
+        hinge_range[0].min(hinge_range[1]),
+        hinge_range[0].max(hinge_range[1]),
+    );
+    Script {
+        verb: now.verb,
+        base: alt.base.iter().map(|p| b0 * inv * p).collect(),
+        angle: alt
+            .angle
+            .iter()
+            .map(|a| {
+                let v = a0 + a - alt.angle[0];
+                if hi > lo { v.clamp(lo, hi) } else { v }
+            })
+            .collect(),
+        resting: now.resting,
+    }
+}

@@ -33,8 +33,9 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 type V3 = Vector3<f64>;
 
-/// Settings of a synthetic dataset.
-#[derive(Clone, Debug)]
+/// Settings of a synthetic dataset (recorded as `DIR/synth.json`, [`SYNTH_RECORD`]).
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct SynthConfig {
     /// Number of sequences.
     pub sequences: usize,
@@ -53,7 +54,29 @@ pub struct SynthConfig {
     /// MANO files for the right and left hands; None: the built-in hand.
     pub mano: Option<(PathBuf, Option<PathBuf>)>,
     /// Worker threads.
+    #[serde(skip, default = "default_threads")]
     pub threads: usize,
+}
+
+/// The file in a synthetic dataset's directory that records its [`SynthConfig`].
+pub const SYNTH_RECORD: &str = "synth.json";
+
+fn default_threads() -> usize {
+    std::thread::available_parallelism().map_or(2, |n| n.get())
+}
+
+impl SynthConfig {
+    /// The settings recorded in a synthetic dataset's directory.
+    pub fn recorded(dir: &Path) -> Result<SynthConfig> {
+        let p = dir.join(SYNTH_RECORD);
+        let text = std::fs::read_to_string(&p).with_context(|| {
+            format!(
+                "cannot read {} (only datasets written by `sight synth` record their settings)",
+                p.display()
+            )
+        })?;
+        serde_json::from_str(&text).with_context(|| format!("{}: invalid settings", p.display()))
+    }
 }
 
 impl Default for SynthConfig {
@@ -67,7 +90,7 @@ impl Default for SynthConfig {
             instances: 16,
             two_hand_share: 0.3,
             mano: None,
-            threads: std::thread::available_parallelism().map_or(2, |n| n.get()),
+            threads: default_threads(),
         }
     }
 }
@@ -234,6 +257,36 @@ pub fn generate_one(
     splits: &[Vec<Split>],
     hands: &Hands,
 ) -> Result<Generated> {
+    generate_with_future(cfg, index, objects, splits, hands, None)
+}
+
+/// `n` other futures of sequence `index`: the same object, grasp, hand, camera and first frame,
+/// with the task script's random draws (timing, amplitude, path) drawn anew from streams of
+/// their own. Their mean is the best a forecast that sees everything but those draws can do,
+/// which puts a floor under any forecast's error. Motions in the camera frame.
+pub fn alternate_futures(
+    cfg: &SynthConfig,
+    index: usize,
+    objects: &[Vec<ObjectModel>],
+    splits: &[Vec<Split>],
+    hands: &Hands,
+    n: usize,
+) -> Result<Vec<Motion>> {
+    (0..n as u64)
+        .map(|f| Ok(generate_with_future(cfg, index, objects, splits, hands, Some(f))?.motion))
+        .collect()
+}
+
+/// [`generate_one`]; with `future`, the motion continues the sequence's first frame with a
+/// script drawn from that future's own stream (see [`alternate_futures`]) and no image is drawn.
+fn generate_with_future(
+    cfg: &SynthConfig,
+    index: usize,
+    objects: &[Vec<ObjectModel>],
+    splits: &[Vec<Split>],
+    hands: &Hands,
+    future: Option<u64>,
+) -> Result<Generated> {
     let mut rng = stream(cfg.seed, 2, index as u64);
     let group: Group = GROUPS[index % GROUPS.len()];
     let ci = CATEGORIES
@@ -242,7 +295,21 @@ pub fn generate_one(
         .expect("groups use known categories");
     let inst = rng.random_range(0..cfg.instances);
     let obj = &objects[ci][inst];
-    let sc = script(group, obj, cfg.frames, cfg.fps, &mut rng);
+    let mut sc = script(group, obj, cfg.frames, cfg.fps, &mut rng);
+    if let Some(f) = future {
+        // The main stream's draws stay as they were, so the camera, hand and noise that follow
+        // are the sequence's own; a script of the same verb (the task names it) is drawn apart.
+        let mut alt_rng = stream(cfg.seed, 9, (index as u64) << 16 | f);
+        let mut alt = script(group, obj, cfg.frames, cfg.fps, &mut alt_rng);
+        for _ in 0..64 {
+            if alt.verb == sc.verb {
+                break;
+            }
+            alt = script(group, obj, cfg.frames, cfg.fps, &mut alt_rng);
+        }
+        let range = obj.hinge.as_ref().map_or([0.0, 0.0], |h| h.range);
+        sc = actions::rebase(&sc, &alt, range);
+    }
     let two_hands = group.has_two_hand_variant()
         && hands.left.is_some()
         && obj.second_grasp.is_some()
@@ -405,7 +472,11 @@ pub fn generate_one(
             colour: *c,
         })
         .collect();
-    let image = render(&cam, &look, &drawables);
+    let image = if future.is_none() {
+        render(&cam, &look, &drawables)
+    } else {
+        image::RgbImage::new(1, 1)
+    };
     let id = format!("syn_{index:05}");
     let task = format!("{} {}", sc.verb, group.category.name());
     let info = SequenceInfo {
@@ -557,6 +628,10 @@ pub fn generate(out: &Path, cfg: &SynthConfig) -> Result<Dataset> {
         .collect();
     let grid = crate::render::text::grid(&tiles, 4);
     crate::util::write_png(&out.join("contact_sheet.png"), &grid)?;
+    crate::util::write_atomic(
+        &out.join(SYNTH_RECORD),
+        serde_json::to_string_pretty(cfg)?.as_bytes(),
+    )?;
     Dataset::write_index(out, &index)?;
     Dataset::open(out)
 }
