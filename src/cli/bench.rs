@@ -151,6 +151,7 @@ fn quality(
         example_tasks: Vec::new(),
         interp: Default::default(),
         bootstrap: 1,
+        floor: None,
     };
     let rep = crate::eval::suite::run(
         &[&q.model],

@@ -96,6 +96,10 @@ pub struct SuiteArgs {
     /// slerped; this picks the translations' interpolation).
     #[arg(long, value_enum, default_value_t = crate::motion::resample::Interp::default())]
     pub interp: crate::motion::resample::Interp,
+    /// For a synthetic dataset (it records its settings): the accuracy table's floor row averages
+    /// this many other futures of each test sequence's present (0: no floor row).
+    #[arg(long, default_value_t = 16)]
+    pub floor_futures: usize,
 }
 
 /// Subcommands of `sight eval`.
@@ -138,6 +142,26 @@ pub enum EvalCommand {
     },
     /// ID / IV / CR with no guidance and with guidance on the retrieved, a random and the true mesh.
     Guidance(GuidanceArgs),
+    /// Accuracy against the recorded future (first-frame error, ADE / FDE per horizon, minADE_K,
+    /// the samples' mean) per model, beside the task's mean path and the nearest training crop.
+    Accuracy(AccuracyArgs),
+    /// Linear probes of a model's crop features for the first frame (the object's offset from
+    /// the wrist, the wrist's orientation, the table's up direction) and the object's share in
+    /// the crop.
+    Probe {
+        /// Checkpoint directory.
+        #[arg(long, default_value = "models/default")]
+        checkpoint: PathBuf,
+        /// Dataset directory.
+        #[arg(long)]
+        data: PathBuf,
+        /// Sequences per split at most.
+        #[arg(long, default_value_t = 4000)]
+        max: usize,
+        /// Also write the table to this Markdown file.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Trains the action classifier (GRU) on the ground-truth train motions and saves it; prints
     /// its accuracy on the ground-truth train and test motions.
     Classifier {
@@ -154,6 +178,60 @@ pub enum EvalCommand {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+}
+
+/// Arguments of `sight eval accuracy`.
+#[derive(clap::Args, Debug)]
+pub struct AccuracyArgs {
+    /// Checkpoint directory: the first row.
+    #[arg(long, default_value = "models/default")]
+    pub checkpoint: PathBuf,
+    /// Dataset directory (its training split gives the baselines).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Retrieval database: samples are guided with the retrieved mesh, as the node publishes them.
+    #[arg(long)]
+    pub db: Option<PathBuf>,
+    /// Sample without penetration guidance even when --db is given.
+    #[arg(long)]
+    pub no_guidance: bool,
+    /// More checkpoints, one row each, in order.
+    #[arg(long = "baseline")]
+    pub baselines: Vec<PathBuf>,
+    /// Split to evaluate (train or test).
+    #[arg(long, default_value = "test")]
+    pub split: String,
+    /// Sequences per task (0: every sequence of the split).
+    #[arg(long, default_value_t = 0)]
+    pub per_task: usize,
+    /// Samples per sequence (K of minADE_K).
+    #[arg(long, default_value_t = 8)]
+    pub samples: usize,
+    /// DDIM steps (0: DDPM over all steps); the node's default is 10.
+    #[arg(long, default_value_t = 10)]
+    pub steps: usize,
+    /// Base seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Test sequences per batch.
+    #[arg(long, default_value_t = 8)]
+    pub batch: usize,
+    /// Bootstrap replicates of the intervals.
+    #[arg(long, default_value_t = 200)]
+    pub bootstrap: usize,
+    /// How samples are resampled to the recorded frames when the model has fewer.
+    #[arg(long, value_enum, default_value_t = crate::motion::resample::Interp::default())]
+    pub interp: crate::motion::resample::Interp,
+    /// Output directory: accuracy.md, accuracy.json and accuracy.png (ADE over the horizon).
+    #[arg(long, default_value = "report")]
+    pub out: PathBuf,
+    /// MANO directory or model file for guidance (default: built-in).
+    #[arg(long)]
+    pub mano: Option<PathBuf>,
+    /// For a synthetic dataset (it records its settings): add the floor row, the mean of this
+    /// many other futures of each test sequence's present (0: no floor row).
+    #[arg(long, default_value_t = 16)]
+    pub floor_futures: usize,
 }
 
 /// Arguments of `sight eval guidance`.
@@ -225,6 +303,102 @@ fn run_guidance(a: &GuidanceArgs) -> Result<()> {
     if let Some(p) = &a.out {
         crate::util::write_atomic(p, text.as_bytes())?;
     }
+    Ok(())
+}
+
+/// The accuracy table's floor settings for dataset `data`: its recorded synthetic settings and
+/// `futures` (None for 0 futures, or a dataset that records no settings, which is said).
+fn floor_of(
+    data: &std::path::Path,
+    futures: usize,
+) -> Result<Option<(crate::data::synth::SynthConfig, usize)>> {
+    if futures == 0 {
+        return Ok(None);
+    }
+    if !data.join(crate::data::synth::SYNTH_RECORD).exists() {
+        eprintln!(
+            "{} records no synthetic settings: the accuracy table has no floor row",
+            data.display()
+        );
+        return Ok(None);
+    }
+    Ok(Some((
+        crate::data::synth::SynthConfig::recorded(data)?,
+        futures,
+    )))
+}
+
+fn run_accuracy(a: &AccuracyArgs) -> Result<()> {
+    let main = SightModel::load(&a.checkpoint, &PretrainedPaths::default())?;
+    let ds = Dataset::open(&a.data)?;
+    let hands =
+        crate::hand::pair::for_run(a.mano.as_deref(), Some((&a.checkpoint, &main)), Some(&ds))?;
+    let db =
+        a.db.as_deref()
+            .map(crate::retrieval::Database::open)
+            .transpose()?;
+    let others: Vec<SightModel> = a
+        .baselines
+        .iter()
+        .map(|p| SightModel::load(p, &PretrainedPaths::default()))
+        .collect::<Result<_>>()?;
+    let mut models: Vec<(String, &SightModel)> = vec![(label_of(&main), &main)];
+    for (p, m) in a.baselines.iter().zip(&others) {
+        crate::hand::pair::for_run(a.mano.as_deref(), Some((p, m)), Some(&ds))?;
+        models.push((label_of(m), m));
+    }
+    if let Some(d) = &db {
+        for (_, m) in &models {
+            d.require_model(m)?;
+        }
+    }
+    let guided = db.is_some() && !a.no_guidance;
+    let settings = if a.steps == 0 {
+        super::sample::settings("ddpm", 0, 0.0, a.seed)?
+    } else {
+        super::sample::settings("ddim", a.steps, 0.0, a.seed)?
+    };
+    let cfg = crate::eval::accuracy::AccuracyConfig {
+        split: parse_split(&a.split)?,
+        per_task: a.per_task,
+        samples: a.samples,
+        settings,
+        guided,
+        scale: 7.0,
+        start: 0.1,
+        batch: a.batch,
+        interp: a.interp,
+        bootstrap: a.bootstrap,
+        floor: floor_of(&a.data, a.floor_futures)?,
+    };
+    let start = std::time::Instant::now();
+    let rows = crate::eval::accuracy::run(&models, &ds, db.as_ref(), &hands, &cfg)?;
+    let text = format!(
+        "# Accuracy against the recorded future\n\nCommand: `sight {}`\n\nEvery position in the answer's frame (camera axes, origin at the right wrist's first-frame \
+         position); samples {} ({}, {} steps); {:.0} s.\n{}",
+        std::env::args().skip(1).collect::<Vec<_>>().join(" "),
+        if guided {
+            "guided by the retrieved mesh"
+        } else {
+            "unguided"
+        },
+        if a.steps == 0 { "DDPM" } else { "DDIM" },
+        a.steps,
+        start.elapsed().as_secs_f64(),
+        crate::eval::accuracy::markdown(&rows)
+    );
+    print!("{text}");
+    std::fs::create_dir_all(&a.out)?;
+    crate::util::write_atomic(&a.out.join("accuracy.md"), text.as_bytes())?;
+    crate::util::write_atomic(
+        &a.out.join("accuracy.json"),
+        serde_json::to_string_pretty(&rows)?.as_bytes(),
+    )?;
+    crate::util::write_png(
+        &a.out.join("accuracy.png"),
+        &crate::eval::report::accuracy_chart(&rows),
+    )?;
+    eprintln!("accuracy written to {}", a.out.display());
     Ok(())
 }
 
@@ -424,6 +598,7 @@ fn run_suite(a: &SuiteArgs) -> Result<()> {
             .collect(),
         interp: a.interp,
         bootstrap: a.bootstrap.max(1),
+        floor: floor_of(data, a.floor_futures)?,
     };
     finish_suite(
         a,
@@ -672,6 +847,23 @@ pub fn run(a: &EvalArgs) -> Result<()> {
     };
     match c {
         EvalCommand::Guidance(a) => run_guidance(a),
+        EvalCommand::Accuracy(a) => run_accuracy(a),
+        EvalCommand::Probe {
+            checkpoint,
+            data,
+            max,
+            out,
+        } => {
+            let model = SightModel::load(checkpoint, &PretrainedPaths::default())?;
+            let ds = Dataset::open(data)?;
+            let r = crate::eval::probe::run(&model, &ds, *max)?;
+            let text = crate::eval::probe::markdown(&r);
+            print!("{text}");
+            if let Some(p) = out {
+                crate::util::write_atomic(p, text.as_bytes())?;
+            }
+            Ok(())
+        }
         EvalCommand::Classifier {
             data,
             out,

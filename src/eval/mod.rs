@@ -2,10 +2,12 @@
 //! hand-object geometry metrics ([`geometry`]), the guidance ablation ([`guidance`]), the action
 //! classifier ([`classifier`]) and the distribution metrics over its features ([`metrics`]).
 
+pub mod accuracy;
 pub mod classifier;
 pub mod geometry;
 pub mod guidance;
 pub mod metrics;
+pub mod probe;
 pub mod report;
 pub mod stats;
 pub mod suite;

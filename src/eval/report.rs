@@ -65,8 +65,39 @@ pub fn markdown(rep: &Report, header: &str) -> String {
             s += &format!("| {} | {:.3} ± {:.3} |\n", c.query, c.mean_cm, c.ci_cm);
         }
     }
+    s += &accuracy_section(rep);
     s += &format!("\nSuite time: {:.1} min.\n", rep.seconds / 60.0);
     s
+}
+
+/// The accuracy rows of a suite run: each method once, then the baselines (none without methods).
+fn accuracy_rows(rep: &Report) -> Vec<super::accuracy::Row> {
+    let mut rows: Vec<super::accuracy::Row> = Vec::new();
+    for r in rep.tables.iter().flat_map(|(_, rows)| rows) {
+        if let Some(a) = &r.accuracy
+            && !rows.iter().any(|x| x.label == a.label)
+        {
+            rows.push(a.clone());
+        }
+    }
+    if !rows.is_empty() {
+        rows.extend(rep.accuracy_baselines.iter().cloned());
+    }
+    rows
+}
+
+/// The accuracy table of a suite run: every method of every table once (its runs as K samples
+/// per sequence), then the rows that ignore or look up the image.
+fn accuracy_section(rep: &Report) -> String {
+    let rows = accuracy_rows(rep);
+    if rows.is_empty() {
+        return String::new();
+    }
+    format!(
+        "\n### Accuracy against the recorded future\n\nEvery position in the answer's frame (camera axes, origin at the right wrist's first-frame position); each run's sample is one of K = {} samples per sequence. `sight eval accuracy` gives the same table with more samples per sequence.\n{}",
+        rep.config.runs,
+        super::accuracy::markdown(&rows)
+    )
 }
 
 const PALETTE: [[u8; 3]; 10] = [
@@ -248,5 +279,155 @@ pub fn write(
         &dir.join("trajectories.png"),
         &trajectories(rep, ds, hands)?,
     )?;
+    let rows = accuracy_rows(rep);
+    if !rows.is_empty() {
+        crate::util::write_png(&dir.join("accuracy.png"), &accuracy_chart(&rows))?;
+    }
     Ok(())
+}
+
+/// A line chart: one line per series over the x positions `xs` (drawn evenly spaced, labelled
+/// with `x_labels`), y from 0 to the largest value, with a legend.
+pub fn line_chart(
+    title: &str,
+    y_label: &str,
+    x_labels: &[String],
+    series: &[(String, Vec<f64>)],
+) -> RgbImage {
+    let (left, top, plot_w, plot_h) = (48u32, 30u32, 360u32, 220u32);
+    let legend_h = 14 * series.len() as u32 + 6;
+    let (w, h) = (left + plot_w + 24, top + plot_h + 40 + legend_h);
+    let mut img = RgbImage::from_pixel(
+        w.max(12 + 8 * title.chars().count() as u32),
+        h,
+        Rgb([255, 255, 255]),
+    );
+    draw_text(&mut img, 6, 8, title, 1, Rgb([0, 0, 0]));
+    let top_v = series
+        .iter()
+        .flat_map(|(_, v)| v.iter().copied())
+        .filter(|v| v.is_finite())
+        .fold(0.0f64, f64::max)
+        .max(1e-9);
+    // Round the axis up to a 1-2-5 step so gridlines fall on readable values.
+    let step = {
+        let raw = top_v / 4.0;
+        let p = 10f64.powf(raw.log10().floor());
+        [1.0, 2.0, 5.0, 10.0]
+            .iter()
+            .map(|m| m * p)
+            .find(|s| *s >= raw)
+            .unwrap_or(10.0 * p)
+    };
+    let y_max = step * 4.0;
+    for k in 0..=4u32 {
+        let y = top + plot_h - plot_h * k / 4;
+        for x in left..left + plot_w {
+            img.put_pixel(x, y, Rgb([215, 215, 215]));
+        }
+        draw_text(
+            &mut img,
+            4,
+            y as i64 - 4,
+            &format!("{:.0}", step * k as f64),
+            1,
+            Rgb([60, 60, 60]),
+        );
+    }
+    draw_text(&mut img, 4, top as i64 - 14, y_label, 1, Rgb([60, 60, 60]));
+    let n = x_labels.len().max(2);
+    let px = |i: usize| left + 8 + (plot_w - 16) * i as u32 / (n as u32 - 1);
+    let py = |v: f64| top + plot_h - ((v / y_max).clamp(0.0, 1.0) * plot_h as f64).round() as u32;
+    for (i, l) in x_labels.iter().enumerate() {
+        draw_text(
+            &mut img,
+            px(i) as i64 - 4 * l.chars().count() as i64,
+            (top + plot_h + 8) as i64,
+            l,
+            1,
+            Rgb([0, 0, 0]),
+        );
+    }
+    for (si, (label, vals)) in series.iter().enumerate() {
+        let c = Rgb(PALETTE[si % PALETTE.len()]);
+        let pts: Vec<(u32, u32)> = vals
+            .iter()
+            .enumerate()
+            .filter(|(_, v)| v.is_finite())
+            .map(|(i, v)| (px(i), py(*v)))
+            .collect();
+        for w in pts.windows(2) {
+            let ((x0, y0), (x1, y1)) = (w[0], w[1]);
+            let steps = (x1 as i64 - x0 as i64)
+                .abs()
+                .max((y1 as i64 - y0 as i64).abs())
+                .max(1);
+            for s in 0..=steps {
+                let x = x0 as f64 + (x1 as f64 - x0 as f64) * s as f64 / steps as f64;
+                let y = y0 as f64 + (y1 as f64 - y0 as f64) * s as f64 / steps as f64;
+                for (dx, dy) in [(0, 0), (0, 1), (1, 0)] {
+                    img.put_pixel(x as u32 + dx, (y as u32 + dy).min(h - 1), c);
+                }
+            }
+        }
+        for &(x, y) in &pts {
+            for dx in 0..4 {
+                for dy in 0..4 {
+                    img.put_pixel(x + dx - 1, (y + dy).saturating_sub(1).min(h - 1), c);
+                }
+            }
+        }
+        let y = top + plot_h + 30 + 14 * si as u32;
+        for x in left..left + 10 {
+            for yy in y..y + 8 {
+                img.put_pixel(x, yy, c);
+            }
+        }
+        draw_text(
+            &mut img,
+            (left + 16) as i64,
+            y as i64,
+            label,
+            1,
+            Rgb([0, 0, 0]),
+        );
+    }
+    img
+}
+
+/// ADE against the horizon (the first frame, then each horizon of
+/// [`super::accuracy::HORIZONS_S`] and the whole answer) of each accuracy row, one panel per
+/// body the rows have, millimetres.
+pub fn accuracy_chart(rows: &[super::accuracy::Row]) -> RgbImage {
+    use super::accuracy::{Body, HORIZONS_S};
+    let x_labels: Vec<String> = std::iter::once("0".to_string())
+        .chain(HORIZONS_S.iter().map(|h| format!("{h}s")))
+        .chain(std::iter::once("all".to_string()))
+        .collect();
+    let panels: Vec<(RgbImage, String)> = Body::ALL
+        .iter()
+        .filter(|b| rows.iter().any(|r| r.bodies.contains_key(b)))
+        .map(|b| {
+            let series: Vec<(String, Vec<f64>)> = rows
+                .iter()
+                .filter_map(|r| {
+                    let s = r.bodies.get(b)?;
+                    let v = std::iter::once(s.first.mean)
+                        .chain(s.ade.iter().map(|a| a.mean))
+                        .collect();
+                    Some((format!("{} (K={})", r.label, r.samples), v))
+                })
+                .collect();
+            (
+                line_chart(
+                    &format!("{}: ADE up to each horizon", b.label()),
+                    "mm",
+                    &x_labels,
+                    &series,
+                ),
+                String::new(),
+            )
+        })
+        .collect();
+    grid(&panels, 2)
 }

@@ -147,6 +147,9 @@ pub struct SuiteConfig {
     pub interp: crate::motion::resample::Interp,
     /// Bootstrap replicates of the confidence intervals ([`super::stats::bootstrap`]).
     pub bootstrap: usize,
+    /// For a synthetic dataset, its settings and the number of other futures that make the
+    /// accuracy table's floor row ([`super::accuracy`]); None: no floor row.
+    pub floor: Option<(crate::data::synth::SynthConfig, usize)>,
 }
 
 /// The metrics of one run of one method.
@@ -185,6 +188,9 @@ pub struct MethodResult {
     /// First-run samples of the example sequences (see [`Report::examples`]).
     #[serde(skip)]
     pub examples: Vec<Motion>,
+    /// Accuracy against the recorded future, each run's sample counted as one of K = runs
+    /// samples per sequence (None for the ground-truth row).
+    pub accuracy: Option<super::accuracy::Row>,
 }
 
 impl MethodResult {
@@ -225,6 +231,9 @@ pub struct Report {
     pub tables: Vec<(Table, Vec<MethodResult>)>,
     /// Mesh-retrieval Chamfer distances (random / whole image / object crop).
     pub chamfer: Vec<ChamferRow>,
+    /// The accuracy table's rows that no method gives: the task's mean path, the nearest training
+    /// crop and, for a synthetic dataset, the floor ([`super::accuracy::baselines`]).
+    pub accuracy_baselines: Vec<super::accuracy::Row>,
     /// Sequence ids whose first-run samples are kept for the trajectory figure.
     pub examples: Vec<String>,
     /// Seconds the suite took.
@@ -384,6 +393,11 @@ pub fn run(
     truth.data = truth_data;
     truth.examples = examples.iter().map(|&i| ctx[i].truth.clone()).collect();
 
+    // The recorded futures in the answer's frame, for the accuracy table.
+    let answers: Vec<Motion> = ctx
+        .iter()
+        .map(|c| super::accuracy::answer_frame(&c.truth))
+        .collect();
     let pb = crate::util::progress((unique.len() * cfg.runs * ctx.len()) as u64, "eval");
     let mut results: Vec<MethodResult> = Vec::new();
     for m in &unique {
@@ -395,6 +409,7 @@ pub fn run(
         let mut builder = db
             .map(|d| GuidanceBuilder::new(model, d, hands, cfg.scale, cfg.start, false))
             .transpose()?;
+        let mut per_seq_samples: Vec<Vec<Motion>> = vec![Vec::new(); ctx.len()];
         for r in 0..cfg.runs {
             let (mut motions, mut geos) =
                 (Vec::with_capacity(ctx.len()), Vec::with_capacity(ctx.len()));
@@ -450,6 +465,9 @@ pub fn run(
                     pb.inc(1);
                 }
             }
+            for (all, m) in per_seq_samples.iter_mut().zip(&motions) {
+                all.push(m.clone());
+            }
             let (feats, preds) = classifier.features(&motions)?;
             per_action(&mut res.per_action_acc, &ctx, &preds);
             res.data.push(RunData { feats, preds, geos });
@@ -466,6 +484,18 @@ pub fn run(
             cfg.bootstrap,
             77,
         );
+        let errs: Vec<_> = per_seq_samples
+            .iter()
+            .zip(&answers)
+            .map(|(s, t)| super::accuracy::errors(&super::accuracy::forecast_of(s), t))
+            .collect();
+        res.accuracy = Some(super::accuracy::summarise(
+            &m.label,
+            cfg.runs,
+            &errs,
+            cfg.bootstrap,
+            11,
+        ));
         results.push(res);
     }
     pb.finish_and_clear();
@@ -473,6 +503,26 @@ pub fn run(
         Some(d) => chamfer_rows(models[0], ds, d, &ctx, cfg.runs)?,
         None => Vec::new(),
     };
+    let train: Vec<&SequenceInfo> = ds
+        .sequences(Some(crate::data::format::Split::Train))
+        .collect();
+    let train_motions = train
+        .iter()
+        .map(|s| ds.load_motion(s))
+        .collect::<Result<Vec<_>>>()?;
+    let accuracy_baselines = super::accuracy::baselines(
+        models[0],
+        ds,
+        &seqs,
+        &answers,
+        &super::accuracy::Baselines {
+            train: &train,
+            train_motions: &train_motions,
+            interp: cfg.interp,
+            bootstrap: cfg.bootstrap,
+            floor: cfg.floor.as_ref(),
+        },
+    )?;
     let tables = tables
         .iter()
         .map(|t| {
@@ -497,6 +547,7 @@ pub fn run(
         truth,
         tables,
         chamfer,
+        accuracy_baselines,
         examples: examples.iter().map(|&i| ctx[i].info.id.clone()).collect(),
         seconds: start.elapsed().as_secs_f64(),
     })
