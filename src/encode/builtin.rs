@@ -94,20 +94,23 @@ impl TextEncoder for BuiltinText {
     }
 }
 
-/// Small CNN image encoder: four stride-2 3x3 convolutions, global average pooling, a linear layer.
+/// Small CNN image encoder: four stride-2 3x3 convolutions, then global average pooling (or, when
+/// spatial, the whole last feature map flattened) and a linear layer.
 pub struct BuiltinImage {
     convs: Vec<Conv2d>,
     out: Linear,
     dim: usize,
     size: u32,
+    spatial: bool,
 }
 
 impl BuiltinImage {
     /// Channel widths of the four convolutions.
     pub const CHANNELS: [usize; 4] = [16, 32, 64, 64];
 
-    /// Creates the encoder under `vb` (`image.conv{0..3}`, `image.out`).
-    pub fn new(size: u32, dim: usize, vb: VarBuilder) -> Result<Self> {
+    /// Creates the encoder under `vb` (`image.conv{0..3}`, `image.out`); `spatial` keeps the last
+    /// feature map's layout (its `size / 16` squared cells) instead of averaging it.
+    pub fn new(size: u32, dim: usize, spatial: bool, vb: VarBuilder) -> Result<Self> {
         let cfg = Conv2dConfig {
             padding: 1,
             stride: 2,
@@ -125,12 +128,16 @@ impl BuiltinImage {
             )?);
             c_in = c;
         }
-        let out = candle_nn::linear(c_in, dim, vb.pp("out"))?;
+        // Four stride-2 convolutions with padding 1: each halves the side, rounding up.
+        let side = (0..Self::CHANNELS.len()).fold(size as usize, |s, _| s.div_ceil(2));
+        let width = if spatial { c_in * side * side } else { c_in };
+        let out = candle_nn::linear(width, dim, vb.pp("out"))?;
         Ok(BuiltinImage {
             convs,
             out,
             dim,
             size,
+            spatial,
         })
     }
 }
@@ -142,7 +149,11 @@ impl ImageEncoder for BuiltinImage {
         for c in &self.convs {
             x = candle_nn::ops::silu(&c.forward(&x)?)?;
         }
-        let pooled = x.mean(D::Minus1)?.mean(D::Minus1)?;
+        let pooled = if self.spatial {
+            x.flatten_from(1)?
+        } else {
+            x.mean(D::Minus1)?.mean(D::Minus1)?
+        };
         self.out.forward(&pooled)
     }
     fn dim(&self) -> usize {
@@ -172,8 +183,15 @@ mod tests {
         assert_eq!(m, vec![vec![1.0, 1.0, 0.0, 0.0], vec![1.0, 1.0, 1.0, 0.0]]);
         let (ids, _) = t.tokenize(&["open the laptop"]).unwrap();
         assert_eq!(ids.to_vec2::<u32>().unwrap()[0], vec![4, UNK, 3, PAD]);
-        let img = BuiltinImage::new(64, 32, vb.pp("image")).unwrap();
+        let img = BuiltinImage::new(64, 32, false, vb.pp("image")).unwrap();
         let x = Tensor::rand(0f32, 1f32, (3, 3, 64, 64), &Device::Cpu).unwrap();
         assert_eq!(img.encode(&x).unwrap().dims(), &[3, 32]);
+        // The spatial variant's output layer reads the whole 4 x 4 map of 64 channels.
+        let sp = BuiltinImage::new(64, 32, true, vb.pp("spatial")).unwrap();
+        assert_eq!(sp.encode(&x).unwrap().dims(), &[3, 32]);
+        assert_eq!(
+            vm.data().lock().unwrap()["spatial.out.weight"].dims(),
+            &[32, 1024]
+        );
     }
 }

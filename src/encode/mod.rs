@@ -75,6 +75,10 @@ pub enum ImageSpec {
         size: u32,
         /// Output feature width.
         dim: usize,
+        /// Keep the last feature map's layout (flattened into the output layer) instead of
+        /// averaging it: where the object lies around the wrist survives into the feature.
+        #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+        spatial: bool,
     },
     /// SigLIP's vision tower, frozen.
     Siglip {
