@@ -170,9 +170,14 @@ fn the_suite_writes_a_report_for_a_tiny_run() {
         "Random (same category)",
         "detector-jittered wrist",
         "Object Img.",
+        "Accuracy against the recorded future",
+        "task's mean path (no image)",
+        "nearest training crop, same task",
+        "floor: mean of other futures of the same present",
     ] {
         assert!(md.contains(needle), "report.md lacks '{needle}':\n{md}");
     }
+    assert!(rep.join("accuracy.png").exists());
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(rep.join("report.json")).unwrap()).unwrap();
     let tables = json["tables"].as_array().unwrap();
@@ -379,4 +384,111 @@ fn batched_requests_match_a_single_one_and_each_hook_steers_only_its_own() {
         .generate_batch(&[reqs[0].clone(), other], &[None, None], &mut |_, _| {})
         .unwrap_err();
     assert!(err.to_string().contains("share sampler"), "{err}");
+}
+
+#[test]
+fn accuracy_scores_forecasts_against_the_recorded_future() {
+    let (data, dir, ck) = tiny_trained("accuracy", 1);
+    let d = data.to_str().unwrap();
+    // A model with the present-state head, which starts every sample where it reads the first
+    // frame off the image: the right wrist exactly at the answer frame's origin.
+    let present = dir.join("present");
+    let cfg: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tiny_config(&dir, 1)).unwrap()).unwrap();
+    let mut cfg = cfg.as_object().unwrap().clone();
+    cfg.insert("image_spatial".into(), serde_json::json!(true));
+    cfg.insert(
+        "present".into(),
+        serde_json::json!({"weight": 1.0, "hidden": 16}),
+    );
+    let pcfg = dir.join("present.json");
+    std::fs::write(&pcfg, serde_json::Value::Object(cfg).to_string()).unwrap();
+    common::train(&data, &present, &pcfg, &[]);
+    let read = |out: &std::path::Path| -> Vec<serde_json::Value> {
+        serde_json::from_str::<serde_json::Value>(
+            &std::fs::read_to_string(out.join("accuracy.json")).unwrap(),
+        )
+        .unwrap()
+        .as_array()
+        .unwrap()
+        .clone()
+    };
+    let run = |split: &str, out: &std::path::Path| {
+        ok(&sight(&[
+            "eval",
+            "accuracy",
+            "--checkpoint",
+            ck.to_str().unwrap(),
+            "--baseline",
+            present.to_str().unwrap(),
+            "--data",
+            d,
+            "--split",
+            split,
+            "--samples",
+            "3",
+            "--steps",
+            "3",
+            "--floor-futures",
+            "4",
+            "--out",
+            out.to_str().unwrap(),
+        ]));
+        read(out)
+    };
+    let out = dir.join("acc-test");
+    let rows = run("test", &out);
+    let labels: Vec<&str> = rows.iter().map(|r| r["label"].as_str().unwrap()).collect();
+    assert_eq!(labels.len(), 5, "{labels:?}");
+    assert!(
+        labels[2..].contains(&"task's mean path (no image)"),
+        "{labels:?}"
+    );
+    assert!(
+        labels[2..].contains(&"nearest training crop, same task"),
+        "{labels:?}"
+    );
+    assert!(
+        labels[2..].contains(&"floor: mean of other futures of the same present"),
+        "{labels:?}"
+    );
+    for r in &rows {
+        let obj = &r["bodies"]["Object"];
+        for k in ["first", "min_ade", "min_fde", "mean_ade", "mean_fde"] {
+            let v = obj[k]["mean"].as_f64().unwrap();
+            assert!(v.is_finite() && v >= 0.0, "{k} = {v} in {r}");
+        }
+        // The best of K samples is never worse than the average sample.
+        let ade_all = obj["ade"].as_array().unwrap().last().unwrap()["mean"]
+            .as_f64()
+            .unwrap();
+        assert!(
+            obj["min_ade"]["mean"].as_f64().unwrap() <= ade_all + 1e-9,
+            "{r}"
+        );
+    }
+    let by = |label: &str| rows.iter().find(|r| r["label"] == label).unwrap().clone();
+    // The floor knows the present: its first frame is the recorded one.
+    let floor = by("floor: mean of other futures of the same present");
+    assert!(
+        floor["bodies"]["Object"]["first"]["mean"].as_f64().unwrap() < 1e-6,
+        "{floor}"
+    );
+    // The present-state model's right wrist starts at the origin, as every recorded one does;
+    // the plain model's does not.
+    let wrist0 =
+        |r: &serde_json::Value| r["bodies"]["RightWrist"]["first"]["mean"].as_f64().unwrap();
+    assert!(wrist0(&rows[1]) < 1e-3, "{}", rows[1]);
+    assert!(wrist0(&rows[0]) > 1e-3, "{}", rows[0]);
+    assert!(out.join("accuracy.png").exists() && out.join("accuracy.md").exists());
+    // On the training split, the nearest training crop of a sequence is its own: no error.
+    let rows = run("train", &dir.join("acc-train"));
+    let nn = rows
+        .iter()
+        .find(|r| r["label"] == "nearest training crop, same task")
+        .unwrap();
+    for b in ["RightWrist", "Object"] {
+        let v = nn["bodies"][b]["mean_ade"]["mean"].as_f64().unwrap();
+        assert!(v < 1e-6, "{b}: {v}");
+    }
 }

@@ -43,6 +43,9 @@ pub struct Request<'a> {
     /// Run Text2HOI's refiner on the samples when the model has one (false: its first stage
     /// alone).
     pub refine: bool,
+    /// Start the samples at the first frame the present-state head reads off the image, when the
+    /// model has one that inpaints ([`crate::model::present`]); false: the denoiser alone.
+    pub present: bool,
 }
 
 impl<'a> Request<'a> {
@@ -73,6 +76,7 @@ impl<'a> Request<'a> {
             drop_image: false,
             object: None,
             refine: true,
+            present: true,
         }
     }
 }
@@ -147,6 +151,7 @@ impl SightModel {
                 || r.settings.target != first.settings.target
                 || (r.cfg_scale - first.cfg_scale).abs() > 1e-12
                 || r.refine != first.refine
+                || r.present != first.present
             {
                 return Err(anyhow!(
                     "requests batched together must share sampler, guidance scale and refinement"
@@ -211,11 +216,25 @@ impl SightModel {
             // (the raw-token path drops it with the text anyway).
             r.mask = (&r.mask * &keep_text)?;
         }
+        // The present-state head reads the conditions as the request leaves them, as in training.
+        let present = match (&self.present, &self.cfg.present, first.present) {
+            (Some(h), Some(pc), true) if pc.inpaint => {
+                let pred = h.forward(&cond)?;
+                Some(h.inpainting(&pred, self.cfg.frames, self.cfg.features())?)
+            }
+            _ => None,
+        };
         let (f, feats) = (self.cfg.frames, self.cfg.features());
         let mut model: StepModel<'_> = match self.condition_mix() {
             Some(mix) => self.four_way_model(&cond, k, mix, first.settings.seed)?,
             None => self.pair_model(&cond, k, first.cfg_scale)?,
         };
+        if let Some((mask, values)) = present {
+            let mut inner = model;
+            model = Box::new(move |x: &Tensor, t: usize| {
+                crate::model::present::inpaint(&inner(x, t)?, &mask, &values)
+            });
+        }
         let rows_of = RowGuidance::new(&ks, guidance);
         let hook: Option<&dyn Guidance> = match guidance {
             [single] => *single,

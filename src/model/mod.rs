@@ -7,6 +7,7 @@
 pub mod checkpoint;
 pub mod infer;
 pub mod output;
+pub mod present;
 pub mod refine;
 pub mod sanity;
 
@@ -105,6 +106,9 @@ pub struct ModelConfig {
     /// Text2HOI's second stage, when trained (`train::refiner`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub refiner: Option<crate::denoiser::refiner::RefinerConfig>,
+    /// The present-state head ([`present`]), when trained with one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub present: Option<present::PresentConfig>,
 }
 
 fn yes() -> bool {
@@ -179,6 +183,8 @@ pub struct SightModel {
     pub refiner: Option<crate::denoiser::refiner::Refiner>,
     /// The hands the refiner poses (f32); the built-in pair unless set ([`SightModel::set_hands`]).
     pub hands: std::sync::OnceLock<crate::hand::pair::HandPair>,
+    /// The present-state head, when the config has one.
+    pub present: Option<present::PresentHead>,
 }
 
 impl SightModel {
@@ -215,8 +221,8 @@ impl SightModel {
             }
         };
         let (image, image_spec): (Box<dyn ImageEncoder>, ImageSpec) = match &cfg.encoders.image {
-            ImageSpec::Builtin { size, dim } => (
-                Box::new(BuiltinImage::new(*size, *dim, vb.pp("image"))?),
+            ImageSpec::Builtin { size, dim, spatial } => (
+                Box::new(BuiltinImage::new(*size, *dim, *spatial, vb.pp("image"))?),
                 cfg.encoders.image.clone(),
             ),
             ImageSpec::Siglip { name, .. } => {
@@ -245,6 +251,20 @@ impl SightModel {
             .as_ref()
             .map(|r| crate::denoiser::refiner::Refiner::new(r, vb.pp("refiner")))
             .transpose()?;
+        let present = cfg
+            .present
+            .as_ref()
+            .map(|p| {
+                present::PresentHead::new(
+                    p,
+                    &cfg.layout,
+                    &stats,
+                    image.dim(),
+                    text.dim(),
+                    vb.pp("present"),
+                )
+            })
+            .transpose()?;
         Ok(SightModel {
             cfg,
             varmap,
@@ -257,6 +277,7 @@ impl SightModel {
             bank: Vec::new(),
             refiner,
             hands: std::sync::OnceLock::new(),
+            present,
         })
     }
 

@@ -69,6 +69,9 @@ pub struct TrainConfig {
     pub text_tokens: usize,
     /// Built-in image feature width.
     pub image_dim: usize,
+    /// The built-in image encoder keeps its last feature map's layout instead of averaging it
+    /// ([`crate::encode::ImageSpec::Builtin`]).
+    pub image_spatial: bool,
     /// Wrist crop.
     pub crop: CropConfig,
     /// Validate every N epochs (0: never).
@@ -89,6 +92,8 @@ pub struct TrainConfig {
     pub siglip: Option<String>,
     /// Text2HOI's second stage, trained after the first (other families ignore it).
     pub refiner: refiner::RefinerTrain,
+    /// The present-state head and its auxiliary loss (`crate::model::present`; None: none).
+    pub present: Option<crate::model::present::PresentConfig>,
 }
 
 impl Default for TrainConfig {
@@ -111,6 +116,7 @@ impl Default for TrainConfig {
             text_dim: 64,
             text_tokens: 4,
             image_dim: 64,
+            image_spatial: false,
             crop: CropConfig::default(),
             val_every: 1,
             val_sequences: 128,
@@ -121,6 +127,7 @@ impl Default for TrainConfig {
             clip: None,
             siglip: None,
             refiner: refiner::RefinerTrain::default(),
+            present: None,
         }
     }
 }
@@ -398,6 +405,13 @@ fn batch_loss(
                 .broadcast_mul(&Tensor::from_vec(keep_t, (b, 1), &model.device)?)?;
         c.image_mask = (c.image_mask * Tensor::from_vec(keep_i, b, &model.device)?)?;
     }
+    // The present-state head sees what the denoiser sees (after condition dropout), so that a
+    // dropped image gives the task's mean present rather than features it never saw. Training
+    // batches only, so validation keeps the paper's loss, comparable across models.
+    let present_loss = match (&model.present, &model.cfg.present, weighted) {
+        (Some(h), Some(pc), true) => Some((h.loss(&h.forward(&c)?, &x0, &mask)? * pc.weight)?),
+        _ => None,
+    };
     // The retrieval's own dropout, independent of the text's (remodiffuse.py L320-327), in
     // training batches only; other paths draw nothing, so their seeds' runs are unchanged.
     if let (true, Some(rc), Some(r)) = (weighted, &model.cfg.denoiser.retrieval, &mut c.retrieved) {
@@ -421,6 +435,10 @@ fn batch_loss(
     let x0_hat = model.x0_from_output(&xt, ts, out)?;
     let (total, rec, vel) =
         crate::diffusion::loss(&x0_hat, &x0, &mask, model.cfg.diffusion.lambda_vel)?;
+    let total = match present_loss {
+        Some(p) => (total + p)?,
+        None => total,
+    };
     // Text2HOI trains its contact estimator alongside (BCE + Dice against the true map).
     if let (Some(pred), Some(truth)) = (model.denoiser.contact_map(&c)?, &c.contact) {
         let contact = crate::denoiser::text2hoi::contact_loss(&pred, truth)?;
@@ -578,6 +596,7 @@ pub fn train(
             None => ImageSpec::Builtin {
                 size: tc.crop.size,
                 dim: tc.image_dim,
+                spatial: tc.image_spatial,
             },
         };
         if let ImageSpec::Siglip { size, .. } = &image_spec
@@ -626,6 +645,7 @@ pub fn train(
             epoch: 0,
             step: 0,
             refiner: None,
+            present: tc.present.clone(),
         };
         let paths = PretrainedPaths {
             clip: tc.clip.clone().or(pretrained.clip.clone()),
