@@ -914,13 +914,14 @@ pub fn run(a: &EvalArgs) -> Result<()> {
                     model.cfg.frames
                 ),
                 _ => {
-                    let ex = crate::train::data::prepare(
+                    let ex = crate::train::data::prepare_in(
                         &ds,
                         Some(split),
                         &model.cfg.layout,
                         &model.cfg.crop,
                         model.cfg.frames,
                         Some(256),
+                        model.cfg.axes,
                     )?;
                     let (val, rec, vel) = crate::train::validation_loss(&model, &ex, 64)?;
                     format!(

@@ -542,6 +542,57 @@ pub fn baselines(
         })
         .collect();
     rows.push(summarise(TASK_MEAN, 1, &per_seq, b.bootstrap, 11));
+    // Diagnostic: the task's mean path in the object's first-frame axes, turned into camera
+    // axes by the recorded first frame (what a forecast that read the object's present pose
+    // off the image exactly, and knew the task's average motion, would say).
+    let in_object = |m: &Motion| -> Option<Motion> {
+        let r = m.object.as_ref()?.parts.first()?.first()?.rotation;
+        let mut a = answer_frame(m);
+        let inv = nalgebra::Isometry3::from_parts(nalgebra::Translation3::identity(), r.inverse());
+        for h in &mut a.hands {
+            h.wrist.iter_mut().for_each(|w| *w = inv * *w);
+        }
+        if let Some(o) = &mut a.object {
+            o.parts
+                .iter_mut()
+                .for_each(|p| p.iter_mut().for_each(|q| *q = inv * *q));
+        }
+        Some(a)
+    };
+    let canon: Vec<Option<Motion>> = train_motions.iter().map(in_object).collect();
+    let means_obj = task_means(
+        train
+            .iter()
+            .zip(&canon)
+            .filter_map(|(s, m)| m.as_ref().map(|m| (s.task.as_str(), m))),
+    );
+    let per_seq: Vec<_> = seqs
+        .iter()
+        .zip(truths)
+        .map(|(s, t)| {
+            let r = t
+                .object
+                .as_ref()
+                .and_then(|o| o.parts.first())
+                .and_then(|p| p.first())
+                .map(|q| q.rotation);
+            let f: Forecast = match (means_obj.get(&s.task), r) {
+                (Some(b), Some(r)) => b
+                    .iter()
+                    .map(|(b, p)| (*b, vec![p.iter().map(|v| r * v).collect()]))
+                    .collect(),
+                _ => Forecast::new(),
+            };
+            errors(&f, t)
+        })
+        .collect();
+    rows.push(summarise(
+        "diagnostic: task's mean path in the object's axes, true first frame",
+        1,
+        &per_seq,
+        b.bootstrap,
+        11,
+    ));
     // The nearest training crop of the same task, by the first model's crop features.
     let pb = crate::util::progress(2, "nearest-neighbour keys");
     let keys = crop_keys(model, ds, train)?;

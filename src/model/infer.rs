@@ -217,11 +217,21 @@ impl SightModel {
             r.mask = (&r.mask * &keep_text)?;
         }
         // The present-state head reads the conditions as the request leaves them, as in training.
-        let present = match (&self.present, &self.cfg.present, first.present) {
-            (Some(h), Some(pc), true) if pc.inpaint => {
-                let pred = h.forward(&cond)?;
-                Some(h.inpainting(&pred, self.cfg.frames, self.cfg.features())?)
+        let head = self
+            .present
+            .as_ref()
+            .map(|h| h.forward(&cond))
+            .transpose()?;
+        let present = match (&self.present, &self.cfg.present, &head, first.present) {
+            (Some(h), Some(pc), Some(pred), true) if pc.inpaint => {
+                Some(h.anchoring(pred, self.cfg.frames, self.cfg.features(), pc.mode)?)
             }
+            _ => None,
+        };
+        // An object-axes model's samples are turned into camera axes by the orientation its head
+        // reads off the image.
+        let to_camera = match (&self.present, &head) {
+            (Some(h), Some(pred)) => h.to_camera(pred)?,
             _ => None,
         };
         let (f, feats) = (self.cfg.frames, self.cfg.features());
@@ -229,11 +239,9 @@ impl SightModel {
             Some(mix) => self.four_way_model(&cond, k, mix, first.settings.seed)?,
             None => self.pair_model(&cond, k, first.cfg_scale)?,
         };
-        if let Some((mask, values)) = present {
+        if let Some(anchor) = present {
             let mut inner = model;
-            model = Box::new(move |x: &Tensor, t: usize| {
-                crate::model::present::inpaint(&inner(x, t)?, &mask, &values)
-            });
+            model = Box::new(move |x: &Tensor, t: usize| anchor.apply(&inner(x, t)?));
         }
         let rows_of = RowGuidance::new(&ks, guidance);
         let hook: Option<&dyn Guidance> = match guidance {
@@ -269,14 +277,18 @@ impl SightModel {
         let mut out = Vec::with_capacity(reqs.len());
         let mut at = 0;
         for (r, &n) in reqs.iter().zip(&ks) {
-            out.push(
-                self.decode(
-                    &x.narrow(0, at, n)?,
-                    r.two_hands,
-                    r.articulated
-                        .unwrap_or_else(|| self.task_articulated(r.task)),
-                )?,
-            );
+            let mut motions = self.decode(
+                &x.narrow(0, at, n)?,
+                r.two_hands,
+                r.articulated
+                    .unwrap_or_else(|| self.task_articulated(r.task)),
+            )?;
+            if let Some(rs) = &to_camera {
+                for (m, rot) in motions.iter_mut().zip(&rs[at..at + n]) {
+                    m.rotate(rot);
+                }
+            }
+            out.push(motions);
             at += n;
         }
         Ok(out)

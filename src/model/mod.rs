@@ -109,6 +109,13 @@ pub struct ModelConfig {
     /// The present-state head ([`present`]), when trained with one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub present: Option<present::PresentConfig>,
+    /// The axes the model's motions are in (camera axes in older checkpoints).
+    #[serde(default, skip_serializing_if = "is_camera")]
+    pub axes: crate::motion::normalize::Axes,
+}
+
+fn is_camera(a: &crate::motion::normalize::Axes) -> bool {
+    *a == crate::motion::normalize::Axes::Camera
 }
 
 fn yes() -> bool {
@@ -258,6 +265,7 @@ impl SightModel {
                 present::PresentHead::new(
                     p,
                     &cfg.layout,
+                    cfg.axes,
                     &stats,
                     image.dim(),
                     text.dim(),

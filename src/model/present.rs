@@ -28,6 +28,22 @@ pub struct PresentConfig {
     /// Write the predicted first frame into every sampling step's x0 prediction.
     #[serde(default = "yes")]
     pub inpaint: bool,
+    /// How the prediction enters the sample.
+    #[serde(default)]
+    pub mode: Anchor,
+}
+
+/// How the predicted first frame constrains a sample.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Anchor {
+    /// Each trajectory value's whole path moves by the difference between the prediction and the
+    /// step's own first frame: the first frame lands on the prediction and the path keeps its
+    /// shape (a network that misplaces the path's level misplaces every frame alike).
+    Shift,
+    /// Only the first frame's values are overwritten (MDM's inpainting of known frames).
+    #[default]
+    Frame,
 }
 
 fn one() -> f64 {
@@ -46,6 +62,7 @@ impl Default for PresentConfig {
             weight: one(),
             hidden: hidden(),
             inpaint: yes(),
+            mode: Anchor::Frame,
         }
     }
 }
@@ -60,12 +77,15 @@ pub fn present_values(layout: &Layout) -> Vec<usize> {
         .collect()
 }
 
-/// The head: `[image, text] -> hidden -> GELU -> values`.
+/// The head: `[image, text] -> hidden -> GELU -> values` (then, for an object-axes model, the
+/// rotation from its axes to the camera's as 6 more values).
 pub struct PresentHead {
     hidden: Linear,
     out: Linear,
     /// Indices of the predicted values within a frame.
     pub values: Vec<usize>,
+    /// Whether the last 6 outputs are the rotation to camera axes (object-axes models).
+    pub axes: bool,
     /// Standardised value of the reference wrist's translation (x, y, z) in the first frame, which
     /// is zero by the normalised frame's definition: written exactly rather than predicted.
     origin: Vec<(usize, f32)>,
@@ -77,14 +97,20 @@ impl PresentHead {
     pub fn new(
         cfg: &PresentConfig,
         layout: &Layout,
+        axes: crate::motion::normalize::Axes,
         stats: &NormStats,
         image_dim: usize,
         text_dim: usize,
         vb: VarBuilder,
     ) -> Result<PresentHead> {
         let values = present_values(layout);
+        let axes = axes == crate::motion::normalize::Axes::Object;
         let hidden = linear(image_dim + text_dim, cfg.hidden, vb.pp("hidden"))?;
-        let out = linear(cfg.hidden, values.len(), vb.pp("out"))?;
+        let out = linear(
+            cfg.hidden,
+            values.len() + if axes { 6 } else { 0 },
+            vb.pp("out"),
+        )?;
         let origin = match layout.hand_slot(crate::motion::Side::Right) {
             Some(s) => (0..3)
                 .map(|a| {
@@ -98,6 +124,7 @@ impl PresentHead {
             hidden,
             out,
             values,
+            axes,
             origin,
         })
     }
@@ -115,9 +142,43 @@ impl PresentHead {
         self.out.forward(&self.hidden.forward(&x)?.gelu()?)
     }
 
-    /// The auxiliary loss: masked mean squared error of the prediction `(B, V)` against the
-    /// first frame of standardised `x0` `(B, F, feats)` under its presence `mask` (same shape).
-    pub fn loss(&self, pred: &Tensor, x0: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    /// The auxiliary loss: masked mean squared error of the prediction against the first frame
+    /// of standardised `x0` `(B, F, feats)` under its presence `mask` (same shape), plus, for an
+    /// object-axes head, the mean squared error of its rotation against `to_camera` `(B, 6)`.
+    pub fn loss(
+        &self,
+        pred: &Tensor,
+        x0: &Tensor,
+        mask: &Tensor,
+        to_camera: &Tensor,
+    ) -> Result<Tensor> {
+        let v = self.values.len();
+        let first = self.first_frame_loss(&pred.narrow(1, 0, v)?, x0, mask)?;
+        if !self.axes {
+            return Ok(first);
+        }
+        first + (pred.narrow(1, v, 6)? - to_camera)?.sqr()?.mean_all()?
+    }
+
+    /// The rotation from the model's axes to the camera's, per row of a prediction `(B, V)`
+    /// (None for a camera-axes head).
+    pub fn to_camera(&self, pred: &Tensor) -> Result<Option<Vec<nalgebra::Rotation3<f64>>>> {
+        if !self.axes {
+            return Ok(None);
+        }
+        let r: Vec<Vec<f32>> = pred.narrow(1, self.values.len(), 6)?.to_vec2()?;
+        Ok(Some(
+            r.iter()
+                .map(|v| {
+                    crate::motion::rotation::rotation_from_rot6d(&std::array::from_fn(|i| {
+                        v[i] as f64
+                    }))
+                })
+                .collect(),
+        ))
+    }
+
+    fn first_frame_loss(&self, pred: &Tensor, x0: &Tensor, mask: &Tensor) -> Result<Tensor> {
         let idx = Tensor::from_vec(
             self.values.iter().map(|&i| i as u32).collect::<Vec<_>>(),
             self.values.len(),
@@ -137,6 +198,25 @@ impl PresentHead {
         se / m.sum_all()?.to_scalar::<f32>()?.max(1.0) as f64
     }
 
+    /// The constraint a prediction `(B, V)` puts on samples of `frames` frames of `features`
+    /// values, for [`Anchoring::apply`].
+    pub fn anchoring(
+        &self,
+        pred: &Tensor,
+        frames: usize,
+        features: usize,
+        mode: Anchor,
+    ) -> Result<Anchoring> {
+        let (mask, values) = self.inpainting(pred, frames, features)?;
+        Ok(Anchoring {
+            mode,
+            paths: mask.narrow(1, 0, 1)?,
+            first: values.narrow(1, 0, 1)?,
+            mask,
+            values,
+        })
+    }
+
     /// A mask `(1, F, feats)` of the values inpainting writes and the values `(B, F, feats)` it
     /// writes there, from a prediction `(B, V)`, for `frames` frames of `features` values.
     pub fn inpainting(
@@ -146,10 +226,10 @@ impl PresentHead {
         features: usize,
     ) -> Result<(Tensor, Tensor)> {
         let b = pred.dim(0)?;
-        let p: Vec<f32> = pred.flatten_all()?.to_vec1()?;
+        let v = self.values.len();
+        let p: Vec<f32> = pred.narrow(1, 0, v)?.flatten_all()?.to_vec1()?;
         let mut vals = vec![0f32; b * frames * features];
         let mut mask = vec![0f32; frames * features];
-        let v = self.values.len();
         for (j, &i) in self.values.iter().enumerate() {
             mask[i] = 1.0;
             for r in 0..b {
@@ -166,6 +246,32 @@ impl PresentHead {
             Tensor::from_vec(mask, (1, frames, features), dev)?,
             Tensor::from_vec(vals, (b, frames, features), dev)?,
         ))
+    }
+}
+
+/// A predicted first frame, ready to constrain each sampling step's x0.
+pub struct Anchoring {
+    mode: Anchor,
+    /// `(1, F, feats)`: the first frame's predicted values.
+    mask: Tensor,
+    /// `(B, F, feats)`: the prediction at those places.
+    values: Tensor,
+    /// `(1, 1, feats)`: which values are constrained (in every frame, for a shift).
+    paths: Tensor,
+    /// `(B, 1, feats)`: the predicted first frame.
+    first: Tensor,
+}
+
+impl Anchoring {
+    /// `x0` `(B, F, feats)` constrained to start at the prediction.
+    pub fn apply(&self, x0: &Tensor) -> Result<Tensor> {
+        match self.mode {
+            Anchor::Frame => inpaint(x0, &self.mask, &self.values),
+            Anchor::Shift => {
+                let delta = ((&self.first - x0.narrow(1, 0, 1)?)?.broadcast_mul(&self.paths))?;
+                x0.broadcast_add(&delta)
+            }
+        }
     }
 }
 
@@ -191,7 +297,16 @@ mod tests {
         };
         let vm = VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
-        let h = PresentHead::new(&PresentConfig::default(), &layout, &stats, 8, 4, vb).unwrap();
+        let h = PresentHead::new(
+            &PresentConfig::default(),
+            &layout,
+            crate::motion::normalize::Axes::Camera,
+            &stats,
+            8,
+            4,
+            vb,
+        )
+        .unwrap();
         (h, layout, stats)
     }
 

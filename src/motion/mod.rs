@@ -113,6 +113,23 @@ impl Motion {
         }
     }
 
+    /// Turns every pose about the origin by `r` (positions and orientations alike).
+    pub fn rotate(&mut self, r: &Rotation3<f64>) {
+        for h in &mut self.hands {
+            h.wrist.iter_mut().for_each(|w| *w = r * *w);
+            h.rotations.iter_mut().for_each(|f| f[0] = r * f[0]);
+        }
+        let turn = Isometry3::from_parts(
+            nalgebra::Translation3::identity(),
+            nalgebra::UnitQuaternion::from_rotation_matrix(r),
+        );
+        if let Some(o) = &mut self.object {
+            o.parts
+                .iter_mut()
+                .for_each(|p| p.iter_mut().for_each(|q| *q = turn * *q));
+        }
+    }
+
     /// Number of frames (0 for an empty motion).
     pub fn frames(&self) -> usize {
         self.hands

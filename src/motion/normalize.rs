@@ -12,6 +12,39 @@ use candle_core::{Device, Tensor};
 use nalgebra::{Isometry3, Translation3, Vector3};
 use std::collections::HashMap;
 
+/// The axes a model's motions are expressed in (the origin is the reference wrist's first-frame
+/// position either way).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Axes {
+    /// The camera's optical axes, as the paper.
+    #[default]
+    Camera,
+    /// The object base's first-frame axes: a task's motion looks the same from every camera, and
+    /// the camera's view is one rotation (the object's first-frame orientation in camera axes),
+    /// which the model reads off the image ([`crate::model::present`]).
+    Object,
+}
+
+impl Axes {
+    /// The rotation from these axes to the camera's for motion `m` (camera frame): identity for
+    /// camera axes, the object base's first-frame orientation for object axes (identity when the
+    /// motion has no object).
+    pub fn to_camera(self, m: &Motion) -> nalgebra::Rotation3<f64> {
+        match self {
+            Axes::Camera => nalgebra::Rotation3::identity(),
+            Axes::Object => m
+                .object
+                .as_ref()
+                .and_then(|o| o.parts.first())
+                .and_then(|p| p.first())
+                .map_or(nalgebra::Rotation3::identity(), |q| {
+                    q.rotation.to_rotation_matrix()
+                }),
+        }
+    }
+}
+
 /// A motion in the normalised wrist frame, with what is needed to map it back.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Normalized {

@@ -2,7 +2,7 @@
 
 use crate::data::format::{Dataset, SequenceInfo, Split};
 use crate::motion::Side;
-use crate::motion::normalize::{NormStats, normalize};
+use crate::motion::normalize::{Axes, NormStats, normalize};
 use crate::motion::pack::{Layout, Packed, SLOT, pack};
 use crate::vision::{CropConfig, crop};
 use anyhow::{Result, anyhow};
@@ -18,6 +18,9 @@ pub struct Example {
     pub mask: Vec<f32>,
     /// The wrist crop, `(3, S, S)` values in `[0, 1]`.
     pub crop: Vec<f32>,
+    /// The rotation from the model's axes to the camera's, as a 6D vector (the identity's for
+    /// camera axes): what a present-state head of an object-axes model predicts.
+    pub to_camera: [f32; 6],
 }
 
 /// The wrist pixel a crop is centred on: the right hand's, else the first hand's.
@@ -42,7 +45,8 @@ pub fn crop_values(
         .to_vec1()?)
 }
 
-/// Loads and prepares the sequences of `split` (all when None), with a progress bar.
+/// Loads and prepares the sequences of `split` (all when None) in camera axes, with a progress
+/// bar.
 pub fn prepare(
     ds: &Dataset,
     split: Option<Split>,
@@ -50,6 +54,19 @@ pub fn prepare(
     crop_cfg: &CropConfig,
     frames: usize,
     limit: Option<usize>,
+) -> Result<Vec<Example>> {
+    prepare_in(ds, split, layout, crop_cfg, frames, limit, Axes::Camera)
+}
+
+/// [`prepare`] with the motions expressed in `axes`.
+pub fn prepare_in(
+    ds: &Dataset,
+    split: Option<Split>,
+    layout: &Layout,
+    crop_cfg: &CropConfig,
+    frames: usize,
+    limit: Option<usize>,
+    axes: Axes,
 ) -> Result<Vec<Example>> {
     let seqs: Vec<&SequenceInfo> = ds
         .sequences(split)
@@ -66,7 +83,15 @@ pub fn prepare(
             ));
         }
         let motion = ds.load_motion(s)?;
-        let norm = normalize(&motion);
+        let r = axes.to_camera(&motion);
+        let mut norm = normalize(&motion);
+        // Object parts are stored relative to the reference wrist, so turning the hands turns
+        // the whole normalised motion.
+        let inv = r.inverse();
+        for h in &mut norm.motion.hands {
+            h.wrist.iter_mut().for_each(|w| *w = inv * *w);
+            h.rotations.iter_mut().for_each(|f| f[0] = inv * f[0]);
+        }
         let packed = pack(&norm.motion, layout).map_err(|e| anyhow!("sequence '{}': {e}", s.id))?;
         let feats = layout.features();
         let mut mask = vec![0f32; frames * feats];
@@ -86,6 +111,7 @@ pub fn prepare(
             packed,
             mask,
             crop,
+            to_camera: crate::motion::rotation::rot6d_from_rotation(&r).map(|v| v as f32),
         });
         pb.inc(1);
     }

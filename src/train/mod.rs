@@ -17,13 +17,13 @@ use crate::model::{
     DataFingerprint, MODEL_FORMAT, MODEL_VERSION, ModelConfig, PretrainedPaths, SightModel,
     TaskInfo, fnv_hex,
 };
-use crate::motion::normalize::NormStats;
+use crate::motion::normalize::{Axes, NormStats};
 use crate::motion::pack::Layout;
 use crate::vision::CropConfig;
 use adamw::AdamW;
 use anyhow::{Context, Result, anyhow, bail};
 use candle_core::{DType, Tensor};
-use data::{Example, batch, prepare};
+use data::{Example, batch};
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
@@ -94,6 +94,8 @@ pub struct TrainConfig {
     pub refiner: refiner::RefinerTrain,
     /// The present-state head and its auxiliary loss (`crate::model::present`; None: none).
     pub present: Option<crate::model::present::PresentConfig>,
+    /// The axes motions are expressed in (object axes need the present-state head).
+    pub axes: Axes,
 }
 
 impl Default for TrainConfig {
@@ -128,6 +130,7 @@ impl Default for TrainConfig {
             siglip: None,
             refiner: refiner::RefinerTrain::default(),
             present: None,
+            axes: Axes::Camera,
         }
     }
 }
@@ -409,7 +412,11 @@ fn batch_loss(
     // dropped image gives the task's mean present rather than features it never saw. Training
     // batches only, so validation keeps the paper's loss, comparable across models.
     let present_loss = match (&model.present, &model.cfg.present, weighted) {
-        (Some(h), Some(pc), true) => Some((h.loss(&h.forward(&c)?, &x0, &mask)? * pc.weight)?),
+        (Some(h), Some(pc), true) => {
+            let axes: Vec<f32> = ex.iter().flat_map(|e| e.to_camera).collect();
+            let axes = Tensor::from_vec(axes, (ex.len(), 6), &model.device)?;
+            Some((h.loss(&h.forward(&c)?, &x0, &mask, &axes)? * pc.weight)?)
+        }
         _ => None,
     };
     // The retrieval's own dropout, independent of the text's (remodiffuse.py L320-327), in
@@ -518,17 +525,31 @@ pub fn train(
         .map(|s| s.frames)
         .ok_or_else(|| anyhow!("{}: no sequences", data_dir.display()))?;
     let layout = Layout::full();
-    let train_ex = prepare(&ds, Some(Split::Train), &layout, &tc.crop, frames, None)?;
+    if tc.axes == Axes::Object && tc.present.is_none() {
+        bail!(
+            "\"axes\": \"object\" needs a present-state head (\"present\": {{}}): it reads the object's orientation off the image"
+        );
+    }
+    let train_ex = data::prepare_in(
+        &ds,
+        Some(Split::Train),
+        &layout,
+        &tc.crop,
+        frames,
+        None,
+        tc.axes,
+    )?;
     if train_ex.is_empty() {
         bail!("{}: no training sequences", data_dir.display());
     }
-    let val_ex = prepare(
+    let val_ex = data::prepare_in(
         &ds,
         Some(Split::Test),
         &layout,
         &tc.crop,
         frames,
         Some(tc.val_sequences),
+        tc.axes,
     )?;
     let ckpt = out.join(crate::model::checkpoint::WEIGHTS);
     let resumed = resume && ckpt.is_file();
@@ -646,6 +667,7 @@ pub fn train(
             step: 0,
             refiner: None,
             present: tc.present.clone(),
+            axes: tc.axes,
         };
         let paths = PretrainedPaths {
             clip: tc.clip.clone().or(pretrained.clip.clone()),
