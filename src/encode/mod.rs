@@ -5,12 +5,14 @@
 //! - Pretrained and frozen, as the paper ([`pretrained`]): the CLIP ViT-B/32 text tower and the
 //!   SigLIP base-patch16-224 vision tower, loaded offline from a local directory or the Hugging Face
 //!   cache layout. Their features are cached per sequence ([`cache`]).
+//! - Which known task a task text asks for ([`task_match`]).
 //!
 //! A checkpoint stores the [`EncoderSpec`]s it was trained with; loading it with other encoders fails.
 
 pub mod builtin;
 pub mod cache;
 pub mod pretrained;
+pub mod task_match;
 
 use candle_core::{Result, Tensor};
 use serde::{Deserialize, Serialize};
