@@ -55,6 +55,9 @@ sight_node:
     max_task_chars: 256          # longest task text; longer tasks are refused (the previous task stays)
     max_wrist_distance: 10.0     # m; wrist poses farther from the camera, non-finite, or in another frame than
                                  # the image's (when both frame ids are set) are refused
+    task_match_threshold: -1.0   # score in [0, 1] a task text needs to match a known (training) task; below it the
+                                 # task is refused (logged, counted as unknown_tasks) and the previous one kept.
+                                 # Negative = the text encoder's default: 0.75 word overlap (built-in), 0.9 cosine (CLIP)
 
     # --- hand model ---
     mano: ""                # MANO directory (MANO_RIGHT.pkl + MANO_LEFT.pkl) or one model file for the

@@ -370,3 +370,58 @@ fn pipeline_refuses_long_tasks_and_implausible_wrist_positions() {
         assert!(e.contains("wrist position"), "{e}");
     }
 }
+
+#[test]
+fn pipeline_answers_the_matched_task_and_refuses_unknown_ones() {
+    use sight::encode::task_match::TaskMatchError;
+    use sight::ros::pipeline::{Input, Pipeline};
+    let params = sight::ros::params::Params {
+        checkpoint: root().join("models/default").display().to_string(),
+        database: String::new(),
+        steps: 2,
+        ..Default::default()
+    };
+    let input = |task: &str| Input {
+        image: image::RgbImage::from_pixel(64, 64, image::Rgb([120, 90, 60])),
+        header: Header::default(),
+        task: task.into(),
+        wrist_px: None,
+        wrist_position: None,
+        received: std::time::Instant::now(),
+        sequence: 0,
+    };
+    let p = Pipeline::load(&params).unwrap();
+    assert_eq!(
+        p.matcher().threshold(),
+        0.75,
+        "the built-in encoder's default"
+    );
+    let ok = p.answer(&input("Open the laptop, please"), 0).unwrap();
+    let t = &ok.trajectories;
+    assert_eq!(t.task, "Open the laptop, please");
+    assert_eq!(
+        (t.info.matched_task.as_str(), t.info.task_score),
+        ("open laptop", 1.0)
+    );
+    // The model was asked for the known task, so the laptop's hinge (recorded for "open
+    // laptop" in training) moves: the raw text would have been taken as a rigid object.
+    assert!(!t.samples[0].object.moving.is_empty());
+    for text in ["a b c d e f", "kettle"] {
+        let e = p.answer(&input(text), 0).err().unwrap();
+        assert!(
+            matches!(
+                e.downcast_ref::<TaskMatchError>(),
+                Some(TaskMatchError::Unknown { .. })
+            ),
+            "{text}: {e:#}"
+        );
+    }
+    // task_match_threshold lowers the bar.
+    let lax = Pipeline::load(&sight::ros::params::Params {
+        task_match_threshold: 0.6,
+        ..params
+    })
+    .unwrap();
+    let ok = lax.answer(&input("kettle"), 0).unwrap();
+    assert_eq!(ok.trajectories.info.matched_task, "pour kettle");
+}

@@ -273,6 +273,11 @@ fn check(r: &Run, samples: u64) -> (Vec<String>, Vec<(f64, f64, f64)>) {
                         "info",
                         s["info"]["sampler"] == "ddim" && s["info"]["guidance"] == "none",
                     ),
+                    want(
+                        "matched task",
+                        s["info"]["matched_task"] == "pour kettle"
+                            && s["info"]["task_score"].as_f64() == Some(1.0),
+                    ),
                 ]
                 .into_iter()
                 .flatten(),

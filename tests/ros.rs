@@ -184,6 +184,8 @@ fn sample_trajectories() -> HoiTrajectories {
             latency: 0.5,
             dropped_images: 3,
             anchor: "camera".into(),
+            matched_task: "pour kettle".into(),
+            task_score: 0.8,
         },
     }
 }
@@ -665,6 +667,8 @@ fn node_answers_an_independent_dds_implementation_on_loopback() {
         "no wrist pose was given"
     );
     assert_eq!(v["info"]["anchor"], "wrist_origin");
+    assert_eq!(v["info"]["matched_task"], "pour kettle");
+    assert_eq!(v["info"]["task_score"].as_f64(), Some(1.0));
     assert_eq!(v["samples"], 2);
     assert_eq!(v["sides"], serde_json::json!(["right"]));
     assert_eq!(v["wrist"].as_u64().unwrap(), frames);

@@ -83,6 +83,9 @@ pub struct Params {
     /// Rate (Hz) of the answer's frames over the paper's 6.53 s horizon (30: 196 frames), resampled
     /// from the model's frames (`motion::resample`); 0 keeps the model's own frames and rate.
     pub output_fps: f64,
+    /// Score in [0, 1] a task text needs to match a known (training) task, else it is refused and
+    /// the previous task kept; negative: the text encoder's default (0.75 built-in, 0.9 CLIP).
+    pub task_match_threshold: f64,
 }
 
 impl Default for Params {
@@ -123,6 +126,7 @@ impl Default for Params {
             // --- hand model (issue 15) ---
             mano: String::new(),
             output_fps: 30.0,
+            task_match_threshold: -1.0,
         }
     }
 }
@@ -332,6 +336,12 @@ pub fn check(p: &Params) -> Result<()> {
         bail!(
             "output_fps {} is not in [0, 1000] (0: the model's own rate)",
             p.output_fps
+        );
+    }
+    if !(p.task_match_threshold.is_finite() && p.task_match_threshold <= 1.0) {
+        bail!(
+            "task_match_threshold {} is not in [0, 1] (negative: the text encoder's default)",
+            p.task_match_threshold
         );
     }
     if !(0.0..=1.0).contains(&p.guidance_start) {

@@ -5,6 +5,7 @@
 use super::params::Params;
 use super::types::*;
 use crate::diffusion::sampler::{Guidance, GuidanceTarget, SampleSettings, SamplerKind};
+use crate::encode::task_match::{TaskMatch, TaskMatchError, TaskMatcher};
 use crate::geometry::mesh::Mesh;
 use crate::guidance::penetration::{ExactPart, PenetrationGuidance};
 use crate::guidance::sdf::SdfGrid;
@@ -20,6 +21,7 @@ use candle_core::DType;
 use image::RgbImage;
 use nalgebra::Vector3;
 use std::path::Path;
+use std::sync::Mutex;
 use std::time::Instant;
 
 /// One request to the pipeline.
@@ -66,6 +68,10 @@ pub struct Pipeline {
     hands: HandPair,
     hands32: HandPair,
     params: Params,
+    matcher: TaskMatcher,
+    /// The last text matched: the node answers the same task image after image, and CLIP would
+    /// encode it again each time.
+    last_match: Mutex<Option<TaskMatch>>,
 }
 
 fn pose_msg(p: &crate::model::output::PoseJson) -> Pose {
@@ -232,13 +238,33 @@ impl Pipeline {
         let hands = crate::hand::pair::for_run(mano, Some((ck, &model)), None)
             .context("parameter 'mano'")?;
         let hands32 = hands.to(DType::F32)?;
+        let threshold = (params.task_match_threshold >= 0.0).then_some(params.task_match_threshold);
+        let matcher = TaskMatcher::for_model(&model, threshold).context("cannot match tasks")?;
         Ok(Pipeline {
             model,
             db,
             hands,
             hands32,
             params: params.clone(),
+            matcher,
+            last_match: Mutex::new(None),
         })
+    }
+
+    /// The known task `text` asks for (see [`crate::encode::task_match`]), or why none.
+    pub fn match_task(&self, text: &str) -> Result<TaskMatch, TaskMatchError> {
+        let mut last = self.last_match.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(m) = last.as_ref().filter(|m| m.text == text) {
+            return Ok(m.clone());
+        }
+        let m = self.matcher.find(&*self.model.text, text)?;
+        *last = Some(m.clone());
+        Ok(m)
+    }
+
+    /// The task matcher, with the threshold in force.
+    pub fn matcher(&self) -> &TaskMatcher {
+        &self.matcher
     }
 
     /// The hand models its joints, markers and guidance use.
@@ -317,6 +343,10 @@ impl Pipeline {
         let mut marks: Vec<(&'static str, Instant)> = Vec::new();
         let p = &self.params;
         let task = super::guard::check_task(&input.task, p.max_task_chars)?;
+        // The model is asked for the known task the text matched: its training texts are the
+        // only ones it has seen (and their recorded articulation applies).
+        let matched = self.match_task(task)?;
+        let known = matched.task.as_str();
         if let Some(w) = &input.wrist_position {
             let pt = Point {
                 x: w.x,
@@ -335,7 +365,7 @@ impl Pipeline {
             );
         }
         let hit = match &self.db {
-            Some(db) => Some(db.query_image(&self.model, &input.image, wrist, task)?),
+            Some(db) => Some(db.query_image(&self.model, &input.image, wrist, known)?),
             None => None,
         };
         let (grids, mesh) = match (&self.db, &hit) {
@@ -351,7 +381,7 @@ impl Pipeline {
         } else {
             None
         };
-        let mut req = Request::new(&self.model, &input.image, Some(wrist), task);
+        let mut req = Request::new(&self.model, &input.image, Some(wrist), known);
         req.samples = p.samples as usize;
         let kind = if p.sampler == "ddpm" {
             SamplerKind::Ddpm
@@ -537,6 +567,8 @@ impl Pipeline {
                 latency: input.received.elapsed().as_secs_f32(),
                 dropped_images: dropped,
                 anchor: anchor.into(),
+                matched_task: matched.task.clone(),
+                task_score: matched.score as f32,
             },
         };
         marks.push(("markers", Instant::now()));

@@ -307,7 +307,9 @@ guidance: String, /// Penetration guidance scale.
 guidance_scale: f32, /// Seconds from receiving the image to publishing.
 latency: f32, /// Images dropped (superseded before inference) since the node started.
 dropped_images: u64, /// "camera" (anchored by a wrist pose) or "wrist_origin".
-anchor: String } }
+anchor: String, /// The known (training) task the task text matched; the model was asked for it.
+matched_task: String, /// The match score in [0, 1] (1: the known task's exact words).
+task_score: f32 } }
 ros_msg! { /// sight_msgs/HoiTrajectories: the K samples answering one image and task.
 HoiTrajectories = "sight_msgs/msg/HoiTrajectories" { /// Stamp of the source image; frame of every pose.
 header: Header, /// The task text.

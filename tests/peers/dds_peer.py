@@ -153,7 +153,7 @@ print(json.dumps({
     "quat_norm": (lambda q: (q.x**2 + q.y**2 + q.z**2 + q.w**2) ** 0.5)(s0.hands[0].wrist[0].orientation),
     "base": len(s0.object.base),
     "mesh_id": s0.object.mesh_id,
-    "info": {"sampler": result.info.sampler, "steps": result.info.steps, "guidance": result.info.guidance, "anchor": result.info.anchor},
+    "info": {"sampler": result.info.sampler, "steps": result.info.steps, "guidance": result.info.guidance, "anchor": result.info.anchor, "matched_task": result.info.matched_task, "task_score": result.info.task_score},
     "diagnostics": diag,
     "received": received,
     "first_markers": markers.get((result.header.stamp.sec, result.header.stamp.nanosec)),

@@ -205,6 +205,8 @@ class InferenceInfo(IdlStruct, typename=ros("sight_msgs/InferenceInfo")):
     latency: float32
     dropped_images: uint64
     anchor: str
+    matched_task: str
+    task_score: float32
 
 
 @dataclass

@@ -17,3 +17,8 @@ uint64 dropped_images
 # "camera": poses are in the camera frame, anchored by a wrist pose; "wrist_origin": the right
 # wrist starts at the origin of header.frame_id with camera axes (no wrist pose was given).
 string anchor
+# The known (training) task the task text matched; the model was asked for this task.
+string matched_task
+# The match score in [0, 1]: word overlap (built-in text encoder) or cosine similarity (CLIP) of
+# the task text with matched_task; 1 for the known task's exact words.
+float32 task_score

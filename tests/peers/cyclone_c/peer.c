@@ -166,6 +166,10 @@ static char *summarise_traj(const sight_msgs_msg_dds__HoiTrajectories_ *m) {
   put_str(&b, f->guidance_);
   put(&b, ",\"anchor\":");
   put_str(&b, f->anchor_);
+  fin(f->task_score_);
+  put(&b, ",\"matched_task\":");
+  put_str(&b, f->matched_task_);
+  put(&b, ",\"task_score\":%.6f", isfinite(f->task_score_) ? f->task_score_ : -1.0);
   put(&b, ",\"latency\":%.6f},\"finite\":%s,\"max_quat_norm_error\":%.3g}",
       isfinite(f->latency_) ? f->latency_ : -1.0, all_finite ? "true" : "false",
       isfinite(qerr) ? qerr : 1e9);

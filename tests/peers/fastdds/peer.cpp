@@ -142,9 +142,10 @@ std::string summarise(const sight_msgs::msg::dds_::HoiTrajectories_& m) {
       << ",\"max_penetration\":" << num(s.max_penetration_()) << "}";
   }
   const auto& in = m.info_();
-  f.v(in.cfg_scale_()), f.v(in.guidance_scale_()), f.v(in.latency_());
+  f.v(in.cfg_scale_()), f.v(in.guidance_scale_()), f.v(in.latency_()), f.v(in.task_score_());
   o << "],\"info\":{\"sampler\":" << jstr(in.sampler_()) << ",\"steps\":" << in.steps_()
     << ",\"guidance\":" << jstr(in.guidance_()) << ",\"anchor\":" << jstr(in.anchor_())
+    << ",\"matched_task\":" << jstr(in.matched_task_()) << ",\"task_score\":" << num(in.task_score_())
     << ",\"latency\":" << num(in.latency_()) << "},\"finite\":" << (f.ok ? "true" : "false")
     << ",\"max_quat_norm_error\":" << (std::isfinite(f.qerr) ? f.qerr : 1e9) << "}";
   return o.str();
