@@ -723,6 +723,78 @@ fn node_answers_an_independent_dds_implementation_on_loopback() {
     );
 }
 
+#[test]
+fn node_refuses_unknown_tasks_and_keeps_answering_the_known_one() {
+    let model = default_model();
+    // Test-only domain id 120, on loopback.
+    let domain = "120";
+    let node = std::process::Command::new(env!("CARGO_BIN_EXE_sight"))
+        .current_dir(root())
+        .args([
+            "node",
+            "--ros-args",
+            "-p",
+            &format!("domain_id:={domain}"),
+            "-p",
+            "loopback_only:=true",
+            "-p",
+            &format!("checkpoint:={}", model.display()),
+            "-p",
+            "steps:=3",
+        ])
+        .env("RUST_LOG", "warn")
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut node = common::Killed::new(node);
+    let out = std::process::Command::new(common::python())
+        .arg(root().join("tests/peers/task_peer.py"))
+        .args([domain, "please pour the kettle", "a b c d e f"])
+        .output()
+        .unwrap();
+    let alive = node.alive();
+    let node_out = node.finish();
+    let node_err = String::from_utf8_lossy(&node_out.stderr);
+    assert!(
+        out.status.success(),
+        "peer failed: {}\nnode: {node_err}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(alive, "the node exited during the test: {node_err}");
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    // A paraphrase is answered as the known task it matched, and says so.
+    let first = &v["first"];
+    assert_eq!(first["task"], "please pour the kettle", "{v}");
+    assert_eq!(first["matched_task"], "pour kettle", "{v}");
+    assert_eq!(first["task_score"].as_f64(), Some(1.0), "{v}");
+    // The unknown task was refused: the next image is still answered as the known one.
+    let second = &v["second"];
+    assert_eq!(second["task"], "please pour the kettle", "{v}");
+    assert_eq!(second["matched_task"], "pour kettle", "{v}");
+    assert!(second["frames"].as_u64().is_some_and(|f| f > 1), "{v}");
+    let d = &v["diagnostics"];
+    let n = |k: &str| {
+        d[k].as_str()
+            .unwrap_or_else(|| panic!("no {k} in {d}"))
+            .parse::<u64>()
+            .unwrap()
+    };
+    assert_eq!(n("unknown_tasks"), 1, "{d}");
+    assert_eq!(n("rejected_tasks"), 0, "{d}");
+    assert!(n("rejected_messages") >= 1, "{d}");
+    // The warning names the text and the known tasks to choose from.
+    let warned = node_err
+        .lines()
+        .find(|l| l.contains("refused a task"))
+        .unwrap_or_else(|| panic!("no refusal in the node's log: {node_err}"));
+    assert!(
+        warned.contains("'a b c d e f'")
+            && warned.contains("'pour kettle'")
+            && warned.contains("still answering 'please pour the kettle'"),
+        "{warned}"
+    );
+}
+
 fn rosbags_reads(bag: &Path) -> Vec<serde_json::Value> {
     let out = run_peer("rosbags_peer.py", &["read", bag.to_str().unwrap()]);
     String::from_utf8_lossy(&out.stdout)

@@ -176,7 +176,11 @@ pub fn replay(
         let what = format!("{} message at {} ns", m.topic, m.log_time);
         if m.topic == task_topic {
             match decode::<StringMsg>(&m.data, &what) {
-                Ok(t) if !t.data.trim().is_empty() => task = Some(t.data.trim().to_string()),
+                // As the node: a text no known task matches leaves the previous task in force.
+                Ok(t) if !t.data.trim().is_empty() => match pipeline.match_task(t.data.trim()) {
+                    Ok(_) => task = Some(t.data.trim().to_string()),
+                    Err(e) => tracing::warn!("{what}: refused a task: {e}"),
+                },
                 Ok(_) => tracing::warn!("{what}: empty task ignored"),
                 Err(e) => tracing::warn!("{e:#}"),
             }

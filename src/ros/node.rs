@@ -8,8 +8,8 @@
 //!
 //! Peers are not trusted (docs/reliability.md): the reader thread sizes each image from its
 //! header without decoding it, keeps only the newest acceptable one undecoded, and the inference
-//! thread decodes just the image it answers. Oversized or malformed images, over-long tasks and
-//! implausible hints are refused, counted by kind in the diagnostics and logged at most once a
+//! thread decodes just the image it answers. Oversized or malformed images, over-long tasks, task
+//! texts no known task matches and implausible hints are refused, counted by kind in the diagnostics and logged at most once a
 //! second per kind, with peer text escaped.
 
 use super::guard::{check_same_frame, check_task, check_wrist_position};
@@ -48,6 +48,9 @@ pub struct Counters {
     pub rejected_images: u64,
     /// Task texts refused (empty, or longer than `max_task_chars`).
     pub rejected_tasks: u64,
+    /// Task texts refused because no known (training) task matches them well enough
+    /// (`task_match_threshold`); the previous task stays.
+    pub unknown_tasks: u64,
     /// Hints refused: wrist poses non-finite, too far or in another frame; detections off the
     /// image or in another frame.
     pub rejected_hints: u64,
@@ -232,6 +235,7 @@ fn diagnostics(
         kv("rejected_messages", c.rejected.to_string()),
         kv("rejected_images", c.rejected_images.to_string()),
         kv("rejected_tasks", c.rejected_tasks.to_string()),
+        kv("unknown_tasks", c.unknown_tasks.to_string()),
         kv("rejected_hints", c.rejected_hints.to_string()),
         kv("failed_requests", c.failed.to_string()),
         kv("implausible_answers", c.implausible.to_string()),
@@ -277,7 +281,8 @@ pub fn run(
         &fqn,
         cfg!(feature = "security"),
     )?;
-    let pipeline = Pipeline::load(&p)?;
+    // Shared with the reader thread, which matches each task text as it arrives.
+    let pipeline = Arc::new(Pipeline::load(&p)?);
     let ctx = secure_context(p.domain_id, p.loopback_only, &plan)?;
     let mut node = ctx
         .new_node(
@@ -328,6 +333,7 @@ pub fn run(
     let max_pixels = p.max_image_pixels;
     let worker = {
         let mailbox = mailbox.clone();
+        let pipeline = pipeline.clone();
         std::thread::Builder::new()
             .name("sight-inference".into())
             .spawn(move || -> Counters {
@@ -386,9 +392,12 @@ pub fn run(
                                 Some(latency),
                                 stamp,
                             ));
+                            let info = &out.trajectories.info;
                             tracing::info!(
-                                "answered '{}' in {latency:.2} s ({} dropped so far)",
+                                "answered '{}' as '{}' (score {:.2}) in {latency:.2} s ({} dropped so far)",
                                 printable(&out.trajectories.task, 80),
+                                printable(&info.matched_task, 80),
+                                info.task_score,
                                 c.dropped
                             );
                             if let Some(f) = on_answer.as_mut() {
@@ -423,7 +432,8 @@ pub fn run(
     let mut sequence = 0u64;
     let max_age = StdDuration::from_secs_f64(p.hint_max_age.max(0.0));
     let second = StdDuration::from_secs(1);
-    let (mut unreadable_log, mut task_log, mut hint_log, mut image_log) = (
+    let (mut unreadable_log, mut task_log, mut unknown_log, mut hint_log, mut image_log) = (
+        RateLimited::new(second),
         RateLimited::new(second),
         RateLimited::new(second),
         RateLimited::new(second),
@@ -439,7 +449,24 @@ pub fn run(
             &mut unreadable,
             &mut unreadable_log,
             |m| match check_task(&m.data, p.max_task_chars) {
-                Ok(t) => task = Some(t.to_string()),
+                // A text no known task matches is refused here, so later images keep the
+                // previous task rather than getting a forecast the model cannot mean.
+                Ok(t) => match pipeline.match_task(t) {
+                    Ok(_) => task = Some(t.to_string()),
+                    Err(e) => {
+                        unknown_log.warn(|| {
+                            format!(
+                                "{}: refused a task: {e}; {}",
+                                p.task_topic,
+                                match &task {
+                                    Some(k) => format!("still answering '{}'", printable(k, 80)),
+                                    None => "no task yet".into(),
+                                }
+                            )
+                        });
+                        c.unknown_tasks += 1;
+                    }
+                },
                 Err(e) => {
                     task_log.warn(|| format!("{}: ignored a task: {e}", p.task_topic));
                     c.rejected_tasks += 1;
@@ -587,9 +614,14 @@ pub fn run(
             let (lock, cv) = &*mailbox;
             let mut mb = lock.lock().unwrap_or_else(|e| e.into_inner());
             let m = &mut mb.counters;
-            m.rejected += unreadable + c.rejected_images + c.rejected_tasks + c.rejected_hints;
+            m.rejected += unreadable
+                + c.rejected_images
+                + c.rejected_tasks
+                + c.unknown_tasks
+                + c.rejected_hints;
             m.rejected_images += c.rejected_images;
             m.rejected_tasks += c.rejected_tasks;
+            m.unknown_tasks += c.unknown_tasks;
             m.rejected_hints += c.rejected_hints;
             m.no_task += c.no_task;
             m.dropped += superseded;
