@@ -740,3 +740,121 @@ fn the_default_model_does_what_the_task_says_for_objects_it_never_saw() {
         "pour, slice and open/close tasks in the test split\n{report}"
     );
 }
+
+#[test]
+fn sample_refuses_a_task_the_model_does_not_know_and_names_the_match() {
+    let dir = scratch("sample-task");
+    let ck = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default");
+    let img = dir.join("in.png");
+    image::RgbImage::from_pixel(64, 64, image::Rgb([120, 90, 60]))
+        .save(&img)
+        .unwrap();
+    let out = dir.join("out.json");
+    let run = |task: &str, extra: &[&str]| {
+        let mut args = vec![
+            "sample",
+            "--checkpoint",
+            ck.to_str().unwrap(),
+            "--image",
+            img.to_str().unwrap(),
+            "--task",
+            task,
+            "--steps",
+            "2",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        sight(&args)
+    };
+    // Nothing of the text is known: refused, listing the known tasks, nothing written.
+    let o = run("a b c d e f", &[]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "an unknown task was answered");
+    assert!(
+        err.contains("'a b c d e f' is not one the model knows")
+            && err.contains("'pour kettle'")
+            && err.contains("'open laptop'"),
+        "{err}"
+    );
+    assert!(!out.exists(), "an answer was written");
+    // Half a task: refused, naming the nearest known task and its score.
+    let o = run("kettle", &[]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success());
+    assert!(
+        err.contains("nearest known tasks: 'pour kettle' (0.67)"),
+        "{err}"
+    );
+    // ... which a lower --task-threshold accepts.
+    let o = run("kettle", &["--task-threshold", "0.6"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+    assert_eq!(v["task"], "kettle");
+    assert_eq!(v["matched_task"], "pour kettle");
+    assert!(
+        (v["task_score"].as_f64().unwrap() - 2.0 / 3.0).abs() < 1e-9,
+        "{v}"
+    );
+    // A paraphrase is answered as the task it names, with score 1.
+    let o = run("Please pour the kettle", &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+    assert_eq!(v["matched_task"], "pour kettle");
+    assert_eq!(v["task_score"].as_f64(), Some(1.0));
+    let o = run("pour kettle", &["--task-threshold", "1.5"]);
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("1.5 is not in [0, 1]"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+#[test]
+fn clip_task_matching_scores_by_feature_cosine() {
+    use sight::encode::task_match::{CLIP_THRESHOLD, TaskMatchError, TaskMatcher};
+    let d = scratch("clip-match");
+    let clip = d.join("clip");
+    write_tiny_clip(&clip, 0);
+    let (enc, spec) = ClipText::load(clip.to_str().unwrap(), &Device::Cpu).unwrap();
+    let tasks = ["pour kettle", "open laptop", "fill mug"];
+    let m = TaskMatcher::new(tasks, &spec, &enc, None).unwrap();
+    assert_eq!(m.threshold(), CLIP_THRESHOLD);
+    // Every known task matches itself, at cosine 1, above the others.
+    for t in tasks {
+        let got = m.find(&enc, t).unwrap();
+        assert_eq!(got.task, t);
+        assert!((got.score - 1.0).abs() < 1e-5, "{t}: {}", got.score);
+        assert!(got.nearest[1].score < got.score, "{t}: {:?}", got.nearest);
+    }
+    // A score is the cosine of the last real token's features (the tiny CLIP's weights are
+    // random, so only the arithmetic is checked here, not which paraphrase wins).
+    let last = |text: &str| -> Vec<f32> {
+        let f = enc.encode(&[text]).unwrap();
+        let n = f.mask.sum_all().unwrap().to_scalar::<f32>().unwrap() as usize;
+        f.tokens
+            .get(0)
+            .unwrap()
+            .get(n - 1)
+            .unwrap()
+            .to_vec1()
+            .unwrap()
+    };
+    let (a, b) = (last("pour the kettle"), last("pour kettle"));
+    let dot = |x: &[f32], y: &[f32]| x.iter().zip(y).map(|(p, q)| p * q).sum::<f32>();
+    let cos = (dot(&a, &b) / (dot(&a, &a) * dot(&b, &b)).sqrt()).max(0.0) as f64;
+    let scores = m.scores(&enc, "pour the kettle").unwrap();
+    let got = scores.iter().find(|s| s.task == "pour kettle").unwrap();
+    assert!((got.score - cos).abs() < 1e-5, "{} vs {cos}", got.score);
+    assert!(
+        scores.windows(2).all(|w| w[0].score >= w[1].score),
+        "{scores:?}"
+    );
+    // At a threshold of 1 only the exact texts pass.
+    let strict = TaskMatcher::new(tasks, &spec, &enc, Some(1.0 - 1e-5)).unwrap();
+    match strict.find(&enc, "a b c d e f") {
+        Err(TaskMatchError::Unknown { nearest, .. }) => assert_eq!(nearest.len(), 3),
+        other => panic!("{other:?}"),
+    }
+}

@@ -18,9 +18,13 @@ pub struct SampleArgs {
     /// Input image (PNG or JPEG).
     #[arg(long)]
     pub image: PathBuf,
-    /// Task text, e.g. "pour kettle".
+    /// Task text, e.g. "pour kettle"; it must match one of the model's training tasks.
     #[arg(long)]
     pub task: String,
+    /// Score in [0, 1] the task text needs to match a training task (word overlap for the built-in
+    /// text encoder, cosine similarity for CLIP); default: the encoder's (0.75 built-in, 0.9 CLIP).
+    #[arg(long)]
+    pub task_threshold: Option<f64>,
     /// Wrist pixel "X,Y" the crop is centred on (default: the image centre).
     #[arg(long)]
     pub wrist: Option<String>,
@@ -129,13 +133,22 @@ pub fn run(a: &SampleArgs) -> Result<()> {
             siglip: a.siglip.clone(),
         },
     )?;
+    // Refused before any work: an unknown task would still get a confident forecast.
+    let matched = crate::encode::task_match::TaskMatcher::for_model(&model, a.task_threshold)?
+        .find(&*model.text, &a.task)?;
+    if matched.task != a.task {
+        eprintln!(
+            "task '{}' matched the known task '{}' (score {:.2})",
+            a.task, matched.task, matched.score
+        );
+    }
     let img = image::open(&a.image)
         .with_context(|| format!("cannot decode image {}", a.image.display()))?
         .to_rgb8();
     let hands = crate::hand::pair::for_run(a.mano.as_deref(), Some((&a.checkpoint, &model)), None)?;
     let (right, left) = (&hands.right, &hands.left);
     let wrist = a.wrist.as_deref().map(parse_pair).transpose()?;
-    let mut req = Request::new(&model, &img, wrist, &a.task);
+    let mut req = Request::new(&model, &img, wrist, &matched.task);
     req.samples = a.samples;
     req.settings = settings(&a.sampler, a.steps, a.eta, a.seed)?;
     if let Some(s) = a.cfg_scale {
@@ -159,7 +172,10 @@ pub fn run(a: &SampleArgs) -> Result<()> {
     }
     let secs = start.elapsed().as_secs_f64();
     let sampler = serde_json::json!({"kind": a.sampler, "steps": total, "eta": a.eta, "seed": a.seed, "cfg_scale": req.cfg_scale, "seconds": secs});
-    let json = crate::model::output::to_json(&motions, &a.task, WRIST_FRAME, sampler, right, left)?;
+    let mut json =
+        crate::model::output::to_json(&motions, &a.task, WRIST_FRAME, sampler, right, left)?;
+    json.matched_task = Some(matched.task.clone());
+    json.task_score = Some(matched.score);
     // Nothing is written when any value is non-finite or absurd (a damaged model gives such).
     crate::model::sanity::check_trajectories(&json).with_context(|| {
         format!(
@@ -182,7 +198,7 @@ pub fn run(a: &SampleArgs) -> Result<()> {
             Some(db) => {
                 let db = crate::retrieval::Database::open(db)?;
                 let centre = wrist.unwrap_or_else(|| crate::vision::image_centre(&img));
-                let hit = db.query_image(&model, &img, centre, &a.task)?;
+                let hit = db.query_image(&model, &img, centre, &matched.task)?;
                 eprintln!(
                     "preview mesh: {} (image score {:.2})",
                     hit.entry.instance, hit.image_score

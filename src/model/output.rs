@@ -1,7 +1,7 @@
 //! The documented trajectory JSON that `sight sample` writes.
 //!
 //! ```text
-//! { "format": "sight-trajectories", "version": 1, "task", "fps", "frames",
+//! { "format": "sight-trajectories", "version": 1, "task", "matched_task", "task_score", "fps", "frames",
 //!   "frame": "<which frame every pose is in>", "units": "...",
 //!   "sampler": {...},
 //!   "samples": [ { "hands": [ { "side", "betas": [10],
@@ -83,6 +83,13 @@ pub struct TrajectoriesJson {
     pub version: u32,
     /// Task text.
     pub task: String,
+    /// The known (training) task the text matched, which the model was asked for (set by callers
+    /// that match the text: `sight sample` does).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub matched_task: Option<String>,
+    /// The match score in [0, 1] (see `encode::task_match`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub task_score: Option<f64>,
     /// Frames per second.
     pub fps: f64,
     /// Frames per sample.
@@ -155,6 +162,8 @@ pub fn to_json(
         format: "sight-trajectories",
         version: 1,
         task: task.to_string(),
+        matched_task: None,
+        task_score: None,
         fps: motions.first().map_or(30.0, |m| m.fps),
         frames: motions.first().map_or(0, |m| m.frames()),
         frame: frame.to_string(),
