@@ -9,8 +9,8 @@
 //! Peers are not trusted (docs/reliability.md): the reader thread sizes each image from its
 //! header without decoding it, keeps only the newest acceptable one undecoded, and the inference
 //! thread decodes just the image it answers. Oversized or malformed images, over-long tasks, task
-//! texts no known task matches and implausible hints are refused, counted by kind in the diagnostics and logged at most once a
-//! second per kind, with peer text escaped.
+//! texts no known task matches and implausible hints are refused, counted by kind in the
+//! diagnostics and logged at most once a second per kind, with peer text escaped.
 
 use super::guard::{check_same_frame, check_task, check_wrist_position};
 use super::image::{from_compressed_limited, from_image_limited, probe_compressed, probe_image};

@@ -253,12 +253,13 @@ impl Pipeline {
 
     /// The known task `text` asks for (see [`crate::encode::task_match`]), or why none.
     pub fn match_task(&self, text: &str) -> Result<TaskMatch, TaskMatchError> {
-        let mut last = self.last_match.lock().unwrap_or_else(|e| e.into_inner());
-        if let Some(m) = last.as_ref().filter(|m| m.text == text) {
+        let lock = || self.last_match.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(m) = lock().as_ref().filter(|m| m.text == text) {
             return Ok(m.clone());
         }
+        // Not under the lock: the reader and inference threads both match, and CLIP takes time.
         let m = self.matcher.find(&*self.model.text, text)?;
-        *last = Some(m.clone());
+        *lock() = Some(m.clone());
         Ok(m)
     }
 
