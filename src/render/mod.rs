@@ -4,6 +4,7 @@
 //! Cameras follow the ROS optical-frame convention: +z forward, +x right, +y down; the camera pose
 //! maps camera coordinates into the world frame.
 
+pub mod overlay;
 pub mod preview;
 pub mod text;
 

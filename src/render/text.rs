@@ -64,3 +64,15 @@ pub fn grid(tiles: &[(RgbImage, String)], cols: usize) -> RgbImage {
     }
     out
 }
+
+/// `left` and `right` side by side on white, top-aligned (their heights may differ).
+pub fn beside(left: &RgbImage, right: &RgbImage) -> RgbImage {
+    let mut out = RgbImage::from_pixel(
+        left.width() + right.width(),
+        left.height().max(right.height()),
+        Rgb([255, 255, 255]),
+    );
+    image::imageops::overlay(&mut out, left, 0, 0);
+    image::imageops::overlay(&mut out, right, left.width() as i64, 0);
+    out
+}
