@@ -36,6 +36,8 @@ pub struct ReplaySummary {
     pub latencies: Vec<f64>,
     /// The first answer (for previews).
     pub first: Option<Output>,
+    /// The request of the first answer (its image and wrist pixel, for previews).
+    pub first_input: Option<Input>,
 }
 
 fn pick(
@@ -245,6 +247,7 @@ pub fn replay(
                     s.answered += 1;
                     if s.first.is_none() {
                         s.first = Some(o);
+                        s.first_input = Some(input);
                     }
                 }
                 Err(e) => {

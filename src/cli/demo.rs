@@ -5,6 +5,7 @@
 use super::node::{ParamArgs, print_summary};
 use crate::bag::replay::{ReplayTopics, replay};
 use crate::bag::{BagMessage, decode};
+use crate::render::overlay::{Anchor, View};
 use crate::ros::node::{advertise, context, reliable_qos, sensor_qos, subscribe};
 use crate::ros::pipeline::Pipeline;
 use crate::ros::types::*;
@@ -26,6 +27,15 @@ pub struct DemoArgs {
     /// Publish the recording on DDS to a node in this process instead of replaying offline.
     #[arg(long)]
     pub live: bool,
+    /// Camera intrinsics "FX,FY,CX,CY" (pixels) of the recording's images, for the preview (the node
+    /// does not read sensor_msgs/CameraInfo; default: a 60 degree field of view, said so in the
+    /// caption).
+    #[arg(long)]
+    pub intrinsics: Option<String>,
+    /// Depth (metres along the optical axis) at which the preview puts an unanchored answer's
+    /// wrist (answers a wrist pose anchors need none).
+    #[arg(long, default_value_t = crate::render::overlay::DEFAULT_WRIST_DEPTH)]
+    pub wrist_depth: f64,
     /// Parameters (the defaults use models/default and its database).
     #[command(flatten)]
     pub params: ParamArgs,
@@ -109,13 +119,45 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         &r.topic(&r.params.markers_topic),
     )?;
     let preview = a.out.join("preview.png");
-    if let Some(first) = &s.first {
+    if let (Some(first), Some(input)) = (&s.first, &s.first_input) {
         println!("{}", describe(&first.trajectories));
         let (right, left) = (&pipeline.hands().right, &pipeline.hands().left);
-        let k = crate::render::Intrinsics::from_fov(320, 240, 1.05);
-        let strip =
-            crate::render::preview::strip(&first.motions[0], &first.mesh, k, 6, right, left)?;
-        crate::util::write_png(&preview, &strip)?;
+        let given = a
+            .intrinsics
+            .as_deref()
+            .map(crate::render::overlay::parse_intrinsics)
+            .transpose()?;
+        let img = &input.image;
+        let anchor = if first.trajectories.info.anchor == "camera" {
+            Anchor::Camera
+        } else {
+            Anchor::WristOrigin {
+                wrist_px: input
+                    .wrist_px
+                    .unwrap_or_else(|| crate::vision::image_centre(img)),
+                depth: a.wrist_depth,
+            }
+        };
+        let view = View::new(img.width(), img.height(), given, anchor)?.legible();
+        let motion = &first.motions[0];
+        let panel =
+            crate::render::overlay::overlay(img, motion, &first.mesh, &view, None, right, left)?;
+        // The strip from the same camera, the answer placed as in the overlay, at least 320 wide
+        // so that its captions stay readable.
+        let mut placed = motion.clone();
+        placed.translate(&view.origin());
+        let k = view.intrinsics;
+        let scale = (320.0 / k.width.max(1) as f64).max(1.0);
+        let k = crate::render::Intrinsics {
+            fx: k.fx * scale,
+            fy: k.fy * scale,
+            cx: k.cx * scale,
+            cy: k.cy * scale,
+            width: (k.width as f64 * scale).round() as u32,
+            height: (k.height as f64 * scale).round() as u32,
+        };
+        let strip = crate::render::preview::strip(&placed, &first.mesh, k, 6, right, left)?;
+        crate::util::write_png(&preview, &crate::render::text::beside(&panel, &strip))?;
     }
     let out = crate::bag::read(&out_bag)?;
     for m in out
