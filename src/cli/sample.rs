@@ -1,10 +1,14 @@
 //! `sight sample`: generate trajectories for one image and task.
 
+use crate::data::format::{Dataset, SequenceInfo};
 use crate::diffusion::sampler::{GuidanceTarget, SampleSettings, SamplerKind};
+use crate::geometry::mesh::Mesh;
 use crate::model::infer::Request;
 use crate::model::{PretrainedPaths, SightModel};
+use crate::motion::Side;
+use crate::render::overlay::{Anchor, View};
 use anyhow::{Context, Result, anyhow, bail};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Frame of the written trajectories.
 pub const WRIST_FRAME: &str = "wrist frame: axes of the input camera's optical frame (+x right, +y down, +z forward), origin at the right wrist's position in the first frame";
@@ -15,9 +19,9 @@ pub struct SampleArgs {
     /// Checkpoint directory (or its model.safetensors); default: the embedded model.
     #[arg(long, default_value = "models/default")]
     pub checkpoint: PathBuf,
-    /// Input image (PNG or JPEG).
-    #[arg(long)]
-    pub image: PathBuf,
+    /// Input image (PNG or JPEG); default with `--id`: the sequence's image.
+    #[arg(long, required_unless_present = "id")]
+    pub image: Option<PathBuf>,
     /// Task text, e.g. "pour kettle".
     #[arg(long)]
     pub task: String,
@@ -58,9 +62,26 @@ pub struct SampleArgs {
     /// Write the trajectories JSON here (default: stdout).
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Write a PNG strip of frames of the first sample.
+    /// Write a PNG of the first sample: its first frame and paths over the input image, then a strip
+    /// of its frames.
     #[arg(long)]
     pub preview: Option<PathBuf>,
+    /// Camera intrinsics "FX,FY,CX,CY" (pixels) of the input image, for the preview (default: the
+    /// sequence's with `--id`, else a 60 degree field of view, said so in the caption).
+    #[arg(long)]
+    pub intrinsics: Option<String>,
+    /// Depth (metres along the optical axis) at which the preview puts the wrist, on the ray
+    /// through the wrist pixel (default 0.36, the synthetic world's median; with `--id` the true
+    /// wrist anchors the preview unless this is given).
+    #[arg(long)]
+    pub wrist_depth: Option<f64>,
+    /// Dataset directory of `--id`.
+    #[arg(long, requires = "id")]
+    pub data: Option<PathBuf>,
+    /// A sequence of `--data` whose image this is: its image, wrist pixel and intrinsics are the
+    /// defaults, its true first-frame wrist anchors the preview, and its ground truth is drawn.
+    #[arg(long, requires = "data")]
+    pub id: Option<String>,
     /// Mesh retrieval database (`sight db build`): the preview shows the retrieved object's parts
     /// instead of boxes.
     #[arg(long)]
@@ -72,6 +93,82 @@ pub struct SampleArgs {
     /// How translations are interpolated when resampling (rotations are slerped).
     #[arg(long, value_enum, default_value_t = crate::motion::resample::Interp::default())]
     pub interp: crate::motion::resample::Interp,
+}
+
+/// A dataset sequence named by `--data` and `--id`.
+struct Sequence {
+    ds: Dataset,
+    info: SequenceInfo,
+}
+
+impl Sequence {
+    fn open(dir: &Path, id: &str) -> Result<Sequence> {
+        let ds = Dataset::open(dir)?;
+        let info = ds
+            .index
+            .sequences
+            .iter()
+            .find(|s| s.id == id)
+            .cloned()
+            .ok_or_else(|| anyhow!("{}: no sequence '{id}'", dir.display()))?;
+        Ok(Sequence { ds, info })
+    }
+
+    /// The right wrist's pixel (the first hand's without a right hand).
+    fn wrist_px(&self) -> Option<(f64, f64)> {
+        let w = &self.info.wrist_px;
+        w.iter()
+            .find(|p| p.side == Side::Right)
+            .or(w.first())
+            .map(|p| (p.u, p.v))
+    }
+
+    /// The sequence's intrinsics, scaled to `img` (the image given may be a resized copy).
+    fn intrinsics_for(&self, img: &image::RgbImage) -> [f64; 4] {
+        let k = &self.info.intrinsics;
+        let (sx, sy) = (
+            img.width() as f64 / k.width.max(1) as f64,
+            img.height() as f64 / k.height.max(1) as f64,
+        );
+        [k.fx * sx, k.fy * sy, k.cx * sx, k.cy * sy]
+    }
+}
+
+/// The object meshes the preview poses: the parts of the mesh `--db` retrieves, else boxes.
+fn preview_parts(
+    a: &SampleArgs,
+    model: &SightModel,
+    img: &image::RgbImage,
+    wrist: Option<(f64, f64)>,
+    first: &crate::motion::Motion,
+) -> Result<Vec<Mesh>> {
+    let n_parts = first.object.as_ref().map_or(0, |o| o.parts.len());
+    Ok(match &a.db {
+        Some(db) => {
+            let db = crate::retrieval::Database::open(db)?;
+            let centre = wrist.unwrap_or_else(|| crate::vision::image_centre(img));
+            let hit = db.query_image(model, img, centre, &a.task)?;
+            eprintln!(
+                "preview mesh: {} (image score {:.2})",
+                hit.entry.instance, hit.image_score
+            );
+            db.meshes(&hit.entry.instance)?
+                .into_iter()
+                .take(n_parts)
+                .collect()
+        }
+        None => {
+            let cube = crate::geometry::tube::slab(
+                nalgebra::Vector3::new(-0.03, 0.0, 0.0),
+                nalgebra::Vector3::new(0.03, 0.0, 0.0),
+                0.03,
+                0.03,
+                nalgebra::Vector3::z(),
+                2,
+            );
+            vec![cube; n_parts]
+        }
+    })
 }
 
 /// Parses "X,Y".
@@ -129,12 +226,25 @@ pub fn run(a: &SampleArgs) -> Result<()> {
             siglip: a.siglip.clone(),
         },
     )?;
-    let img = image::open(&a.image)
-        .with_context(|| format!("cannot decode image {}", a.image.display()))?
+    let seq = match (&a.data, &a.id) {
+        (Some(dir), Some(id)) => Some(Sequence::open(dir, id)?),
+        _ => None,
+    };
+    let image_path = match (&a.image, &seq) {
+        (Some(p), _) => p.clone(),
+        (None, Some(s)) => s.ds.root.join(&s.info.image),
+        (None, None) => bail!("pass --image, or --data and --id"),
+    };
+    let img = image::open(&image_path)
+        .with_context(|| format!("cannot decode image {}", image_path.display()))?
         .to_rgb8();
     let hands = crate::hand::pair::for_run(a.mano.as_deref(), Some((&a.checkpoint, &model)), None)?;
     let (right, left) = (&hands.right, &hands.left);
-    let wrist = a.wrist.as_deref().map(parse_pair).transpose()?;
+    let wrist = match (a.wrist.as_deref(), &seq) {
+        (Some(w), _) => Some(parse_pair(w)?),
+        (None, Some(s)) => s.wrist_px(),
+        (None, None) => None,
+    };
     let mut req = Request::new(&model, &img, wrist, &a.task);
     req.samples = a.samples;
     req.settings = settings(&a.sampler, a.steps, a.eta, a.seed)?;
@@ -174,39 +284,57 @@ pub fn run(a: &SampleArgs) -> Result<()> {
         None => println!("{text}"),
     }
     if let Some(p) = &a.preview {
-        // The wrist frame has no depth: place the first-frame wrist 0.45 m in front of the camera.
-        let mut shown = motions[0].clone();
-        shown.translate(&nalgebra::Vector3::new(0.0, 0.0, 0.45));
-        let n_parts = shown.object.as_ref().map_or(0, |o| o.parts.len());
-        let parts = match &a.db {
-            Some(db) => {
-                let db = crate::retrieval::Database::open(db)?;
-                let centre = wrist.unwrap_or_else(|| crate::vision::image_centre(&img));
-                let hit = db.query_image(&model, &img, centre, &a.task)?;
-                eprintln!(
-                    "preview mesh: {} (image score {:.2})",
-                    hit.entry.instance, hit.image_score
-                );
-                db.meshes(&hit.entry.instance)?
-                    .into_iter()
-                    .take(n_parts)
-                    .collect()
+        let parts = preview_parts(a, &model, &img, wrist, &motions[0])?;
+        let truth = match &seq {
+            Some(s) => {
+                crate::hand::model_id::require_same(
+                    (
+                        &format!("the dataset {}", s.ds.root.display()),
+                        &s.ds.index.hand_model(),
+                    ),
+                    ("the preview's hand", &hands.id),
+                )?;
+                Some(s.ds.load_motion(&s.info)?)
             }
-            None => {
-                let cube = crate::geometry::tube::slab(
-                    nalgebra::Vector3::new(-0.03, 0.0, 0.0),
-                    nalgebra::Vector3::new(0.03, 0.0, 0.0),
-                    0.03,
-                    0.03,
-                    nalgebra::Vector3::z(),
-                    2,
-                );
-                vec![cube; n_parts]
-            }
+            None => None,
         };
-        let k = crate::render::Intrinsics::from_fov(img.width(), img.height(), 1.05);
-        let strip = crate::render::preview::strip(&shown, &parts, k, 6, right, left)?;
-        crate::util::write_png(p, &strip)?;
+        let given = match (&a.intrinsics, &seq) {
+            (Some(t), _) => Some(crate::render::overlay::parse_intrinsics(t)?),
+            (None, Some(s)) => Some(s.intrinsics_for(&img)),
+            (None, None) => None,
+        };
+        // A true first-frame wrist anchors the answer as the node's wrist pose does; else the
+        // origin goes on the ray through the wrist pixel at the assumed depth.
+        let true_wrist = truth
+            .as_ref()
+            .filter(|_| a.wrist_depth.is_none())
+            .and_then(|t| t.hand(Side::Right).or(t.hands.first()))
+            .and_then(|h| h.wrist.first().copied());
+        let anchor = match true_wrist {
+            Some(_) => Anchor::Camera,
+            None => Anchor::WristOrigin {
+                wrist_px: wrist.unwrap_or_else(|| crate::vision::image_centre(&img)),
+                depth: a
+                    .wrist_depth
+                    .unwrap_or(crate::render::overlay::DEFAULT_WRIST_DEPTH),
+            },
+        };
+        let view = View::new(img.width(), img.height(), given, anchor)?.legible();
+        let mut shown = motions[0].clone();
+        shown.translate(&true_wrist.unwrap_or_else(nalgebra::Vector3::zeros));
+        let panel = crate::render::overlay::overlay(
+            &img,
+            &shown,
+            &parts,
+            &view,
+            truth.as_ref(),
+            right,
+            left,
+        )?;
+        // The strip sees the answer from the same camera, placed as in the overlay.
+        shown.translate(&view.origin());
+        let strip = crate::render::preview::strip(&shown, &parts, view.intrinsics, 6, right, left)?;
+        crate::util::write_png(p, &crate::render::text::beside(&panel, &strip))?;
     }
     eprintln!(
         "{} sample(s) of '{}' in {:.2} s ({} steps)",
