@@ -206,6 +206,59 @@ fn training_writes_a_checkpoint_log_and_resumes() {
         196
     );
     assert!(dir.join("p.png").is_file());
+    // The preview leads with the sample over its input image (drawn at twice a small image's
+    // size), then the strip of six frames; a dataset sequence (--data, --id) supplies the image,
+    // wrist pixel, intrinsics and the ground truth.
+    let t = dir.join("t.png");
+    let o = sight(&[
+        "sample",
+        "--checkpoint",
+        ck.to_str().unwrap(),
+        "--data",
+        data.to_str().unwrap(),
+        "--id",
+        "syn_00000",
+        "--task",
+        "pour kettle",
+        "--steps",
+        "2",
+        "--out",
+        dir.join("t.json").to_str().unwrap(),
+        "--preview",
+        t.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (shown, input) = (image::open(&t).unwrap(), image::open(&img).unwrap());
+    assert_eq!(
+        shown.width(),
+        input.width() * 8,
+        "overlay at 2x, then 6 tiles"
+    );
+    for bad in [
+        ["--intrinsics", "500,500,32"],
+        ["--intrinsics", "0,500,32,32"],
+        ["--wrist-depth", "0"],
+    ] {
+        let o = sight(&[
+            "sample",
+            "--checkpoint",
+            ck.to_str().unwrap(),
+            "--image",
+            img.to_str().unwrap(),
+            "--task",
+            "pour kettle",
+            bad[0],
+            bad[1],
+            "--preview",
+            t.to_str().unwrap(),
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "{bad:?} was accepted");
+        assert!(
+            err.contains("FX,FY,CX,CY") || err.contains("intrinsics") || err.contains("depth"),
+            "{bad:?}: {err}"
+        );
+    }
     // Bad input to sample fails clearly.
     let o = sight(&[
         "sample",

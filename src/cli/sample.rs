@@ -213,6 +213,17 @@ pub fn run(a: &SampleArgs) -> Result<()> {
             a.output_fps
         );
     }
+    // The preview's numbers are checked before the model runs, not after.
+    let intrinsics = a
+        .intrinsics
+        .as_deref()
+        .map(crate::render::overlay::parse_intrinsics)
+        .transpose()?;
+    if let Some(d) = a.wrist_depth
+        && !(d.is_finite() && d > 0.0)
+    {
+        return Err(crate::render::overlay::OverlayError::Depth(d).into());
+    }
     if !a.checkpoint.exists() {
         bail!(
             "no checkpoint at {}: pass --checkpoint, or train the default model as models/README.md says",
@@ -298,11 +309,7 @@ pub fn run(a: &SampleArgs) -> Result<()> {
             }
             None => None,
         };
-        let given = match (&a.intrinsics, &seq) {
-            (Some(t), _) => Some(crate::render::overlay::parse_intrinsics(t)?),
-            (None, Some(s)) => Some(s.intrinsics_for(&img)),
-            (None, None) => None,
-        };
+        let given = intrinsics.or_else(|| seq.as_ref().map(|s| s.intrinsics_for(&img)));
         // A true first-frame wrist anchors the answer as the node's wrist pose does; else the
         // origin goes on the ray through the wrist pixel at the assumed depth.
         let true_wrist = truth

@@ -304,6 +304,13 @@ pub fn overlay(
     }
     draw_paths(&mut img, &k, &shown, None);
     draw_first_frame(&mut img, &k, &shown, None);
+    // Where the unanchored answer's origin was put: the gap to its wrist is the sample's own error.
+    if let Anchor::WristOrigin { .. } = view.anchor
+        && let Some((u, v)) = project_near(&k, &view.origin())
+    {
+        cross(&mut img, u, v, 7.0, SHADOW, 3);
+        cross(&mut img, u, v, 6.0, Rgb([255, 255, 255]), 1);
+    }
     Ok(with_caption(&img, view, truth.is_some(), shown.motion.fps))
 }
 
@@ -421,6 +428,12 @@ fn with_caption(img: &RgbImage, view: &View, truth: bool, fps: f64) -> RgbImage 
         legend.push(("  truth".to_string(), darker(TRUTH)));
     }
     lines.push(legend);
+    if let Anchor::WristOrigin { .. } = view.anchor {
+        lines.push(vec![(
+            "+: the wrist pixel, the answer's origin".to_string(),
+            ink,
+        )]);
+    }
     if fps.is_finite() && fps > 0.0 {
         lines.push(vec![(
             "frame 0 joints, paths fading, dots 1 s apart".to_string(),
@@ -560,6 +573,12 @@ fn square(img: &mut RgbImage, x: f64, y: f64, r: f64, c: Rgb<u8>, alpha: f64) {
             put(img, px, py, c, alpha);
         }
     }
+}
+
+/// A "+" of half-size `r` pixels at (u, v), `width` pixels thick.
+fn cross(img: &mut RgbImage, u: f64, v: f64, r: f64, c: Rgb<u8>, width: u32) {
+    segment2(img, (u - r, v), (u + r, v), c, 1.0, width);
+    segment2(img, (u, v - r), (u, v + r), c, 1.0, width);
 }
 
 /// A filled disc of radius `r` pixels around (u, v).
