@@ -207,7 +207,7 @@ fn training_writes_a_checkpoint_log_and_resumes() {
     );
     assert!(dir.join("p.png").is_file());
     // The preview leads with the sample over its input image (drawn at twice a small image's
-    // size), then the strip of six frames; a dataset sequence (--data, --id) supplies the image,
+    // size), beside six frames in two rows; a dataset sequence (--data, --id) supplies the image,
     // wrist pixel, intrinsics and the ground truth.
     let t = dir.join("t.png");
     let o = sight(&[
@@ -231,8 +231,8 @@ fn training_writes_a_checkpoint_log_and_resumes() {
     let (shown, input) = (image::open(&t).unwrap(), image::open(&img).unwrap());
     assert_eq!(
         shown.width(),
-        input.width() * 8,
-        "overlay at 2x, then 6 tiles"
+        input.width() * 5,
+        "overlay at 2x, then 3 columns of frames at 1x"
     );
     for bad in [
         ["--intrinsics", "500,500,32"],

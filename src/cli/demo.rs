@@ -142,22 +142,18 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         let motion = &first.motions[0];
         let panel =
             crate::render::overlay::overlay(img, motion, &first.mesh, &view, None, right, left)?;
-        // The strip from the same camera, the answer placed as in the overlay, at least 320 wide
-        // so that its captions stay readable.
+        // The frames from the same camera, the answer placed as in the overlay.
         let mut placed = motion.clone();
         placed.translate(&view.origin());
-        let k = view.intrinsics;
-        let scale = (320.0 / k.width.max(1) as f64).max(1.0);
-        let k = crate::render::Intrinsics {
-            fx: k.fx * scale,
-            fy: k.fy * scale,
-            cx: k.cx * scale,
-            cy: k.cy * scale,
-            width: (k.width as f64 * scale).round() as u32,
-            height: (k.height as f64 * scale).round() as u32,
-        };
-        let strip = crate::render::preview::strip(&placed, &first.mesh, k, 6, right, left)?;
-        crate::util::write_png(&preview, &crate::render::text::beside(&panel, &strip))?;
+        let all = crate::render::preview::beside_overlay(
+            &panel,
+            &placed,
+            &first.mesh,
+            view.intrinsics,
+            right,
+            left,
+        )?;
+        crate::util::write_png(&preview, &all)?;
     }
     let out = crate::bag::read(&out_bag)?;
     for m in out

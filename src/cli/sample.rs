@@ -62,7 +62,7 @@ pub struct SampleArgs {
     /// Write the trajectories JSON here (default: stdout).
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Write a PNG of the first sample: its first frame and paths over the input image, then a strip
+    /// Write a PNG of the first sample: its first frame and paths over the input image, beside six
     /// of its frames.
     #[arg(long)]
     pub preview: Option<PathBuf>,
@@ -338,10 +338,17 @@ pub fn run(a: &SampleArgs) -> Result<()> {
             right,
             left,
         )?;
-        // The strip sees the answer from the same camera, placed as in the overlay.
+        // The frames from the same camera, the answer placed as in the overlay.
         shown.translate(&view.origin());
-        let strip = crate::render::preview::strip(&shown, &parts, view.intrinsics, 6, right, left)?;
-        crate::util::write_png(p, &crate::render::text::beside(&panel, &strip))?;
+        let all = crate::render::preview::beside_overlay(
+            &panel,
+            &shown,
+            &parts,
+            view.intrinsics,
+            right,
+            left,
+        )?;
+        crate::util::write_png(p, &all)?;
     }
     eprintln!(
         "{} sample(s) of '{}' in {:.2} s ({} steps)",

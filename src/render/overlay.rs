@@ -21,7 +21,7 @@ pub const DEFAULT_FOV_X: f64 = 1.05;
 
 /// Depth (metres along the optical axis) assumed for the right wrist of an unanchored answer: the
 /// median first-frame wrist depth of the synthetic world's ground truth, 0.36 m (10-90 % 0.29-0.51
-/// m; docs/data-format.md), which is where the embedded model's images put the hand.
+/// m; docs/data-format.md): the world the embedded model was trained in.
 pub const DEFAULT_WRIST_DEPTH: f64 = 0.36;
 
 /// Points nearer the camera than this (metres) are not drawn: their projection is meaningless.
@@ -50,7 +50,7 @@ pub enum OverlayError {
     /// An empty input image.
     #[error("the input image is empty")]
     EmptyImage,
-    /// Posing a hand or rendering the mesh failed.
+    /// Posing a hand failed.
     #[error("posing the hand: {0}")]
     Hand(#[from] candle_core::Error),
 }

@@ -56,6 +56,31 @@ pub fn strip(
     Ok(super::text::grid(&tiles, tiles.len()))
 }
 
+/// `overlay` (a [`super::overlay::overlay`] panel) beside six frames of `motion` (poses in the
+/// camera optical frame of `intrinsics`) in two rows of three, each tile half the panel's width so
+/// that the frames fill the panel's height instead of one long strip beside it.
+pub fn beside_overlay(
+    overlay: &RgbImage,
+    motion: &Motion,
+    object_parts: &[Mesh],
+    intrinsics: Intrinsics,
+    right: &HandModel,
+    left: &HandModel,
+) -> Result<RgbImage> {
+    let k = intrinsics;
+    let s = (overlay.width() / 2).max(16) as f64 / k.width.max(1) as f64;
+    let k = Intrinsics {
+        fx: k.fx * s,
+        fy: k.fy * s,
+        cx: k.cx * s,
+        cy: k.cy * s,
+        width: ((k.width as f64 * s).round() as u32).max(1),
+        height: ((k.height as f64 * s).round() as u32).max(1),
+    };
+    let tiles = tiles(motion, object_parts, k, 6, right, left)?;
+    Ok(super::text::beside(overlay, &super::text::grid(&tiles, 3)))
+}
+
 /// Like [`strip`], led by the motion's first frame drawn over `first_image` (the sample's real
 /// conditioning image, scaled to `intrinsics`), half transparent, with the wrists marked: the
 /// picture that shows whether a conversion put the hand and object where the photo has them.
