@@ -2,8 +2,9 @@
 //! where they went, beside forecasts that ignore the image.
 //!
 //! Every position is in the answer's frame: the camera's axes, origin at the right wrist's
-//! first-frame position (the truth is moved there by its own first frame; a sample keeps the
-//! origin the model gave it, so a first frame that misses the wrist counts as an error).
+//! first-frame position. The truth is moved there by its own first frame, and a sample by its
+//! own, as the node publishes it: the object's first-frame error is then where the sample puts
+//! the object relative to the observed wrist.
 //! Per tracked body (each wrist, the object's base, its moving part), as HumanMAC and BeLFusion
 //! report human motion: the error of the first frame (the present, which the image shows); ADE,
 //! the mean distance over frames `0..=h`, and FDE, the distance at frame `h`, at horizons of
@@ -16,7 +17,6 @@ use crate::diffusion::sampler::{Guidance, SampleSettings};
 use crate::eval::guidance::{GuidanceBuilder, MeshSource};
 use crate::hand::pair::HandPair;
 use crate::model::SightModel;
-use crate::motion::normalize::normalize;
 use crate::motion::resample::{Interp, resample};
 use crate::motion::{Motion, Side};
 use crate::retrieval::Database;
@@ -90,14 +90,7 @@ pub fn paths(m: &Motion) -> BTreeMap<Body, Path> {
         .collect()
 }
 
-/// A recorded motion moved into the answer's frame: translated so that its reference wrist (the
-/// right, or the only hand) starts at the origin, axes unchanged.
-pub fn answer_frame(truth: &Motion) -> Motion {
-    let origin = normalize(truth).origin;
-    let mut m = truth.clone();
-    m.translate(&-origin);
-    m
-}
+pub use crate::motion::normalize::answer_frame;
 
 /// A forecast of one sequence: per body, K paths (one per sample).
 pub type Forecast = BTreeMap<Body, Vec<Path>>;
@@ -725,7 +718,7 @@ pub fn run(
                 let truth = &truths[at + k];
                 let resampled: Vec<Motion> = motions
                     .iter()
-                    .map(|m| resample(m, truth.frames(), truth.fps, cfg.interp))
+                    .map(|m| answer_frame(&resample(m, truth.frames(), truth.fps, cfg.interp)))
                     .collect();
                 per_seq.push(errors(&forecast_of(&resampled), truth));
                 pb.inc(samples as u64);

@@ -466,7 +466,7 @@ pub fn run(
                 }
             }
             for (all, m) in per_seq_samples.iter_mut().zip(&motions) {
-                all.push(m.clone());
+                all.push(super::accuracy::answer_frame(m));
             }
             let (feats, preds) = classifier.features(&motions)?;
             per_action(&mut res.per_action_acc, &ctx, &preds);

@@ -96,6 +96,16 @@ pub fn normalize(m: &Motion) -> Normalized {
     }
 }
 
+/// A motion moved into the answer's frame: translated so that its reference wrist (the right, or
+/// the only hand) starts at the origin, axes unchanged. A recorded motion gets there from the
+/// camera frame, a sample from the model's approximately placed origin.
+pub fn answer_frame(m: &Motion) -> Motion {
+    let origin = normalize(m).origin;
+    let mut out = m.clone();
+    out.translate(&-origin);
+    out
+}
+
 /// Maps a normalised motion back to the frame it came from (or, for a generated one, to the frame
 /// whose reference-wrist first-frame position is `n.origin`).
 pub fn denormalize(n: &Normalized) -> Motion {

@@ -436,16 +436,10 @@ impl Pipeline {
         }
         // The normalised frame puts the right wrist at the origin in frame 0; a sample does so only
         // approximately, so move it there exactly: the answer starts where the observed wrist is.
-        for m in &mut motions {
-            if let Some(w0) = m
-                .hand(Side::Right)
-                .or(m.hands.first())
-                .and_then(|h| h.wrist.first())
-                .copied()
-            {
-                m.translate(&-w0);
-            }
-        }
+        let mut motions: Vec<Motion> = motions
+            .iter()
+            .map(crate::motion::normalize::answer_frame)
+            .collect();
         let (frame_id, anchor) = match &input.wrist_position {
             Some(t) => {
                 motions.iter_mut().for_each(|m| m.translate(t));
