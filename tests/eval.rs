@@ -390,8 +390,9 @@ fn batched_requests_match_a_single_one_and_each_hook_steers_only_its_own() {
 fn accuracy_scores_forecasts_against_the_recorded_future() {
     let (data, dir, ck) = tiny_trained("accuracy", 1);
     let d = data.to_str().unwrap();
-    // A model with the present-state head, which starts every sample where it reads the first
-    // frame off the image: the right wrist exactly at the answer frame's origin.
+    // A model with the present-state head in object axes, which starts every sample where it
+    // reads the first frame off the image and turns it into camera axes by the object's
+    // orientation it reads there.
     let present = dir.join("present");
     let cfg: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(tiny_config(&dir, 1)).unwrap()).unwrap();
@@ -474,12 +475,14 @@ fn accuracy_scores_forecasts_against_the_recorded_future() {
         floor["bodies"]["Object"]["first"]["mean"].as_f64().unwrap() < 1e-6,
         "{floor}"
     );
-    // The present-state model's right wrist starts at the origin, as every recorded one does;
-    // the plain model's does not.
+    // Samples are scored as the node publishes them, the right wrist starting at the answer
+    // frame's origin, as every recorded one does.
     let wrist0 =
         |r: &serde_json::Value| r["bodies"]["RightWrist"]["first"]["mean"].as_f64().unwrap();
-    assert!(wrist0(&rows[1]) < 1e-3, "{}", rows[1]);
-    assert!(wrist0(&rows[0]) > 1e-3, "{}", rows[0]);
+    assert!(
+        wrist0(&rows[0]) < 1e-6 && wrist0(&rows[1]) < 1e-6,
+        "{rows:?}"
+    );
     assert!(out.join("accuracy.png").exists() && out.join("accuracy.md").exists());
     // On the training split, the nearest training crop of a sequence is its own: no error.
     let rows = run("train", &dir.join("acc-train"));
