@@ -402,6 +402,7 @@ fn accuracy_scores_forecasts_against_the_recorded_future() {
         "present".into(),
         serde_json::json!({"weight": 1.0, "hidden": 16}),
     );
+    cfg.insert("axes".into(), serde_json::json!("object"));
     let pcfg = dir.join("present.json");
     std::fs::write(&pcfg, serde_json::Value::Object(cfg).to_string()).unwrap();
     common::train(&data, &present, &pcfg, &[]);
