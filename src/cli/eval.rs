@@ -195,6 +195,9 @@ pub struct AccuracyArgs {
     /// Sample without penetration guidance even when --db is given.
     #[arg(long)]
     pub no_guidance: bool,
+    /// Do not start samples at the first frame a present-state head reads off the image.
+    #[arg(long)]
+    pub no_inpaint: bool,
     /// More checkpoints, one row each, in order.
     #[arg(long = "baseline")]
     pub baselines: Vec<PathBuf>,
@@ -370,6 +373,7 @@ fn run_accuracy(a: &AccuracyArgs) -> Result<()> {
         interp: a.interp,
         bootstrap: a.bootstrap,
         floor: floor_of(&a.data, a.floor_futures)?,
+        inpaint: !a.no_inpaint,
     };
     let start = std::time::Instant::now();
     let rows = crate::eval::accuracy::run(&models, &ds, db.as_ref(), &hands, &cfg)?;

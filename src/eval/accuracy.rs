@@ -405,6 +405,9 @@ pub struct AccuracyConfig {
     /// For a synthetic dataset: its settings and how many other futures of each test sequence's
     /// present to average into the floor row (None: no floor row).
     pub floor: Option<(crate::data::synth::SynthConfig, usize)>,
+    /// Start samples at the first frame a present-state head reads off the image (when the
+    /// model has one; [`crate::model::infer::Request::present`]).
+    pub inpaint: bool,
 }
 
 /// The label of the floor row.
@@ -490,6 +493,30 @@ fn unit_rows(t: &Tensor) -> Result<Tensor> {
     Ok(t.broadcast_div(&n)?)
 }
 
+/// Per task, the mean path of each body in the object base's first-frame axes (origin at the
+/// reference wrist's first-frame position) over the training motions that have an object.
+fn object_axes_means(
+    train: &[&SequenceInfo],
+    train_motions: &[Motion],
+) -> BTreeMap<String, BTreeMap<Body, Path>> {
+    let axes = crate::motion::normalize::Axes::Object;
+    let canon: Vec<Motion> = train_motions
+        .iter()
+        .map(|m| {
+            let mut a = answer_frame(m);
+            a.rotate(&axes.to_camera(m).inverse());
+            a
+        })
+        .collect();
+    task_means(
+        train
+            .iter()
+            .zip(&canon)
+            .filter(|(_, m)| m.object.is_some())
+            .map(|(s, m)| (s.task.as_str(), m)),
+    )
+}
+
 /// What the baseline rows are computed from.
 pub struct Baselines<'a> {
     /// The training split's sequences.
@@ -538,27 +565,7 @@ pub fn baselines(
     // Diagnostic: the task's mean path in the object's first-frame axes, turned into camera
     // axes by the recorded first frame (what a forecast that read the object's present pose
     // off the image exactly, and knew the task's average motion, would say).
-    let in_object = |m: &Motion| -> Option<Motion> {
-        let r = m.object.as_ref()?.parts.first()?.first()?.rotation;
-        let mut a = answer_frame(m);
-        let inv = nalgebra::Isometry3::from_parts(nalgebra::Translation3::identity(), r.inverse());
-        for h in &mut a.hands {
-            h.wrist.iter_mut().for_each(|w| *w = inv * *w);
-        }
-        if let Some(o) = &mut a.object {
-            o.parts
-                .iter_mut()
-                .for_each(|p| p.iter_mut().for_each(|q| *q = inv * *q));
-        }
-        Some(a)
-    };
-    let canon: Vec<Option<Motion>> = train_motions.iter().map(in_object).collect();
-    let means_obj = task_means(
-        train
-            .iter()
-            .zip(&canon)
-            .filter_map(|(s, m)| m.as_ref().map(|m| (s.task.as_str(), m))),
-    );
+    let means_obj = object_axes_means(train, train_motions);
     let per_seq: Vec<_> = seqs
         .iter()
         .zip(truths)
@@ -701,6 +708,7 @@ pub fn run(
                 });
                 let mut req = super::sequence_request(model, s, image);
                 req.samples = samples;
+                req.present = cfg.inpaint;
                 req.settings = SampleSettings {
                     seed: cfg.settings.seed + ci as u64,
                     ..cfg.settings.clone()
@@ -725,6 +733,42 @@ pub fn run(
             }
         }
         rows.push(summarise(label, samples, &per_seq, cfg.bootstrap, 11));
+        if let Some(h) = model
+            .present
+            .as_ref()
+            .filter(|_| model.cfg.axes == crate::motion::normalize::Axes::Object)
+        {
+            // Diagnostic: the task's mean path in object axes turned by this head's rotation
+            // (against the same turned by the recorded one, among the baselines) says how much
+            // of the error is the head's reading of the view.
+            let means = object_axes_means(&train, &train_motions);
+            let mut per = Vec::with_capacity(seqs.len());
+            for ((s, image), t) in seqs.iter().zip(&images).zip(&truths) {
+                let (u, v) = crop_centre(s);
+                let c = crate::vision::crop(image, u, v, &model.cfg.crop)
+                    .map_err(|e| anyhow!("sequence {}: crop: {e}", s.id))?;
+                let crop = crate::vision::to_tensor(&c, &Device::Cpu)?.unsqueeze(0)?;
+                let cond = model.conditions(&[s.task.as_str()], &crop)?;
+                let r = h
+                    .to_camera(&h.forward(&cond)?)?
+                    .and_then(|r| r.into_iter().next());
+                let f: Forecast = match (means.get(&s.task), r) {
+                    (Some(b), Some(r)) => b
+                        .iter()
+                        .map(|(b, p)| (*b, vec![p.iter().map(|v| r * v).collect()]))
+                        .collect(),
+                    _ => Forecast::new(),
+                };
+                per.push(errors(&f, t));
+            }
+            rows.push(summarise(
+                &format!("diagnostic: task's mean path in the object's axes, {label}'s head"),
+                1,
+                &per,
+                cfg.bootstrap,
+                11,
+            ));
+        }
     }
     pb.finish_and_clear();
     rows.extend(baselines(

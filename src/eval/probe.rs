@@ -27,6 +27,7 @@ struct Targets {
     up: Vector3<f64>,
     in_crop: f64,
     task: usize,
+    base: nalgebra::Rotation3<f64>,
 }
 
 fn targets(ds: &Dataset, s: &SequenceInfo, scale: f64, task: usize) -> Result<Targets> {
@@ -74,6 +75,7 @@ fn targets(ds: &Dataset, s: &SequenceInfo, scale: f64, task: usize) -> Result<Ta
             .into_owned(),
         in_crop: inside as f64 / total.max(1) as f64,
         task,
+        base: base.rotation.to_rotation_matrix(),
     })
 }
 
@@ -229,6 +231,10 @@ pub struct ProbeReport {
     pub object_in_crop: f64,
     /// Share of test sequences whose crop holds under half the object.
     pub object_mostly_outside: f64,
+    /// For an object-axes model: the mean angle (degrees, test split) between the head's
+    /// rotation to camera axes and the recorded object's first-frame orientation, and the same
+    /// for the task's mean orientation.
+    pub to_camera: Option<(f64, f64)>,
 }
 
 fn pixels(img: &image::RgbImage, side: u32) -> Vec<f64> {
@@ -260,6 +266,7 @@ pub fn run(model: &SightModel, ds: &Dataset, max: usize) -> Result<ProbeReport> 
         .collect();
     let pb = crate::util::progress((tr.len() + te.len()) as u64, "probe");
     let mut sets: Vec<(Vec<Vec<f64>>, Vec<Vec<f64>>, Vec<Vec<f64>>, Vec<Targets>)> = Vec::new();
+    let mut turns = Vec::new();
     for seqs in [&tr, &te] {
         let (mut feats, mut pix, mut pres, mut tg) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());
@@ -282,7 +289,11 @@ pub fn run(model: &SightModel, ds: &Dataset, max: usize) -> Result<ProbeReport> 
             feats.extend(f.to_vec2::<f64>()?);
             if let Some(h) = &model.present {
                 let cond = model.conditions(&texts, &crops)?;
-                pres.extend(h.forward(&cond)?.to_dtype(DType::F64)?.to_vec2::<f64>()?);
+                let out = h.forward(&cond)?;
+                if let Some(rs) = h.to_camera(&out)? {
+                    turns.extend(rs);
+                }
+                pres.extend(out.to_dtype(DType::F64)?.to_vec2::<f64>()?);
             }
         }
         sets.push((feats, pix, pres, tg));
@@ -314,12 +325,37 @@ pub fn run(model: &SightModel, ds: &Dataset, max: usize) -> Result<ProbeReport> 
         )?);
     }
     let shares: Vec<f64> = b.3.iter().map(|t| t.in_crop).collect();
+    // The head's rotations of the test split follow the training split's.
+    let to_camera = (turns.len() == tr.len() + te.len()).then(|| {
+        let truth = |t: &Targets| t.base;
+        let head: f64 = turns[tr.len()..]
+            .iter()
+            .zip(&b.3)
+            .map(|(r, t)| (r.inverse() * truth(t)).angle().to_degrees())
+            .sum::<f64>()
+            / te.len() as f64;
+        // The task's mean orientation: the chordal mean of its training rotations.
+        let mean_of = |task: usize| {
+            let m =
+                a.3.iter()
+                    .filter(|t| t.task == task)
+                    .fold(nalgebra::Matrix3::zeros(), |s, t| s + t.base.matrix());
+            nalgebra::Rotation3::from_matrix(&m)
+        };
+        let mean: f64 =
+            b.3.iter()
+                .map(|t| (mean_of(t.task).inverse() * t.base).angle().to_degrees())
+                .sum::<f64>()
+                / te.len() as f64;
+        (head, mean)
+    });
     Ok(ProbeReport {
         sequences: (tr.len(), te.len()),
         rows,
         object_in_crop: shares.iter().sum::<f64>() / shares.len() as f64,
         object_mostly_outside: shares.iter().filter(|&&s| s < 0.5).count() as f64
             / shares.len() as f64,
+        to_camera,
     })
 }
 
@@ -340,6 +376,11 @@ pub fn markdown(r: &ProbeReport) -> String {
         100.0 * r.object_in_crop,
         100.0 * r.object_mostly_outside
     ));
+    if let Some((head, mean)) = r.to_camera {
+        out.push_str(&format!(
+            "The head's rotation to camera axes is {head:.1} deg from the object's recorded first-frame orientation on average ({mean:.1} deg for the task's mean orientation).\n"
+        ));
+    }
     out
 }
 

@@ -346,15 +346,16 @@ mod tests {
             .flat_map(|r| h.values.iter().map(|&i| r[i]).collect::<Vec<_>>())
             .collect();
         let pred = Tensor::from_vec(exact, (b, h.values.len()), &Device::Cpu).unwrap();
+        let none = Tensor::zeros((b, 6), DType::F32, &Device::Cpu).unwrap();
         let l = h
-            .loss(&pred, &x0, &mask)
+            .loss(&pred, &x0, &mask, &none)
             .unwrap()
             .to_scalar::<f32>()
             .unwrap();
         assert!(l.abs() < 1e-10, "{l}");
         let off = (&pred + 0.5).unwrap();
         let l = h
-            .loss(&off, &x0, &mask)
+            .loss(&off, &x0, &mask, &none)
             .unwrap()
             .to_scalar::<f32>()
             .unwrap();
@@ -379,5 +380,53 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn an_object_axes_head_reads_the_rotation_to_camera_axes() {
+        let layout = Layout::full();
+        let n = layout.features();
+        let stats = NormStats {
+            mean: vec![0.0; n],
+            std: vec![1.0; n],
+            spread: vec![1.0; n],
+        };
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
+        let h = PresentHead::new(
+            &PresentConfig::default(),
+            &layout,
+            crate::motion::normalize::Axes::Object,
+            &stats,
+            8,
+            4,
+            vb,
+        )
+        .unwrap();
+        let r = nalgebra::Rotation3::from_euler_angles(0.4, -0.3, 1.2);
+        let six = crate::motion::rotation::rot6d_from_rotation(&r);
+        let v = h.values.len();
+        let mut row = vec![0f32; v + 6];
+        for (i, x) in six.iter().enumerate() {
+            row[v + i] = *x as f32;
+        }
+        let pred = Tensor::from_vec(row, (1, v + 6), &Device::Cpu).unwrap();
+        let back = h.to_camera(&pred).unwrap().unwrap();
+        assert!((back[0].inverse() * r).angle() < 1e-5);
+        // The loss adds the rotation's squared error to the first frame's.
+        let x0 = Tensor::zeros((1, 3, n), DType::F32, &Device::Cpu).unwrap();
+        let mask = Tensor::ones((1, 3, n), DType::F32, &Device::Cpu).unwrap();
+        let target = Tensor::from_vec(
+            six.iter().map(|x| *x as f32 + 0.1).collect::<Vec<_>>(),
+            (1, 6),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let l = h
+            .loss(&pred, &x0, &mask, &target)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!((l - 0.01).abs() < 1e-5, "{l}");
     }
 }
