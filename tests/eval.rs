@@ -441,19 +441,20 @@ fn accuracy_scores_forecasts_against_the_recorded_future() {
     let out = dir.join("acc-test");
     let rows = run("test", &out);
     let labels: Vec<&str> = rows.iter().map(|r| r["label"].as_str().unwrap()).collect();
-    assert_eq!(labels.len(), 5, "{labels:?}");
-    assert!(
-        labels[2..].contains(&"task's mean path (no image)"),
-        "{labels:?}"
-    );
-    assert!(
-        labels[2..].contains(&"nearest training crop, same task"),
-        "{labels:?}"
-    );
-    assert!(
-        labels[2..].contains(&"floor: mean of other futures of the same present"),
-        "{labels:?}"
-    );
+    // Each model's row (named by its checkpoint), the object-axes model's diagnostic, then the
+    // rows that ignore or look up the image.
+    assert_eq!(labels.len(), 7, "{labels:?}");
+    assert_eq!(labels[0], "SIGHT-Fusion (1 ep) ck", "{labels:?}");
+    assert_eq!(labels[1], "SIGHT-Fusion (1 ep) present", "{labels:?}");
+    for want in [
+        "diagnostic: task's mean path in the object's axes, SIGHT-Fusion (1 ep) present's head",
+        "task's mean path (no image)",
+        "diagnostic: task's mean path in the object's axes, true first frame",
+        "nearest training crop, same task",
+        "floor: mean of other futures of the same present",
+    ] {
+        assert!(labels.contains(&want), "{want} not in {labels:?}");
+    }
     for r in &rows {
         let obj = &r["bodies"]["Object"];
         for k in ["first", "min_ade", "min_fde", "mean_ade", "mean_fde"] {
@@ -470,10 +471,10 @@ fn accuracy_scores_forecasts_against_the_recorded_future() {
         );
     }
     let by = |label: &str| rows.iter().find(|r| r["label"] == label).unwrap().clone();
-    // The floor knows the present: its first frame is the recorded one.
+    // The floor knows the present: its first frame is the recorded one (to rounding, mm).
     let floor = by("floor: mean of other futures of the same present");
     assert!(
-        floor["bodies"]["Object"]["first"]["mean"].as_f64().unwrap() < 1e-6,
+        floor["bodies"]["Object"]["first"]["mean"].as_f64().unwrap() < 1e-3,
         "{floor}"
     );
     // Samples are scored as the node publishes them, the right wrist starting at the answer

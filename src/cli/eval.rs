@@ -345,10 +345,15 @@ fn run_accuracy(a: &AccuracyArgs) -> Result<()> {
         .iter()
         .map(|p| SightModel::load(p, &PretrainedPaths::default()))
         .collect::<Result<_>>()?;
-    let mut models: Vec<(String, &SightModel)> = vec![(label_of(&main), &main)];
+    // Rows name their checkpoint: two models of one family and budget are otherwise alike.
+    let named = |p: &std::path::Path, m: &SightModel| match p.file_name() {
+        Some(n) => format!("{} {}", label_of(m), n.to_string_lossy()),
+        None => label_of(m),
+    };
+    let mut models: Vec<(String, &SightModel)> = vec![(named(&a.checkpoint, &main), &main)];
     for (p, m) in a.baselines.iter().zip(&others) {
         crate::hand::pair::for_run(a.mano.as_deref(), Some((p, m)), Some(&ds))?;
-        models.push((label_of(m), m));
+        models.push((named(p, m), m));
     }
     if let Some(d) = &db {
         for (_, m) in &models {
