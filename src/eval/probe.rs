@@ -237,6 +237,14 @@ pub struct ProbeReport {
     pub to_camera: Option<(f64, f64)>,
 }
 
+/// One split's probe inputs and targets, per sequence.
+struct Set {
+    feats: Vec<Vec<f64>>,
+    pixels: Vec<Vec<f64>>,
+    head: Vec<Vec<f64>>,
+    targets: Vec<Targets>,
+}
+
 fn pixels(img: &image::RgbImage, side: u32) -> Vec<f64> {
     let small = image::imageops::resize(img, side, side, image::imageops::FilterType::Triangle);
     small
@@ -265,7 +273,7 @@ pub fn run(model: &SightModel, ds: &Dataset, max: usize) -> Result<ProbeReport> 
         .into_iter()
         .collect();
     let pb = crate::util::progress((tr.len() + te.len()) as u64, "probe");
-    let mut sets: Vec<(Vec<Vec<f64>>, Vec<Vec<f64>>, Vec<Vec<f64>>, Vec<Targets>)> = Vec::new();
+    let mut sets: Vec<Set> = Vec::new();
     let mut turns = Vec::new();
     for seqs in [&tr, &te] {
         let (mut feats, mut pix, mut pres, mut tg) =
@@ -296,57 +304,64 @@ pub fn run(model: &SightModel, ds: &Dataset, max: usize) -> Result<ProbeReport> 
                 pres.extend(out.to_dtype(DType::F64)?.to_vec2::<f64>()?);
             }
         }
-        sets.push((feats, pix, pres, tg));
+        sets.push(Set {
+            feats,
+            pixels: pix,
+            head: pres,
+            targets: tg,
+        });
     }
     pb.finish_and_clear();
     let mat = |v: &[Vec<f64>]| DMatrix::from_fn(v.len(), v[0].len(), |r, c| v[r][c]);
     let (a, b) = (&sets[0], &sets[1]);
     let mut rows = rows_of(
-        &format!("image features ({}-d)", a.0[0].len()),
-        &mat(&a.0),
-        &mat(&b.0),
-        &a.3,
-        &b.3,
+        &format!("image features ({}-d)", a.feats[0].len()),
+        &mat(&a.feats),
+        &mat(&b.feats),
+        &a.targets,
+        &b.targets,
     )?;
     rows.extend(rows_of(
         "crop pixels (16 x 16 x 3)",
-        &mat(&a.1),
-        &mat(&b.1),
-        &a.3,
-        &b.3,
+        &mat(&a.pixels),
+        &mat(&b.pixels),
+        &a.targets,
+        &b.targets,
     )?);
-    if !a.2.is_empty() {
+    if !a.head.is_empty() {
         rows.extend(rows_of(
             "present-state head output",
-            &mat(&a.2),
-            &mat(&b.2),
-            &a.3,
-            &b.3,
+            &mat(&a.head),
+            &mat(&b.head),
+            &a.targets,
+            &b.targets,
         )?);
     }
-    let shares: Vec<f64> = b.3.iter().map(|t| t.in_crop).collect();
+    let shares: Vec<f64> = b.targets.iter().map(|t| t.in_crop).collect();
     // The head's rotations of the test split follow the training split's.
     let to_camera = (turns.len() == tr.len() + te.len()).then(|| {
         let truth = |t: &Targets| t.base;
         let head: f64 = turns[tr.len()..]
             .iter()
-            .zip(&b.3)
+            .zip(&b.targets)
             .map(|(r, t)| (r.inverse() * truth(t)).angle().to_degrees())
             .sum::<f64>()
             / te.len() as f64;
         // The task's mean orientation: the chordal mean of its training rotations.
         let mean_of = |task: usize| {
-            let m =
-                a.3.iter()
-                    .filter(|t| t.task == task)
-                    .fold(nalgebra::Matrix3::zeros(), |s, t| s + t.base.matrix());
+            let m = a
+                .targets
+                .iter()
+                .filter(|t| t.task == task)
+                .fold(nalgebra::Matrix3::zeros(), |s, t| s + t.base.matrix());
             nalgebra::Rotation3::from_matrix(&m)
         };
-        let mean: f64 =
-            b.3.iter()
-                .map(|t| (mean_of(t.task).inverse() * t.base).angle().to_degrees())
-                .sum::<f64>()
-                / te.len() as f64;
+        let mean: f64 = b
+            .targets
+            .iter()
+            .map(|t| (mean_of(t.task).inverse() * t.base).angle().to_degrees())
+            .sum::<f64>()
+            / te.len() as f64;
         (head, mean)
     });
     Ok(ProbeReport {
