@@ -647,15 +647,7 @@ pub fn run(
     let Some((_, first)) = models.first() else {
         bail!("no model to evaluate");
     };
-    let chosen = super::pick_per_task(
-        ds,
-        cfg.split,
-        if cfg.per_task == 0 {
-            usize::MAX
-        } else {
-            cfg.per_task
-        },
-    );
+    let chosen = super::pick_per_task(ds, cfg.split, cfg.per_task);
     let seqs: Vec<&SequenceInfo> = chosen.values().flatten().copied().collect();
     if seqs.is_empty() {
         bail!("{}: no sequences in the split", ds.root.display());

@@ -35,12 +35,14 @@ pub fn sequence_request<'a>(
     req
 }
 
-/// Up to `per_task` sequences of each task of `split`, in index order, grouped by task.
+/// Up to `per_task` sequences of each task of `split` (0: all of them), in index order, grouped
+/// by task.
 pub fn pick_per_task(
     ds: &Dataset,
     split: Split,
     per_task: usize,
 ) -> BTreeMap<String, Vec<&SequenceInfo>> {
+    let per_task = if per_task == 0 { usize::MAX } else { per_task };
     let mut chosen: BTreeMap<String, Vec<&SequenceInfo>> = BTreeMap::new();
     for s in ds.sequences(Some(split)) {
         let v = chosen.entry(s.task.clone()).or_default();

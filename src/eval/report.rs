@@ -166,20 +166,7 @@ pub fn bar_chart(title: &str, groups: &[String], series: &[(String, Vec<f64>)]) 
     }
     for (si, (label, _)) in series.iter().enumerate() {
         let y = top + plot_h + 104 + 14 * si as u32;
-        let c = PALETTE[si % PALETTE.len()];
-        for x in left..left + 10 {
-            for yy in y..y + 8 {
-                img.put_pixel(x, yy, Rgb(c));
-            }
-        }
-        draw_text(
-            &mut img,
-            (left + 16) as i64,
-            y as i64,
-            label,
-            1,
-            Rgb([0, 0, 0]),
-        );
+        legend_entry(&mut img, left, y, Rgb(PALETTE[si % PALETTE.len()]), label);
     }
     img
 }
@@ -297,8 +284,15 @@ pub fn line_chart(
     let (left, top, plot_w, plot_h) = (48u32, 30u32, 360u32, 220u32);
     let legend_h = 14 * series.len() as u32 + 6;
     let (w, h) = (left + plot_w + 24, top + plot_h + 40 + legend_h);
+    // Wide enough for the title and every legend label (8 px a character).
+    let longest = series
+        .iter()
+        .map(|(l, _)| l.chars().count() as u32)
+        .max()
+        .unwrap_or(0);
     let mut img = RgbImage::from_pixel(
-        w.max(12 + 8 * title.chars().count() as u32),
+        w.max(12 + 8 * title.chars().count() as u32)
+            .max(left + 24 + 8 * longest),
         h,
         Rgb([255, 255, 255]),
     );
@@ -377,22 +371,19 @@ pub fn line_chart(
                 }
             }
         }
-        let y = top + plot_h + 30 + 14 * si as u32;
-        for x in left..left + 10 {
-            for yy in y..y + 8 {
-                img.put_pixel(x, yy, c);
-            }
-        }
-        draw_text(
-            &mut img,
-            (left + 16) as i64,
-            y as i64,
-            label,
-            1,
-            Rgb([0, 0, 0]),
-        );
+        legend_entry(&mut img, left, top + plot_h + 30 + 14 * si as u32, c, label);
     }
     img
+}
+
+/// One legend line: a colour swatch at (`x`, `y`) and its label.
+fn legend_entry(img: &mut RgbImage, x: u32, y: u32, c: Rgb<u8>, label: &str) {
+    for xx in x..x + 10 {
+        for yy in y..y + 8 {
+            img.put_pixel(xx, yy, c);
+        }
+    }
+    draw_text(img, (x + 16) as i64, y as i64, label, 1, Rgb([0, 0, 0]));
 }
 
 /// ADE against the horizon (the first frame, then each horizon of

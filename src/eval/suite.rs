@@ -301,15 +301,7 @@ pub fn run(
             unique.push(m.clone());
         }
     }
-    let chosen = super::pick_per_task(
-        ds,
-        cfg.split,
-        if cfg.per_task == 0 {
-            usize::MAX
-        } else {
-            cfg.per_task
-        },
-    );
+    let chosen = super::pick_per_task(ds, cfg.split, cfg.per_task);
     let seqs: Vec<&SequenceInfo> = chosen.values().flatten().copied().collect();
     if seqs.len() < 4 {
         bail!(
