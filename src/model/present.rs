@@ -31,6 +31,10 @@ pub struct PresentConfig {
     /// How the prediction enters the sample.
     #[serde(default)]
     pub mode: Anchor,
+    /// Weight of the rotation to camera axes within the head's loss (object-axes models), beside
+    /// the first frame's values at weight 1.
+    #[serde(default = "one")]
+    pub rotation_weight: f64,
 }
 
 /// How the predicted first frame constrains a sample.
@@ -63,6 +67,7 @@ impl Default for PresentConfig {
             hidden: hidden(),
             inpaint: yes(),
             mode: Anchor::Frame,
+            rotation_weight: one(),
         }
     }
 }
@@ -86,6 +91,7 @@ pub struct PresentHead {
     pub values: Vec<usize>,
     /// Whether the last 6 outputs are the rotation to camera axes (object-axes models).
     pub axes: bool,
+    rotation_weight: f64,
     /// Standardised value of the reference wrist's translation (x, y, z) in the first frame, which
     /// is zero by the normalised frame's definition: written exactly rather than predicted.
     origin: Vec<(usize, f32)>,
@@ -125,6 +131,7 @@ impl PresentHead {
             out,
             values,
             axes,
+            rotation_weight: cfg.rotation_weight,
             origin,
         })
     }
@@ -144,7 +151,8 @@ impl PresentHead {
 
     /// The auxiliary loss: masked mean squared error of the prediction against the first frame
     /// of standardised `x0` `(B, F, feats)` under its presence `mask` (same shape), plus, for an
-    /// object-axes head, the mean squared error of its rotation against `to_camera` `(B, 6)`.
+    /// object-axes head, `rotation_weight` x the mean squared error of its rotation against
+    /// `to_camera` `(B, 6)`.
     pub fn loss(
         &self,
         pred: &Tensor,
@@ -157,7 +165,7 @@ impl PresentHead {
         if !self.axes {
             return Ok(first);
         }
-        first + (pred.narrow(1, v, 6)? - to_camera)?.sqr()?.mean_all()?
+        first + ((pred.narrow(1, v, 6)? - to_camera)?.sqr()?.mean_all()? * self.rotation_weight)?
     }
 
     /// The rotation from the model's axes to the camera's, per row of a prediction `(B, V)`
