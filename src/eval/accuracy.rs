@@ -137,6 +137,23 @@ pub fn horizon_frames(frames: usize, fps: f64) -> Vec<usize> {
         .collect()
 }
 
+/// The frame-by-frame mean of `paths` over the frames every one of them has (empty without paths).
+pub fn mean_path(paths: &[Path]) -> Path {
+    let n = paths.iter().map(Vec::len).min().unwrap_or(0);
+    let k = paths.len().max(1) as f64;
+    (0..n)
+        .map(|i| paths.iter().map(|p| p[i]).sum::<Vector3<f64>>() / k)
+        .collect()
+}
+
+/// A forecast of one path per body: `means` turned by `r` about the answer's origin.
+fn turned(means: &BTreeMap<Body, Path>, r: &nalgebra::Rotation3<f64>) -> Forecast {
+    means
+        .iter()
+        .map(|(b, p)| (*b, vec![p.iter().map(|v| r * v).collect()]))
+        .collect()
+}
+
 fn dist(a: &[Vector3<f64>], b: &[Vector3<f64>]) -> Vec<f64> {
     a.iter().zip(b).map(|(x, y)| (x - y).norm()).collect()
 }
@@ -158,10 +175,7 @@ pub fn body_errors(samples: &[Path], truth: &[Vector3<f64>], fps: f64) -> Option
     let d: Vec<Vec<f64>> = samples.iter().map(|s| dist(&s[..n], &truth[..n])).collect();
     let mean_over = |f: &dyn Fn(&[f64]) -> f64| d.iter().map(|x| f(x)).sum::<f64>() / k;
     let min_over = |f: &dyn Fn(&[f64]) -> f64| d.iter().map(|x| f(x)).fold(f64::INFINITY, f64::min);
-    let mean_path: Path = (0..n)
-        .map(|i| samples.iter().map(|s| s[i]).sum::<Vector3<f64>>() / k)
-        .collect();
-    let dm = dist(&mean_path, &truth[..n]);
+    let dm = dist(&mean_path(samples), &truth[..n]);
     Some(BodyErrors {
         first: mean_over(&|x| x[0]),
         ade: hs.iter().map(|&h| mean_over(&|x| ade_at(x, h))).collect(),
@@ -316,14 +330,7 @@ pub fn task_means<'a>(
         .map(|(task, bodies)| {
             let means = bodies
                 .into_iter()
-                .filter_map(|(b, ps)| {
-                    let n = ps.iter().map(Vec::len).min()?;
-                    let k = ps.len() as f64;
-                    let mean = (0..n)
-                        .map(|i| ps.iter().map(|p| p[i]).sum::<Vector3<f64>>() / k)
-                        .collect();
-                    Some((b, mean))
-                })
+                .map(|(b, ps)| (b, mean_path(&ps)))
                 .collect();
             (task, means)
         })
@@ -417,14 +424,7 @@ pub const FLOOR: &str = "floor: mean of other futures of the same present";
 fn mean_forecast(motions: &[Motion]) -> Forecast {
     forecast_of(motions)
         .into_iter()
-        .map(|(b, ps)| {
-            let n = ps.iter().map(Vec::len).min().unwrap_or(0);
-            let k = ps.len().max(1) as f64;
-            let mean = (0..n)
-                .map(|i| ps.iter().map(|p| p[i]).sum::<Vector3<f64>>() / k)
-                .collect();
-            (b, vec![mean])
-        })
+        .map(|(b, ps)| (b, vec![mean_path(&ps)]))
         .collect()
 }
 
@@ -488,11 +488,6 @@ fn crop_keys(model: &SightModel, ds: &Dataset, seqs: &[&SequenceInfo]) -> Result
     Ok(Tensor::cat(&rows, 0)?.to_dtype(DType::F32)?)
 }
 
-fn unit_rows(t: &Tensor) -> Result<Tensor> {
-    let n = t.sqr()?.sum_keepdim(1)?.sqrt()?.clamp(1e-12, f64::MAX)?;
-    Ok(t.broadcast_div(&n)?)
-}
-
 /// Per task, the mean path of each body in the object base's first-frame axes (origin at the
 /// reference wrist's first-frame position) over the training motions that have an object.
 fn object_axes_means(
@@ -554,9 +549,9 @@ pub fn baselines(
         .iter()
         .zip(truths)
         .map(|(s, t)| {
-            let f: Forecast = means
+            let f = means
                 .get(&s.task)
-                .map(|b| b.iter().map(|(b, p)| (*b, vec![p.clone()])).collect())
+                .map(|b| turned(b, &nalgebra::Rotation3::identity()))
                 .unwrap_or_default();
             errors(&f, t)
         })
@@ -572,15 +567,10 @@ pub fn baselines(
         .map(|(s, t)| {
             let r = t
                 .object
-                .as_ref()
-                .and_then(|o| o.parts.first())
-                .and_then(|p| p.first())
-                .map(|q| q.rotation);
-            let f: Forecast = match (means_obj.get(&s.task), r) {
-                (Some(b), Some(r)) => b
-                    .iter()
-                    .map(|(b, p)| (*b, vec![p.iter().map(|v| r * v).collect()]))
-                    .collect(),
+                .is_some()
+                .then(|| crate::motion::normalize::Axes::Object.to_camera(t));
+            let f = match (means_obj.get(&s.task), r) {
+                (Some(b), Some(r)) => turned(b, &r),
                 _ => Forecast::new(),
             };
             errors(&f, t)
@@ -600,8 +590,8 @@ pub fn baselines(
     let queries = crop_keys(model, ds, seqs)?;
     pb.finish_and_clear();
     let mean = keys.mean_keepdim(0)?;
-    let keys = unit_rows(&keys.broadcast_sub(&mean)?)?;
-    let queries = unit_rows(&queries.broadcast_sub(&mean)?)?;
+    let keys = crate::retrieval::unit_rows(&keys.broadcast_sub(&mean)?)?;
+    let queries = crate::retrieval::unit_rows(&queries.broadcast_sub(&mean)?)?;
     let sim: Vec<Vec<f32>> = queries.matmul(&keys.t()?)?.to_vec2()?;
     let per_seq: Vec<_> = seqs
         .iter()
@@ -674,6 +664,7 @@ pub fn run(
     }
     pb.finish_and_clear();
     let mut rows = Vec::new();
+    let means_obj = object_axes_means(&train, &train_motions);
     let samples = cfg.samples.max(1);
     let pb = crate::util::progress((models.len() * seqs.len() * samples) as u64, "accuracy");
     for (label, model) in models {
@@ -733,7 +724,6 @@ pub fn run(
             // Diagnostic: the task's mean path in object axes turned by this head's rotation
             // (against the same turned by the recorded one, among the baselines) says how much
             // of the error is the head's reading of the view.
-            let means = object_axes_means(&train, &train_motions);
             let mut per = Vec::with_capacity(seqs.len());
             for ((s, image), t) in seqs.iter().zip(&images).zip(&truths) {
                 let (u, v) = crop_centre(s);
@@ -744,11 +734,8 @@ pub fn run(
                 let r = h
                     .to_camera(&h.forward(&cond)?)?
                     .and_then(|r| r.into_iter().next());
-                let f: Forecast = match (means.get(&s.task), r) {
-                    (Some(b), Some(r)) => b
-                        .iter()
-                        .map(|(b, p)| (*b, vec![p.iter().map(|v| r * v).collect()]))
-                        .collect(),
+                let f = match (means_obj.get(&s.task), r) {
+                    (Some(b), Some(r)) => turned(b, &r),
                     _ => Forecast::new(),
                 };
                 per.push(errors(&f, t));

@@ -216,14 +216,17 @@ impl SightModel {
             // (the raw-token path drops it with the text anyway).
             r.mask = (&r.mask * &keep_text)?;
         }
-        // The present-state head reads the conditions as the request leaves them, as in training.
+        // The present-state head reads the conditions as the request leaves them, as in training;
+        // it runs when its first frame is inpainted or its rotation turns the samples.
+        let inpaint = first.present && self.cfg.present.as_ref().is_some_and(|p| p.inpaint);
         let head = self
             .present
             .as_ref()
+            .filter(|h| inpaint || h.axes)
             .map(|h| h.forward(&cond))
             .transpose()?;
-        let present = match (&self.present, &self.cfg.present, &head, first.present) {
-            (Some(h), Some(pc), Some(pred), true) if pc.inpaint => {
+        let present = match (&self.present, &self.cfg.present, &head) {
+            (Some(h), Some(pc), Some(pred)) if inpaint => {
                 Some(h.anchoring(pred, self.cfg.frames, self.cfg.features(), pc.mode)?)
             }
             _ => None,

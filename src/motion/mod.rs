@@ -71,6 +71,12 @@ pub struct HandTrack {
 }
 
 impl HandTrack {
+    /// Turns the hand about the origin by `r`: its wrist path and its global rotation.
+    pub fn rotate(&mut self, r: &Rotation3<f64>) {
+        self.wrist.iter_mut().for_each(|w| *w = r * *w);
+        self.rotations.iter_mut().for_each(|f| f[0] = r * f[0]);
+    }
+
     /// The wrist's pose (global rotation and joint position) in frame `f`.
     pub fn wrist_pose(&self, f: usize) -> Isometry3<f64> {
         Isometry3::from_parts(
@@ -115,10 +121,7 @@ impl Motion {
 
     /// Turns every pose about the origin by `r` (positions and orientations alike).
     pub fn rotate(&mut self, r: &Rotation3<f64>) {
-        for h in &mut self.hands {
-            h.wrist.iter_mut().for_each(|w| *w = r * *w);
-            h.rotations.iter_mut().for_each(|f| f[0] = r * f[0]);
-        }
+        self.hands.iter_mut().for_each(|h| h.rotate(r));
         let turn = Isometry3::from_parts(
             nalgebra::Translation3::identity(),
             nalgebra::UnitQuaternion::from_rotation_matrix(r),

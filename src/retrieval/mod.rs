@@ -114,7 +114,8 @@ pub struct Hit {
     pub text_score: f64,
 }
 
-fn unit_rows(t: &Tensor) -> Result<Tensor> {
+/// Rows of `t` scaled to unit length (zero rows stay zero).
+pub(crate) fn unit_rows(t: &Tensor) -> Result<Tensor> {
     let n = t
         .sqr()?
         .sum_keepdim(D::Minus1)?

@@ -88,10 +88,7 @@ pub fn prepare_in(
         // Object parts are stored relative to the reference wrist, so turning the hands turns
         // the whole normalised motion.
         let inv = r.inverse();
-        for h in &mut norm.motion.hands {
-            h.wrist.iter_mut().for_each(|w| *w = inv * *w);
-            h.rotations.iter_mut().for_each(|f| f[0] = inv * f[0]);
-        }
+        norm.motion.hands.iter_mut().for_each(|h| h.rotate(&inv));
         let packed = pack(&norm.motion, layout).map_err(|e| anyhow!("sequence '{}': {e}", s.id))?;
         let feats = layout.features();
         let mut mask = vec![0f32; frames * feats];
