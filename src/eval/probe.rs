@@ -231,10 +231,37 @@ pub struct ProbeReport {
     pub object_in_crop: f64,
     /// Share of test sequences whose crop holds under half the object.
     pub object_mostly_outside: f64,
-    /// For an object-axes model: the mean angle (degrees, test split) between the head's
-    /// rotation to camera axes and the recorded object's first-frame orientation, and the same
-    /// for the task's mean orientation.
-    pub to_camera: Option<(f64, f64)>,
+    /// For an object-axes model: how far the head's rotation to camera axes is from the
+    /// recorded object's first-frame orientation (test split), over all tasks then per task.
+    pub to_camera: Option<Vec<HeadTurn>>,
+}
+
+/// The head's reading of the view for one task (or all), beside the task's mean orientation.
+#[derive(Clone, Debug, Serialize)]
+pub struct HeadTurn {
+    /// The task, or "all".
+    pub task: String,
+    /// Test sequences.
+    pub sequences: usize,
+    /// Mean angle between the head's rotation and the recorded one, degrees.
+    pub head: f64,
+    /// Of it, the mean turn about the object's own z axis (the table's up), degrees.
+    pub head_twist: f64,
+    /// The same for the task's mean orientation.
+    pub mean: f64,
+    /// Its turn about the object's z axis.
+    pub mean_twist: f64,
+}
+
+/// The angle (degrees, absolute) of a rotation's twist about its own z axis: for the error
+/// between two orientations of an object standing on a table, how much of it is a turn about the
+/// table's up (the yaw the crop must read) rather than a tilt.
+fn twist_about_z(e: &nalgebra::Rotation3<f64>) -> f64 {
+    let q = nalgebra::UnitQuaternion::from_rotation_matrix(e);
+    let t = 2.0 * q.k.atan2(q.w);
+    // Wrap to [-pi, pi]: q and -q are the same rotation.
+    let t = (t + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU) - std::f64::consts::PI;
+    t.abs().to_degrees()
 }
 
 /// One split's probe inputs and targets, per sequence.
@@ -286,7 +313,10 @@ pub fn run(model: &SightModel, ds: &Dataset, max: usize) -> Result<ProbeReport> 
                 let c = crate::vision::crop(&img, u, v, &model.cfg.crop)
                     .map_err(|e| anyhow!("sequence {}: crop: {e}", s.id))?;
                 pix.push(pixels(&c, 16));
-                crops.push(crate::vision::to_tensor(&c, &Device::Cpu)?);
+                crops.push(
+                    crate::vision::encoder_input(&img, u, v, &model.cfg.crop, &Device::Cpu)
+                        .map_err(|e| anyhow!("sequence {}: crop: {e}", s.id))?,
+                );
                 let task = tasks.iter().position(|t| *t == s.task).unwrap_or(0);
                 tg.push(targets(ds, s, model.cfg.crop.scale, task)?);
                 pb.inc(1);
@@ -340,13 +370,6 @@ pub fn run(model: &SightModel, ds: &Dataset, max: usize) -> Result<ProbeReport> 
     let shares: Vec<f64> = b.targets.iter().map(|t| t.in_crop).collect();
     // The head's rotations of the test split follow the training split's.
     let to_camera = (turns.len() == tr.len() + te.len()).then(|| {
-        let truth = |t: &Targets| t.base;
-        let head: f64 = turns[tr.len()..]
-            .iter()
-            .zip(&b.targets)
-            .map(|(r, t)| (r.inverse() * truth(t)).angle().to_degrees())
-            .sum::<f64>()
-            / te.len() as f64;
         // The task's mean orientation: the chordal mean of its training rotations.
         let mean_of = |task: usize| {
             let m = a
@@ -356,13 +379,37 @@ pub fn run(model: &SightModel, ds: &Dataset, max: usize) -> Result<ProbeReport> 
                 .fold(nalgebra::Matrix3::zeros(), |s, t| s + t.base.matrix());
             nalgebra::Rotation3::from_matrix(&m)
         };
-        let mean: f64 = b
-            .targets
+        let miss = |est: &nalgebra::Rotation3<f64>, t: &Targets| -> (f64, f64) {
+            let e = est.inverse() * t.base;
+            (e.angle().to_degrees(), twist_about_z(&e))
+        };
+        let rows: Vec<(usize, (f64, f64), (f64, f64))> = turns[tr.len()..]
             .iter()
-            .map(|t| (mean_of(t.task).inverse() * t.base).angle().to_degrees())
-            .sum::<f64>()
-            / te.len() as f64;
-        (head, mean)
+            .zip(&b.targets)
+            .map(|(r, t)| (t.task, miss(r, t), miss(&mean_of(t.task), t)))
+            .collect();
+        let summary = |task: Option<usize>| -> HeadTurn {
+            let of: Vec<_> = rows
+                .iter()
+                .filter(|r| task.is_none_or(|t| r.0 == t))
+                .collect();
+            let n = of.len().max(1) as f64;
+            let avg = |f: &dyn Fn(&(usize, (f64, f64), (f64, f64))) -> f64| {
+                of.iter().map(|r| f(r)).sum::<f64>() / n
+            };
+            HeadTurn {
+                task: task.map_or_else(|| "all".to_string(), |t| tasks[t].clone()),
+                sequences: of.len(),
+                head: avg(&|r| r.1.0),
+                head_twist: avg(&|r| r.1.1),
+                mean: avg(&|r| r.2.0),
+                mean_twist: avg(&|r| r.2.1),
+            }
+        };
+        std::iter::once(summary(None))
+            .chain((0..tasks.len()).map(|t| summary(Some(t))))
+            .filter(|h| h.sequences > 0)
+            .collect()
     });
     Ok(ProbeReport {
         sequences: (tr.len(), te.len()),
@@ -391,10 +438,14 @@ pub fn markdown(r: &ProbeReport) -> String {
         100.0 * r.object_in_crop,
         100.0 * r.object_mostly_outside
     ));
-    if let Some((head, mean)) = r.to_camera {
-        out.push_str(&format!(
-            "The head's rotation to camera axes is {head:.1} deg from the object's recorded first-frame orientation on average ({mean:.1} deg for the task's mean orientation).\n"
-        ));
+    if let Some(turns) = &r.to_camera {
+        out.push_str("\nThe head's rotation to camera axes against the object's recorded first-frame orientation (mean angle, deg; the twist is the part about the object's own z axis, the table's up):\n\n| task | n | head | head, twist | task's mean orientation | its twist |\n|---|---|---|---|---|---|\n");
+        for t in turns {
+            out.push_str(&format!(
+                "| {} | {} | {:.1} | {:.1} | {:.1} | {:.1} |\n",
+                t.task, t.sequences, t.head, t.head_twist, t.mean, t.mean_twist
+            ));
+        }
     }
     out
 }
@@ -403,6 +454,16 @@ pub fn markdown(r: &ProbeReport) -> String {
 mod tests {
     use super::*;
     use nalgebra::Rotation3;
+
+    #[test]
+    fn the_twist_is_the_turn_about_z() {
+        let yaw = Rotation3::from_axis_angle(&Vector3::z_axis(), 0.5);
+        assert!((twist_about_z(&yaw) - 0.5f64.to_degrees()).abs() < 1e-9);
+        let tilt = Rotation3::from_axis_angle(&Vector3::x_axis(), 0.7);
+        assert!(twist_about_z(&tilt) < 1e-9);
+        let back = Rotation3::from_axis_angle(&Vector3::z_axis(), -3.0);
+        assert!((twist_about_z(&back) - 3.0f64.to_degrees()).abs() < 1e-9);
+    }
 
     #[test]
     fn ridge_recovers_a_linear_map() {
