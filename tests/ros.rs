@@ -58,6 +58,13 @@ fn all_types() -> Vec<(&'static str, Vec<(String, String)>)> {
         fields_of::<HoiSample>(),
         fields_of::<InferenceInfo>(),
         fields_of::<HoiTrajectories>(),
+        fields_of::<Transform>(),
+        fields_of::<TransformStamped>(),
+        fields_of::<TfMessage>(),
+        fields_of::<Twist>(),
+        fields_of::<MultiDofJointTrajectoryPoint>(),
+        fields_of::<MultiDofJointTrajectory>(),
+        fields_of::<NavPath>(),
     ]
 }
 

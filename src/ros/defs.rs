@@ -99,6 +99,34 @@ std_msgs/Header header\nstring ns\nint32 id\nint32 type\nint32 action\ngeometry_
         "std_msgs/Header header\nDiagnosticStatus[] status\n",
     ),
     (
+        "geometry_msgs/msg/Transform",
+        "Vector3 translation\nQuaternion rotation\n",
+    ),
+    (
+        "geometry_msgs/msg/TransformStamped",
+        "std_msgs/Header header\nstring child_frame_id\nTransform transform\n",
+    ),
+    (
+        "tf2_msgs/msg/TFMessage",
+        "geometry_msgs/TransformStamped[] transforms\n",
+    ),
+    (
+        "geometry_msgs/msg/Twist",
+        "Vector3 linear\nVector3 angular\n",
+    ),
+    (
+        "trajectory_msgs/msg/MultiDOFJointTrajectoryPoint",
+        "geometry_msgs/Transform[] transforms\ngeometry_msgs/Twist[] velocities\ngeometry_msgs/Twist[] accelerations\nbuiltin_interfaces/Duration time_from_start\n",
+    ),
+    (
+        "trajectory_msgs/msg/MultiDOFJointTrajectory",
+        "std_msgs/Header header\nstring[] joint_names\nMultiDOFJointTrajectoryPoint[] points\n",
+    ),
+    (
+        "nav_msgs/msg/Path",
+        "std_msgs/Header header\ngeometry_msgs/PoseStamped[] poses\n",
+    ),
+    (
         "sight_msgs/msg/HandTrajectory",
         include_str!("../../msg/sight_msgs/msg/HandTrajectory.msg"),
     ),

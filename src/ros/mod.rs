@@ -1,5 +1,6 @@
 //! ROS 2: message types mirroring msg/ and the standard interfaces, parameters, the pipeline
-//! shared by the node, replay and the demo, markers, the node itself, the checks it applies to
+//! shared by the node, replay and the demo, markers, TF (`tf`), the planner's standard messages
+//! (`planner`), the node itself, the checks it applies to
 //! what peers send and what it answers (`guard`) log hygiene (`logsafe`) and SROS2 (`security`, `keystore`).
 
 pub mod defs;
@@ -12,7 +13,9 @@ pub mod markers;
 pub mod node;
 pub mod params;
 pub mod pipeline;
+pub mod planner;
 pub mod security;
+pub mod tf;
 pub mod types;
 
 pub use logsafe::printable;

@@ -306,7 +306,7 @@ cfg_scale: f32, /// Penetration guidance mesh: "retrieved" or "none".
 guidance: String, /// Penetration guidance scale.
 guidance_scale: f32, /// Seconds from receiving the image to publishing.
 latency: f32, /// Images dropped (superseded before inference) since the node started.
-dropped_images: u64, /// "camera" (anchored by a wrist pose) or "wrist_origin".
+dropped_images: u64, /// "camera" (a wrist pose anchored it) or "nominal_depth" (no wrist pose: /tf places its frame on the wrist pixel's ray at a nominal depth).
 anchor: String, /// The known (training) task the task text matched; the model was asked for it.
 matched_task: String, /// The match score in [0, 1] (1: the known task's exact words).
 task_score: f32 } }
@@ -318,3 +318,61 @@ frame_period: Duration, /// Frames per sample.
 frames: u32, /// The samples.
 samples: Vec<HoiSample>, /// How they were made.
 info: InferenceInfo } }
+
+ros_msg! { /// geometry_msgs/Transform.
+Transform = "geometry_msgs/msg/Transform" { /// Translation, metres.
+translation: Vector3, /// Rotation.
+rotation: Quaternion } }
+ros_msg! { /// geometry_msgs/TransformStamped: `child_frame_id` expressed in `header.frame_id`.
+TransformStamped = "geometry_msgs/msg/TransformStamped" { /// Stamp and parent frame.
+header: Header, /// Child frame.
+child_frame_id: String, /// Pose of the child in the parent.
+transform: Transform } }
+ros_msg! { /// tf2_msgs/TFMessage, on /tf and /tf_static.
+TfMessage = "tf2_msgs/msg/TFMessage" { /// The transforms.
+transforms: Vec<TransformStamped> } }
+ros_msg! { /// geometry_msgs/Twist.
+Twist = "geometry_msgs/msg/Twist" { /// Linear velocity, m/s.
+linear: Vector3, /// Angular velocity, rad/s.
+angular: Vector3 } }
+ros_msg! { /// trajectory_msgs/MultiDOFJointTrajectoryPoint.
+MultiDofJointTrajectoryPoint = "trajectory_msgs/msg/MultiDOFJointTrajectoryPoint" { /// One transform per joint name.
+transforms: Vec<Transform>, /// Velocities (empty: not given).
+velocities: Vec<Twist>, /// Accelerations (empty: not given).
+accelerations: Vec<Twist>, /// Time since the trajectory's header stamp.
+time_from_start: Duration } }
+ros_msg! { /// trajectory_msgs/MultiDOFJointTrajectory.
+MultiDofJointTrajectory = "trajectory_msgs/msg/MultiDOFJointTrajectory" { /// Stamp (the start) and frame of every transform.
+header: Header, /// One name per transform of each point.
+joint_names: Vec<String>, /// The points, in time order.
+points: Vec<MultiDofJointTrajectoryPoint> } }
+ros_msg! { /// nav_msgs/Path.
+NavPath = "nav_msgs/msg/Path" { /// Stamp and frame.
+header: Header, /// The poses, in time order.
+poses: Vec<PoseStamped> } }
+
+impl From<&nalgebra::Isometry3<f64>> for Transform {
+    fn from(p: &nalgebra::Isometry3<f64>) -> Transform {
+        let pose = Pose::from(p);
+        Transform {
+            translation: Vector3 {
+                x: pose.position.x,
+                y: pose.position.y,
+                z: pose.position.z,
+            },
+            rotation: pose.orientation,
+        }
+    }
+}
+
+impl From<&Transform> for nalgebra::Isometry3<f64> {
+    fn from(t: &Transform) -> nalgebra::Isometry3<f64> {
+        let (v, q) = (&t.translation, &t.rotation);
+        nalgebra::Isometry3::from_parts(
+            nalgebra::Translation3::new(v.x, v.y, v.z),
+            nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                q.w, q.x, q.y, q.z,
+            )),
+        )
+    }
+}
