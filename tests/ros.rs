@@ -236,7 +236,7 @@ fn rosbags_decodes_every_message_the_rust_side_writes() {
     let dir = scratch("rosbags-decode");
     let bag = dir.join("out");
     let traj = sample_trajectories();
-    let markers = sight::ros::markers::markers(&traj.header, &[], &[], &[], &[], 3);
+    let markers = sight::ros::markers::markers(&traj.header, &[], &[], &[], 3);
     let mut marker = markers.markers[0].clone();
     marker.points = vec![Point {
         x: 1.0,

@@ -1,6 +1,6 @@
 //! The ROS 2 environment (`ROS_DOMAIN_ID`, `ROS_AUTOMATIC_DISCOVERY_RANGE`, `ROS_LOCALHOST_ONLY`)
 //! against parameters, and the node joining the domain the environment names; and the compact
-//! markers (MESH_RESOURCE where the mesh file is on disk).
+//! markers (the retrieved mesh's triangles once, no file reference).
 
 mod common;
 
@@ -140,19 +140,15 @@ fn node_joins_the_domain_of_ros_domain_id_and_p_overrides_it() {
     let v = node_and_peer_in_netns(&[("ROS_DOMAIN_ID", "101")], &[], 101);
     let r = &v["requests"][0];
     assert_eq!(r["answer"], true, "{v}");
-    // The markers name the retrieved mesh file (MESH_RESOURCE, 10) instead of carrying it.
+    // The markers carry the retrieved mesh's triangles once (TRIANGLE_LIST, 11) and name no
+    // file, so a viewer on another machine draws the object too.
     assert_eq!(r["markers"], true, "{v}");
     assert!(
-        r["marker_types"].as_array().unwrap().contains(&10.into()),
+        r["marker_types"].as_array().unwrap().contains(&11.into()),
         "{v}"
     );
-    let uri = r["mesh_resources"][0].as_str().unwrap();
-    let path = uri.strip_prefix("file://").unwrap();
-    assert!(
-        path.starts_with('/') && std::path::Path::new(path).is_file(),
-        "{uri}"
-    );
-    assert!(r["marker_bytes"].as_u64().unwrap() < 20_000, "{v}");
+    assert_eq!(r["mesh_resources"], serde_json::json!([]), "{v}");
+    assert!(r["marker_bytes"].as_u64().unwrap() < 150_000, "{v}");
     assert!(
         v["node_log"]
             .as_str()

@@ -1,16 +1,22 @@
 //! RViz / Foxglove markers of a sample: the hand skeletons and the object at a few keyframes,
 //! coloured from blue (now) to red (the last frame).
 //!
-//! The object is drawn compactly, since a MarkerArray is sent with every answer: where the
-//! retrieved part mesh is a file on disk, each keyframe is a MESH_RESOURCE marker naming it by an
-//! absolute `file://` URI (RViz loads OBJ through assimp; Foxglove loads local files); otherwise
-//! the part's triangles go once, at the first keyframe, and later keyframes draw its bounding box
-//! as a line list. Without a mesh each part is a 5 cm cube.
+//! Each answer's array replaces the last one's exactly in both viewers: it starts with a
+//! DELETEALL whose `ns` is empty, which RViz 2 (`MarkerCommon::processMessage`) and Foxglove
+//! (`TopicMarkers`, DELETEALL) both read as "every marker of this topic" (a non-empty `ns` would
+//! delete only that namespace), then adds markers under stable keys: namespace `sight/hand<i>` or
+//! `sight/object<part>`, id the keyframe's index, each (ns, id) once (RViz flags duplicates).
+//!
+//! The object is drawn without any file reference, so a viewer on another machine draws it: the
+//! retrieved part's triangles go once, as a TRIANGLE_LIST at the first keyframe, in the part's own
+//! frame with the keyframe's part pose (both viewers apply a marker's pose the same way, and a
+//! triangle list has no up-axis convention, unlike Foxglove's Y-up default for OBJ/STL meshes);
+//! later keyframes draw the part's bounding box as a line list. Without a mesh each part is a 5 cm
+//! cube.
 
 use super::types::*;
 use crate::geometry::mesh::Mesh;
 use crate::motion::Motion;
-use std::path::PathBuf;
 
 /// Parent of each of the 21 OpenPose joints (the wrist has none).
 const OPENPOSE_PARENT: [usize; 21] = [
@@ -19,9 +25,9 @@ const OPENPOSE_PARENT: [usize; 21] = [
 /// Marker types and actions of visualization_msgs/Marker.
 const CUBE: i32 = 1;
 const LINE_LIST: i32 = 5;
-const MESH_RESOURCE: i32 = 10;
 const TRIANGLE_LIST: i32 = 11;
-const DELETEALL: i32 = 3;
+/// The DELETEALL action.
+pub const DELETEALL: i32 = 3;
 
 fn colour(s: f64, alpha: f32) -> ColorRgba {
     ColorRgba {
@@ -72,21 +78,20 @@ fn box_edges(part: &Mesh) -> Vec<Point> {
         .collect()
 }
 
-/// The markers of the first motion, whose posed 21 joints are `joints[hand][frame]`: a DELETEALL,
-/// then per keyframe one skeleton line list per hand and one marker per object part.
-/// `mesh_files[part]` is the absolute path of the part's mesh file when it exists on disk (then
-/// the part is a MESH_RESOURCE marker); parts without one send their triangles once.
+/// The markers of the first motion, whose posed 21 joints are `joints[hand][frame]`: a DELETEALL
+/// of the topic, then per keyframe one skeleton line list per hand and one marker per object part
+/// (`mesh[part]`'s triangles at the first keyframe, its bounding box later, a cube without mesh).
 pub fn markers(
     header: &Header,
     motions: &[Motion],
     joints: &[Vec<Vec<[f64; 3]>>],
     mesh: &[Mesh],
-    mesh_files: &[Option<PathBuf>],
     keyframes: usize,
 ) -> MarkerArray {
     let mut out = vec![Marker {
         header: header.clone(),
-        ns: "sight".into(),
+        // Empty: every marker of the topic, in RViz 2 and Foxglove alike.
+        ns: String::new(),
         action: DELETEALL,
         pose: identity(),
         ..Default::default()
@@ -107,27 +112,13 @@ pub fn markers(
             }
         })
         .collect();
-    // Triangles of the parts that have no mesh file (the others never need them).
-    let tris: Vec<Vec<Point>> = mesh
-        .iter()
-        .enumerate()
-        .map(|(pi, part)| {
-            if mesh_files.get(pi).is_some_and(Option::is_some) {
-                return Vec::new();
-            }
-            part.faces
-                .iter()
-                .flat_map(|f| f.iter().map(|&i| point(&part.vertices[i as usize])))
-                .collect()
-        })
-        .collect();
-    let mut id = 0;
     for (k, &f) in keys.iter().enumerate() {
         let s = if keys.len() > 1 {
             k as f64 / (keys.len() - 1) as f64
         } else {
             0.0
         };
+        let id = k as i32;
         for (hi, hand) in joints.iter().enumerate() {
             let js = &hand[f];
             let points = (1..21)
@@ -152,7 +143,6 @@ pub fn markers(
                 points,
                 ..Default::default()
             });
-            id += 1;
         }
         if let Some(o) = &m.object {
             for (pi, part) in o.parts.iter().enumerate() {
@@ -164,33 +154,31 @@ pub fn markers(
                     color: colour(s, 0.5),
                     ..Default::default()
                 };
-                let unit = Vector3 {
-                    x: 1.0,
-                    y: 1.0,
-                    z: 1.0,
-                };
-                match (mesh_files.get(pi).cloned().flatten(), tris.get(pi)) {
-                    (Some(file), _) => {
-                        mk.r#type = MESH_RESOURCE;
-                        mk.scale = unit;
-                        mk.mesh_resource = format!("file://{}", file.display());
-                        mk.mesh_use_embedded_materials = false;
-                    }
-                    (None, Some(t)) if k == 0 => {
+                match mesh.get(pi).filter(|p| !p.faces.is_empty()) {
+                    Some(p) if k == 0 => {
                         mk.r#type = TRIANGLE_LIST;
-                        mk.scale = unit;
-                        mk.points = t.clone();
+                        mk.scale = Vector3 {
+                            x: 1.0,
+                            y: 1.0,
+                            z: 1.0,
+                        };
+                        mk.points = p
+                            .faces
+                            .iter()
+                            .flat_map(|f| f.iter().filter_map(|&i| p.vertices.get(i as usize)))
+                            .map(point)
+                            .collect();
                     }
-                    (None, Some(_)) => {
+                    Some(p) => {
                         mk.r#type = LINE_LIST;
                         mk.scale = Vector3 {
                             x: 0.002,
                             ..Default::default()
                         };
                         mk.color = colour(s, 1.0);
-                        mk.points = box_edges(&mesh[pi]);
+                        mk.points = box_edges(p);
                     }
-                    (None, None) => {
+                    None => {
                         mk.r#type = CUBE;
                         mk.scale = Vector3 {
                             x: 0.05,
@@ -200,7 +188,6 @@ pub fn markers(
                     }
                 }
                 out.push(mk);
-                id += 1;
             }
         }
     }

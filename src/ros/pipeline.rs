@@ -514,28 +514,11 @@ impl Pipeline {
                     .collect()
             })
             .unwrap_or_default();
-        // Absolute paths of the retrieved part meshes that exist on disk: the markers name them
-        // instead of carrying their triangles.
-        let mesh_files: Vec<Option<std::path::PathBuf>> = match (&hit, &self.db) {
-            (Some(hit), Some(db)) => db
-                .index
-                .meshes
-                .get(&hit.entry.instance)
-                .map(|dm| {
-                    dm.parts
-                        .iter()
-                        .map(|part| std::fs::canonicalize(db.root.join(part)).ok())
-                        .collect()
-                })
-                .unwrap_or_default(),
-            _ => Vec::new(),
-        };
         let markers = super::markers::markers(
             &header,
             &motions,
             &joints,
             &mesh,
-            &mesh_files,
             p.marker_keyframes as usize,
         );
         let trajectories = HoiTrajectories {
