@@ -20,17 +20,22 @@ sight_node:
     task_topic: /sight/task                             # std_msgs/String, e.g. "pour kettle" (reliable)
     detections_topic: /hand_detections                  # vision_msgs/Detection2DArray; bbox centre = wrist pixel; "" = off
     detection_class: ""                                 # only detections whose best class id is this one ("" = any)
-    wrist_pose_topic: /hand/wrist_pose                  # geometry_msgs/PoseStamped: the right wrist in the camera frame; "" = off
+    wrist_pose_topic: /hand/wrist_pose                  # geometry_msgs/PoseStamped: the right wrist, in any frame TF connects to the image's; "" = off
     hint_max_age: 1.0                                   # s a detection or wrist pose stays valid for later images
     # Without detections the crop is centred on the image centre. Without a wrist pose the
     # trajectories are published in wrist_origin_frame (below) instead of the camera frame.
 
-    # --- outputs (reliable QoS) ---
+    # --- outputs (reliable; answers transient local, depth 1: a late subscriber gets the last one) ---
     trajectories_topic: /sight/trajectories   # sight_msgs/HoiTrajectories
     markers_topic: /sight/markers             # visualization_msgs/MarkerArray (hand skeletons, object mesh at keyframes)
+    joint_trajectory_topic: /sight/joint_trajectory  # trajectory_msgs/MultiDOFJointTrajectory of the first sample; "" = off
+    paths_topic: /sight/paths                 # nav_msgs/Path per body: <prefix>/right_wrist, left_wrist, object_base, object_moving; "" = off
     diagnostics_topic: /diagnostics           # diagnostic_msgs/DiagnosticArray (counters, latency, errors)
     wrist_origin_frame: sight_wrist_origin    # frame id when no wrist pose anchors the answer: camera optical
-                                              # axes (x right, y down, z forward), origin at the right wrist's first-frame position
+                                              # axes (x right, y down, z forward), origin at the right wrist's first-frame position,
+                                              # published on /tf as a child of the image's frame at each answer's stamp
+    nominal_wrist_depth: 0.36                 # m: /tf places that origin on the wrist pixel's ray at this depth (60 deg field of view assumed)
+    target_frame: ""                          # express anchored answers in this frame (e.g. base_link) through TF; "" = the image's frame
     marker_keyframes: 6                       # keyframes drawn per answer
     output_fps: 30.0                          # Hz of the answer's frames over the paper's 6.53 s horizon (30: 196 frames),
                                               # resampled from the model's (slerp, Catmull-Rom); 0 = the model's own frames

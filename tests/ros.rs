@@ -673,7 +673,7 @@ fn node_answers_an_independent_dds_implementation_on_loopback() {
         v["frame_id"], "sight_wrist_origin",
         "no wrist pose was given"
     );
-    assert_eq!(v["info"]["anchor"], "wrist_origin");
+    assert_eq!(v["info"]["anchor"], "nominal_depth");
     assert_eq!(v["info"]["matched_task"], "pour kettle");
     assert_eq!(v["info"]["task_score"].as_f64(), Some(1.0));
     assert_eq!(v["samples"], 2);

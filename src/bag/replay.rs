@@ -126,7 +126,8 @@ pub fn first_request(bag: &Path) -> Result<Input> {
 }
 
 /// Replays `bag` through `pipeline`, answering every `every`-th image, into the MCAP bag `out`
-/// (answers on `trajectories_topic` and `markers_topic`, stamped with their image's log time).
+/// (answers on `trajectories_topic` and `markers_topic`, and the frame of unanchored ones on
+/// `/tf`, stamped with their image's log time).
 pub fn replay(
     bag: &Bag,
     pipeline: &Pipeline,
@@ -248,6 +249,14 @@ pub fn replay(
                     let at = m.log_time;
                     w.write(trajectories_topic, at, &o.trajectories)?;
                     w.write(markers_topic, at, &o.markers)?;
+                    // As the node: an unanchored answer's frame goes on /tf, so a viewer of the
+                    // bag can place it.
+                    if let Some(t) = &o.origin {
+                        let tf = crate::ros::types::TfMessage {
+                            transforms: vec![t.clone()],
+                        };
+                        w.write("/tf", at, &tf)?;
+                    }
                     s.answered += 1;
                     if s.first.is_none() {
                         s.first = Some(o);

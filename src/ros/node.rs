@@ -1,8 +1,9 @@
 //! `sight node`: the ROS 2 node (ros2-client over rustdds).
 //!
-//! Subscribes to camera images (raw and compressed, sensor-data QoS), the task text, and
-//! optionally hand detections and the wrist pose; publishes trajectories, markers and
-//! diagnostics (reliable). A reader thread takes messages off DDS and keeps only the newest image
+//! Subscribes to camera images (raw and compressed, sensor-data QoS), the task text,
+//! optionally hand detections and the wrist pose, and `/tf` + `/tf_static` (tf2_ros's QoS, into a
+//! [`TfBuffer`]); publishes trajectories, markers and the planner's standard messages (reliable,
+//! transient local, depth 1), diagnostics, and on `/tf` the frame of each unanchored answer. A reader thread takes messages off DDS and keeps only the newest image
 //! in a one-slot mailbox; an inference thread answers it, so a slow model never builds a queue:
 //! an image replaced before inference took it is counted as dropped.
 //!
@@ -18,6 +19,7 @@ use super::logsafe::{RateLimited, printable};
 use super::params::Resolved;
 use super::pipeline::{Input, Pipeline};
 use super::security::{self, Plan};
+use super::tf::TfBuffer;
 use super::types::*;
 use anyhow::{Result, anyhow};
 use ros2_client::qos::{Durability, History, WhenFull};
@@ -153,7 +155,16 @@ pub fn sensor_qos() -> QosProfile {
         .history(History::KeepLast { depth: 5 })
 }
 
-/// Reliable QoS (keep last 10), for tasks, hints and outputs.
+/// The answers' QoS: reliable, transient local, keep last 1, so a planner or viewer that starts
+/// after an answer still gets the last one (as robot_state_publisher's robot_description).
+pub fn answer_qos() -> QosProfile {
+    QosProfile::publisher_default()
+        .reliability_reliable(WhenFull::DEFAULT)
+        .durability(Durability::TransientLocal)
+        .history(History::KeepLast { depth: 1 })
+}
+
+/// Reliable QoS (keep last 10), for tasks, hints and diagnostics.
 pub fn reliable_qos() -> QosProfile {
     QosProfile::publisher_default()
         .reliability_reliable(WhenFull::DEFAULT)
@@ -258,6 +269,46 @@ fn diagnostics(
     }
 }
 
+/// The standard messages of each answer: the MultiDOFJointTrajectory and one Path per body.
+struct PlannerPublishers {
+    joints: Option<Publisher<MultiDofJointTrajectory>>,
+    paths: Vec<(&'static str, Publisher<NavPath>)>,
+}
+
+impl PlannerPublishers {
+    fn new(node: &mut Node, r: &Resolved) -> Result<PlannerPublishers> {
+        let p = &r.params;
+        let joints = (!p.joint_trajectory_topic.is_empty())
+            .then(|| advertise(node, &r.topic(&p.joint_trajectory_topic), answer_qos()))
+            .transpose()?;
+        let mut paths = Vec::new();
+        if !p.paths_topic.is_empty() {
+            for body in super::planner::BODIES {
+                let topic = r.topic(&format!("{}/{body}", p.paths_topic.trim_end_matches('/')));
+                paths.push((body, advertise(node, &topic, answer_qos())?));
+            }
+        }
+        Ok(PlannerPublishers { joints, paths })
+    }
+
+    fn publish(&self, t: &HoiTrajectories) {
+        if let Some(j) = &self.joints
+            && let Err(e) = j.publish(super::planner::joint_trajectory(t))
+        {
+            tracing::warn!("cannot publish the joint trajectory: {e:?}");
+        }
+        if self.paths.is_empty() {
+            return;
+        }
+        for ((body, path), (_, publisher)) in super::planner::paths(t).into_iter().zip(&self.paths)
+        {
+            if let Err(e) = publisher.publish(path) {
+                tracing::warn!("cannot publish the {body} path: {e:?}");
+            }
+        }
+    }
+}
+
 /// The hints that place and anchor a crop, with when they arrived.
 #[derive(Default)]
 struct Hints {
@@ -311,9 +362,24 @@ pub fn run(
         .map(|t| subscribe::<PoseStamped>(&mut node, &t, reliable_qos()))
         .transpose()?;
     let traj_pub =
-        advertise::<HoiTrajectories>(&mut node, &r.topic(&p.trajectories_topic), reliable_qos())?;
-    let marker_pub =
-        advertise::<MarkerArray>(&mut node, &r.topic(&p.markers_topic), reliable_qos())?;
+        advertise::<HoiTrajectories>(&mut node, &r.topic(&p.trajectories_topic), answer_qos())?;
+    let marker_pub = advertise::<MarkerArray>(&mut node, &r.topic(&p.markers_topic), answer_qos())?;
+    let planner = PlannerPublishers::new(&mut node, r)?;
+    // TF: read both topics into one buffer (tf2_ros's TransformListener), broadcast the frame of
+    // unanchored answers.
+    let tf_sub = Some(subscribe::<TfMessage>(
+        &mut node,
+        &r.topic("/tf"),
+        super::tf::tf_listener_qos(),
+    )?);
+    let tf_static_sub = Some(subscribe::<TfMessage>(
+        &mut node,
+        &r.topic("/tf_static"),
+        super::tf::tf_static_qos(),
+    )?);
+    let tf_pub =
+        advertise::<TfMessage>(&mut node, &r.topic("/tf"), super::tf::tf_broadcaster_qos())?;
+    let tf_buffer = Arc::new(Mutex::new(TfBuffer::default()));
     let diag_pub =
         advertise::<DiagnosticArray>(&mut node, &r.topic(&p.diagnostics_topic), reliable_qos())?;
     tracing::info!(
@@ -334,11 +400,14 @@ pub fn run(
     let worker = {
         let mailbox = mailbox.clone();
         let pipeline = pipeline.clone();
+        let tf_buffer = tf_buffer.clone();
+        let target_frame = p.target_frame.clone();
         std::thread::Builder::new()
             .name("sight-inference".into())
             .spawn(move || -> Counters {
                 let mut bad_image_log = RateLimited::new(StdDuration::from_secs(1));
                 let mut failure_log = RateLimited::new(StdDuration::from_secs(1));
+                let mut target_log = RateLimited::new(StdDuration::from_secs(1));
                 loop {
                     let (pending, dropped) = {
                         let (lock, cv) = &*mailbox;
@@ -370,21 +439,49 @@ pub fn run(
                     let (lock, _) = &*mailbox;
                     let mut mb = lock.lock().unwrap_or_else(|e| e.into_inner());
                     match result {
-                        Ok(out) => {
+                        Ok(mut out) => {
+                            // An anchored answer (in the image's frame) goes to target_frame when
+                            // TF connects them at the image's stamp; otherwise it stays, logged.
+                            if !target_frame.is_empty() && out.origin.is_none() {
+                                let from = out.trajectories.header.frame_id.clone();
+                                let at = super::pipeline::nanos(&out.trajectories.header.stamp);
+                                let found = tf_buffer
+                                    .lock()
+                                    .unwrap_or_else(|e| e.into_inner())
+                                    .lookup(&target_frame, &from, at);
+                                match found {
+                                    Ok(x) => super::planner::express_in(
+                                        &target_frame,
+                                        &x,
+                                        &mut out.trajectories,
+                                        &mut out.markers,
+                                    ),
+                                    Err(e) => target_log.warn(|| {
+                                        format!("answer left in {from}, not in target_frame {target_frame}: {e}")
+                                    }),
+                                }
+                            }
                             mb.counters.answered += 1;
                             let c = mb.counters.clone();
                             drop(mb);
                             let latency = out.trajectories.info.latency;
-                            // The small MarkerArray goes first: published after a large answer,
+                            // The smaller MarkerArray goes first: published after a large answer,
                             // its datagram met a reader socket still full of the answer's
                             // fragments, was lost, and waited for the next periodic heartbeat
                             // (up to 1 s; Fast DDS saw markers 0.3-0.8 s late at K = 8).
+                            // The answer's frame first, so a viewer can place what follows.
+                            if let Some(t) = out.origin.take()
+                                && let Err(e) = tf_pub.publish(TfMessage { transforms: vec![t] })
+                            {
+                                tracing::warn!("cannot publish /tf: {e:?}");
+                            }
                             if let Err(e) = marker_pub.publish(out.markers) {
                                 tracing::warn!("cannot publish markers: {e:?}");
                             }
                             if let Err(e) = traj_pub.publish(out.trajectories.clone()) {
                                 tracing::warn!("cannot publish trajectories: {e:?}");
                             }
+                            planner.publish(&out.trajectories);
                             let _ = diag_pub.publish(diagnostics(
                                 &c,
                                 0,
@@ -440,9 +537,24 @@ pub fn run(
         RateLimited::new(second),
     );
     let mut warned_no_task = false;
+    let mut tf_log = RateLimited::new(second);
     while !stop.load(Ordering::Relaxed) {
         let mut c = Counters::default();
         let mut unreadable = 0u64;
+        {
+            let mut buffer = tf_buffer.lock().unwrap_or_else(|e| e.into_inner());
+            for (sub, topic, fixed) in [
+                (&tf_sub, "/tf", false),
+                (&tf_static_sub, "/tf_static", true),
+            ] {
+                drain(sub, topic, &mut unreadable, &mut unreadable_log, |m| {
+                    for e in buffer.insert_message(&m, fixed) {
+                        tf_log.warn(|| format!("{topic}: ignored a transform: {e}"));
+                        c.rejected_hints += 1;
+                    }
+                });
+            }
+        }
         drain(
             &task_sub,
             &p.task_topic,
@@ -558,13 +670,38 @@ pub fn run(
                         c.rejected_hints += 1;
                         hints.detections = None;
                     }
-                    if let Some((_, w)) = &hints.wrist
-                        && let Err(e) = check_same_frame("wrist pose", &w.header, header)
-                    {
-                        hint_log
-                            .warn(|| format!("{}: ignored a wrist pose: {e}", p.wrist_pose_topic));
-                        c.rejected_hints += 1;
-                        hints.wrist = None;
+                    // A wrist pose in another frame is brought into the image's through TF, at
+                    // the pose's stamp (tf2's Buffer::transform); one TF cannot place is dropped.
+                    let mut wrist_in_image = None;
+                    if let Some((at, w)) = &hints.wrist {
+                        let x = if check_same_frame("wrist pose", &w.header, header).is_ok() {
+                            Ok(nalgebra::Isometry3::identity())
+                        } else {
+                            tf_buffer.lock().unwrap_or_else(|e| e.into_inner()).lookup(
+                                &header.frame_id,
+                                &w.header.frame_id,
+                                super::pipeline::nanos(&w.header.stamp),
+                            )
+                        };
+                        match x {
+                            Ok(x) => {
+                                let q = &w.pose.position;
+                                let v = x * nalgebra::Point3::new(q.x, q.y, q.z);
+                                wrist_in_image = Some((*at, v.coords));
+                            }
+                            Err(e) => {
+                                hint_log.warn(|| {
+                                    format!(
+                                        "{}: ignored a wrist pose in {} (image in {}): {e}",
+                                        p.wrist_pose_topic,
+                                        printable(&w.header.frame_id, 80),
+                                        printable(&header.frame_id, 80)
+                                    )
+                                });
+                                c.rejected_hints += 1;
+                                hints.wrist = None;
+                            }
+                        }
                     }
                     let wrist_px = match &hints.detections {
                         Some((at, d)) if fresh(at) => {
@@ -589,15 +726,7 @@ pub fn run(
                         }
                         _ => None,
                     };
-                    let wrist_position =
-                        hints
-                            .wrist
-                            .as_ref()
-                            .filter(|(at, _)| fresh(at))
-                            .map(|(_, w)| {
-                                let q = &w.pose.position;
-                                nalgebra::Vector3::new(q.x, q.y, q.z)
-                            });
+                    let wrist_position = wrist_in_image.filter(|(at, _)| fresh(at)).map(|(_, v)| v);
                     sequence += 1;
                     newest = Some(Pending {
                         frame,

@@ -39,6 +39,15 @@ pub struct Params {
     pub markers_topic: String,
     /// Output diagnostics (diagnostic_msgs/DiagnosticArray).
     pub diagnostics_topic: String,
+    /// Output trajectory_msgs/MultiDOFJointTrajectory of the first sample, per answer; "" to not publish.
+    pub joint_trajectory_topic: String,
+    /// Prefix of the nav_msgs/Path topics, one per tracked body (`<prefix>/right_wrist`, ...); "" to not publish.
+    pub paths_topic: String,
+    /// Frame the answers are expressed in when TF connects it to the image's ("": the image's
+    /// optical frame). Unanchored answers stay in `wrist_origin_frame`, which /tf places.
+    pub target_frame: String,
+    /// Depth (m, along the optical axis) at which /tf places the wrist of an unanchored answer.
+    pub nominal_wrist_depth: f64,
     /// Frame id of trajectories that no wrist pose anchors (camera axes, origin at the right wrist's first-frame position).
     pub wrist_origin_frame: String,
     /// Samples K per request.
@@ -104,6 +113,10 @@ impl Default for Params {
             trajectories_topic: "/sight/trajectories".into(),
             markers_topic: "/sight/markers".into(),
             diagnostics_topic: "/diagnostics".into(),
+            joint_trajectory_topic: "/sight/joint_trajectory".into(),
+            paths_topic: "/sight/paths".into(),
+            target_frame: String::new(),
+            nominal_wrist_depth: crate::render::overlay::DEFAULT_WRIST_DEPTH,
             wrist_origin_frame: "sight_wrist_origin".into(),
             samples: 1,
             sampler: "ddim".into(),
@@ -342,6 +355,12 @@ pub fn check(p: &Params) -> Result<()> {
         bail!(
             "task_match_threshold {} is not in [0, 1] (negative: the text encoder's default)",
             p.task_match_threshold
+        );
+    }
+    if !(p.nominal_wrist_depth.is_finite() && p.nominal_wrist_depth > 0.0) {
+        bail!(
+            "nominal_wrist_depth {} is not a positive number of metres",
+            p.nominal_wrist_depth
         );
     }
     if !(0.0..=1.0).contains(&p.guidance_start) {

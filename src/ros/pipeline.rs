@@ -49,6 +49,9 @@ pub struct Output {
     pub trajectories: HoiTrajectories,
     /// Markers of the first sample.
     pub markers: MarkerArray,
+    /// For an answer no wrist pose anchored: the pose of its frame in the image's frame at the
+    /// image's stamp (see [`nominal_wrist`]), for /tf.
+    pub origin: Option<TransformStamped>,
     /// The samples, in the frame of `trajectories.header.frame_id`.
     pub motions: Vec<Motion>,
     /// Parts of the retrieved mesh (empty without retrieval).
@@ -88,6 +91,25 @@ fn pose_msg(p: &crate::model::output::PoseJson) -> Pose {
             w: p.orientation[3],
         },
     }
+}
+
+/// `info.anchor` of an answer a wrist pose anchored in the image's frame.
+pub const ANCHORED: &str = "camera";
+/// `info.anchor` of an answer without a wrist pose: its frame is `wrist_origin_frame`, placed on
+/// /tf at [`nominal_wrist`].
+pub const NOMINAL_DEPTH: &str = "nominal_depth";
+
+/// Where the right wrist of an unanchored answer is taken to be, in the image's optical frame: on
+/// the ray through the wrist pixel `px` of a `w` x `h` image at `depth` metres, with the
+/// horizontal field of view the demo's overlay assumes (about 60 degrees; the node reads no
+/// CameraInfo).
+pub fn nominal_wrist(px: (f64, f64), w: u32, h: u32, depth: f64) -> Vector3<f64> {
+    let k = crate::render::Intrinsics::from_fov(w, h, crate::render::overlay::DEFAULT_FOV_X);
+    Vector3::new(
+        (px.0 - k.cx) / k.fx * depth,
+        (px.1 - k.cy) / k.fy * depth,
+        depth,
+    )
 }
 
 /// Seconds as a builtin_interfaces/Duration.
@@ -443,10 +465,20 @@ impl Pipeline {
         let (frame_id, anchor) = match &input.wrist_position {
             Some(t) => {
                 motions.iter_mut().for_each(|m| m.translate(t));
-                (input.header.frame_id.clone(), "camera")
+                (input.header.frame_id.clone(), ANCHORED)
             }
-            None => (p.wrist_origin_frame.clone(), "wrist_origin"),
+            None => (p.wrist_origin_frame.clone(), NOMINAL_DEPTH),
         };
+        // An unanchored answer's frame, placed in the image's frame where the crop's wrist pixel
+        // and a nominal depth put the wrist (the node publishes it on /tf).
+        let origin = input.wrist_position.is_none().then(|| {
+            let at = nominal_wrist(wrist, w as u32, h as u32, p.nominal_wrist_depth);
+            TransformStamped {
+                header: input.header.clone(),
+                child_frame_id: frame_id.clone(),
+                transform: Transform::from(&nalgebra::Isometry3::translation(at.x, at.y, at.z)),
+            }
+        });
         marks.push(("resampling to output_fps", Instant::now()));
         let json = to_json(
             &motions,
@@ -559,6 +591,7 @@ impl Pipeline {
         Ok(Output {
             trajectories,
             markers,
+            origin,
             motions,
             mesh,
             phases,

@@ -306,6 +306,59 @@ class MarkerArray(IdlStruct, typename=ros("visualization_msgs/MarkerArray")):
     markers: sequence[Marker]
 
 
+# --- TF and the planner's standard messages ---
+@dataclass
+@annotate.final
+class Transform(IdlStruct, typename=ros("geometry_msgs/Transform")):
+    translation: Vector3
+    rotation: Quaternion
+
+
+@dataclass
+@annotate.final
+class TransformStamped(IdlStruct, typename=ros("geometry_msgs/TransformStamped")):
+    header: Header
+    child_frame_id: str
+    transform: Transform
+
+
+@dataclass
+@annotate.final
+class TFMessage(IdlStruct, typename=ros("tf2_msgs/TFMessage")):
+    transforms: sequence[TransformStamped]
+
+
+@dataclass
+@annotate.final
+class Twist(IdlStruct, typename=ros("geometry_msgs/Twist")):
+    linear: Vector3
+    angular: Vector3
+
+
+@dataclass
+@annotate.final
+class MultiDOFJointTrajectoryPoint(IdlStruct, typename=ros("trajectory_msgs/MultiDOFJointTrajectoryPoint")):
+    transforms: sequence[Transform]
+    velocities: sequence[Twist]
+    accelerations: sequence[Twist]
+    time_from_start: Duration
+
+
+@dataclass
+@annotate.final
+class MultiDOFJointTrajectory(IdlStruct, typename=ros("trajectory_msgs/MultiDOFJointTrajectory")):
+    header: Header
+    joint_names: sequence[str]
+    points: sequence[MultiDOFJointTrajectoryPoint]
+
+
+@dataclass
+@annotate.final
+class Path(IdlStruct, typename=ros("nav_msgs/Path")):
+    header: Header
+    poses: sequence[PoseStamped]
+
+
 def blob_type(ros_name):
     """A struct of one byte sequence under ROS type `ros_name`'s DDS name: written to the node's
     topic it arrives as arbitrary CDR bytes (after a length word) where the real type is expected."""

@@ -14,8 +14,10 @@ float32 guidance_scale
 float32 latency
 # Images superseded by newer ones before inference could take them, since the node started.
 uint64 dropped_images
-# "camera": poses are in the camera frame, anchored by a wrist pose; "wrist_origin": the right
-# wrist starts at the origin of header.frame_id with camera axes (no wrist pose was given).
+# "camera": a wrist pose anchored the answer (poses in the image's frame, or target_frame);
+# "nominal_depth": no wrist pose was given, the right wrist starts at the origin of
+# header.frame_id (camera axes), and /tf places that frame in the image's frame on the ray
+# through the wrist pixel at a nominal depth: a guess, not a measurement.
 string anchor
 # The known (training) task the task text matched; the model was asked for this task.
 string matched_task
