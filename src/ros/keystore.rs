@@ -64,6 +64,20 @@ pub fn node_topics(r: &Resolved) -> (Vec<String>, Vec<String>) {
         .map(|t| dds(t))
         .collect();
     let mut writes: Vec<String> = outputs.iter().map(|t| dds(t)).collect();
+    // TF (read both, broadcast on /tf) and the planner's standard messages.
+    reads.extend([dds("/tf"), dds("/tf_static")]);
+    writes.push(dds("/tf"));
+    if !p.joint_trajectory_topic.is_empty() {
+        writes.push(dds(&p.joint_trajectory_topic));
+    }
+    if !p.paths_topic.is_empty() {
+        for body in super::planner::BODIES {
+            writes.push(dds(&format!(
+                "{}/{body}",
+                p.paths_topic.trim_end_matches('/')
+            )));
+        }
+    }
     // ros2-client's own: every context creates the rosout and parameter-events topics (the node
     // writes parameter events; rosout is off but its topic must be allowed) and shares the graph.
     writes.extend(["rt/parameter_events".into(), "rt/rosout".into()]);
@@ -435,6 +449,14 @@ mod tests {
                 .any(|t| t.contains("sight/task") || t.contains("hand_detections"))
         );
         assert!(writes.contains(&"rt/sight/trajectories".to_string()));
+        for t in [
+            "rt/tf",
+            "rt/sight/joint_trajectory",
+            "rt/sight/paths/right_wrist",
+        ] {
+            assert!(writes.contains(&t.to_string()), "{t}: {writes:?}");
+        }
+        assert!(reads.contains(&"rt/tf_static".to_string()), "{reads:?}");
         assert!(writes.contains(&"ros_discovery_info".to_string()));
     }
 }
