@@ -194,7 +194,11 @@ fn node_publishes_its_frame_on_tf_transforms_wrist_poses_and_keeps_the_last_answ
     let want = half * Point3::new(0.10, 0.0, 0.30);
     let a3 = &got["answers"]["1700000003"];
     assert_eq!(a3["anchor"], "camera", "{v}\nnode: {node_err}");
-    close(v3(&a3["wrist0"]), want.coords, "wrist through an interpolated /tf");
+    close(
+        v3(&a3["wrist0"]),
+        want.coords,
+        "wrist through an interpolated /tf",
+    );
 
     // 4. Readers created after the last answer still get it (transient local, depth 1).
     let last = serde_json::json!([1700000003, 250000000]);
