@@ -58,8 +58,8 @@ sight_node:
     max_image_pixels: 12582912   # largest image, width x height (4096 x 3072); compressed images are sized by
                                  # their header before decoding, and larger ones refused (counted in diagnostics)
     max_task_chars: 256          # longest task text; longer tasks are refused (the previous task stays)
-    max_wrist_distance: 10.0     # m; wrist poses farther from the camera, non-finite, or in another frame than
-                                 # the image's (when both frame ids are set) are refused
+    max_wrist_distance: 10.0     # m; wrist poses farther than this from their frame's origin or the camera, non-finite,
+                                 # or in a frame TF does not connect to the image's are refused
     task_match_threshold: -1.0   # score in [0, 1] a task text needs to match a known (training) task; below it the
                                  # task is refused (logged, counted as unknown_tasks) and the previous one kept.
                                  # Negative = the text encoder's default: 0.75 word overlap (built-in), 0.9 cosine (CLIP)

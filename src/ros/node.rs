@@ -53,8 +53,8 @@ pub struct Counters {
     /// Task texts refused because no known (training) task matches them well enough
     /// (`task_match_threshold`); the previous task stays.
     pub unknown_tasks: u64,
-    /// Hints refused: wrist poses non-finite, too far or in another frame; detections off the
-    /// image or in another frame.
+    /// Hints refused: wrist poses non-finite, too far or in a frame TF cannot bring into the
+    /// image's; detections off the image or in another frame; invalid transforms on /tf.
     pub rejected_hints: u64,
     /// Requests the pipeline failed on (including the implausible answers below).
     pub failed: u64,
@@ -661,7 +661,7 @@ pub fn run(
                         Frame::Compressed(m) => &m.header,
                     };
                     let fresh = |at: &Instant| at.elapsed() <= max_age;
-                    // A hint in another frame than the image's is dropped (and counted once).
+                    // Detections in another frame than the image's are dropped (and counted once).
                     if let Some((_, d)) = &hints.detections
                         && let Err(e) = check_same_frame("detections", &d.header, header)
                     {
