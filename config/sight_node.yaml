@@ -21,6 +21,7 @@ sight_node:
     detections_topic: /hand_detections                  # vision_msgs/Detection2DArray; bbox centre = wrist pixel; "" = off
     detection_class: ""                                 # only detections whose best class id is this one ("" = any)
     wrist_pose_topic: /hand/wrist_pose                  # geometry_msgs/PoseStamped: the right wrist, in any frame TF connects to the image's; "" = off
+    camera_info_topic: /camera/camera_info              # sensor_msgs/CameraInfo (best effort): its K places unanchored answers on /tf; "" = off
     hint_max_age: 1.0                                   # s a detection or wrist pose stays valid for later images
     # Without detections the crop is centred on the image centre. Without a wrist pose the
     # trajectories are published in wrist_origin_frame (below) instead of the camera frame.
@@ -34,7 +35,7 @@ sight_node:
     wrist_origin_frame: sight_wrist_origin    # frame id when no wrist pose anchors the answer: camera optical
                                               # axes (x right, y down, z forward), origin at the right wrist's first-frame position,
                                               # published on /tf as a child of the image's frame at each answer's stamp
-    nominal_wrist_depth: 0.36                 # m: /tf places that origin on the wrist pixel's ray at this depth (60 deg field of view assumed)
+    nominal_wrist_depth: 0.36                 # m: /tf places that origin on the wrist pixel's ray at this depth (CameraInfo's K, else a 60 deg fov)
     target_frame: ""                          # express anchored answers in this frame (e.g. base_link) through TF; "" = the image's frame
     marker_keyframes: 6                       # keyframes drawn per answer
     output_fps: 30.0                          # Hz of the answer's frames over the paper's 6.53 s horizon (30: 196 frames),

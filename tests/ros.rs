@@ -65,6 +65,8 @@ fn all_types() -> Vec<(&'static str, Vec<(String, String)>)> {
         fields_of::<MultiDofJointTrajectoryPoint>(),
         fields_of::<MultiDofJointTrajectory>(),
         fields_of::<NavPath>(),
+        fields_of::<RegionOfInterest>(),
+        fields_of::<CameraInfo>(),
     ]
 }
 

@@ -80,7 +80,7 @@ fn node_publishes_its_frame_on_tf_transforms_wrist_poses_and_keeps_the_last_answ
     assert!(alive, "the node exited during the test: {node_err}");
     let v: Value = serde_json::from_slice(&out.stdout).unwrap();
     let got = &v["got"];
-    let (s1, s2) = ("1700000001", "1700000002");
+    let (s1, s2) = ("1700000001", "1700000003");
 
     // 1. Unanchored: the answer is in sight_wrist_origin and says how that frame was placed ...
     let a1 = &got["answers"][s1];
@@ -95,7 +95,7 @@ fn node_publishes_its_frame_on_tf_transforms_wrist_poses_and_keeps_the_last_answ
         .iter()
         .filter(|t| t["child"] == "sight_wrist_origin")
         .collect();
-    assert_eq!(tfs.len(), 1, "one /tf per unanchored answer: {v}");
+    assert_eq!(tfs.len(), 2, "one /tf per unanchored answer: {v}");
     let t = tfs[0];
     assert_eq!(t["parent"], "camera_color_optical_frame", "{t}");
     assert_eq!(
@@ -115,6 +115,24 @@ fn node_publishes_its_frame_on_tf_transforms_wrist_poses_and_keeps_the_last_answ
         wrist_in_camera.coords,
         origin,
         "the first wrist through /tf",
+    );
+    // With the camera's CameraInfo (fx = fy = 100, cx = 60, cy = 70), its intrinsics place it.
+    let t = tfs[1];
+    assert_eq!(
+        t["stamp"],
+        serde_json::json!([1700000002, 250000000]),
+        "{t}"
+    );
+    assert_eq!(got["answers"]["1700000002"]["anchor"], "nominal_depth");
+    let origin = V3::new(
+        (96.0 - 60.0) / 100.0 * 0.36,
+        (40.0 - 70.0) / 100.0 * 0.36,
+        0.36,
+    );
+    close(
+        v3(&t["translation"]),
+        origin,
+        "the wrist origin from CameraInfo",
     );
 
     // The MultiDOFJointTrajectory: one point per answer frame, time-parameterised, in the
@@ -192,7 +210,7 @@ fn node_publishes_its_frame_on_tf_transforms_wrist_poses_and_keeps_the_last_answ
         UnitQuaternion::from_euler_angles(0.0, 0.0, std::f64::consts::FRAC_PI_4),
     );
     let want = half * Point3::new(0.10, 0.0, 0.30);
-    let a3 = &got["answers"]["1700000003"];
+    let a3 = &got["answers"]["1700000004"];
     assert_eq!(a3["anchor"], "camera", "{v}\nnode: {node_err}");
     close(
         v3(&a3["wrist0"]),
@@ -201,7 +219,7 @@ fn node_publishes_its_frame_on_tf_transforms_wrist_poses_and_keeps_the_last_answ
     );
 
     // 4. Readers created after the last answer still get it (transient local, depth 1).
-    let last = serde_json::json!([1700000003, 250000000]);
+    let last = serde_json::json!([1700000004, 250000000]);
     assert_eq!(v["late"]["trajectories"], last, "{v}");
     assert_eq!(v["late"]["markers"], last, "{v}");
 }

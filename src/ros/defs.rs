@@ -127,6 +127,14 @@ std_msgs/Header header\nstring ns\nint32 id\nint32 type\nint32 action\ngeometry_
         "std_msgs/Header header\ngeometry_msgs/PoseStamped[] poses\n",
     ),
     (
+        "sensor_msgs/msg/RegionOfInterest",
+        "uint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\nbool do_rectify\n",
+    ),
+    (
+        "sensor_msgs/msg/CameraInfo",
+        "std_msgs/Header header\nuint32 height\nuint32 width\nstring distortion_model\nfloat64[] d\nfloat64[9] k\nfloat64[9] r\nfloat64[12] p\nuint32 binning_x\nuint32 binning_y\nRegionOfInterest roi\n",
+    ),
+    (
         "sight_msgs/msg/HandTrajectory",
         include_str!("../../msg/sight_msgs/msg/HandTrajectory.msg"),
     ),

@@ -52,6 +52,7 @@ pub fn node_topics(r: &Resolved) -> (Vec<String>, Vec<String>) {
         &p.task_topic,
         &p.detections_topic,
         &p.wrist_pose_topic,
+        &p.camera_info_topic,
     ];
     let outputs = [
         &p.trajectories_topic,

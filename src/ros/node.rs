@@ -74,6 +74,8 @@ struct Pending {
     task: String,
     wrist_px: Option<(f64, f64)>,
     wrist_position: Option<nalgebra::Vector3<f64>>,
+    /// The camera's intrinsics when its CameraInfo describes this image.
+    intrinsics: Option<crate::render::Intrinsics>,
     received: Instant,
     sequence: u64,
 }
@@ -361,6 +363,10 @@ pub fn run(
     let wrist_sub = opt(&p.wrist_pose_topic)
         .map(|t| subscribe::<PoseStamped>(&mut node, &t, reliable_qos()))
         .transpose()?;
+    // Best effort matches camera drivers publishing either way.
+    let info_sub = opt(&p.camera_info_topic)
+        .map(|t| subscribe::<CameraInfo>(&mut node, &t, sensor_qos()))
+        .transpose()?;
     let traj_pub =
         advertise::<HoiTrajectories>(&mut node, &r.topic(&p.trajectories_topic), answer_qos())?;
     let marker_pub = advertise::<MarkerArray>(&mut node, &r.topic(&p.markers_topic), answer_qos())?;
@@ -402,6 +408,7 @@ pub fn run(
         let pipeline = pipeline.clone();
         let tf_buffer = tf_buffer.clone();
         let target_frame = p.target_frame.clone();
+        let depth = p.nominal_wrist_depth;
         std::thread::Builder::new()
             .name("sight-inference".into())
             .spawn(move || -> Counters {
@@ -421,6 +428,7 @@ pub fn run(
                         (mb.input.take().expect("checked above"), mb.counters.dropped)
                     };
                     let stamp = pending.header().stamp.clone();
+                    let (wrist_px, intrinsics) = (pending.wrist_px, pending.intrinsics);
                     // Only the image about to be answered is decoded (its size was checked).
                     let input = match pending.decode(max_pixels) {
                         Ok(i) => i,
@@ -440,6 +448,18 @@ pub fn run(
                     let mut mb = lock.lock().unwrap_or_else(|e| e.into_inner());
                     match result {
                         Ok(mut out) => {
+                            // The camera's own intrinsics, when known, place the unanchored
+                            // answer's frame instead of the assumed field of view.
+                            if let (Some(t), Some(k)) = (out.origin.as_mut(), intrinsics.as_ref()) {
+                                let px = wrist_px
+                                    .unwrap_or((k.width as f64 / 2.0, k.height as f64 / 2.0));
+                                let at = super::pipeline::nominal_wrist_with(k, px, depth);
+                                t.transform.translation = Vector3 {
+                                    x: at.x,
+                                    y: at.y,
+                                    z: at.z,
+                                };
+                            }
                             // An anchored answer (in the image's frame) goes to target_frame when
                             // TF connects them at the image's stamp; otherwise it stays, logged.
                             if !target_frame.is_empty() && out.origin.is_none() {
@@ -538,6 +558,7 @@ pub fn run(
     );
     let mut warned_no_task = false;
     let mut tf_log = RateLimited::new(second);
+    let mut camera_info: Option<CameraInfo> = None;
     while !stop.load(Ordering::Relaxed) {
         let mut c = Counters::default();
         let mut unreadable = 0u64;
@@ -584,6 +605,13 @@ pub fn run(
                     c.rejected_tasks += 1;
                 }
             },
+        );
+        drain(
+            &info_sub,
+            &p.camera_info_topic,
+            &mut unreadable,
+            &mut unreadable_log,
+            |m| camera_info = Some(m),
         );
         drain(
             &det_sub,
@@ -727,12 +755,16 @@ pub fn run(
                         _ => None,
                     };
                     let wrist_position = wrist_in_image.filter(|(at, _)| fresh(at)).map(|(_, v)| v);
+                    let intrinsics = camera_info.as_ref().and_then(|ci| {
+                        super::pipeline::intrinsics_from(ci, &header.frame_id, w, h)
+                    });
                     sequence += 1;
                     newest = Some(Pending {
                         frame,
                         task: t.clone(),
                         wrist_px,
                         wrist_position,
+                        intrinsics,
                         received: Instant::now(),
                         sequence,
                     });

@@ -39,6 +39,8 @@ pub struct Params {
     pub markers_topic: String,
     /// Output diagnostics (diagnostic_msgs/DiagnosticArray).
     pub diagnostics_topic: String,
+    /// The camera's calibration (sensor_msgs/CameraInfo), whose intrinsics place unanchored answers on /tf; "" to not subscribe.
+    pub camera_info_topic: String,
     /// Output trajectory_msgs/MultiDOFJointTrajectory of the first sample, per answer; "" to not publish.
     pub joint_trajectory_topic: String,
     /// Prefix of the nav_msgs/Path topics, one per tracked body (`<prefix>/right_wrist`, ...); "" to not publish.
@@ -113,6 +115,7 @@ impl Default for Params {
             trajectories_topic: "/sight/trajectories".into(),
             markers_topic: "/sight/markers".into(),
             diagnostics_topic: "/diagnostics".into(),
+            camera_info_topic: "/camera/camera_info".into(),
             joint_trajectory_topic: "/sight/joint_trajectory".into(),
             paths_topic: "/sight/paths".into(),
             target_frame: String::new(),

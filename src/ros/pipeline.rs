@@ -101,15 +101,51 @@ pub const NOMINAL_DEPTH: &str = "nominal_depth";
 
 /// Where the right wrist of an unanchored answer is taken to be, in the image's optical frame: on
 /// the ray through the wrist pixel `px` of a `w` x `h` image at `depth` metres, with the
-/// horizontal field of view the demo's overlay assumes (about 60 degrees; the node reads no
-/// CameraInfo).
+/// horizontal field of view the demo's overlay assumes (about 60 degrees; the node uses the
+/// camera's CameraInfo instead when it has one, [`nominal_wrist_with`]).
 pub fn nominal_wrist(px: (f64, f64), w: u32, h: u32, depth: f64) -> Vector3<f64> {
     let k = crate::render::Intrinsics::from_fov(w, h, crate::render::overlay::DEFAULT_FOV_X);
+    nominal_wrist_with(&k, px, depth)
+}
+
+/// [`nominal_wrist`] with the camera's own intrinsics `k` (from its CameraInfo).
+pub fn nominal_wrist_with(
+    k: &crate::render::Intrinsics,
+    px: (f64, f64),
+    depth: f64,
+) -> Vector3<f64> {
     Vector3::new(
         (px.0 - k.cx) / k.fx * depth,
         (px.1 - k.cy) / k.fy * depth,
         depth,
     )
+}
+
+/// The intrinsics of `info` when it describes the `w` x `h` image in `frame` (same frame, or
+/// either unset; same size) and its focal lengths are positive and finite.
+pub fn intrinsics_from(
+    info: &CameraInfo,
+    frame: &str,
+    w: u32,
+    h: u32,
+) -> Option<crate::render::Intrinsics> {
+    let strip = |f: &str| f.trim_start_matches('/').to_string();
+    let (a, b) = (strip(&info.header.frame_id), strip(frame));
+    let k = &info.k.0;
+    let (fx, fy, cx, cy) = (k[0], k[4], k[2], k[5]);
+    let ok = (a.is_empty() || b.is_empty() || a == b)
+        && (info.width, info.height) == (w, h)
+        && [fx, fy, cx, cy].iter().all(|x| x.is_finite())
+        && fx > 0.0
+        && fy > 0.0;
+    ok.then_some(crate::render::Intrinsics {
+        fx,
+        fy,
+        cx,
+        cy,
+        width: w,
+        height: h,
+    })
 }
 
 /// Seconds as a builtin_interfaces/Duration.

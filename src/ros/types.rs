@@ -376,3 +376,23 @@ impl From<&Transform> for nalgebra::Isometry3<f64> {
         )
     }
 }
+ros_msg! { /// sensor_msgs/RegionOfInterest.
+RegionOfInterest = "sensor_msgs/msg/RegionOfInterest" { /// Left edge, pixels.
+x_offset: u32, /// Top edge, pixels.
+y_offset: u32, /// Height, pixels.
+height: u32, /// Width, pixels.
+width: u32, /// Whether to rectify the region.
+do_rectify: bool } }
+ros_msg! { /// sensor_msgs/CameraInfo: a camera's calibration.
+CameraInfo = "sensor_msgs/msg/CameraInfo" { /// Stamp and camera optical frame.
+header: Header, /// Image rows.
+height: u32, /// Image columns.
+width: u32, /// Distortion model name.
+distortion_model: String, /// Distortion coefficients.
+d: Vec<f64>, /// Row-major 3x3 intrinsics K (fx 0 cx, 0 fy cy, 0 0 1).
+k: Fixed<9>, /// Rectification rotation.
+r: Fixed<9>, /// Row-major 3x4 projection.
+p: Fixed<12>, /// Horizontal binning.
+binning_x: u32, /// Vertical binning.
+binning_y: u32, /// Region of interest.
+roi: RegionOfInterest } }

@@ -359,6 +359,32 @@ class Path(IdlStruct, typename=ros("nav_msgs/Path")):
     poses: sequence[PoseStamped]
 
 
+@dataclass
+@annotate.final
+class RegionOfInterest(IdlStruct, typename=ros("sensor_msgs/RegionOfInterest")):
+    x_offset: uint32
+    y_offset: uint32
+    height: uint32
+    width: uint32
+    do_rectify: bool
+
+
+@dataclass
+@annotate.final
+class CameraInfo(IdlStruct, typename=ros("sensor_msgs/CameraInfo")):
+    header: Header
+    height: uint32
+    width: uint32
+    distortion_model: str
+    d: sequence[float64]
+    k: array[float64, 9]
+    r: array[float64, 9]
+    p: array[float64, 12]
+    binning_x: uint32
+    binning_y: uint32
+    roi: RegionOfInterest
+
+
 def blob_type(ros_name):
     """A struct of one byte sequence under ROS type `ros_name`'s DDS name: written to the node's
     topic it arrives as arbitrary CDR bytes (after a length word) where the real type is expected."""

@@ -8,11 +8,12 @@ optical frame and a `tracker` frame, both children of `base_link`; listens on /t
 volatile, keep last 100: tf2_ros's DynamicListenerQoS) and /sight/joint_trajectory.
 
 1. A hand detection at pixel (96, 40) of a 128 x 128 image, then the image, with no wrist pose:
-   the answer is unanchored.
-2. A wrist pose in `tracker` (connected to the camera only through /tf_static), then an image.
-3. A wrist pose in `hand_cam`, which a best-effort /tf writer moves: two samples 0.5 s apart
+   the answer is unanchored (and no CameraInfo has been sent yet).
+2. The same after a CameraInfo (fx = fy = 100, cx = 60, cy = 70) on /camera/camera_info.
+3. A wrist pose in `tracker` (connected to the camera only through /tf_static), then an image.
+4. A wrist pose in `hand_cam`, which a best-effort /tf writer moves: two samples 0.5 s apart
    around the pose's stamp (x 0 -> 0.2 m, yaw 0 -> 90 deg), then an image.
-4. After the third answer, new transient-local readers of /sight/trajectories and
+5. After the last answer, new transient-local readers of /sight/trajectories and
    /sight/markers: they must get the last answer's messages although it was published before
    they existed.
 
@@ -48,6 +49,7 @@ task_w = DataWriter(dp, T("rt/sight/task", String), qos=reliable)
 image_w = DataWriter(dp, T("rt/camera/image_raw", Image), qos=best_effort)
 det_w = DataWriter(dp, T("rt/hand_detections", Detection2DArray), qos=reliable)
 wrist_w = DataWriter(dp, T("rt/hand/wrist_pose", PoseStamped), qos=reliable)
+info_w = DataWriter(dp, T("rt/camera/camera_info", CameraInfo), qos=reliable)
 static_w = DataWriter(dp, T("rt/tf_static", TFMessage), qos=static_broadcaster)
 tf_w = DataWriter(dp, T("rt/tf", TFMessage), qos=Qos(Policy.Reliability.BestEffort, Policy.History.KeepLast(100), Policy.Durability.Volatile))
 traj_t = T("rt/sight/trajectories", HoiTrajectories)
@@ -57,7 +59,7 @@ tf_r = DataReader(dp, T("rt/tf", TFMessage), qos=tf_listener)
 joint_r = DataReader(dp, T("rt/sight/joint_trajectory", MultiDOFJointTrajectory), qos=reliable)
 path_r = DataReader(dp, T("rt/sight/paths/right_wrist", Path), qos=reliable)
 
-for e, what in [(task_w, "task writer"), (image_w, "image writer"), (det_w, "detection writer"), (wrist_w, "wrist writer"),
+for e, what in [(task_w, "task writer"), (image_w, "image writer"), (det_w, "detection writer"), (wrist_w, "wrist writer"), (info_w, "camera info writer"),
                 (static_w, "/tf_static writer"), (tf_w, "best-effort /tf writer"), (traj_r, "trajectory reader"), (tf_r, "/tf reader"), (joint_r, "joint trajectory reader"),
                 (path_r, "path reader")]:
     wait_matched(e, what, 60.0)
@@ -133,33 +135,45 @@ def request(sec):
         time.sleep(0.01)
 
 
-# 1. Unanchored: a detection places the crop, no wrist pose.
-det = Detection2D(header=Header(stamp=Time(sec=1700000001, nanosec=0), frame_id=CAMERA),
-                  results=[ObjectHypothesisWithPose(hypothesis=ObjectHypothesis(class_id="hand", score=0.9),
-                                                    pose=PoseWithCovariance(pose=Pose(position=Point(x=0.0, y=0.0, z=0.0), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)), covariance=[0.0] * 36))],
-                  bbox=BoundingBox2D(center=Pose2D(position=Point2D(x=96.0, y=40.0), theta=0.0), size_x=20.0, size_y=20.0), id="")
-det_w.write(Detection2DArray(header=det.header, detections=[det]))
-time.sleep(0.3)
+# 1. Unanchored: a detection places the crop, no wrist pose, no CameraInfo.
+def detection(sec):
+    det = Detection2D(header=Header(stamp=Time(sec=sec, nanosec=0), frame_id=CAMERA),
+                      results=[ObjectHypothesisWithPose(hypothesis=ObjectHypothesis(class_id="hand", score=0.9),
+                                                        pose=PoseWithCovariance(pose=Pose(position=Point(x=0.0, y=0.0, z=0.0), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)), covariance=[0.0] * 36))],
+                      bbox=BoundingBox2D(center=Pose2D(position=Point2D(x=96.0, y=40.0), theta=0.0), size_x=20.0, size_y=20.0), id="")
+    det_w.write(Detection2DArray(header=det.header, detections=[det]))
+    time.sleep(0.3)
+
+
+detection(1700000001)
 request(1700000001)
 
-# 2. A wrist pose in `tracker`, which only /tf_static connects to the camera.
-wrist_w.write(PoseStamped(header=Header(stamp=Time(sec=1700000002, nanosec=0), frame_id="tracker"),
-                          pose=Pose(position=Point(x=0.05, y=0.02, z=0.30), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))))
-time.sleep(0.3)
+# 2. The same with the camera's calibration.
+info_w.write(CameraInfo(header=Header(stamp=Time(sec=1700000002, nanosec=0), frame_id=CAMERA), height=SIZE, width=SIZE,
+                        distortion_model="plumb_bob", d=[0.0] * 5, k=[100.0, 0.0, 60.0, 0.0, 100.0, 70.0, 0.0, 0.0, 1.0],
+                        r=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], p=[100.0, 0.0, 60.0, 0.0, 0.0, 100.0, 70.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+                        binning_x=0, binning_y=0, roi=RegionOfInterest(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)))
+detection(1700000002)
 request(1700000002)
 
-# 3. A wrist pose in `hand_cam`, which a best-effort /tf writer moves around the pose's stamp.
-moving = [tf("base_link", "hand_cam", (0.0, 0.0, 0.0), quat_yaw(0.0), (1700000003, 0)),
-          tf("base_link", "hand_cam", (0.2, 0.0, 0.0), quat_yaw(math.pi / 2), (1700000003, 500_000_000))]
-for _ in range(3):  # best effort: say it more than once
-    tf_w.write(TFMessage(transforms=moving))
-    time.sleep(0.05)
-wrist_w.write(PoseStamped(header=Header(stamp=Time(sec=1700000003, nanosec=250_000_000), frame_id="hand_cam"),
-                          pose=Pose(position=Point(x=0.10, y=0.0, z=0.30), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))))
+# 3. A wrist pose in `tracker`, which only /tf_static connects to the camera.
+wrist_w.write(PoseStamped(header=Header(stamp=Time(sec=1700000003, nanosec=0), frame_id="tracker"),
+                          pose=Pose(position=Point(x=0.05, y=0.02, z=0.30), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))))
 time.sleep(0.3)
 request(1700000003)
 
-# 4. Late joiners: created now, after the last answer was published.
+# 4. A wrist pose in `hand_cam`, which a best-effort /tf writer moves around the pose's stamp.
+moving = [tf("base_link", "hand_cam", (0.0, 0.0, 0.0), quat_yaw(0.0), (1700000004, 0)),
+          tf("base_link", "hand_cam", (0.2, 0.0, 0.0), quat_yaw(math.pi / 2), (1700000004, 500_000_000))]
+for _ in range(3):  # best effort: say it more than once
+    tf_w.write(TFMessage(transforms=moving))
+    time.sleep(0.05)
+wrist_w.write(PoseStamped(header=Header(stamp=Time(sec=1700000004, nanosec=250_000_000), frame_id="hand_cam"),
+                          pose=Pose(position=Point(x=0.10, y=0.0, z=0.30), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))))
+time.sleep(0.3)
+request(1700000004)
+
+# 5. Late joiners: created now, after the last answer was published.
 late_traj = DataReader(dp, traj_t, qos=late)
 late_markers = DataReader(dp, marker_t, qos=late)
 late_got = {}
