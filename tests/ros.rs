@@ -58,6 +58,15 @@ fn all_types() -> Vec<(&'static str, Vec<(String, String)>)> {
         fields_of::<HoiSample>(),
         fields_of::<InferenceInfo>(),
         fields_of::<HoiTrajectories>(),
+        fields_of::<Transform>(),
+        fields_of::<TransformStamped>(),
+        fields_of::<TfMessage>(),
+        fields_of::<Twist>(),
+        fields_of::<MultiDofJointTrajectoryPoint>(),
+        fields_of::<MultiDofJointTrajectory>(),
+        fields_of::<NavPath>(),
+        fields_of::<RegionOfInterest>(),
+        fields_of::<CameraInfo>(),
     ]
 }
 
@@ -229,7 +238,7 @@ fn rosbags_decodes_every_message_the_rust_side_writes() {
     let dir = scratch("rosbags-decode");
     let bag = dir.join("out");
     let traj = sample_trajectories();
-    let markers = sight::ros::markers::markers(&traj.header, &[], &[], &[], &[], 3);
+    let markers = sight::ros::markers::markers(&traj.header, &[], &[], &[], 3);
     let mut marker = markers.markers[0].clone();
     marker.points = vec![Point {
         x: 1.0,
@@ -666,7 +675,7 @@ fn node_answers_an_independent_dds_implementation_on_loopback() {
         v["frame_id"], "sight_wrist_origin",
         "no wrist pose was given"
     );
-    assert_eq!(v["info"]["anchor"], "wrist_origin");
+    assert_eq!(v["info"]["anchor"], "nominal_depth");
     assert_eq!(v["info"]["matched_task"], "pour kettle");
     assert_eq!(v["info"]["task_score"].as_f64(), Some(1.0));
     assert_eq!(v["samples"], 2);

@@ -99,6 +99,42 @@ std_msgs/Header header\nstring ns\nint32 id\nint32 type\nint32 action\ngeometry_
         "std_msgs/Header header\nDiagnosticStatus[] status\n",
     ),
     (
+        "geometry_msgs/msg/Transform",
+        "Vector3 translation\nQuaternion rotation\n",
+    ),
+    (
+        "geometry_msgs/msg/TransformStamped",
+        "std_msgs/Header header\nstring child_frame_id\nTransform transform\n",
+    ),
+    (
+        "tf2_msgs/msg/TFMessage",
+        "geometry_msgs/TransformStamped[] transforms\n",
+    ),
+    (
+        "geometry_msgs/msg/Twist",
+        "Vector3 linear\nVector3 angular\n",
+    ),
+    (
+        "trajectory_msgs/msg/MultiDOFJointTrajectoryPoint",
+        "geometry_msgs/Transform[] transforms\ngeometry_msgs/Twist[] velocities\ngeometry_msgs/Twist[] accelerations\nbuiltin_interfaces/Duration time_from_start\n",
+    ),
+    (
+        "trajectory_msgs/msg/MultiDOFJointTrajectory",
+        "std_msgs/Header header\nstring[] joint_names\nMultiDOFJointTrajectoryPoint[] points\n",
+    ),
+    (
+        "nav_msgs/msg/Path",
+        "std_msgs/Header header\ngeometry_msgs/PoseStamped[] poses\n",
+    ),
+    (
+        "sensor_msgs/msg/RegionOfInterest",
+        "uint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\nbool do_rectify\n",
+    ),
+    (
+        "sensor_msgs/msg/CameraInfo",
+        "std_msgs/Header header\nuint32 height\nuint32 width\nstring distortion_model\nfloat64[] d\nfloat64[9] k\nfloat64[9] r\nfloat64[12] p\nuint32 binning_x\nuint32 binning_y\nRegionOfInterest roi\n",
+    ),
+    (
         "sight_msgs/msg/HandTrajectory",
         include_str!("../../msg/sight_msgs/msg/HandTrajectory.msg"),
     ),

@@ -306,6 +306,85 @@ class MarkerArray(IdlStruct, typename=ros("visualization_msgs/MarkerArray")):
     markers: sequence[Marker]
 
 
+# --- TF and the planner's standard messages ---
+@dataclass
+@annotate.final
+class Transform(IdlStruct, typename=ros("geometry_msgs/Transform")):
+    translation: Vector3
+    rotation: Quaternion
+
+
+@dataclass
+@annotate.final
+class TransformStamped(IdlStruct, typename=ros("geometry_msgs/TransformStamped")):
+    header: Header
+    child_frame_id: str
+    transform: Transform
+
+
+@dataclass
+@annotate.final
+class TFMessage(IdlStruct, typename=ros("tf2_msgs/TFMessage")):
+    transforms: sequence[TransformStamped]
+
+
+@dataclass
+@annotate.final
+class Twist(IdlStruct, typename=ros("geometry_msgs/Twist")):
+    linear: Vector3
+    angular: Vector3
+
+
+@dataclass
+@annotate.final
+class MultiDOFJointTrajectoryPoint(IdlStruct, typename=ros("trajectory_msgs/MultiDOFJointTrajectoryPoint")):
+    transforms: sequence[Transform]
+    velocities: sequence[Twist]
+    accelerations: sequence[Twist]
+    time_from_start: Duration
+
+
+@dataclass
+@annotate.final
+class MultiDOFJointTrajectory(IdlStruct, typename=ros("trajectory_msgs/MultiDOFJointTrajectory")):
+    header: Header
+    joint_names: sequence[str]
+    points: sequence[MultiDOFJointTrajectoryPoint]
+
+
+@dataclass
+@annotate.final
+class Path(IdlStruct, typename=ros("nav_msgs/Path")):
+    header: Header
+    poses: sequence[PoseStamped]
+
+
+@dataclass
+@annotate.final
+class RegionOfInterest(IdlStruct, typename=ros("sensor_msgs/RegionOfInterest")):
+    x_offset: uint32
+    y_offset: uint32
+    height: uint32
+    width: uint32
+    do_rectify: bool
+
+
+@dataclass
+@annotate.final
+class CameraInfo(IdlStruct, typename=ros("sensor_msgs/CameraInfo")):
+    header: Header
+    height: uint32
+    width: uint32
+    distortion_model: str
+    d: sequence[float64]
+    k: array[float64, 9]
+    r: array[float64, 9]
+    p: array[float64, 12]
+    binning_x: uint32
+    binning_y: uint32
+    roi: RegionOfInterest
+
+
 def blob_type(ros_name):
     """A struct of one byte sequence under ROS type `ros_name`'s DDS name: written to the node's
     topic it arrives as arbitrary CDR bytes (after a length word) where the real type is expected."""
