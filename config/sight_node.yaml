@@ -1,5 +1,8 @@
 # Parameters of `sight node` (ROS 2 params-file layout). Pass with
 #   sight node --params-file config/sight_node.yaml [--ros-args -p NAME:=VALUE -r FROM:=TO]
+# or --ros-args --params-file F. The section key is the node's name (sight_node, or the
+# fully qualified /NS/NAME after -r __node:= / -r __ns:=), or a wildcard (/**); sections for
+# other nodes are ignored.
 # Every parameter is listed with its default (domain_id and loopback_only commented out: see below).
 sight_node:
   ros__parameters:
@@ -14,21 +17,27 @@ sight_node:
     checkpoint: models/default   # checkpoint directory (sight train writes one)
     database: models/default/db  # retrieval database (sight db build); "" disables retrieval and guidance
 
+    # --- time ---
+    use_sim_time: false     # true: the node's time is /clock (rosgraph_msgs/Clock), as rclcpp's; hint ages are then sim time
+
     # --- inputs ---
-    image_topic: /camera/image_raw                      # sensor_msgs/Image: rgb8, bgr8, rgba8, bgra8, mono8 (sensor-data QoS)
-    compressed_image_topic: /camera/image_raw/compressed # sensor_msgs/CompressedImage: jpeg, png; "" = not subscribed
-    task_topic: /sight/task                             # std_msgs/String, e.g. "pour kettle" (reliable)
-    detections_topic: /hand_detections                  # vision_msgs/Detection2DArray; bbox centre = wrist pixel; "" = off
+    # Topic names resolve as in rclcpp: relative ones in the node's namespace (-r __ns:=/arm1 puts
+    # camera/image_raw on /arm1/camera/image_raw), ~/x under the node's name, /x stays as it is;
+    # -r FROM:=TO remaps after that.
+    image_topic: camera/image_raw                       # sensor_msgs/Image: rgb8, bgr8, rgba8, bgra8, mono8 (sensor-data QoS)
+    compressed_image_topic: camera/image_raw/compressed # sensor_msgs/CompressedImage: jpeg, png; "" = not subscribed
+    task_topic: sight/task                              # std_msgs/String, e.g. "pour kettle" (reliable)
+    detections_topic: hand_detections                   # vision_msgs/Detection2DArray; bbox centre = wrist pixel; "" = off
     detection_class: ""                                 # only detections whose best class id is this one ("" = any)
-    wrist_pose_topic: /hand/wrist_pose                  # geometry_msgs/PoseStamped: the right wrist in the camera frame; "" = off
+    wrist_pose_topic: hand/wrist_pose                   # geometry_msgs/PoseStamped: the right wrist in the camera frame; "" = off
     hint_max_age: 1.0                                   # s a detection or wrist pose stays valid for later images
     # Without detections the crop is centred on the image centre. Without a wrist pose the
     # trajectories are published in wrist_origin_frame (below) instead of the camera frame.
 
     # --- outputs (reliable QoS) ---
-    trajectories_topic: /sight/trajectories   # sight_msgs/HoiTrajectories
-    markers_topic: /sight/markers             # visualization_msgs/MarkerArray (hand skeletons, object mesh at keyframes)
-    diagnostics_topic: /diagnostics           # diagnostic_msgs/DiagnosticArray (counters, latency, errors)
+    trajectories_topic: sight/trajectories    # sight_msgs/HoiTrajectories
+    markers_topic: sight/markers              # visualization_msgs/MarkerArray (hand skeletons, object mesh at keyframes)
+    diagnostics_topic: /diagnostics           # diagnostic_msgs/DiagnosticArray (counters, latency, errors); absolute, as diagnostic_updater's
     wrist_origin_frame: sight_wrist_origin    # frame id when no wrist pose anchors the answer: camera optical
                                               # axes (x right, y down, z forward), origin at the right wrist's first-frame position
     marker_keyframes: 6                       # keyframes drawn per answer

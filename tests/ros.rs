@@ -53,6 +53,7 @@ fn all_types() -> Vec<(&'static str, Vec<(String, String)>)> {
         fields_of::<KeyValue>(),
         fields_of::<DiagnosticStatus>(),
         fields_of::<DiagnosticArray>(),
+        fields_of::<ClockMsg>(),
         fields_of::<HandTrajectory>(),
         fields_of::<ObjectTrajectory>(),
         fields_of::<HoiSample>(),
@@ -478,6 +479,8 @@ fn params_file_and_ros_args() {
         (7, false, 0.5, "right_hand")
     );
     assert_eq!(r.topic("/camera/image_raw"), "/cam/left/image");
+    // The default (relative) image topic resolves to /camera/image_raw, so the rule applies.
+    assert_eq!(r.topic(&r.params.image_topic), "/cam/left/image");
     assert_eq!(r.topic("/sight/task"), "/sight/task");
     let err = |a: &[&str]| {
         format!(
@@ -495,8 +498,11 @@ fn params_file_and_ros_args() {
         "other_node:\n  ros__parameters:\n    steps: 3\n",
     )
     .unwrap();
-    let e = format!("{:#}", resolve(Some(&dir.join("p.yaml")), &[]).unwrap_err());
-    assert!(e.contains("no 'sight_node'"), "{e}");
+    // Another node's section is not for this node (rclcpp ignores it too), and not an error.
+    assert_eq!(
+        resolve(Some(&dir.join("p.yaml")), &[]).unwrap().params,
+        Params::default()
+    );
     std::fs::write(
         dir.join("q.yaml"),
         "/**:\n  ros__parameters:\n    domain_id: 42\n",

@@ -107,19 +107,54 @@ pub fn main() -> ExitCode {
 
 /// Logs to stderr, filtered by RUST_LOG (default: info), with control characters escaped.
 fn init_logging() {
-    // rustdds reports routine discovery hiccups (peers without usable locators) as warnings, many
-    // a second: keep them out unless RUST_LOG asks for rustdds explicitly.
-    let spec = std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into());
-    let spec = if spec.contains("rustdds") {
-        spec
-    } else {
-        format!("{spec},rustdds=off")
-    };
-    let filter = tracing_subscriber::EnvFilter::try_new(&spec)
+    let filter = tracing_subscriber::EnvFilter::try_new(console_spec(None))
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,rustdds=off"));
-    let _ = tracing_subscriber::fmt()
+    let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(crate::ros::logsafe::SafeStderrMaker)
         .with_target(false)
-        .try_init();
+        .with_filter_reloading();
+    let handle = builder.reload_handle();
+    if builder.try_init().is_ok() {
+        let _ = CONSOLE_FILTER.set(Box::new(move |spec: &str| {
+            if let Ok(f) = tracing_subscriber::EnvFilter::try_new(spec) {
+                let _ = handle.reload(f);
+            }
+        }));
+    }
+}
+
+/// Replaces the console filter with one of the given spec.
+type Reload = Box<dyn Fn(&str) + Send + Sync>;
+
+/// Replaces the console filter once `--ros-args` are read.
+static CONSOLE_FILTER: std::sync::OnceLock<Reload> = std::sync::OnceLock::new();
+
+/// The console filter: `level` (from `--log-level`) or RUST_LOG (default info) for sight;
+/// rustdds, which reports routine discovery hiccups (peers without usable locators) as
+/// warnings many a second, stays off unless RUST_LOG names it.
+fn console_spec(level: Option<&str>) -> String {
+    let env = std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into());
+    let rustdds: Vec<&str> = env
+        .split(',')
+        .filter(|d| d.trim().starts_with("rustdds"))
+        .collect();
+    let rustdds = if rustdds.is_empty() {
+        "rustdds=off".to_string()
+    } else {
+        rustdds.join(",")
+    };
+    match level {
+        Some(l) => format!("{l},{rustdds}"),
+        None if env.contains("rustdds") => env,
+        None => format!("{env},rustdds=off"),
+    }
+}
+
+/// Sets the console log level of sight's messages (`--log-level`; "off" for
+/// `--disable-stdout-logs`), keeping RUST_LOG's rustdds directives.
+pub fn set_console_log_level(level: &str) {
+    if let Some(f) = CONSOLE_FILTER.get() {
+        f(&console_spec(Some(level)));
+    }
 }

@@ -14,7 +14,9 @@ pub struct ParamArgs {
     /// A ROS 2 params YAML (`sight_node: ros__parameters: ...`); see config/sight_node.yaml.
     #[arg(long)]
     pub params_file: Option<PathBuf>,
-    /// ROS arguments: `-p NAME:=VALUE`, `-r FROM:=TO`, `--params-file F` (everything after it).
+    /// ROS arguments, as rcl reads them (everything after it): `-p [NODE:]NAME:=VALUE`,
+    /// `-r FROM:=TO`, `-r __node:=NAME`, `-r __ns:=/NS`, `--params-file F`, `--log-level
+    /// [LOGGER:=]LEVEL`, `-e/--enclave E`, `--enable/--disable-stdout-logs`, `--enable/--disable-rosout-logs`.
     #[arg(long = "ros-args", num_args = 0.., allow_hyphen_values = true)]
     pub ros_args: Option<Vec<String>>,
     /// MANO directory (MANO_RIGHT.pkl, MANO_LEFT.pkl) or one model file: sets the 'mano' parameter.
@@ -23,7 +25,7 @@ pub struct ParamArgs {
 }
 
 impl ParamArgs {
-    /// The resolved parameters.
+    /// The resolved parameters; `--log-level` and `--disable-stdout-logs` take effect here.
     pub fn resolve(&self) -> Result<Resolved> {
         let mut r = resolve(
             self.params_file.as_deref(),
@@ -31,6 +33,11 @@ impl ParamArgs {
         )?;
         if let Some(m) = &self.mano {
             r.params.mano = m.display().to_string();
+        }
+        if !r.stdout_logs {
+            super::set_console_log_level("off");
+        } else if let Some(l) = r.log_level() {
+            super::set_console_log_level(l.filter());
         }
         Ok(r)
     }
@@ -44,11 +51,19 @@ pub struct NodeArgs {
     pub params: ParamArgs,
 }
 
-/// Runs `sight node` until interrupted.
+/// Runs `sight node` until SIGINT or SIGTERM, then leaves the graph and returns (exit 0).
 pub fn run_node(a: &NodeArgs) -> Result<()> {
     let r = a.params.resolve()?;
     let stop = Arc::new(AtomicBool::new(false));
+    // Installed as handlers, so they also override a SIGINT a script's `&` made ignored. A
+    // second signal while stopping ends the process at once (exit 1).
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register_conditional_shutdown(sig, 1, stop.clone())
+            .and_then(|_| signal_hook::flag::register(sig, stop.clone()))
+            .map_err(|e| anyhow::anyhow!("cannot handle signal {sig}: {e}"))?;
+    }
     crate::ros::node::run(&r, stop, None)?;
+    tracing::info!("{} stopped", r.names.fqn());
     Ok(())
 }
 

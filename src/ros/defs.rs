@@ -98,6 +98,7 @@ std_msgs/Header header\nstring ns\nint32 id\nint32 type\nint32 action\ngeometry_
         "diagnostic_msgs/msg/DiagnosticArray",
         "std_msgs/Header header\nDiagnosticStatus[] status\n",
     ),
+    ("rosgraph_msgs/msg/Clock", "builtin_interfaces/Time clock\n"),
     (
         "sight_msgs/msg/HandTrajectory",
         include_str!("../../msg/sight_msgs/msg/HandTrajectory.msg"),

@@ -64,6 +64,9 @@ pub fn node_topics(r: &Resolved) -> (Vec<String>, Vec<String>) {
         .map(|t| dds(t))
         .collect();
     let mut writes: Vec<String> = outputs.iter().map(|t| dds(t)).collect();
+    if p.use_sim_time {
+        reads.push(dds(super::clock::CLOCK_TOPIC));
+    }
     // ros2-client's own: every context creates the rosout and parameter-events topics (the node
     // writes parameter events; rosout is off but its topic must be allowed) and shares the graph.
     writes.extend(["rt/parameter_events".into(), "rt/rosout".into()]);
@@ -426,7 +429,12 @@ mod tests {
     fn node_topics_follow_remapping_and_empty_topics_are_left_out() {
         let mut r = Resolved::default();
         r.params.detections_topic = String::new();
-        r.remap.insert("/sight/task".into(), "/robot/task".into());
+        r.names = crate::ros::names::Names::new(
+            "sight_node",
+            "/",
+            vec![crate::ros::names::RemapRule::parse("/sight/task:=/robot/task").unwrap()],
+        )
+        .unwrap();
         let (reads, writes) = node_topics(&r);
         assert!(reads.contains(&"rt/robot/task".to_string()), "{reads:?}");
         assert!(

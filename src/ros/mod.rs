@@ -1,7 +1,10 @@
-//! ROS 2: message types mirroring msg/ and the standard interfaces, parameters, the pipeline
+//! ROS 2: message types mirroring msg/ and the standard interfaces, ROS names and arguments as
+//! rcl reads them (`names`, `args`), the node's clock (`clock`), parameters, the pipeline
 //! shared by the node, replay and the demo, markers, the node itself, the checks it applies to
 //! what peers send and what it answers (`guard`) log hygiene (`logsafe`) and SROS2 (`security`, `keystore`).
 
+pub mod args;
+pub mod clock;
 pub mod defs;
 pub mod guard;
 pub mod image;
@@ -9,6 +12,7 @@ pub mod image;
 pub mod keystore;
 pub mod logsafe;
 pub mod markers;
+pub mod names;
 pub mod node;
 pub mod params;
 pub mod pipeline;

@@ -12,6 +12,7 @@
 //! texts no known task matches and implausible hints are refused, counted by kind in the
 //! diagnostics and logged at most once a second per kind, with peer text escaped.
 
+use super::clock::{CLOCK_TOPIC, NodeClock, clock_qos};
 use super::guard::{check_same_frame, check_task, check_wrist_position};
 use super::image::{from_compressed_limited, from_image_limited, probe_compressed, probe_image};
 use super::logsafe::{RateLimited, printable};
@@ -258,11 +259,11 @@ fn diagnostics(
     }
 }
 
-/// The hints that place and anchor a crop, with when they arrived.
+/// The hints that place and anchor a crop, with when they arrived ([`NodeClock::age_secs`]).
 #[derive(Default)]
 struct Hints {
-    detections: Option<(Instant, Detection2DArray)>,
-    wrist: Option<(Instant, PoseStamped)>,
+    detections: Option<(f64, Detection2DArray)>,
+    wrist: Option<(f64, PoseStamped)>,
 }
 
 /// Runs the node until `stop` is set. `on_answer` sees every published answer (the demo's live
@@ -274,7 +275,7 @@ pub fn run(
 ) -> Result<Counters> {
     let p = r.params.clone();
     // Security first: a node that must not join unprotected refuses before loading its model.
-    let fqn = format!("/{}", super::params::NODE_NAME);
+    let fqn = r.names.fqn();
     let plan = security::plan(
         &r.security,
         r.enclave.as_deref(),
@@ -286,10 +287,16 @@ pub fn run(
     let ctx = secure_context(p.domain_id, p.loopback_only, &plan)?;
     let mut node = ctx
         .new_node(
-            NodeName::new("/", super::params::NODE_NAME).map_err(|e| anyhow!("{e:?}"))?,
+            NodeName::new(&r.names.namespace, &r.names.node).map_err(|e| anyhow!("{e:?}"))?,
             NodeOptions::new().enable_rosout(false),
         )
         .map_err(|e| anyhow!("cannot create node: {e:?}"))?;
+    // rclcpp's TimeSource: with use_sim_time the node's time is the newest /clock.
+    let clock = NodeClock::new(p.use_sim_time);
+    let clock_sub = p
+        .use_sim_time
+        .then(|| subscribe::<ClockMsg>(&mut node, CLOCK_TOPIC, clock_qos()))
+        .transpose()?;
     let opt = |t: &str| (!t.is_empty()).then(|| r.topic(t));
     let image_sub = Some(subscribe::<Image>(
         &mut node,
@@ -317,7 +324,7 @@ pub fn run(
     let diag_pub =
         advertise::<DiagnosticArray>(&mut node, &r.topic(&p.diagnostics_topic), reliable_qos())?;
     tracing::info!(
-        "sight_node on domain {}{}{}: images on {}, task on {}, answers on {}",
+        "{fqn} on domain {}{}{}: images on {}, task on {}, answers on {}{}",
         p.domain_id,
         if p.loopback_only { " (loopback)" } else { "" },
         match &plan {
@@ -326,7 +333,12 @@ pub fn run(
         },
         r.topic(&p.image_topic),
         r.topic(&p.task_topic),
-        r.topic(&p.trajectories_topic)
+        r.topic(&p.trajectories_topic),
+        if p.use_sim_time {
+            "; time from /clock"
+        } else {
+            ""
+        }
     );
 
     let mailbox = Arc::new((Mutex::new(Mailbox::default()), Condvar::new()));
@@ -430,7 +442,7 @@ pub fn run(
     let mut task: Option<String> = None;
     let mut hints = Hints::default();
     let mut sequence = 0u64;
-    let max_age = StdDuration::from_secs_f64(p.hint_max_age.max(0.0));
+    let max_age = p.hint_max_age.max(0.0);
     let second = StdDuration::from_secs(1);
     let (mut unreadable_log, mut task_log, mut unknown_log, mut hint_log, mut image_log) = (
         RateLimited::new(second),
@@ -443,6 +455,13 @@ pub fn run(
     while !stop.load(Ordering::Relaxed) {
         let mut c = Counters::default();
         let mut unreadable = 0u64;
+        drain(
+            &clock_sub,
+            CLOCK_TOPIC,
+            &mut unreadable,
+            &mut unreadable_log,
+            |m| clock.set(m.clock),
+        );
         drain(
             &task_sub,
             &p.task_topic,
@@ -479,7 +498,7 @@ pub fn run(
             &mut unreadable,
             &mut unreadable_log,
             |d| {
-                hints.detections = Some((Instant::now(), d));
+                hints.detections = Some((clock.age_secs(), d));
             },
         );
         drain(
@@ -488,7 +507,7 @@ pub fn run(
             &mut unreadable,
             &mut unreadable_log,
             |w| match check_wrist_position(&w.pose.position, p.max_wrist_distance) {
-                Ok(()) => hints.wrist = Some((Instant::now(), w)),
+                Ok(()) => hints.wrist = Some((clock.age_secs(), w)),
                 Err(e) => {
                     hint_log.warn(|| format!("{}: ignored a wrist pose: {e}", p.wrist_pose_topic));
                     c.rejected_hints += 1;
@@ -548,7 +567,8 @@ pub fn run(
                         Frame::Raw(m) => &m.header,
                         Frame::Compressed(m) => &m.header,
                     };
-                    let fresh = |at: &Instant| at.elapsed() <= max_age;
+                    // An age below zero is a hint from before /clock jumped back: stale too.
+                    let fresh = |at: &f64| (0.0..=max_age).contains(&(clock.age_secs() - at));
                     // A hint in another frame than the image's is dropped (and counted once).
                     if let Some((_, d)) = &hints.detections
                         && let Err(e) = check_same_frame("detections", &d.header, header)
@@ -639,9 +659,37 @@ pub fn run(
         lock.lock().unwrap_or_else(|e| e.into_inner()).stop = true;
         cv.notify_all();
     }
-    let counters = worker
-        .join()
-        .map_err(|_| anyhow!("the inference thread panicked"))?;
+    // An answer still being computed is not waited for beyond a moment: a stopped node must
+    // leave the graph at once (rclcpp's shutdown does not wait for callbacks either). The
+    // thread's publishers hold the participant only weakly, so dropping the node and the
+    // context below disposes the participant even while it runs; its answer is then lost.
+    let deadline = Instant::now() + StdDuration::from_millis(300);
+    while !worker.is_finished() && Instant::now() < deadline {
+        std::thread::sleep(StdDuration::from_millis(5));
+    }
+    let counters = if worker.is_finished() {
+        worker
+            .join()
+            .map_err(|_| anyhow!("the inference thread panicked"))?
+    } else {
+        tracing::info!("stopping during an answer; it is not published");
+        let (lock, _) = &*mailbox;
+        lock.lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .counters
+            .clone()
+    };
+    drop((
+        image_sub,
+        compressed_sub,
+        task_sub,
+        det_sub,
+        wrist_sub,
+        clock_sub,
+    ));
     drop(node);
+    // The last strong reference to the participant: rustdds sends its SPDP dispose and the
+    // disposals of its endpoints, so peers drop it now rather than when its lease expires.
+    drop(ctx);
     Ok(counters)
 }

@@ -1,11 +1,10 @@
 //! The node's parameters: defaults, the ROS 2 environment (`ROS_DOMAIN_ID`,
-//! `ROS_AUTOMATIC_DISCOVERY_RANGE`, `ROS_LOCALHOST_ONLY`), a ROS 2 params YAML
-//! (`sight_node: ros__parameters: ...`) and `--ros-args` (`-p NAME:=VALUE`, `-r FROM:=TO`,
-//! `--params-file F`), as rclcpp reads them; later sources win.
+//! `ROS_AUTOMATIC_DISCOVERY_RANGE`, `ROS_LOCALHOST_ONLY`), ROS 2 params files and `--ros-args`
+//! (read by `args`: `-p`, `-r` with `__node`/`__ns`, `--params-file`, `--log-level`,
+//! `--enclave`), applied as rclcpp applies them to the node's fully qualified name.
 
 use anyhow::{Context, Result, anyhow, bail};
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
 use std::path::Path;
 
 /// Every parameter of `sight node` (documented in config/sight_node.yaml).
@@ -21,7 +20,11 @@ pub struct Params {
     pub checkpoint: String,
     /// Retrieval database directory ("" disables retrieval and penetration guidance).
     pub database: String,
-    /// Raw camera images (sensor_msgs/Image).
+    /// Use `/clock` (rosgraph_msgs/Clock) as the node's time instead of the system clock.
+    pub use_sim_time: bool,
+    /// Raw camera images (sensor_msgs/Image). Topic names may be relative (resolved in the
+    /// node's namespace: `camera/image_raw` is `/arm1/camera/image_raw` under `__ns:=/arm1`),
+    /// private (`~/x`: under the node's name) or absolute.
     pub image_topic: String,
     /// Compressed camera images (sensor_msgs/CompressedImage); "" to not subscribe.
     pub compressed_image_topic: String,
@@ -93,16 +96,17 @@ impl Default for Params {
         Params {
             domain_id: 0,
             loopback_only: false,
+            use_sim_time: false,
             checkpoint: "models/default".into(),
             database: "models/default/db".into(),
-            image_topic: "/camera/image_raw".into(),
-            compressed_image_topic: "/camera/image_raw/compressed".into(),
-            task_topic: "/sight/task".into(),
-            detections_topic: "/hand_detections".into(),
+            image_topic: "camera/image_raw".into(),
+            compressed_image_topic: "camera/image_raw/compressed".into(),
+            task_topic: "sight/task".into(),
+            detections_topic: "hand_detections".into(),
             detection_class: String::new(),
-            wrist_pose_topic: "/hand/wrist_pose".into(),
-            trajectories_topic: "/sight/trajectories".into(),
-            markers_topic: "/sight/markers".into(),
+            wrist_pose_topic: "hand/wrist_pose".into(),
+            trajectories_topic: "sight/trajectories".into(),
+            markers_topic: "sight/markers".into(),
             diagnostics_topic: "/diagnostics".into(),
             wrist_origin_frame: "sight_wrist_origin".into(),
             samples: 1,
@@ -131,29 +135,63 @@ impl Default for Params {
     }
 }
 
-/// The node's name: the key of its section in a params file.
+/// The node's default name (`-r __node:=NAME` renames it); its params-file section is
+/// `sight_node:` (or `/**`, or any key that matches the node's fully qualified name).
 pub const NODE_NAME: &str = "sight_node";
 
-/// Parameters and topic remappings after defaults, params files and `--ros-args`.
-#[derive(Clone, Debug, Default)]
+/// Parameters, names and ROS arguments after defaults, params files and `--ros-args`.
+#[derive(Clone, Debug)]
 pub struct Resolved {
     /// The parameters.
     pub params: Params,
-    /// `FROM -> TO` topic remappings.
-    pub remap: BTreeMap<String, String>,
+    /// The node's name and namespace after `__node`/`__ns`, and the `-r` topic rules.
+    pub names: super::names::Names,
     /// `--enclave` / `-e`: the SROS2 enclave (`ROS_SECURITY_ENCLAVE_OVERRIDE` wins over it).
     pub enclave: Option<String>,
     /// The `ROS_SECURITY_*` variables.
     pub security: super::security::SecurityEnv,
+    /// `--log-level` settings.
+    pub log_levels: super::args::LogLevels,
+    /// `--enable-stdout-logs` / `--disable-stdout-logs` (default: on).
+    pub stdout_logs: bool,
+    /// `--enable-rosout-logs` / `--disable-rosout-logs` (rcl's default: on).
+    pub rosout_logs: bool,
+}
+
+impl Default for Resolved {
+    fn default() -> Self {
+        Resolved {
+            params: Params::default(),
+            names: super::names::Names {
+                node: NODE_NAME.into(),
+                namespace: "/".into(),
+                rules: Vec::new(),
+            },
+            enclave: None,
+            security: Default::default(),
+            log_levels: Default::default(),
+            stdout_logs: true,
+            rosout_logs: true,
+        }
+    }
 }
 
 impl Resolved {
-    /// The topic `name` after remapping.
+    /// The fully qualified name the topic `name` resolves to for this node (expanded in its
+    /// namespace, then remapped). The node's topic parameters were resolved once in
+    /// [`resolve`], so this cannot fail for them; other names go through [`Resolved::try_topic`].
     pub fn topic(&self, name: &str) -> String {
-        self.remap
-            .get(name)
-            .cloned()
-            .unwrap_or_else(|| name.to_string())
+        self.try_topic(name).unwrap_or_else(|_| name.to_string())
+    }
+
+    /// [`Resolved::topic`], or why `name` does not resolve to a valid topic name.
+    pub fn try_topic(&self, name: &str) -> Result<String> {
+        self.names.resolve_topic(name).map_err(|e| anyhow!("{e}"))
+    }
+
+    /// The level `--log-level` gives the node's logger (`arm1.anticipator`), if any.
+    pub fn log_level(&self) -> Option<super::names::LogLevel> {
+        self.log_levels.level_of(&self.names.logger_name())
     }
 }
 
@@ -181,45 +219,6 @@ fn set(params: &mut Params, name: &str, value: serde_yaml::Value) -> Result<()> 
     m.insert(key, value);
     *params = serde_yaml::from_value(map).map_err(|e| anyhow!("parameter '{name}': {e}"))?;
     Ok(())
-}
-
-/// Applies a ROS 2 params YAML: the `sight_node` (or `/**`) section's `ros__parameters`.
-pub fn apply_file(params: &mut Params, path: &Path) -> Result<()> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("cannot read params file {}", path.display()))?;
-    let doc: serde_yaml::Value =
-        serde_yaml::from_str(&text).map_err(|e| anyhow!("{}: not YAML: {e}", path.display()))?;
-    let mut found = false;
-    for key in ["/**", NODE_NAME, &format!("/{NODE_NAME}")] {
-        let Some(section) = doc.get(key) else {
-            continue;
-        };
-        let p = section
-            .get("ros__parameters")
-            .ok_or_else(|| anyhow!("{}: section '{key}' has no ros__parameters", path.display()))?;
-        let map = p.as_mapping().ok_or_else(|| {
-            anyhow!(
-                "{}: ros__parameters of '{key}' is not a mapping",
-                path.display()
-            )
-        })?;
-        for (k, v) in map {
-            let name = k
-                .as_str()
-                .ok_or_else(|| anyhow!("{}: a parameter name is not text", path.display()))?;
-            set(params, name, v.clone()).with_context(|| path.display().to_string())?;
-        }
-        found = true;
-    }
-    if !found {
-        bail!("{}: no '{NODE_NAME}' or '/**' section", path.display());
-    }
-    Ok(())
-}
-
-fn split_assign<'a>(s: &'a str, what: &str, form: &str) -> Result<(&'a str, &'a str)> {
-    s.split_once(":=")
-        .ok_or_else(|| anyhow!("{what} '{s}' is not {form}"))
 }
 
 /// Applies the ROS 2 environment, as rcl does, read through `var`: `ROS_DOMAIN_ID` sets
@@ -272,47 +271,81 @@ pub fn resolve_with_env(
         ..Resolved::default()
     };
     apply_env(&mut r.params, var)?;
+    // sight's own --params-file comes before every ROS argument, as if it were the first.
+    let mut a = super::args::RosArgs::default();
     if let Some(f) = params_file {
-        apply_file(&mut r.params, f)?;
+        super::args::read_params_file(f, &mut a.overrides)?;
+        a.params_files.push(f.display().to_string());
     }
-    let mut it = ros_args.iter().map(String::as_str).peekable();
-    while let Some(w) = it.next() {
-        match w {
-            "--ros-args" | "--" => {}
-            "-p" | "--param" => {
-                let a = it.next().ok_or_else(|| anyhow!("{w} needs NAME:=VALUE"))?;
-                let (name, value) = split_assign(a, "parameter", "NAME:=VALUE")?;
-                let name = name.strip_prefix(&format!("{NODE_NAME}:")).unwrap_or(name);
-                let v: serde_yaml::Value = serde_yaml::from_str(value)
-                    .unwrap_or(serde_yaml::Value::String(value.to_string()));
-                set(&mut r.params, name, v)?;
-            }
-            "-r" | "--remap" => {
-                let a = it.next().ok_or_else(|| anyhow!("{w} needs FROM:=TO"))?;
-                let (from, to) = split_assign(a, "remapping", "FROM:=TO")?;
-                if from == "__node" || from == "__ns" {
-                    bail!("remapping {from} is not supported");
-                }
-                r.remap.insert(from.to_string(), to.to_string());
-            }
-            "-e" | "--enclave" => {
-                let e = it
-                    .next()
-                    .ok_or_else(|| anyhow!("{w} needs an enclave name"))?;
-                super::security::check_enclave_name(e)?;
-                r.enclave = Some(e.to_string());
-            }
-            "--params-file" => {
-                let f = it
-                    .next()
-                    .ok_or_else(|| anyhow!("--params-file needs a file"))?;
-                apply_file(&mut r.params, Path::new(f))?;
-            }
-            other => bail!("unsupported ROS argument '{other}' (-p, -r, -e, --params-file)"),
+    let parsed = super::args::RosArgs::parse(ros_args)?;
+    for (key, list) in parsed.overrides.entries {
+        for o in list {
+            a.overrides.add(&key, o);
         }
     }
+    a.params_files.extend(parsed.params_files);
+    r.names = super::names::Names::new(NODE_NAME, "/", parsed.rules).map_err(|e| anyhow!("{e}"))?;
+    r.enclave = parsed.enclave;
+    r.log_levels = parsed.log_levels;
+    r.stdout_logs = parsed.stdout_logs;
+    r.rosout_logs = parsed.rosout_logs;
+    let fqn = r.names.fqn();
+    // rclcpp applies every section whose node name matches (`/**`, `/arm1/*`, the full name);
+    // sections for other nodes are not for this one. A name this node does not have is a typo
+    // when the section or `-p` names this node, but another node's parameter under a wildcard.
+    for (o, exact) in a.overrides.for_node(&fqn) {
+        let from_cli = o.source.starts_with("-p ");
+        match set(&mut r.params, &o.name, o.value.clone()) {
+            Err(_) if !exact && !from_cli && !field_exists(&o.name) => {
+                tracing::debug!(
+                    "{}: parameter '{}' is not one of {fqn}'s; ignored",
+                    o.source,
+                    o.name
+                );
+            }
+            res => res.with_context(|| o.source.clone())?,
+        }
+    }
+    let keys = a.overrides.keys();
+    if !a.params_files.is_empty()
+        && !keys
+            .iter()
+            .any(|k| super::names::params_node_matches(k, &fqn))
+    {
+        tracing::warn!(
+            "no section of {} applies to {fqn} (node names: {})",
+            a.params_files.join(", "),
+            keys.join(", ")
+        );
+    }
     check(&r.params)?;
+    for (n, t) in topic_params(&r.params) {
+        if !t.is_empty() {
+            r.try_topic(t).with_context(|| format!("{n} '{t}'"))?;
+        }
+    }
     Ok(r)
+}
+
+fn field_exists(name: &str) -> bool {
+    serde_yaml::to_value(Params::default())
+        .ok()
+        .and_then(|v| v.as_mapping().map(|m| m.contains_key(name)))
+        .unwrap_or(false)
+}
+
+/// The topic parameters with their names.
+pub fn topic_params(p: &Params) -> [(&'static str, &String); 8] {
+    [
+        ("image_topic", &p.image_topic),
+        ("compressed_image_topic", &p.compressed_image_topic),
+        ("task_topic", &p.task_topic),
+        ("detections_topic", &p.detections_topic),
+        ("wrist_pose_topic", &p.wrist_pose_topic),
+        ("trajectories_topic", &p.trajectories_topic),
+        ("markers_topic", &p.markers_topic),
+        ("diagnostics_topic", &p.diagnostics_topic),
+    ]
 }
 
 /// Rejects parameter values the node cannot run with.
@@ -360,16 +393,16 @@ pub fn check(p: &Params) -> Result<()> {
             p.max_wrist_distance
         );
     }
-    for (n, t) in [
-        ("image_topic", &p.image_topic),
-        ("task_topic", &p.task_topic),
-        ("trajectories_topic", &p.trajectories_topic),
-        ("markers_topic", &p.markers_topic),
-        ("diagnostics_topic", &p.diagnostics_topic),
-    ] {
-        if !t.starts_with('/') {
-            bail!("{n} '{t}' must be an absolute topic name");
+    for (n, t) in topic_params(p) {
+        let optional = matches!(
+            n,
+            "compressed_image_topic" | "detections_topic" | "wrist_pose_topic"
+        );
+        if t.is_empty() && optional {
+            continue;
         }
+        // Relative names resolve in the node's namespace, `~/x` in its private one.
+        super::names::validate_topic_name(t).map_err(|e| anyhow!("{n}: {e}"))?;
     }
     Ok(())
 }

@@ -278,6 +278,9 @@ DiagnosticArray = "diagnostic_msgs/msg/DiagnosticArray" { /// Stamp.
 header: Header, /// Statuses.
 status: Vec<DiagnosticStatus> } }
 
+ros_msg! { /// rosgraph_msgs/Clock: the simulated time (`/clock`) nodes with `use_sim_time` follow.
+ClockMsg = "rosgraph_msgs/msg/Clock" { /// The current time.
+clock: Time } }
 ros_msg! { /// sight_msgs/HandTrajectory: one hand over the frames.
 HandTrajectory = "sight_msgs/msg/HandTrajectory" { /// "right" or "left".
 side: String, /// Per frame: wrist joint position and global hand orientation.
