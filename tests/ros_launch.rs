@@ -502,3 +502,65 @@ fn use_sim_time_measures_hint_ages_on_clock() {
     assert_eq!(v["sim_stale"]["anchor"], "wrist_origin", "{v}");
     assert_eq!(v["wall_stale"]["anchor"], "camera", "{v}");
 }
+
+#[test]
+fn replay_with_use_sim_time_writes_clock_from_the_bag_times() {
+    let dir = scratch("replay-clock");
+    let out_bag = dir.join("out");
+    let out = sight(&[
+        "replay",
+        "bags/demo",
+        "--out",
+        out_bag.to_str().unwrap(),
+        "--every",
+        "1000",
+        "--ros-args",
+        "-p",
+        "use_sim_time:=true",
+        "-p",
+        "steps:=2",
+    ]);
+    common::ok(&out);
+    let input = sight::bag::read(&root().join("bags/demo")).unwrap();
+    let mut times: Vec<u64> = input.messages.iter().map(|m| m.log_time).collect();
+    times.dedup();
+    // Read back by an independent reader (rosbags, with its own rosgraph_msgs/Clock).
+    let peer = common::run_peer("rosbags_peer.py", &["read", out_bag.to_str().unwrap()]);
+    let msgs: Vec<serde_json::Value> = String::from_utf8_lossy(&peer.stdout)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let clocks: Vec<&serde_json::Value> = msgs.iter().filter(|m| m["topic"] == "/clock").collect();
+    assert_eq!(
+        clocks.len(),
+        times.len(),
+        "one /clock per input message time"
+    );
+    for (c, t) in clocks.iter().zip(&times) {
+        assert_eq!(c["type"], "rosgraph_msgs/msg/Clock");
+        assert_eq!(c["time"].as_u64(), Some(*t));
+        let ns = c["msg"]["clock"]["sec"].as_u64().unwrap() * 1_000_000_000
+            + c["msg"]["clock"]["nanosec"].as_u64().unwrap();
+        assert_eq!(ns, *t, "/clock carries the bag's time");
+    }
+    // Without use_sim_time, no /clock.
+    let plain = dir.join("plain");
+    common::ok(&sight(&[
+        "replay",
+        "bags/demo",
+        "--out",
+        plain.to_str().unwrap(),
+        "--every",
+        "1000",
+        "--ros-args",
+        "-p",
+        "steps:=2",
+    ]));
+    assert!(
+        !sight::bag::read(&plain)
+            .unwrap()
+            .topics
+            .iter()
+            .any(|t| t.name == "/clock")
+    );
+}

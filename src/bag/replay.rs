@@ -126,7 +126,8 @@ pub fn first_request(bag: &Path) -> Result<Input> {
 }
 
 /// Replays `bag` through `pipeline`, answering every `every`-th image, into the MCAP bag `out`
-/// (answers on `trajectories_topic` and `markers_topic`, stamped with their image's log time).
+/// (answers on `trajectories_topic` and `markers_topic`, stamped with their image's log time;
+/// with the `use_sim_time` parameter, `/clock` at every input message's log time).
 pub fn replay(
     bag: &Bag,
     pipeline: &Pipeline,
@@ -171,7 +172,26 @@ pub fn replay(
         Option<PoseStamped>,
     ) = (None, None, None);
     let mut seen = 0usize;
+    // With use_sim_time the output carries /clock from the bag's times, one per input message
+    // time (unless the input has its own /clock, copied below), so `ros2 bag play` of the
+    // output drives nodes with use_sim_time as the recording did.
+    let clock = pipeline.params().use_sim_time
+        && !bag
+            .topics
+            .iter()
+            .any(|t| t.name == crate::ros::clock::CLOCK_TOPIC);
+    let mut last_clock = None;
     for m in &bag.messages {
+        if clock && last_clock != Some(m.log_time) {
+            last_clock = Some(m.log_time);
+            let t = ClockMsg {
+                clock: Time {
+                    sec: (m.log_time / 1_000_000_000).min(i32::MAX as u64) as i32,
+                    nanosec: (m.log_time % 1_000_000_000) as u32,
+                },
+            };
+            w.write(crate::ros::clock::CLOCK_TOPIC, m.log_time, &t)?;
+        }
         if crate::ros::defs::definition(&m.ty).is_some() {
             w.write_raw(&m.topic, &m.ty, m.log_time, &m.data)?;
         }
