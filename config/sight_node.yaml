@@ -1,10 +1,11 @@
 # Parameters of `sight node` (ROS 2 params-file layout). Pass with
 #   sight node --params-file config/sight_node.yaml [--ros-args -p NAME:=VALUE -r FROM:=TO]
-# or --ros-args --params-file F. The section key is the node's name (sight_node, or the
-# fully qualified /NS/NAME after -r __node:= / -r __ns:=), or a wildcard (/**); sections for
-# other nodes are ignored.
+# or --ros-args --params-file F. A section applies when its key matches the node's fully
+# qualified name as rclcpp matches it: /** (any node: this file works whatever -r __node:= and
+# -r __ns:= say), sight_node (the default /sight_node only), /arm1/anticipator, /arm1/*;
+# sections for other nodes are ignored, so one bringup file can serve several nodes.
 # Every parameter is listed with its default (domain_id and loopback_only commented out: see below).
-sight_node:
+/**:
   ros__parameters:
     # --- DDS ---
     # Both default from the ROS 2 environment, as in rclcpp: domain_id from ROS_DOMAIN_ID (else 0),
