@@ -11,6 +11,11 @@
 //! thread decodes just the image it answers. Oversized or malformed images, over-long tasks, task
 //! texts no known task matches and implausible hints are refused, counted by kind in the
 //! diagnostics and logged at most once a second per kind, with peer text escaped.
+//!
+//! The node's name, namespace and topic names come resolved from `params::Resolved` (rcl's
+//! rules, `names`); its time is `clock::NodeClock` (`/clock` under `use_sim_time`). When `stop`
+//! is set (SIGINT/SIGTERM in `sight node`) it returns within a moment, without waiting for an
+//! answer in progress, and drops its participant so peers see it leave.
 
 use super::clock::{CLOCK_TOPIC, NodeClock, clock_qos};
 use super::guard::{check_same_frame, check_task, check_wrist_position};
