@@ -468,6 +468,7 @@ fn peer_idl_matches_the_rust_types() {
         fields::<Vector3>(),
         fields::<Quaternion>(),
         fields::<Pose>(),
+        fields::<PoseStamped>(),
         fields::<Image>(),
         fields::<CompressedImage>(),
         fields::<UvCoordinate>(),

@@ -564,3 +564,44 @@ fn replay_with_use_sim_time_writes_clock_from_the_bag_times() {
             .any(|t| t.name == "/clock")
     );
 }
+
+#[test]
+fn a_best_effort_wrist_pose_from_compiled_cyclone_dds_anchors_the_answer() {
+    // Cyclone DDS C (compiled, Debian's cyclonedds-dev) publishes the wrist pose best effort, as
+    // pose estimators commonly do; a reliable subscription would never match it.
+    let peer = common::peer_binary("cyclone_c", "cyclone");
+    let model = root().join("models/default");
+    let args: Vec<String> = [
+        "node",
+        "--ros-args",
+        "-p",
+        "domain_id:=166",
+        "-p",
+        "loopback_only:=true",
+        "-p",
+        &format!("checkpoint:={}", model.display()),
+        "-p",
+        "steps:=2",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    let node = start_node(&args, &[], false);
+    let out = Command::new(peer)
+        .args(["166", "2"])
+        .env("SIGHT_PEER_WRIST", "best_effort")
+        .output()
+        .unwrap();
+    let node_err = String::from_utf8_lossy(&node.finish().stderr).into_owned();
+    assert!(
+        out.status.success(),
+        "peer: {}\nnode: {node_err}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for r in v["requests"].as_array().unwrap() {
+        let t = &r["trajectories"]["summary"];
+        assert_eq!(t["info"]["anchor"], "camera", "{v}");
+        assert_eq!(t["frame_id"], "camera_color_optical_frame", "{v}");
+    }
+}

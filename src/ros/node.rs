@@ -159,7 +159,17 @@ pub fn sensor_qos() -> QosProfile {
         .history(History::KeepLast { depth: 5 })
 }
 
-/// Reliable QoS (keep last 10), for tasks, hints and outputs.
+/// Best-effort QoS (volatile, keep last 10), for detections and wrist poses: a best-effort
+/// reader matches reliable and best-effort writers alike (many detectors and pose estimators
+/// publish best effort, which a reliable reader never matches), and only the newest hint is used.
+pub fn hint_qos() -> QosProfile {
+    QosProfile::subscription_default()
+        .reliability_best_effort()
+        .durability(Durability::Volatile)
+        .history(History::KeepLast { depth: 10 })
+}
+
+/// Reliable QoS (keep last 10), for tasks and outputs.
 pub fn reliable_qos() -> QosProfile {
     QosProfile::publisher_default()
         .reliability_reliable(WhenFull::DEFAULT)
@@ -317,10 +327,10 @@ pub fn run(
         reliable_qos(),
     )?);
     let det_sub = opt(&p.detections_topic)
-        .map(|t| subscribe::<Detection2DArray>(&mut node, &t, reliable_qos()))
+        .map(|t| subscribe::<Detection2DArray>(&mut node, &t, hint_qos()))
         .transpose()?;
     let wrist_sub = opt(&p.wrist_pose_topic)
-        .map(|t| subscribe::<PoseStamped>(&mut node, &t, reliable_qos()))
+        .map(|t| subscribe::<PoseStamped>(&mut node, &t, hint_qos()))
         .transpose()?;
     let traj_pub =
         advertise::<HoiTrajectories>(&mut node, &r.topic(&p.trajectories_topic), reliable_qos())?;

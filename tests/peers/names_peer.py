@@ -77,17 +77,23 @@ nodes = {}
 
 
 def poll():
+    # A disposed or unregistered instance may come as an invalid sample (no data): use what it
+    # carries (the key of builtin topics) and skip the rest.
     for s in parts.take(N=100):
-        if s.key != me:
-            remote[s.key] = s.sample_info.instance_state == InstanceState.Alive
+        key = getattr(s, "key", None)
+        if key is not None and key != me:
+            remote[key] = s.sample_info.instance_state == InstanceState.Alive
     for kind, rd in (("publications", pubs), ("subscriptions", subs)):
         for s in rd.take(N=500):
+            key = getattr(s, "key", None)
+            if key is None:
+                continue
             if s.sample_info.instance_state != InstanceState.Alive:
-                endpoints[kind].pop(str(s.key), None)
+                endpoints[kind].pop(str(key), None)
             elif s.participant_key != me:
-                endpoints[kind][str(s.key)] = {"topic": s.topic_name, "type": s.type_name}
+                endpoints[kind][str(key)] = {"topic": s.topic_name, "type": s.type_name}
     for s in graph.take(N=100):
-        for n in s.node_entities_info_seq:
+        for n in getattr(s, "node_entities_info_seq", []):
             nodes[(n.node_namespace, n.node_name)] = True
 
 

@@ -4,7 +4,7 @@ cmake_minimum_required(VERSION 3.16)
 project(sight_peer_cyclone C)
 find_package(CycloneDDS REQUIRED)
 set(IDL_DIR ${CMAKE_CURRENT_SOURCE_DIR}/../idl)
-set(PKGS builtin_interfaces std_msgs geometry_msgs sensor_msgs visualization_msgs diagnostic_msgs sight_msgs)
+set(PKGS builtin_interfaces std_msgs geometry_msgs geometry_msgs_stamped sensor_msgs visualization_msgs diagnostic_msgs sight_msgs)
 set(GEN)
 foreach(p ${PKGS})
   add_custom_command(

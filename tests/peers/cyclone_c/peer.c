@@ -3,6 +3,10 @@
  *
  *     sight_peer_cyclone DOMAIN REQUESTS
  *
+ * With SIGHT_PEER_WRIST=best_effort it also publishes, best effort (as many pose estimators do),
+ * a right-wrist pose (geometry_msgs/PoseStamped, 0.5 m in front of the camera, in the image's
+ * frame) on /hand/wrist_pose before each image, and waits for the node to match that writer too.
+ *
  * On loopback only, it waits for the sight node's endpoints, publishes a task and then REQUESTS
  * 256 x 256 rgb8 images one at a time (each with its own stamp), and collects the
  * /sight/trajectories, /sight/markers and /diagnostics that answer each one. It prints one JSON
@@ -19,6 +23,7 @@
 #include "dds/ddsi/ddsi_serdata.h"
 
 #include "diagnostic_msgs.h"
+#include "geometry_msgs_stamped.h"
 #include "sensor_msgs.h"
 #include "sight_msgs.h"
 #include "std_msgs.h"
@@ -374,6 +379,16 @@ int main(int argc, char **argv) {
   check(t_task, "topic rt/sight/task"), check(t_img, "topic rt/camera/image_raw");
   check(t_traj, "topic rt/sight/trajectories"), check(t_mark, "topic rt/sight/markers");
   check(t_diag, "topic rt/diagnostics");
+  const char *wrist_mode = getenv("SIGHT_PEER_WRIST");
+  int wrist = wrist_mode && strcmp(wrist_mode, "best_effort") == 0;
+  dds_entity_t wrist_w = 0;
+  if (wrist) {
+    dds_entity_t t_wrist =
+        dds_create_topic(dp, &geometry_msgs_msg_dds__PoseStamped__desc, "rt/hand/wrist_pose", NULL, NULL);
+    check(t_wrist, "topic rt/hand/wrist_pose");
+    wrist_w = dds_create_writer(dp, t_wrist, be, NULL);
+    check(wrist_w, "wrist pose writer");
+  }
   dds_entity_t task_w = dds_create_writer(dp, t_task, rel, NULL);
   dds_entity_t img_w = dds_create_writer(dp, t_img, be, NULL);
   traj_r = dds_create_reader(dp, t_traj, rel, NULL);
@@ -391,11 +406,11 @@ int main(int argc, char **argv) {
 
   double t0 = now_s();
   while (!(matched(task_w, 1) && matched(img_w, 1) && matched(traj_r, 0) && matched(marker_r, 0) &&
-           matched(diag_r, 0))) {
+           matched(diag_r, 0) && (!wrist || matched(wrist_w, 1)))) {
     if (now_s() - t0 > 60.0) {
-      fprintf(stderr, "no match with the node's endpoints within 60 s (task %d image %d traj %d markers %d diag %d)\n",
+      fprintf(stderr, "no match with the node's endpoints within 60 s (task %d image %d traj %d markers %d diag %d wrist %d)\n",
               matched(task_w, 1), matched(img_w, 1), matched(traj_r, 0), matched(marker_r, 0),
-              matched(diag_r, 0));
+              matched(diag_r, 0), wrist ? matched(wrist_w, 1) : -1);
       return 1;
     }
     dds_sleepfor(DDS_MSECS(50));
@@ -426,6 +441,13 @@ int main(int argc, char **argv) {
       double t = now_s();
       if (!r->diag.present && !r->traj.present && t - last > RESEND_S) {
         if (r->sends > RESENDS) break;
+        if (wrist) {
+          geometry_msgs_msg_dds__PoseStamped_ pose = {
+              .header_ = {.stamp_ = img.header_.stamp_, .frame_id_ = "camera_color_optical_frame"},
+              .pose_ = {.position_ = {0.05, 0.02, 0.5}, .orientation_ = {0.0, 0.0, 0.0, 1.0}}};
+          check(dds_write(wrist_w, &pose), "write wrist pose");
+          dds_sleepfor(DDS_MSECS(200));
+        }
         check(dds_write(img_w, &img), "write image");
         if (!r->sends) r->sent = t;
         r->sends++;
