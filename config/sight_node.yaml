@@ -1,7 +1,11 @@
 # Parameters of `sight node` (ROS 2 params-file layout). Pass with
 #   sight node --params-file config/sight_node.yaml [--ros-args -p NAME:=VALUE -r FROM:=TO]
+# or --ros-args --params-file F. A section applies when its key matches the node's fully
+# qualified name as rclcpp matches it: /** (any node: this file works whatever -r __node:= and
+# -r __ns:= say), sight_node (the default /sight_node only), /arm1/anticipator, /arm1/*;
+# sections for other nodes are ignored, so one bringup file can serve several nodes.
 # Every parameter is listed with its default (domain_id and loopback_only commented out: see below).
-sight_node:
+/**:
   ros__parameters:
     # --- DDS ---
     # Both default from the ROS 2 environment, as in rclcpp: domain_id from ROS_DOMAIN_ID (else 0),
@@ -14,24 +18,30 @@ sight_node:
     checkpoint: models/default   # checkpoint directory (sight train writes one)
     database: models/default/db  # retrieval database (sight db build); "" disables retrieval and guidance
 
+    # --- time ---
+    use_sim_time: false     # true: the node's time is /clock (rosgraph_msgs/Clock), as rclcpp's; hint ages are then sim time
+
     # --- inputs ---
-    image_topic: /camera/image_raw                      # sensor_msgs/Image: rgb8, bgr8, rgba8, bgra8, mono8 (sensor-data QoS)
-    compressed_image_topic: /camera/image_raw/compressed # sensor_msgs/CompressedImage: jpeg, png; "" = not subscribed
-    task_topic: /sight/task                             # std_msgs/String, e.g. "pour kettle" (reliable)
-    detections_topic: /hand_detections                  # vision_msgs/Detection2DArray; bbox centre = wrist pixel; "" = off
+    # Topic names resolve as in rclcpp: relative ones in the node's namespace (-r __ns:=/arm1 puts
+    # camera/image_raw on /arm1/camera/image_raw), ~/x under the node's name, /x stays as it is;
+    # -r FROM:=TO remaps after that.
+    image_topic: camera/image_raw                       # sensor_msgs/Image: rgb8, bgr8, rgba8, bgra8, mono8 (sensor-data QoS)
+    compressed_image_topic: camera/image_raw/compressed # sensor_msgs/CompressedImage: jpeg, png; "" = not subscribed
+    task_topic: sight/task                              # std_msgs/String, e.g. "pour kettle" (reliable)
+    detections_topic: hand_detections                   # vision_msgs/Detection2DArray; bbox centre = wrist pixel; "" = off
     detection_class: ""                                 # only detections whose best class id is this one ("" = any)
-    wrist_pose_topic: /hand/wrist_pose                  # geometry_msgs/PoseStamped: the right wrist, in any frame TF connects to the image's; "" = off
-    camera_info_topic: /camera/camera_info              # sensor_msgs/CameraInfo (best effort): its K places unanchored answers on /tf; "" = off
+    wrist_pose_topic: hand/wrist_pose                   # geometry_msgs/PoseStamped: the right wrist, in any frame TF connects to the image's; "" = off
+    camera_info_topic: camera/camera_info               # sensor_msgs/CameraInfo (best effort): its K places unanchored answers on /tf; "" = off
     hint_max_age: 1.0                                   # s a detection or wrist pose stays valid for later images
     # Without detections the crop is centred on the image centre. Without a wrist pose the
     # trajectories are published in wrist_origin_frame (below) instead of the camera frame.
 
     # --- outputs (reliable; answers transient local, depth 1: a late subscriber gets the last one) ---
-    trajectories_topic: /sight/trajectories   # sight_msgs/HoiTrajectories
-    markers_topic: /sight/markers             # visualization_msgs/MarkerArray (hand skeletons, object mesh at keyframes)
-    joint_trajectory_topic: /sight/joint_trajectory  # trajectory_msgs/MultiDOFJointTrajectory of the first sample; "" = off
-    paths_topic: /sight/paths                 # nav_msgs/Path per body: <prefix>/right_wrist, left_wrist, object_base, object_moving; "" = off
-    diagnostics_topic: /diagnostics           # diagnostic_msgs/DiagnosticArray (counters, latency, errors)
+    trajectories_topic: sight/trajectories    # sight_msgs/HoiTrajectories
+    markers_topic: sight/markers              # visualization_msgs/MarkerArray (hand skeletons, object mesh at keyframes)
+    joint_trajectory_topic: sight/joint_trajectory  # trajectory_msgs/MultiDOFJointTrajectory of the first sample; "" = off
+    paths_topic: sight/paths                  # nav_msgs/Path per body: <prefix>/right_wrist, left_wrist, object_base, object_moving; "" = off
+    diagnostics_topic: /diagnostics           # diagnostic_msgs/DiagnosticArray (counters, latency, errors); absolute, as diagnostic_updater's
     wrist_origin_frame: sight_wrist_origin    # frame id when no wrist pose anchors the answer: camera optical
                                               # axes (x right, y down, z forward), origin at the right wrist's first-frame position,
                                               # published on /tf as a child of the image's frame at each answer's stamp
