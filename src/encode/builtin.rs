@@ -102,7 +102,6 @@ pub struct BuiltinImage {
     dim: usize,
     size: u32,
     spatial: bool,
-    scene: bool,
 }
 
 impl BuiltinImage {
@@ -110,9 +109,8 @@ impl BuiltinImage {
     pub const CHANNELS: [usize; 4] = [16, 32, 64, 64];
 
     /// Creates the encoder under `vb` (`image.conv{0..3}`, `image.out`); `spatial` keeps the last
-    /// feature map's layout (its `size / 16` squared cells) instead of averaging it; `scene` takes
-    /// six channels (the crop's, then the scene's), each three through the same convolutions.
-    pub fn new(size: u32, dim: usize, spatial: bool, scene: bool, vb: VarBuilder) -> Result<Self> {
+    /// feature map's layout (its `size / 16` squared cells) instead of averaging it.
+    pub fn new(size: u32, dim: usize, spatial: bool, vb: VarBuilder) -> Result<Self> {
         let cfg = Conv2dConfig {
             padding: 1,
             stride: 2,
@@ -133,7 +131,6 @@ impl BuiltinImage {
         // Four stride-2 convolutions with padding 1: each halves the side, rounding up.
         let side = (0..Self::CHANNELS.len()).fold(size as usize, |s, _| s.div_ceil(2));
         let width = if spatial { c_in * side * side } else { c_in };
-        let width = if scene { 2 * width } else { width };
         let out = candle_nn::linear(width, dim, vb.pp("out"))?;
         Ok(BuiltinImage {
             convs,
@@ -141,24 +138,14 @@ impl BuiltinImage {
             dim,
             size,
             spatial,
-            scene,
         })
     }
 }
 
 impl ImageEncoder for BuiltinImage {
     fn encode(&self, crops: &Tensor) -> Result<Tensor> {
-        let want = if self.scene { 6 } else { 3 };
-        let (b, c) = (crops.dim(0)?, crops.dim(1)?);
-        if c != want {
-            candle_core::bail!("the built-in image encoder takes {want} channels, got {c}");
-        }
-        // Centre the input around zero for the first convolution; crop and scene go through the
-        // convolutions as one batch of 2B three-channel images.
+        // Centre the input around zero for the first convolution.
         let mut x = (crops - 0.5)?;
-        if self.scene {
-            x = Tensor::cat(&[x.narrow(1, 0, 3)?, x.narrow(1, 3, 3)?], 0)?;
-        }
         for c in &self.convs {
             x = candle_nn::ops::silu(&c.forward(&x)?)?;
         }
@@ -166,11 +153,6 @@ impl ImageEncoder for BuiltinImage {
             x.flatten_from(1)?
         } else {
             x.mean(D::Minus1)?.mean(D::Minus1)?
-        };
-        let pooled = if self.scene {
-            Tensor::cat(&[pooled.narrow(0, 0, b)?, pooled.narrow(0, b, b)?], 1)?
-        } else {
-            pooled
         };
         self.out.forward(&pooled)
     }
@@ -201,52 +183,15 @@ mod tests {
         assert_eq!(m, vec![vec![1.0, 1.0, 0.0, 0.0], vec![1.0, 1.0, 1.0, 0.0]]);
         let (ids, _) = t.tokenize(&["open the laptop"]).unwrap();
         assert_eq!(ids.to_vec2::<u32>().unwrap()[0], vec![4, UNK, 3, PAD]);
-        let img = BuiltinImage::new(64, 32, false, false, vb.pp("image")).unwrap();
+        let img = BuiltinImage::new(64, 32, false, vb.pp("image")).unwrap();
         let x = Tensor::rand(0f32, 1f32, (3, 3, 64, 64), &Device::Cpu).unwrap();
         assert_eq!(img.encode(&x).unwrap().dims(), &[3, 32]);
         // The spatial variant's output layer reads the whole 4 x 4 map of 64 channels.
-        let sp = BuiltinImage::new(64, 32, true, false, vb.pp("spatial")).unwrap();
+        let sp = BuiltinImage::new(64, 32, true, vb.pp("spatial")).unwrap();
         assert_eq!(sp.encode(&x).unwrap().dims(), &[3, 32]);
         assert_eq!(
             vm.data().lock().unwrap()["spatial.out.weight"].dims(),
             &[32, 1024]
-        );
-        // With the scene beside the crop: six channels in, both maps into the output layer, and
-        // each row's feature depends on its own crop and scene only.
-        let both = BuiltinImage::new(64, 32, true, true, vb.pp("both")).unwrap();
-        let x6 = Tensor::rand(0f32, 1f32, (3, 6, 64, 64), &Device::Cpu).unwrap();
-        let f6 = both.encode(&x6).unwrap();
-        assert_eq!(f6.dims(), &[3, 32]);
-        assert_eq!(
-            vm.data().lock().unwrap()["both.out.weight"].dims(),
-            &[32, 2048]
-        );
-        let alone = both.encode(&x6.narrow(0, 1, 1).unwrap()).unwrap();
-        let diff = (f6.narrow(0, 1, 1).unwrap() - alone)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        assert!(diff < 1e-5, "{diff}");
-        let scene_only = Tensor::cat(
-            &[
-                x6.narrow(1, 0, 3).unwrap(),
-                x6.narrow(1, 3, 3).unwrap().zeros_like().unwrap(),
-            ],
-            1,
-        )
-        .unwrap();
-        assert_ne!(
-            both.encode(&scene_only).unwrap().to_vec2::<f32>().unwrap(),
-            f6.to_vec2::<f32>().unwrap(),
-            "the scene's channels change the feature"
-        );
-        assert!(
-            both.encode(&x).is_err(),
-            "three channels into a six-channel encoder"
         );
     }
 }

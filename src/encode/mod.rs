@@ -81,10 +81,6 @@ pub enum ImageSpec {
         /// averaging it: where the object lies around the wrist survives into the feature.
         #[serde(default, skip_serializing_if = "std::ops::Not::not")]
         spatial: bool,
-        /// The input holds the scene beside the crop (six channels): both go through the same
-        /// convolutions and their last maps meet at the output layer.
-        #[serde(default, skip_serializing_if = "std::ops::Not::not")]
-        scene: bool,
     },
     /// SigLIP's vision tower, frozen.
     Siglip {

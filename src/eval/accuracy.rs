@@ -476,10 +476,9 @@ fn crop_keys(model: &SightModel, ds: &Dataset, seqs: &[&SequenceInfo]) -> Result
         for s in chunk {
             let img = ds.load_image(s)?;
             let (u, v) = crop_centre(s);
-            crops.push(
-                crate::vision::encoder_input(&img, u, v, &model.cfg.crop, &Device::Cpu)
-                    .map_err(|e| anyhow!("sequence {}: crop: {e}", s.id))?,
-            );
+            let c = crate::vision::crop(&img, u, v, &model.cfg.crop)
+                .map_err(|e| anyhow!("sequence {}: crop: {e}", s.id))?;
+            crops.push(crate::vision::to_tensor(&c, &Device::Cpu)?);
         }
         rows.push(crate::retrieval::image_features(
             model,
@@ -728,9 +727,9 @@ pub fn run(
             let mut per = Vec::with_capacity(seqs.len());
             for ((s, image), t) in seqs.iter().zip(&images).zip(&truths) {
                 let (u, v) = crop_centre(s);
-                let crop = crate::vision::encoder_input(image, u, v, &model.cfg.crop, &Device::Cpu)
-                    .map_err(|e| anyhow!("sequence {}: crop: {e}", s.id))?
-                    .unsqueeze(0)?;
+                let c = crate::vision::crop(image, u, v, &model.cfg.crop)
+                    .map_err(|e| anyhow!("sequence {}: crop: {e}", s.id))?;
+                let crop = crate::vision::to_tensor(&c, &Device::Cpu)?.unsqueeze(0)?;
                 let cond = model.conditions(&[s.task.as_str()], &crop)?;
                 let r = h
                     .to_camera(&h.forward(&cond)?)?

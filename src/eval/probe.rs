@@ -313,10 +313,7 @@ pub fn run(model: &SightModel, ds: &Dataset, max: usize) -> Result<ProbeReport> 
                 let c = crate::vision::crop(&img, u, v, &model.cfg.crop)
                     .map_err(|e| anyhow!("sequence {}: crop: {e}", s.id))?;
                 pix.push(pixels(&c, 16));
-                crops.push(
-                    crate::vision::encoder_input(&img, u, v, &model.cfg.crop, &Device::Cpu)
-                        .map_err(|e| anyhow!("sequence {}: crop: {e}", s.id))?,
-                );
+                crops.push(crate::vision::to_tensor(&c, &Device::Cpu)?);
                 let task = tasks.iter().position(|t| *t == s.task).unwrap_or(0);
                 tg.push(targets(ds, s, model.cfg.crop.scale, task)?);
                 pb.inc(1);

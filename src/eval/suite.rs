@@ -566,7 +566,6 @@ fn chamfer_rows(
     let whole = crate::vision::CropConfig {
         scale: 1.0,
         scene: true,
-        with_scene: false,
         ..model.cfg.crop
     };
     let whole_db = db.with_image_keys(&whole_image_keys(model, ds, db, &whole)?)?;

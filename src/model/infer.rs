@@ -7,6 +7,7 @@ use crate::diffusion::sampler::{Guidance, GuidanceTarget, SampleSettings, Sample
 use crate::motion::normalize::{Normalized, denormalize};
 use crate::motion::pack::{SLOT, UnpackInfo, unpack};
 use crate::motion::{Motion, Side};
+use crate::vision::crop;
 use anyhow::{Result, anyhow};
 use candle_core::{DType, Tensor};
 use nalgebra::Vector3;
@@ -166,10 +167,12 @@ impl SightModel {
             let (u, v) = r
                 .wrist
                 .unwrap_or_else(|| crate::vision::image_centre(r.image));
-            let c = crate::vision::encoder_input(r.image, u, v, &self.cfg.crop, &self.device)
-                .map_err(|e| anyhow!("crop: {e}"))?;
-
-            crops.push(c.unsqueeze(0)?.repeat((n, 1, 1, 1))?);
+            let c = crop(r.image, u, v, &self.cfg.crop).map_err(|e| anyhow!("crop: {e}"))?;
+            crops.push(
+                crate::vision::to_tensor(&c, &self.device)?
+                    .unsqueeze(0)?
+                    .repeat((n, 1, 1, 1))?,
+            );
             texts.extend(std::iter::repeat_n(r.task, n));
             keep_text.extend(std::iter::repeat_n(if r.drop_text { 0f32 } else { 1.0 }, n));
             keep_image.extend(std::iter::repeat_n(

@@ -228,19 +228,8 @@ impl SightModel {
             }
         };
         let (image, image_spec): (Box<dyn ImageEncoder>, ImageSpec) = match &cfg.encoders.image {
-            ImageSpec::Builtin {
-                size,
-                dim,
-                spatial,
-                scene,
-            } => (
-                Box::new(BuiltinImage::new(
-                    *size,
-                    *dim,
-                    *spatial,
-                    *scene,
-                    vb.pp("image"),
-                )?),
+            ImageSpec::Builtin { size, dim, spatial } => (
+                Box::new(BuiltinImage::new(*size, *dim, *spatial, vb.pp("image"))?),
                 cfg.encoders.image.clone(),
             ),
             ImageSpec::Siglip { name, .. } => {

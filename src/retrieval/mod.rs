@@ -321,9 +321,9 @@ impl Database {
         crop: &crate::vision::CropConfig,
         task: &str,
     ) -> Result<Hit> {
-        let c = crate::vision::encoder_input(img, centre.0, centre.1, crop, &Device::Cpu)
-            .map_err(|e| anyhow!("crop: {e}"))?
-            .unsqueeze(0)?;
+        let crop =
+            crate::vision::crop(img, centre.0, centre.1, crop).map_err(|e| anyhow!("crop: {e}"))?;
+        let c = crate::vision::to_tensor(&crop, &Device::Cpu)?.unsqueeze(0)?;
         let f = image_features(model, &c)?.squeeze(0)?;
         let t = text_features(model, &[task])?.squeeze(0)?;
         self.query(&f, &t)

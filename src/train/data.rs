@@ -4,7 +4,7 @@ use crate::data::format::{Dataset, SequenceInfo, Split};
 use crate::motion::Side;
 use crate::motion::normalize::{Axes, NormStats, normalize};
 use crate::motion::pack::{Layout, Packed, SLOT, pack};
-use crate::vision::CropConfig;
+use crate::vision::{CropConfig, crop};
 use anyhow::{Result, anyhow};
 use candle_core::{Device, Tensor};
 
@@ -16,7 +16,7 @@ pub struct Example {
     pub packed: Packed,
     /// Per-value mask `(F * feats)`: 1 where the slot's hand or part is present.
     pub mask: Vec<f32>,
-    /// The encoder's input: the wrist crop (and the scene beside it), `(C, S, S)` values in `[0, 1]`.
+    /// The wrist crop, `(3, S, S)` values in `[0, 1]`.
     pub crop: Vec<f32>,
     /// The rotation from the model's axes to the camera's, as a 6D vector (the identity's for
     /// camera axes): what a present-state head of an object-axes model predicts.
@@ -33,19 +33,16 @@ pub fn crop_centre(info: &SequenceInfo) -> (f64, f64) {
     w.map_or((info.intrinsics.cx, info.intrinsics.cy), |w| (w.u, w.v))
 }
 
-/// What the image encoder reads of an image (the crop, and with `cfg.with_scene` the scene
-/// beside it) as a `(C, S, S)` vector.
+/// Crops an image for the model as a `(3, S, S)` vector.
 pub fn crop_values(
     img: &image::RgbImage,
     centre: (f64, f64),
     cfg: &CropConfig,
 ) -> Result<Vec<f32>> {
-    Ok(
-        crate::vision::encoder_input(img, centre.0, centre.1, cfg, &Device::Cpu)
-            .map_err(|e| anyhow!(e))?
-            .flatten_all()?
-            .to_vec1()?,
-    )
+    let c = crop(img, centre.0, centre.1, cfg).map_err(|e| anyhow!(e))?;
+    Ok(crate::vision::to_tensor(&c, &Device::Cpu)?
+        .flatten_all()?
+        .to_vec1()?)
 }
 
 /// Loads and prepares the sequences of `split` (all when None) in camera axes, with a progress
@@ -119,7 +116,7 @@ pub fn prepare_in(
     Ok(out)
 }
 
-/// A batch as tensors: standardised x0 `(B, F, feats)`, mask `(B, F, feats)`, crops `(B, C, S, S)`
+/// A batch as tensors: standardised x0 `(B, F, feats)`, mask `(B, F, feats)`, crops `(B, 3, S, S)`
 /// and task texts.
 pub fn batch(
     examples: &[&Example],
@@ -145,11 +142,10 @@ pub fn batch(
         c.extend(&e.crop);
     }
     let s = crop_size as usize;
-    let channels = examples[0].crop.len() / (s * s);
     Ok((
         Tensor::from_vec(x, (b, f, feats), device)?,
         Tensor::from_vec(m, (b, f, feats), device)?,
-        Tensor::from_vec(c, (b, channels, s, s), device)?,
+        Tensor::from_vec(c, (b, 3, s, s), device)?,
         examples.iter().map(|e| e.info.task.clone()).collect(),
     ))
 }

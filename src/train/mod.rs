@@ -618,14 +618,8 @@ pub fn train(
                 size: tc.crop.size,
                 dim: tc.image_dim,
                 spatial: tc.image_spatial,
-                scene: tc.crop.with_scene,
             },
         };
-        if matches!(image_spec, ImageSpec::Siglip { .. }) && tc.crop.with_scene {
-            bail!(
-                "crop.with_scene needs the built-in image encoder (SigLIP reads one three-channel crop)"
-            );
-        }
         if let ImageSpec::Siglip { size, .. } = &image_spec
             && *size != tc.crop.size
         {

@@ -16,11 +16,6 @@ pub struct CropConfig {
     /// conditioning ablation).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub scene: bool,
-    /// Give the image encoder the scene beside the wrist crop: the image's centred square of its
-    /// whole shorter side, at the same output size, as three more channels. The crop shows the
-    /// object up close; the scene shows how the camera looks at the table.
-    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
-    pub with_scene: bool,
 }
 
 impl Default for CropConfig {
@@ -29,15 +24,7 @@ impl Default for CropConfig {
             scale: 0.6,
             size: 64,
             scene: false,
-            with_scene: false,
         }
-    }
-}
-
-impl CropConfig {
-    /// Channels of the encoder's input: 3, or 6 with the scene beside the crop.
-    pub fn channels(&self) -> usize {
-        if self.with_scene { 6 } else { 3 }
     }
 }
 
@@ -114,30 +101,6 @@ pub fn crop(img: &RgbImage, u: f64, v: f64, cfg: &CropConfig) -> Result<RgbImage
     Ok(out)
 }
 
-/// What the image encoder reads of `img` for a wrist at pixel `(u, v)`: the crop as a `(3, S, S)`
-/// tensor in `[0, 1]`, or with `cfg.with_scene` the crop's channels then the scene's, `(6, S, S)`.
-pub fn encoder_input(
-    img: &RgbImage,
-    u: f64,
-    v: f64,
-    cfg: &CropConfig,
-    device: &Device,
-) -> Result<Tensor, String> {
-    let tensor = |c: &RgbImage| to_tensor(c, device).map_err(|e| e.to_string());
-    let near = tensor(&crop(img, u, v, cfg)?)?;
-    if !cfg.with_scene {
-        return Ok(near);
-    }
-    let scene = CropConfig {
-        scale: 1.0,
-        scene: true,
-        with_scene: false,
-        ..*cfg
-    };
-    let far = tensor(&crop(img, u, v, &scene)?)?;
-    Tensor::cat(&[&near, &far], 0).map_err(|e| e.to_string())
-}
-
 /// An RGB image as a `(3, H, W)` f32 tensor scaled to `[0, 1]`.
 pub fn to_tensor(img: &RgbImage, device: &Device) -> candle_core::Result<Tensor> {
     let (w, h) = (img.width() as usize, img.height() as usize);
@@ -167,7 +130,6 @@ mod tests {
             scale: 0.5,
             size: 20,
             scene: false,
-            with_scene: false,
         };
         let c = crop(&img, 72.0, 22.0, &cfg).unwrap();
         assert_eq!(c.dimensions(), (20, 20));
@@ -192,7 +154,6 @@ mod tests {
             scale: 1.0,
             size: 20,
             scene: true,
-            with_scene: false,
         };
         let a = crop(&img, 2.0, 2.0, &scene).unwrap();
         assert_eq!(a, crop(&img, 90.0, 70.0, &scene).unwrap());
@@ -200,29 +161,6 @@ mod tests {
             *a.get_pixel(0, 0),
             PAD,
             "an 80x80 centred crop of a 100x80 image needs no padding"
-        );
-        // With the scene beside it, the encoder reads the wrist crop's channels, then the
-        // scene's: the red block shows in both, at the crop's centre and at its place in the scene.
-        let both = CropConfig {
-            with_scene: true,
-            ..cfg
-        };
-        let x = encoder_input(&img, 72.0, 22.0, &both, &Device::Cpu).unwrap();
-        assert_eq!(x.dims(), &[6, 20, 20]);
-        let v: Vec<Vec<Vec<f32>>> = x.to_vec3().unwrap();
-        assert!(v[0][10][10] > 0.4, "crop red at its centre");
-        // The scene is the centred 80x80 square (x 10..90) at 4 px per output pixel: the block
-        // at (70..74, 20..24) lands near output (15, 5).
-        assert!(
-            v[3][5][15] > 0.2 && v[4][5][15] < 0.2,
-            "scene red where the block is"
-        );
-        assert!(v[3][15][5] < 0.05, "and black elsewhere");
-        assert_eq!(
-            encoder_input(&img, 72.0, 22.0, &cfg, &Device::Cpu)
-                .unwrap()
-                .dims(),
-            &[3, 20, 20]
         );
     }
 }
