@@ -253,6 +253,9 @@ pub struct HeadTurn {
     pub mean_twist: f64,
 }
 
+/// One test sequence's task, then the head's and the task mean's (angle, twist) misses, degrees.
+type Miss = (usize, (f64, f64), (f64, f64));
+
 /// The angle (degrees, absolute) of a rotation's twist about its own z axis: for the error
 /// between two orientations of an object standing on a table, how much of it is a turn about the
 /// table's up (the yaw the crop must read) rather than a tilt.
@@ -380,7 +383,7 @@ pub fn run(model: &SightModel, ds: &Dataset, max: usize) -> Result<ProbeReport> 
             let e = est.inverse() * t.base;
             (e.angle().to_degrees(), twist_about_z(&e))
         };
-        let rows: Vec<(usize, (f64, f64), (f64, f64))> = turns[tr.len()..]
+        let rows: Vec<Miss> = turns[tr.len()..]
             .iter()
             .zip(&b.targets)
             .map(|(r, t)| (t.task, miss(r, t), miss(&mean_of(t.task), t)))
@@ -391,9 +394,7 @@ pub fn run(model: &SightModel, ds: &Dataset, max: usize) -> Result<ProbeReport> 
                 .filter(|r| task.is_none_or(|t| r.0 == t))
                 .collect();
             let n = of.len().max(1) as f64;
-            let avg = |f: &dyn Fn(&(usize, (f64, f64), (f64, f64))) -> f64| {
-                of.iter().map(|r| f(r)).sum::<f64>() / n
-            };
+            let avg = |f: &dyn Fn(&Miss) -> f64| of.iter().map(|r| f(r)).sum::<f64>() / n;
             HeadTurn {
                 task: task.map_or_else(|| "all".to_string(), |t| tasks[t].clone()),
                 sequences: of.len(),
