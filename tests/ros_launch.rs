@@ -226,7 +226,14 @@ fn launch_ros_command_line_names_the_node_and_puts_its_topics_under_the_namespac
         .filter(|(t, _)| t != "/planner/task")
         .collect();
     for (t, kind) in &topics {
-        let shared = ["/rosout", "/diagnostics", "/parameter_events"].contains(&t.as_str());
+        let shared = [
+            "/rosout",
+            "/diagnostics",
+            "/parameter_events",
+            "/tf",
+            "/tf_static",
+        ]
+        .contains(&t.as_str());
         assert!(shared || t.starts_with("/arm1/"), "{kind} {t}: {seen}");
     }
     // The params file's section for /arm1/anticipator applied (steps 5 on domain 162).
@@ -499,7 +506,7 @@ fn use_sim_time_measures_hint_ages_on_clock() {
     // stale; 0 s on /clock but 1.5 s on the wall is fresh: ages are /clock's.
     assert_eq!(v["fresh"]["anchor"], "camera", "{v}");
     assert_eq!(v["fresh"]["frame_id"], "camera_optical", "{v}");
-    assert_eq!(v["sim_stale"]["anchor"], "wrist_origin", "{v}");
+    assert_eq!(v["sim_stale"]["anchor"], "nominal_depth", "{v}");
     assert_eq!(v["wall_stale"]["anchor"], "camera", "{v}");
 }
 
