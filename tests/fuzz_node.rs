@@ -33,19 +33,7 @@ fn peak_rss(pid: u32) -> u64 {
 /// The node under test, killed when dropped ([`common::Killed`]).
 fn start_node(domain: u32, log: &Path) -> common::Killed {
     let model = root().join("models/default");
-    Command::new(env!("CARGO_BIN_EXE_sight"))
-        .current_dir(root())
-        .args([
-            "node",
-            "--ros-args",
-            "-p",
-            &format!("domain_id:={domain}"),
-            "-p",
-            "loopback_only:=true",
-            "-p",
-            &format!("checkpoint:={}", model.display()),
-        ])
-        .env("RUST_LOG", "info")
+    common::node_command(domain, &["-p", &format!("checkpoint:={}", model.display())])
         .stderr(std::fs::File::create(log).unwrap())
         .stdout(Stdio::null())
         .spawn()

@@ -237,14 +237,9 @@ fn sample_and_node_joints_are_the_configured_mano_hand() {
 
     // The node, over DDS on loopback (test domain 150), with -p mano:=M.
     let domain = "150";
-    let node = std::process::Command::new(env!("CARGO_BIN_EXE_sight"))
-        .args([
-            "node",
-            "--ros-args",
-            "-p",
-            &format!("domain_id:={domain}"),
-            "-p",
-            "loopback_only:=true",
+    let node = common::node_command(
+        domain,
+        &[
             "-p",
             &format!("checkpoint:={ck_s}"),
             "-p",
@@ -253,11 +248,11 @@ fn sample_and_node_joints_are_the_configured_mano_hand() {
             &format!("mano:={}", mano.display()),
             "-p",
             "steps:=4",
-        ])
-        .env("RUST_LOG", "warn")
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
+        ],
+    )
+    .env("RUST_LOG", "warn")
+    .spawn()
+    .unwrap();
     let node = common::Killed::new(node);
     let out = std::process::Command::new(python())
         .arg(PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/peers/dds_peer.py"))

@@ -631,15 +631,9 @@ fn node_answers_an_independent_dds_implementation_on_loopback() {
     // Test-only domain id; every participant is bound to 127.0.0.1. The task topic is remapped.
     // 256 x 256 images and K = 2 samples: the image and every answer are fragmented on the wire.
     let domain = "110";
-    let node = std::process::Command::new(env!("CARGO_BIN_EXE_sight"))
-        .current_dir(root())
-        .args([
-            "node",
-            "--ros-args",
-            "-p",
-            &format!("domain_id:={domain}"),
-            "-p",
-            "loopback_only:=true",
+    let node = common::node_command(
+        domain,
+        &[
             "-p",
             &format!("checkpoint:={}", model.display()),
             "-p",
@@ -648,11 +642,11 @@ fn node_answers_an_independent_dds_implementation_on_loopback() {
             "samples:=2",
             "-r",
             "/sight/task:=/test/task",
-        ])
-        .env("RUST_LOG", "warn")
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
+        ],
+    )
+    .env("RUST_LOG", "warn")
+    .spawn()
+    .unwrap();
     let mut node = common::Killed::new(node);
     let out = std::process::Command::new(common::python())
         .arg(root().join("tests/peers/dds_peer.py"))
@@ -743,24 +737,18 @@ fn node_refuses_unknown_tasks_and_keeps_answering_the_known_one() {
     let model = default_model();
     // Test-only domain id 120, on loopback.
     let domain = "120";
-    let node = std::process::Command::new(env!("CARGO_BIN_EXE_sight"))
-        .current_dir(root())
-        .args([
-            "node",
-            "--ros-args",
-            "-p",
-            &format!("domain_id:={domain}"),
-            "-p",
-            "loopback_only:=true",
+    let node = common::node_command(
+        domain,
+        &[
             "-p",
             &format!("checkpoint:={}", model.display()),
             "-p",
             "steps:=3",
-        ])
-        .env("RUST_LOG", "warn")
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
+        ],
+    )
+    .env("RUST_LOG", "warn")
+    .spawn()
+    .unwrap();
     let mut node = common::Killed::new(node);
     let out = std::process::Command::new(common::python())
         .arg(root().join("tests/peers/task_peer.py"))

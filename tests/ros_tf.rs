@@ -46,22 +46,7 @@ fn close(a: V3<f64>, b: V3<f64>, what: &str) {
 fn node_publishes_its_frame_on_tf_transforms_wrist_poses_and_keeps_the_last_answer() {
     // Test-only domain 181, every participant on 127.0.0.1.
     let domain = "181";
-    let node = std::process::Command::new(env!("CARGO_BIN_EXE_sight"))
-        .current_dir(root())
-        .args([
-            "node",
-            "--ros-args",
-            "-p",
-            &format!("domain_id:={domain}"),
-            "-p",
-            "loopback_only:=true",
-            "-p",
-            "steps:=3",
-            "-p",
-            "target_frame:=base_link",
-        ])
-        .env("RUST_LOG", "info")
-        .stderr(std::process::Stdio::piped())
+    let node = common::node_command(domain, &["-p", "steps:=3", "-p", "target_frame:=base_link"])
         .spawn()
         .unwrap();
     let mut node = common::Killed::new(node);

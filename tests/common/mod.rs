@@ -38,6 +38,20 @@ pub fn train(
 /// runner's output pipe open and answer the next run's peers on the same domain).
 pub struct Killed(Option<Child>);
 
+/// `sight node` on test domain `domain`, bound to loopback, with `ros_args` after those
+/// parameters, run from the crate's root with `RUST_LOG=info` and its stderr piped.
+pub fn node_command(domain: impl std::fmt::Display, ros_args: &[&str]) -> std::process::Command {
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_sight"));
+    c.current_dir(env!("CARGO_MANIFEST_DIR"))
+        .args(["node", "--ros-args", "-p"])
+        .arg(format!("domain_id:={domain}"))
+        .args(["-p", "loopback_only:=true"])
+        .args(ros_args)
+        .env("RUST_LOG", "info")
+        .stderr(std::process::Stdio::piped());
+    c
+}
+
 impl Killed {
     /// Guards `child`.
     pub fn new(child: Child) -> Killed {
