@@ -107,18 +107,36 @@ pub fn main() -> ExitCode {
 
 /// Logs to stderr, filtered by RUST_LOG (default: info), with control characters escaped.
 fn init_logging() {
-    let filter = tracing_subscriber::EnvFilter::try_new(console_spec(None))
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,rustdds=off"));
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(crate::ros::logsafe::SafeStderrMaker)
-        .with_target(false)
-        .with_filter_reloading();
-    let handle = builder.reload_handle();
-    if builder.try_init().is_ok() {
+    use tracing_subscriber::layer::SubscriberExt as _;
+    use tracing_subscriber::util::SubscriberInitExt as _;
+    use tracing_subscriber::{EnvFilter, Layer as _, reload};
+    let filter = || {
+        EnvFilter::try_new(console_spec(None))
+            .unwrap_or_else(|_| EnvFilter::new("info,rustdds=off,ros2_client=warn"))
+    };
+    // Two filters of the same spec: `--log-level` sets both, `--disable-stdout-logs` only the
+    // console's (rcl's), so /rosout gets the records stderr would.
+    let (console, console_handle) = reload::Layer::new(filter());
+    let (rosout, rosout_handle) = reload::Layer::new(filter());
+    let ok = tracing_subscriber::registry()
+        .with(
+            tracing_subscriber::fmt::layer()
+                .with_writer(crate::ros::logsafe::SafeStderrMaker)
+                .with_target(false)
+                .with_filter(console),
+        )
+        .with(crate::ros::rosout::RosoutLayer.with_filter(rosout))
+        .try_init()
+        .is_ok();
+    if ok {
         let _ = CONSOLE_FILTER.set(Box::new(move |spec: &str| {
-            if let Ok(f) = tracing_subscriber::EnvFilter::try_new(spec) {
-                let _ = handle.reload(f);
+            if let Ok(f) = EnvFilter::try_new(spec) {
+                let _ = console_handle.reload(f);
+            }
+        }));
+        let _ = ROSOUT_FILTER.set(Box::new(move |spec: &str| {
+            if let Ok(f) = EnvFilter::try_new(spec) {
+                let _ = rosout_handle.reload(f);
             }
         }));
     }
@@ -130,24 +148,40 @@ type Reload = Box<dyn Fn(&str) + Send + Sync>;
 /// Replaces the console filter once `--ros-args` are read.
 static CONSOLE_FILTER: std::sync::OnceLock<Reload> = std::sync::OnceLock::new();
 
+/// Replaces the /rosout filter once `--ros-args` are read.
+static ROSOUT_FILTER: std::sync::OnceLock<Reload> = std::sync::OnceLock::new();
+
 /// The console filter: `level` (from `--log-level`) or RUST_LOG (default info) for sight;
 /// rustdds, which reports routine discovery hiccups (peers without usable locators) as
-/// warnings many a second, stays off unless RUST_LOG names it.
+/// warnings many a second, stays off unless RUST_LOG names it, and ros2-client, which logs
+/// every parameter request at info (rclcpp does not), stays at warn unless RUST_LOG names it.
 fn console_spec(level: Option<&str>) -> String {
     let env = std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into());
-    let rustdds: Vec<&str> = env
-        .split(',')
-        .filter(|d| d.trim().starts_with("rustdds"))
-        .collect();
-    let rustdds = if rustdds.is_empty() {
-        "rustdds=off".to_string()
-    } else {
-        rustdds.join(",")
+    let kept = |name: &str, default: &str| {
+        let d: Vec<&str> = env
+            .split(',')
+            .filter(|d| d.trim().starts_with(name))
+            .collect();
+        if d.is_empty() {
+            default.to_string()
+        } else {
+            d.join(",")
+        }
     };
+    let rustdds = kept("rustdds", "rustdds=off");
+    let ros2_client = kept("ros2_client", "ros2_client=warn");
     match level {
-        Some(l) => format!("{l},{rustdds}"),
-        None if env.contains("rustdds") => env,
-        None => format!("{env},rustdds=off"),
+        Some(l) => format!("{l},{rustdds},{ros2_client}"),
+        None => {
+            let mut spec = env.clone();
+            if !env.contains("rustdds") {
+                spec.push_str(",rustdds=off");
+            }
+            if !env.contains("ros2_client") {
+                spec.push_str(",ros2_client=warn");
+            }
+            spec
+        }
     }
 }
 
@@ -155,6 +189,13 @@ fn console_spec(level: Option<&str>) -> String {
 /// `--disable-stdout-logs`), keeping RUST_LOG's rustdds directives.
 pub fn set_console_log_level(level: &str) {
     if let Some(f) = CONSOLE_FILTER.get() {
+        f(&console_spec(Some(level)));
+    }
+}
+
+/// Sets the level of the records the node publishes on `/rosout` (`--log-level`).
+pub fn set_rosout_log_level(level: &str) {
+    if let Some(f) = ROSOUT_FILTER.get() {
         f(&console_spec(Some(level)));
     }
 }

@@ -39,6 +39,9 @@ impl ParamArgs {
         } else if let Some(l) = r.log_level() {
             super::set_console_log_level(l.filter());
         }
+        if let Some(l) = r.log_level() {
+            super::set_rosout_log_level(l.filter());
+        }
         Ok(r)
     }
 }

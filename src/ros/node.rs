@@ -30,8 +30,7 @@ use super::types::*;
 use anyhow::{Result, anyhow};
 use ros2_client::qos::{Durability, History, WhenFull};
 use ros2_client::{
-    Context, MessageTypeName, Name, Node, NodeName, NodeOptions, Publisher, QosProfile,
-    Subscription,
+    Context, MessageTypeName, Name, Node, NodeName, Publisher, QosProfile, Subscription,
 };
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
@@ -117,6 +116,22 @@ struct Mailbox {
     input: Option<Pending>,
     counters: Counters,
     stop: bool,
+    /// The last request's outcome: its latency, or why it failed.
+    last: Option<std::result::Result<f32, String>>,
+}
+
+/// diagnostic_updater's levels (diagnostic_msgs/DiagnosticStatus).
+const OK: u8 = 0;
+const WARN: u8 = 1;
+const ERROR: u8 = 2;
+const STALE: u8 = 3;
+
+/// How long without any image before the periodic status says STALE.
+const STALE_AFTER: StdDuration = StdDuration::from_secs(5);
+
+/// The node's name and namespace: from the resolved parameters, today the fixed ones.
+fn identity(_r: &Resolved) -> (String, String) {
+    (super::params::NODE_NAME.to_string(), "/".to_string())
 }
 
 /// Creates a plain DDS context for `domain`, on 127.0.0.1 only when `loopback`.
@@ -246,7 +261,10 @@ fn drain<T: RosMessage + serde::de::DeserializeOwned + 'static>(
     }
 }
 
+/// A DiagnosticArray as diagnostic_updater publishes one: the status named
+/// `<node name>: pipeline`, hardware_id `sight`, the counters as values.
 fn diagnostics(
+    node: &str,
     c: &Counters,
     level: u8,
     message: &str,
@@ -279,7 +297,7 @@ fn diagnostics(
         },
         status: vec![DiagnosticStatus {
             level,
-            name: "sight_node: pipeline".into(),
+            name: format!("{node}: pipeline"),
             message: message.into(),
             hardware_id: "sight".into(),
             values,
@@ -342,6 +360,7 @@ pub fn run(
     mut on_answer: Option<AnswerCallback>,
 ) -> Result<Counters> {
     let p = r.params.clone();
+    let (node_name, namespace) = identity(r);
     // Security first: a node that must not join unprotected refuses before loading its model.
     let fqn = r.names.fqn();
     let plan = security::plan(
@@ -353,10 +372,12 @@ pub fn run(
     // Shared with the reader thread, which matches each task text as it arrives.
     let pipeline = Arc::new(Pipeline::load(&p)?);
     let ctx = secure_context(p.domain_id, p.loopback_only, &plan)?;
+    // Parameters through the ROS 2 parameter services; the node's own /rosout writer below has
+    // rcl's QoS (ros2-client's keeps one record).
     let mut node = ctx
         .new_node(
             NodeName::new(&r.names.namespace, &r.names.node).map_err(|e| anyhow!("{e:?}"))?,
-            NodeOptions::new().enable_rosout(false),
+            super::node_params::node_options(&pipeline)?.enable_rosout(false),
         )
         .map_err(|e| anyhow!("cannot create node: {e:?}"))?;
     // rclcpp's TimeSource: with use_sim_time the node's time is the newest /clock.
@@ -365,6 +386,25 @@ pub fn run(
         .use_sim_time
         .then(|| subscribe::<ClockMsg>(&mut node, CLOCK_TOPIC, clock_qos()))
         .transpose()?;
+    // `--disable-rosout-logs` turns it off, as in rcl.
+    let rosout = r
+        .rosout_logs
+        .then(|| {
+            super::rosout::start(
+                &mut node,
+                &ctx.get_rosout_topic(),
+                &super::rosout::logger_name(&namespace, &node_name),
+            )
+        })
+        .transpose()?;
+    // The Spinner answers the parameter services (and tracks /clock and discovery) until the
+    // node is dropped.
+    let spinner = node
+        .spinner()
+        .map_err(|e| anyhow!("cannot start the parameter services: {e:?}"))?;
+    let spin = std::thread::Builder::new()
+        .name("sight-spinner".into())
+        .spawn(move || futures::executor::block_on(spinner.spin()))?;
     let opt = |t: &str| (!t.is_empty()).then(|| r.topic(t));
     let image_sub = Some(subscribe::<Image>(
         &mut node,
@@ -408,8 +448,11 @@ pub fn run(
     let tf_pub =
         advertise::<TfMessage>(&mut node, &r.topic("/tf"), super::tf::tf_broadcaster_qos())?;
     let tf_buffer = Arc::new(Mutex::new(TfBuffer::default()));
-    let diag_pub =
-        advertise::<DiagnosticArray>(&mut node, &r.topic(&p.diagnostics_topic), reliable_qos())?;
+    let diag_pub = Arc::new(advertise::<DiagnosticArray>(
+        &mut node,
+        &r.topic(&p.diagnostics_topic),
+        reliable_qos(),
+    )?);
     tracing::info!(
         "{fqn} on domain {}{}{}: images on {}, task on {}, answers on {}{}",
         p.domain_id,
@@ -436,6 +479,8 @@ pub fn run(
         let tf_buffer = tf_buffer.clone();
         let target_frame = p.target_frame.clone();
         let depth = p.nominal_wrist_depth;
+        let diag_pub = diag_pub.clone();
+        let node_name = node_name.clone();
         std::thread::Builder::new()
             .name("sight-inference".into())
             .spawn(move || -> Counters {
@@ -509,9 +554,10 @@ pub fn run(
                                 }
                             }
                             mb.counters.answered += 1;
+                            let latency = out.trajectories.info.latency;
+                            mb.last = Some(Ok(latency));
                             let c = mb.counters.clone();
                             drop(mb);
-                            let latency = out.trajectories.info.latency;
                             // The smaller MarkerArray goes first: published after a large answer,
                             // its datagram met a reader socket still full of the answer's
                             // fragments, was lost, and waited for the next periodic heartbeat
@@ -530,8 +576,9 @@ pub fn run(
                             }
                             planner.publish(&out.trajectories);
                             let _ = diag_pub.publish(diagnostics(
+                                &node_name,
                                 &c,
-                                0,
+                                OK,
                                 "answered",
                                 Some(latency),
                                 stamp,
@@ -555,12 +602,14 @@ pub fn run(
                             {
                                 mb.counters.implausible += 1;
                             }
+                            mb.last = Some(Err(format!("{e:#}")));
                             let c = mb.counters.clone();
                             drop(mb);
                             failure_log.warn(|| format!("request failed: {e:#}"));
                             let _ = diag_pub.publish(diagnostics(
+                                &node_name,
                                 &c,
-                                2,
+                                ERROR,
                                 &format!("{e:#}"),
                                 None,
                                 stamp,
@@ -586,6 +635,9 @@ pub fn run(
     let mut warned_no_task = false;
     let mut tf_log = RateLimited::new(second);
     let mut camera_info: Option<CameraInfo> = None;
+    let started = Instant::now();
+    let mut last_image: Option<Instant> = None;
+    let mut next_status = Instant::now();
     while !stop.load(Ordering::Relaxed) {
         let mut c = Counters::default();
         let mut unreadable = 0u64;
@@ -703,6 +755,9 @@ pub fn run(
                 accept(Frame::Compressed(m), size, &mut c);
             },
         );
+        if frames.is_some() || c.rejected_images > 0 {
+            last_image = Some(Instant::now());
+        }
         let mut newest: Option<Pending> = None;
         if let Some((frame, w, h)) = frames {
             match &task {
@@ -827,6 +882,26 @@ pub fn run(
                 }
                 cv.notify_one();
             }
+            // diagnostic_updater's period: the status once a second, whatever happens.
+            if Instant::now() >= next_status {
+                next_status += StdDuration::from_secs(1);
+                let (level, message) =
+                    status(last_image, started, task.is_some(), mb.last.as_ref(), &p);
+                let latency = match mb.last {
+                    Some(Ok(l)) => Some(l),
+                    _ => None,
+                };
+                let d = diagnostics(
+                    &node_name,
+                    &mb.counters,
+                    level,
+                    &message,
+                    latency,
+                    super::pipeline::time(now_ns()),
+                );
+                drop(mb);
+                let _ = diag_pub.publish(d);
+            }
         }
         std::thread::sleep(StdDuration::from_millis(5));
     }
@@ -863,9 +938,56 @@ pub fn run(
         wrist_sub,
         clock_sub,
     ));
+    drop(rosout);
+    // Dropping the node stops its Spinner, which holds the context too.
     drop(node);
+    let _ = spin.join();
     // The last strong reference to the participant: rustdds sends its SPDP dispose and the
     // disposals of its endpoints, so peers drop it now rather than when its lease expires.
     drop(ctx);
     Ok(counters)
+}
+
+/// Nanoseconds since the epoch, now (the periodic status's stamp, as diagnostic_updater's).
+fn now_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
+
+/// The periodic status's level and message: STALE without an image for [`STALE_AFTER`] (OK
+/// before that while starting up), ERROR when the last request failed, WARN while images arrive
+/// before any task, else OK.
+fn status(
+    last_image: Option<Instant>,
+    started: Instant,
+    has_task: bool,
+    last: Option<&std::result::Result<f32, String>>,
+    p: &super::params::Params,
+) -> (u8, String) {
+    let quiet = last_image.unwrap_or(started).elapsed();
+    if quiet >= STALE_AFTER {
+        let what = match last_image {
+            Some(_) => format!("no image for {:.0} s", quiet.as_secs_f64()),
+            None => "no image yet".to_string(),
+        };
+        return (STALE, format!("{what} on {}", p.image_topic));
+    }
+    if last_image.is_none() {
+        // diagnostic_updater's first status is OK "Node starting up".
+        return (
+            OK,
+            format!("starting up: no image yet on {}", p.image_topic),
+        );
+    }
+    match (last, has_task) {
+        (Some(Err(e)), _) => (ERROR, format!("the last request failed: {e}")),
+        (_, false) => (
+            WARN,
+            format!("images arrive but no task on {}", p.task_topic),
+        ),
+        (Some(Ok(_)), true) => (OK, "answering".to_string()),
+        (None, true) => (OK, "waiting for the first answer".to_string()),
+    }
 }

@@ -21,7 +21,7 @@ use candle_core::DType;
 use image::RgbImage;
 use nalgebra::Vector3;
 use std::path::Path;
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex, RwLock};
 use std::time::Instant;
 
 /// One request to the pipeline.
@@ -70,7 +70,9 @@ pub struct Pipeline {
     db: Option<Database>,
     hands: HandPair,
     hands32: HandPair,
-    params: Params,
+    // Replaced whole by `set_params` (the node's dynamic parameters); a request reads one
+    // snapshot, so a change mid-request applies from the next one.
+    params: RwLock<Arc<Params>>,
     matcher: TaskMatcher,
     /// The last text matched: the node answers the same task image after image, and CLIP would
     /// encode it again each time.
@@ -303,7 +305,7 @@ impl Pipeline {
             db,
             hands,
             hands32,
-            params: params.clone(),
+            params: RwLock::new(Arc::new(params.clone())),
             matcher,
             last_match: Mutex::new(None),
         })
@@ -331,27 +333,42 @@ impl Pipeline {
         &self.hands
     }
 
-    /// The parameters it answers with.
-    pub fn params(&self) -> &Params {
-        &self.params
+    /// The parameters it answers with (a snapshot).
+    pub fn params(&self) -> Arc<Params> {
+        self.params
+            .read()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
+    }
+
+    /// Answers later requests with `params`. The checkpoint, database and hand model stay those
+    /// loaded; only request-time settings (sampler, steps, samples, scales, rate) change.
+    pub fn set_params(&self, params: Params) {
+        *self.params.write().unwrap_or_else(|e| e.into_inner()) = Arc::new(params);
     }
 
     /// The penetration guidance of the database's `instance` with this pipeline's parameters
     /// (None without a database or when the instance has no grids).
     pub fn guidance_for(&self, instance: &str) -> Result<Option<PenetrationGuidance>> {
         let Some(db) = &self.db else { return Ok(None) };
-        let meshes = if self.params.guidance_exact {
+        let p = self.params();
+        let meshes = if p.guidance_exact {
             db.meshes(instance)?
         } else {
             Vec::new()
         };
-        Ok(self.guidance_from(db.grids(instance)?, &meshes))
+        Ok(self.guidance_from(&p, db.grids(instance)?, &meshes))
     }
 
     /// The penetration guidance of an instance's `grids` (and part `meshes`, used for exact
     /// queries when `guidance_exact` is set); None without grids.
-    fn guidance_from(&self, grids: Vec<SdfGrid>, meshes: &[Mesh]) -> Option<PenetrationGuidance> {
-        self.guidance_with(grids, meshes, self.params.two_hands)
+    fn guidance_from(
+        &self,
+        p: &Params,
+        grids: Vec<SdfGrid>,
+        meshes: &[Mesh],
+    ) -> Option<PenetrationGuidance> {
+        self.guidance_params(p, grids, meshes, p.two_hands)
     }
 
     /// [`Pipeline::guidance_from`] over the right hand, and the left one when `two_hands`.
@@ -361,10 +378,19 @@ impl Pipeline {
         meshes: &[Mesh],
         two_hands: bool,
     ) -> Option<PenetrationGuidance> {
+        self.guidance_params(&self.params(), grids, meshes, two_hands)
+    }
+
+    fn guidance_params(
+        &self,
+        p: &Params,
+        grids: Vec<SdfGrid>,
+        meshes: &[Mesh],
+        two_hands: bool,
+    ) -> Option<PenetrationGuidance> {
         if grids.is_empty() {
             return None;
         }
-        let p = &self.params;
         let exact = match p.guidance_exact {
             true => meshes
                 .iter()
@@ -389,8 +415,12 @@ impl Pipeline {
     /// The classifier-free guidance scale requests run at: the `cfg_scale` parameter, or the
     /// checkpoint's when it is 0.
     pub fn cfg_scale(&self) -> f64 {
-        if self.params.cfg_scale > 0.0 {
-            self.params.cfg_scale
+        self.cfg_scale_of(&self.params())
+    }
+
+    fn cfg_scale_of(&self, p: &Params) -> f64 {
+        if p.cfg_scale > 0.0 {
+            p.cfg_scale
         } else {
             self.model.cfg.cfg_scale
         }
@@ -400,7 +430,8 @@ impl Pipeline {
     pub fn answer(&self, input: &Input, dropped: u64) -> Result<Output> {
         let start = Instant::now();
         let mut marks: Vec<(&'static str, Instant)> = Vec::new();
-        let p = &self.params;
+        let snapshot = self.params();
+        let p = &*snapshot;
         let task = super::guard::check_task(&input.task, p.max_task_chars)?;
         // The model is asked for the known task the text matched: its training texts are the
         // only ones it has seen (and their recorded articulation applies).
@@ -436,7 +467,7 @@ impl Pipeline {
         };
         // The grids and meshes just read serve the guidance too, rather than being read again.
         let guidance = if p.guidance {
-            self.guidance_from(grids.clone(), &mesh)
+            self.guidance_from(p, grids.clone(), &mesh)
         } else {
             None
         };
@@ -460,7 +491,7 @@ impl Pipeline {
             seed: p.seed.wrapping_add(input.sequence),
             target,
         };
-        req.cfg_scale = self.cfg_scale();
+        req.cfg_scale = self.cfg_scale_of(p);
         req.two_hands = p.two_hands;
         let mut steps = 0u32;
         marks.push(("checks, retrieval, grids", Instant::now()));
