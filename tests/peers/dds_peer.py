@@ -81,7 +81,10 @@ def take_markers():
 def take_diag():
     global diag
     for d in diag_r.take(10):
-        if isinstance(d, DiagnosticArray):
+        # The node's 1 Hz status is stamped when sent; an answer's diagnostics carry its image's
+        # stamp, which this peer sets in 2023.
+        periodic = abs(d.header.stamp.sec - time.time()) < 600 if isinstance(d, DiagnosticArray) else False
+        if isinstance(d, DiagnosticArray) and not periodic:
             received["diagnostics"] += 1
             for s in d.status:
                 diag = {kv.key: kv.value for kv in s.values}

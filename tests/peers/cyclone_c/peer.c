@@ -63,6 +63,7 @@ typedef struct {
 static Request req[MAX_REQ];
 static int nreq;
 static int unexpected;
+static int periodic; /* diagnostics answering no request */
 
 static double now_s(void) { return (double)dds_time() / 1e9; }
 
@@ -282,7 +283,7 @@ static void take_all(void) {
       if (r)
         record(&r->diag, summarise_diag(m), t, &si);
       else
-        unexpected++;
+        periodic++; /* the node's 1 Hz status, stamped when sent (diagnostic_updater's period) */
     }
     dds_return_loan(diag_r, s, 1);
     s[0] = NULL;
@@ -468,8 +469,8 @@ int main(int argc, char **argv) {
   }
 
   Buf b = {0};
-  put(&b, "{\"peer\":\"cyclonedds-c %s\",\"match_s\":%.3f,\"unexpected\":%d,\"requests\":[",
-      "0.10", match_s, unexpected);
+  put(&b, "{\"peer\":\"cyclonedds-c %s\",\"match_s\":%.3f,\"unexpected\":%d,\"periodic_diagnostics\":%d,\"requests\":[",
+      "0.10", match_s, unexpected, periodic);
   for (int i = 0; i < nreq; i++) {
     const Request *r = &req[i];
     put(&b, "%s{\"stamp\":[%d,%u],\"sent\":%.6f,\"sends\":%d", i ? "," : "", r->sec, r->nanosec, r->sent,

@@ -205,6 +205,7 @@ std::string summarise(const diagnostic_msgs::msg::dds_::DiagnosticArray_& m) {
 
 std::vector<Request> req;
 int unexpected = 0;
+int periodic = 0;  // diagnostics answering no request
 
 Request* find(int sec, unsigned nsec) {
   for (auto& r : req)
@@ -397,7 +398,7 @@ int main(int argc, char** argv) {
       if (auto* r = find(dm.header_().stamp_().sec_(), dm.header_().stamp_().nanosec_()))
         record(r->diag, summarise(dm), t, si);
       else
-        unexpected++;
+        periodic++;  // the node's 1 Hz status, stamped when sent (diagnostic_updater's period)
     }
     visualization_msgs::msg::dds_::MarkerArray_ mm;
     while (mark_r->take_next_sample(&mm, &si) == ReturnCode_t::RETCODE_OK) {
@@ -445,7 +446,7 @@ int main(int argc, char** argv) {
   std::ostringstream o;
   o << std::fixed << std::setprecision(6) << "{\"peer\":\"fastdds-cpp 2.9\",\"secure\":"
     << (enclave ? "true" : "false") << ",\"matched\":" << matched.str() << ",\"match_s\":" << match_s
-    << ",\"unexpected\":" << unexpected << ",\"requests\":[";
+    << ",\"unexpected\":" << unexpected << ",\"periodic_diagnostics\":" << periodic << ",\"requests\":[";
   for (int i = 0; i < nreq; i++) {
     const Request& r = req[i];
     o << (i ? "," : "") << "{\"stamp\":[" << r.sec << "," << r.nanosec << "],\"sent\":" << r.sent
