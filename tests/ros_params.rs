@@ -4,8 +4,9 @@
 //! related sample identity) and rmw_cyclonedds's (a request header in the payload). One node
 //! answers both: parameters listed, read, described and set (a set applies from the next
 //! request, a read-only one is refused with rclcpp's reason), log records on `/rosout` under
-//! rcl's logger name and at the log level, and diagnostic_updater's 1 Hz status on
-//! `/diagnostics`, STALE without images. Loopback only, test domain ids 171-179.
+//! rcl's logger name and at the log level, each change on `/parameter_events`, and
+//! diagnostic_updater's 1 Hz status on `/diagnostics`, STALE without images. Loopback only, test
+//! domain ids 171-179.
 
 mod common;
 
@@ -176,6 +177,13 @@ fn parameters_rosout_and_diagnostics_for_fastdds_and_cyclone_clients() {
     );
     assert_eq!(c["get_after"]["steps"]["integer"], 3, "{c}");
     assert_eq!(c["foreign_replies"], 0);
+    // The successful set, on /parameter_events (the refused one changed nothing).
+    assert_eq!(
+        c["parameter_events"],
+        serde_json::json!([{"node": "/sight_node", "changed": {"steps": {
+            "type": 2, "bool": false, "integer": 3, "double": 0, "string": ""}}}]),
+        "{c}"
+    );
 
     // /rosout: rcl's logger name, the records stderr got (transient local: the start-up line
     // too), a set logged at INFO and the refused task at WARN.

@@ -11,7 +11,7 @@
  * lists the parameters, gets `steps`, `checkpoint` and an unknown name, describes `steps`,
  * `sampler` and `checkpoint`, sets `steps` to SET_STEPS and `checkpoint` (read-only), gets
  * `steps` again, publishes TASK on /sight/task, and reads /rosout and /diagnostics for a few
- * seconds. It prints one JSON object of everything received; the test asserts on it. The peer
+ * seconds, then the /parameter_events records of its sets. It prints one JSON object of everything received; the test asserts on it. The peer
  * only fails on set-up errors (no match). */
 #include <inttypes.h>
 #include <stdarg.h>
@@ -199,6 +199,12 @@ int main(int argc, char **argv) {
   dds_entity_t t_diag =
       dds_create_topic(dp, &diagnostic_msgs_msg_dds__DiagnosticArray__desc, "rt/diagnostics", NULL, NULL);
   dds_entity_t t_task = dds_create_topic(dp, &std_msgs_msg_dds__String__desc, "rt/sight/task", NULL, NULL);
+  dds_entity_t t_ev =
+      dds_create_topic(dp, &rcl_interfaces_msg_dds__ParameterEvent__desc, "rt/parameter_events", NULL, NULL);
+  check(t_ev, "topic rt/parameter_events");
+  /* rclcpp's parameter event subscriptions: reliable, volatile (rmw_qos_profile_parameter_events). */
+  dds_entity_t ev_r = dds_create_reader(dp, t_ev, rel, NULL);
+  check(ev_r, "parameter event reader");
   check(t_log, "topic rt/rosout"), check(t_diag, "topic rt/diagnostics"), check(t_task, "topic rt/sight/task");
   dds_entity_t log_r = dds_create_reader(dp, t_log, rosout_qos, NULL);
   dds_entity_t diag_r = dds_create_reader(dp, t_diag, rel, NULL);
@@ -219,7 +225,7 @@ int main(int argc, char **argv) {
   /* As rclpy's wait_for_service: both ends of every service matched. */
   double t0 = now_s();
   for (;;) {
-    int ok = matched(log_r, 0) && matched(diag_r, 0) && matched(task_w, 1);
+    int ok = matched(log_r, 0) && matched(diag_r, 0) && matched(task_w, 1) && matched(ev_r, 0);
     for (int i = 0; i < 4; i++)
       ok = ok && matched(all[i]->w, 1) && matched(all[i]->r, 0);
     if (ok)
@@ -366,6 +372,32 @@ int main(int argc, char **argv) {
   fclose(lf);
   fprintf(out, "],\"rosout\":[%s]", logs ? logs : "");
   free(logs);
+
+  /* The set's /parameter_events record(s): node and changed parameters. */
+  fprintf(out, ",\"parameter_events\":[");
+  {
+    dds_sample_info_t si;
+    void *sample[1] = {NULL};
+    int ne = 0;
+    while (dds_take(ev_r, sample, &si, 1, 1) > 0) {
+      const rcl_interfaces_msg_dds__ParameterEvent_ *e = sample[0];
+      if (si.valid_data) {
+        fprintf(out, "%s{\"node\":", ne++ ? "," : "");
+        str(e->node_);
+        fprintf(out, ",\"changed\":{");
+        for (unsigned i = 0; i < e->changed_parameters_._length; i++) {
+          fprintf(out, "%s", i ? "," : "");
+          str(e->changed_parameters_._buffer[i].name_);
+          fputc(':', out);
+          value(&e->changed_parameters_._buffer[i].value_);
+        }
+        fprintf(out, "}}");
+      }
+      dds_return_loan(ev_r, sample, 1);
+      sample[0] = NULL;
+    }
+  }
+  fputc(']', out);
   fprintf(out, ",\"foreign_replies\":%d}\n", list.foreign + getp.foreign + setp.foreign + desc.foreign);
   dds_delete(dp);
   return 0;
