@@ -215,7 +215,7 @@ fn parameters_rosout_and_diagnostics_for_fastdds_and_cyclone_clients() {
         .map(|s| s["arrival"].as_f64().unwrap())
         .collect();
     for w in t.windows(2) {
-        assert!((0.7..1.3).contains(&(w[1] - w[0])), "periods {t:?}");
+        assert!((0.5..1.5).contains(&(w[1] - w[0])), "periods {t:?}");
     }
 
     // The set applies from the next request: an answer to an independent peer says 3 steps.

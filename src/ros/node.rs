@@ -883,8 +883,13 @@ pub fn run(
                 cv.notify_one();
             }
             // diagnostic_updater's period: the status once a second, whatever happens.
-            if Instant::now() >= next_status {
+            let now = Instant::now();
+            if now >= next_status {
+                // Once a second on schedule; after a stall, no burst of statuses to catch up.
                 next_status += StdDuration::from_secs(1);
+                if next_status <= now {
+                    next_status = now + StdDuration::from_secs(1);
+                }
                 let (level, message) =
                     status(last_image, started, task.is_some(), mb.last.as_ref(), &p);
                 let latency = match mb.last {
