@@ -83,8 +83,18 @@ pub fn node_topics(r: &Resolved) -> (Vec<String>, Vec<String>) {
         reads.push(dds(super::clock::CLOCK_TOPIC));
     }
     // ros2-client's own: every context creates the rosout and parameter-events topics (the node
-    // writes parameter events; rosout is off but its topic must be allowed) and shares the graph.
+    // writes both) and shares the graph; its Spinner serves the parameter services and reads
+    // /clock.
     writes.extend(["rt/parameter_events".into(), "rt/rosout".into()]);
+    let (name, ns) = super::node::identity(r);
+    let fqn = match ns.as_str() {
+        "/" => format!("/{name}"),
+        ns => format!("{ns}/{name}"),
+    };
+    let (requests, replies) = super::node_params::service_topics(&fqn);
+    reads.extend(requests);
+    reads.push("rt/clock".into());
+    writes.extend(replies);
     for v in [&mut reads, &mut writes] {
         v.push("ros_discovery_info".into());
         v.sort();
@@ -467,5 +477,9 @@ mod tests {
         }
         assert!(reads.contains(&"rt/tf_static".to_string()), "{reads:?}");
         assert!(writes.contains(&"ros_discovery_info".to_string()));
+        // The parameter services: requests read, replies written.
+        assert!(reads.contains(&"rq/sight_node/set_parametersRequest".to_string()));
+        assert!(writes.contains(&"rr/sight_node/set_parametersReply".to_string()));
+        assert!(writes.contains(&"rt/rosout".to_string()));
     }
 }

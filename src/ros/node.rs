@@ -130,7 +130,7 @@ const STALE: u8 = 3;
 const STALE_AFTER: StdDuration = StdDuration::from_secs(5);
 
 /// The node's name and namespace: from the resolved parameters, today the fixed ones.
-fn identity(_r: &Resolved) -> (String, String) {
+pub fn identity(_r: &Resolved) -> (String, String) {
     (super::params::NODE_NAME.to_string(), "/".to_string())
 }
 

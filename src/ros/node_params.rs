@@ -162,6 +162,30 @@ fn about(name: &str) -> (&'static str, NumericRange, &'static str) {
     }
 }
 
+/// The parameter services' DDS topics of the node `fqn` (`/sight_node`): (requests it reads,
+/// replies it writes), as ros2-client names them (`rq/sight_node/get_parametersRequest`).
+pub fn service_topics(fqn: &str) -> (Vec<String>, Vec<String>) {
+    let base = fqn.trim_start_matches('/');
+    let services = [
+        "describe_parameters",
+        "get_parameter_types",
+        "get_parameters",
+        "list_parameters",
+        "set_parameters",
+        "set_parameters_atomically",
+    ];
+    (
+        services
+            .iter()
+            .map(|s| format!("rq/{base}/{s}Request"))
+            .collect(),
+        services
+            .iter()
+            .map(|s| format!("rr/{base}/{s}Reply"))
+            .collect(),
+    )
+}
+
 /// A YAML scalar as a ROS 2 parameter value (integers that do not fit an int64 saturate).
 fn value_of(v: &serde_yaml::Value) -> ParameterValue {
     match v {
