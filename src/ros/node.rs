@@ -996,3 +996,38 @@ fn status(
         (None, true) => (OK, "waiting for the first answer".to_string()),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_periodic_status_follows_diagnostic_updaters_levels() {
+        let p = super::super::params::Params::default();
+        let now = Instant::now();
+        let long_ago = now.checked_sub(STALE_AFTER * 2).unwrap_or(now);
+        let failed: std::result::Result<f32, String> = Err("no mesh".into());
+        let ok: std::result::Result<f32, String> = Ok(0.5);
+        // Starting up: OK until STALE_AFTER without an image, then STALE.
+        assert_eq!(status(None, now, false, None, &p).0, OK);
+        let (level, msg) = status(None, long_ago, false, None, &p);
+        assert_eq!(
+            (level, msg.as_str()),
+            (STALE, "no image yet on /camera/image_raw")
+        );
+        let (level, msg) = status(Some(long_ago), long_ago, true, Some(&ok), &p);
+        assert_eq!(level, STALE);
+        assert!(msg.starts_with("no image for "), "{msg}");
+        // Images arriving: WARN without a task, ERROR after a failure, else OK.
+        assert_eq!(status(Some(now), long_ago, false, None, &p).0, WARN);
+        let (level, msg) = status(Some(now), long_ago, true, Some(&failed), &p);
+        assert_eq!(
+            (level, msg.as_str()),
+            (ERROR, "the last request failed: no mesh")
+        );
+        assert_eq!(
+            status(Some(now), long_ago, true, Some(&ok), &p),
+            (OK, "answering".into())
+        );
+    }
+}
