@@ -105,7 +105,8 @@ fn parameters_rosout_and_diagnostics_for_fastdds_and_cyclone_clients() {
     let mut node = node(domain, "info", &log, &[]);
     let d = domain.to_string();
 
-    // rmw_fastrtps's mapping: list, get, set (one dynamic, one invalid value), describe, get.
+    // rmw_fastrtps's mapping: list, get, set (one dynamic, one invalid value), describe, get,
+    // types, atomic sets.
     let f = run_peer(&fastdds, &[&d, "sight_node", "4"], &log);
     let listed = names(&f["list"]);
     for n in [
@@ -136,6 +137,20 @@ fn parameters_rosout_and_diagnostics_for_fastdds_and_cyclone_clients() {
     );
     assert_eq!(f["get_after"]["steps"]["integer"], 4, "{f}");
     assert_eq!(f["get_after"]["sampler"]["string"], "ddim", "{f}");
+    // get_parameter_types: INTEGER, DOUBLE, STRING, BOOL, NOT_SET.
+    assert_eq!(f["types"], serde_json::json!([2, 3, 4, 1, 0]), "{f}");
+    // set_parameters_atomically: all or nothing.
+    assert_eq!(f["atomic_refused"]["successful"], false, "{f}");
+    assert_eq!(
+        f["atomic_refused"]["reason"],
+        "Parameter {steps} doesn't comply with integer range."
+    );
+    assert_eq!(f["after_refused"]["samples"]["integer"], 1, "{f}");
+    assert_eq!(f["after_refused"]["steps"]["integer"], 4, "{f}");
+    assert_eq!(f["atomic"]["successful"], true, "{f}");
+    assert_eq!(f["after_atomic"]["samples"]["integer"], 2, "{f}");
+    assert_eq!(f["after_atomic"]["steps"]["integer"], 5, "{f}");
+    assert_eq!(f["atomic_back"]["successful"], true, "{f}");
     assert_eq!(f["foreign_replies"], 0);
 
     // Long enough without images for the status to be STALE while the next peer reads it.

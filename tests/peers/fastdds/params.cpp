@@ -11,8 +11,10 @@
 // its writer). Types from tests/peers/idl/rcl_interfaces_srv.idl.
 //
 // On loopback only, it waits for the services, then lists the parameters, gets `steps`, sets
-// `steps` to SET_STEPS and `sampler` to an invalid name, describes `samples`, and gets `steps`
-// and `sampler` again. It prints one JSON object of the replies; the test asserts on it.
+// `steps` to SET_STEPS and `sampler` to an invalid name, describes `samples`, gets `steps` and
+// `sampler` again, gets some parameters' types, and sets `samples` and `steps` atomically, once
+// with an out-of-range `steps` (nothing changes) and once valid (`samples` 2, `steps` 5), then
+// back to `steps` SET_STEPS. It prints one JSON object of the replies; the test asserts on it.
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
@@ -189,10 +191,16 @@ int main(int argc, char** argv) {
                          new srv::SetParameters_Response_PubSubType());
   auto [dw, dr] = client("describe_parameters", new srv::DescribeParameters_Request_PubSubType(),
                          new srv::DescribeParameters_Response_PubSubType());
+  auto [tw, tr] = client("get_parameter_types", new srv::GetParameterTypes_Request_PubSubType(),
+                         new srv::GetParameterTypes_Response_PubSubType());
+  auto [aw, ar] = client("set_parameters_atomically", new srv::SetParametersAtomically_Request_PubSubType(),
+                         new srv::SetParametersAtomically_Response_PubSubType());
   Client<srv::ListParameters_Request_, srv::ListParameters_Response_> list{lw, lr};
   Client<srv::GetParameters_Request_, srv::GetParameters_Response_> get{gw, gr};
   Client<srv::SetParameters_Request_, srv::SetParameters_Response_> set{sw, sr};
   Client<srv::DescribeParameters_Request_, srv::DescribeParameters_Response_> describe{dw, dr};
+  Client<srv::GetParameterTypes_Request_, srv::GetParameterTypes_Response_> types{tw, tr};
+  Client<srv::SetParametersAtomically_Request_, srv::SetParametersAtomically_Response_> atomic{aw, ar};
 
   // As rclpy's wait_for_service (rmw_service_server_is_available): both ends matched.
   const double t0 = now_s();
@@ -271,7 +279,41 @@ int main(int argc, char** argv) {
       out << "null";
   }
   out << ",\"get_after\":" << get_values({"steps", "sampler"});
-  out << ",\"foreign_replies\":" << (list.foreign + get.foreign + set.foreign + describe.foreign) << "}";
+  out << ",\"types\":";
+  {
+    srv::GetParameterTypes_Request_ q;
+    q.names_({"steps", "output_fps", "sampler", "guidance", "no_such_parameter"});
+    srv::GetParameterTypes_Response_ r;
+    if (types.call(q, r)) {
+      out << "[";
+      for (size_t i = 0; i < r.types_().size(); i++) out << (i ? "," : "") << unsigned(r.types_()[i]);
+      out << "]";
+    } else
+      out << "null";
+  }
+  // All or nothing: a valid `samples` with an out-of-range `steps` changes neither.
+  auto atomically = [&](long long samples, long long steps) {
+    msg::Parameter_ a, b;
+    a.name_("samples");
+    a.value_().type_(2);
+    a.value_().integer_value_(samples);
+    b.name_("steps");
+    b.value_().type_(2);
+    b.value_().integer_value_(steps);
+    srv::SetParametersAtomically_Request_ q;
+    q.parameters_({a, b});
+    srv::SetParametersAtomically_Response_ r;
+    if (!atomic.call(q, r)) return std::string("null");
+    return "{\"successful\":" + std::string(r.result_().successful_() ? "true" : "false") +
+           ",\"reason\":" + str(r.result_().reason_()) + "}";
+  };
+  out << ",\"atomic_refused\":" << atomically(2, 5000);
+  out << ",\"after_refused\":" << get_values({"samples", "steps"});
+  out << ",\"atomic\":" << atomically(2, 5);
+  out << ",\"after_atomic\":" << get_values({"samples", "steps"});
+  out << ",\"atomic_back\":" << atomically(1, set_steps);
+  out << ",\"foreign_replies\":"
+      << (list.foreign + get.foreign + set.foreign + describe.foreign + types.foreign + atomic.foreign) << "}";
   std::printf("%s\n", out.str().c_str());
   dp->delete_contained_entities();
   DomainParticipantFactory::get_instance()->delete_participant(dp);
