@@ -246,12 +246,64 @@ fn parameters_rosout_and_diagnostics_for_fastdds_and_cyclone_clients() {
 }
 
 #[test]
-fn rosout_honours_the_log_level() {
+fn rosout_honours_the_log_level_and_names_a_namespaced_node_as_rcl_does() {
     let cyclone = peer_binary("cyclone_c", "cyclone_params");
     let dir = common::scratch("ros-params-level");
     let log = dir.join("node.log");
     let domain = 172;
-    let mut node = node(domain, "warn", &log, &[]);
+    // launch_ros's name and namespace; `--log-level warn` (not RUST_LOG) for both outputs.
+    let mut node = node(
+        domain,
+        "info",
+        &log,
+        &[
+            "-r",
+            "__ns:=/arm1",
+            "-r",
+            "__node:=anticipator",
+            "--log-level",
+            "warn",
+        ],
+    );
+    let c = run_peer(
+        &cyclone,
+        &[
+            &domain.to_string(),
+            "arm1/anticipator",
+            "5",
+            "juggle flaming torches",
+            "/arm1/sight/task",
+        ],
+        &log,
+    );
+    // The services live under the node's name.
+    assert_eq!(c["get_after"]["steps"]["integer"], 5, "{c}");
+    assert_eq!(c["parameter_events"][0]["node"], "/arm1/anticipator", "{c}");
+    let logs = c["rosout"].as_array().unwrap();
+    assert!(
+        logs.iter().any(|l| l["level"] == 30),
+        "the refused task's warning: {logs:?}"
+    );
+    assert!(
+        logs.iter()
+            .all(|l| l["level"].as_u64().unwrap() >= 30 && l["name"] == "arm1.anticipator"),
+        "--log-level warn: no INFO record on /rosout, all from arm1.anticipator: {logs:?}"
+    );
+    let diag = c["diagnostics"].as_array().unwrap();
+    assert!(
+        diag.iter().all(|s| s["name"] == "anticipator: pipeline"),
+        "diagnostic_updater names a status by the node's name: {diag:?}"
+    );
+    assert!(node.alive(), "the node exited");
+}
+
+#[test]
+fn disable_rosout_logs_publishes_no_record() {
+    let cyclone = peer_binary("cyclone_c", "cyclone_params");
+    let dir = common::scratch("ros-params-off");
+    let log = dir.join("node.log");
+    let domain = 173;
+    let mut node = node(domain, "info", &log, &["--disable-rosout-logs"]);
     let c = run_peer(
         &cyclone,
         &[
@@ -262,15 +314,13 @@ fn rosout_honours_the_log_level() {
         ],
         &log,
     );
-    let logs = c["rosout"].as_array().unwrap();
+    assert_eq!(c["get_after"]["steps"]["integer"], 5, "{c}");
+    assert_eq!(c["rosout"], serde_json::json!([]), "{c}");
     assert!(
-        logs.iter().any(|l| l["level"] == 30),
-        "the refused task's warning: {logs:?}"
-    );
-    assert!(
-        logs.iter()
-            .all(|l| l["level"].as_u64().unwrap() >= 30 && l["name"] == "sight_node"),
-        "RUST_LOG=warn: no INFO record on /rosout: {logs:?}"
+        std::fs::read_to_string(&log)
+            .unwrap()
+            .contains("refused a task"),
+        "stderr still logs"
     );
     assert!(node.alive(), "the node exited");
 }

@@ -129,9 +129,9 @@ const STALE: u8 = 3;
 /// How long without any image before the periodic status says STALE.
 const STALE_AFTER: StdDuration = StdDuration::from_secs(5);
 
-/// The node's name and namespace: from the resolved parameters, today the fixed ones.
-pub fn identity(_r: &Resolved) -> (String, String) {
-    (super::params::NODE_NAME.to_string(), "/".to_string())
+/// The node's name and namespace after `__node` / `__ns`.
+pub fn identity(r: &Resolved) -> (String, String) {
+    (r.names.node.clone(), r.names.namespace.clone())
 }
 
 /// Creates a plain DDS context for `domain`, on 127.0.0.1 only when `loopback`.
@@ -636,6 +636,8 @@ pub fn run(
     let mut tf_log = RateLimited::new(second);
     let mut camera_info: Option<CameraInfo> = None;
     let started = Instant::now();
+    // The status names the topics as resolved (namespace and remaps applied).
+    let topics = (r.topic(&p.image_topic), r.topic(&p.task_topic));
     let mut last_image: Option<Instant> = None;
     let mut next_status = Instant::now();
     while !stop.load(Ordering::Relaxed) {
@@ -890,8 +892,13 @@ pub fn run(
                 if next_status <= now {
                     next_status = now + StdDuration::from_secs(1);
                 }
-                let (level, message) =
-                    status(last_image, started, task.is_some(), mb.last.as_ref(), &p);
+                let (level, message) = status(
+                    last_image,
+                    started,
+                    task.is_some(),
+                    mb.last.as_ref(),
+                    &topics,
+                );
                 let latency = match mb.last {
                     Some(Ok(l)) => Some(l),
                     _ => None,
@@ -969,7 +976,7 @@ fn status(
     started: Instant,
     has_task: bool,
     last: Option<&std::result::Result<f32, String>>,
-    p: &super::params::Params,
+    (image_topic, task_topic): &(String, String),
 ) -> (u8, String) {
     let quiet = last_image.unwrap_or(started).elapsed();
     if quiet >= STALE_AFTER {
@@ -977,21 +984,15 @@ fn status(
             Some(_) => format!("no image for {:.0} s", quiet.as_secs_f64()),
             None => "no image yet".to_string(),
         };
-        return (STALE, format!("{what} on {}", p.image_topic));
+        return (STALE, format!("{what} on {}", image_topic));
     }
     if last_image.is_none() {
         // diagnostic_updater's first status is OK "Node starting up".
-        return (
-            OK,
-            format!("starting up: no image yet on {}", p.image_topic),
-        );
+        return (OK, format!("starting up: no image yet on {}", image_topic));
     }
     match (last, has_task) {
         (Some(Err(e)), _) => (ERROR, format!("the last request failed: {e}")),
-        (_, false) => (
-            WARN,
-            format!("images arrive but no task on {}", p.task_topic),
-        ),
+        (_, false) => (WARN, format!("images arrive but no task on {}", task_topic)),
         (Some(Ok(_)), true) => (OK, "answering".to_string()),
         (None, true) => (OK, "waiting for the first answer".to_string()),
     }
@@ -1003,7 +1004,7 @@ mod tests {
 
     #[test]
     fn the_periodic_status_follows_diagnostic_updaters_levels() {
-        let p = super::super::params::Params::default();
+        let p = ("/camera/image_raw".to_string(), "/sight/task".to_string());
         let now = Instant::now();
         let long_ago = now.checked_sub(STALE_AFTER * 2).unwrap_or(now);
         let failed: std::result::Result<f32, String> = Err("no mesh".into());

@@ -45,6 +45,36 @@ fn about(name: &str) -> (&'static str, NumericRange, &'static str) {
     let none = NumericRange::NotSpecified;
     match name {
         "domain_id" => ("DDS domain of the graph the node joined", ints(0, 232), ""),
+        "use_sim_time" => (
+            "the node's time is /clock (rosgraph_msgs/Clock), as rclcpp's",
+            none,
+            "",
+        ),
+        "camera_info_topic" => (
+            "sensor_msgs/CameraInfo whose K places unanchored answers on /tf; empty: off",
+            none,
+            "",
+        ),
+        "joint_trajectory_topic" => (
+            "output trajectory_msgs/MultiDOFJointTrajectory of the first sample; empty: off",
+            none,
+            "",
+        ),
+        "paths_topic" => (
+            "prefix of the nav_msgs/Path per tracked body; empty: off",
+            none,
+            "",
+        ),
+        "target_frame" => (
+            "frame anchored answers are expressed in through TF; empty: the image's frame",
+            none,
+            "",
+        ),
+        "nominal_wrist_depth" => (
+            "metres along the wrist pixel's ray where /tf places an unanchored answer's origin",
+            none,
+            "positive",
+        ),
         "loopback_only" => ("all DDS traffic stays on 127.0.0.1", none, ""),
         "checkpoint" => ("checkpoint directory (sight train writes one)", none, ""),
         "database" => (

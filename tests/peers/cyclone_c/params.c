@@ -3,14 +3,14 @@
  * rqt_console and a diagnostics monitor do, with rmw_cyclonedds's request/reply layout (a
  * request header in the payload, tests/peers/cyclone_c/rcl_interfaces_srv.idl).
  *
- *     sight_peer_cyclone_params DOMAIN NODE SET_STEPS TASK
+ *     sight_peer_cyclone_params DOMAIN NODE SET_STEPS TASK [TASK_TOPIC]
  *
  * NODE is the node's fully qualified name without the leading '/' (`sight_node`,
  * `arm1/anticipator`). On loopback only, it subscribes to /rosout (rcl's QoS: reliable,
  * transient local, depth 1000) and /diagnostics, waits for the node's parameter services, then
  * lists the parameters, gets `steps`, `checkpoint` and an unknown name, describes `steps`,
  * `sampler` and `checkpoint`, sets `steps` to SET_STEPS and `checkpoint` (read-only), gets
- * `steps` again, publishes TASK on /sight/task, and reads /rosout and /diagnostics for a few
+ * `steps` again, publishes TASK on TASK_TOPIC (default /sight/task), and reads /rosout and /diagnostics for a few
  * seconds, then the /parameter_events records of its sets. It prints one JSON object of everything received; the test asserts on it. The peer
  * only fails on set-up errors (no match). */
 #include <inttypes.h>
@@ -171,8 +171,8 @@ static void get(Service *s, const char **names, unsigned n) {
 }
 
 int main(int argc, char **argv) {
-  if (argc != 5) {
-    fprintf(stderr, "usage: %s DOMAIN NODE SET_STEPS TASK\n", argv[0]);
+  if (argc != 5 && argc != 6) {
+    fprintf(stderr, "usage: %s DOMAIN NODE SET_STEPS TASK [TASK_TOPIC]\n", argv[0]);
     return 2;
   }
   out = stdout;
@@ -198,14 +198,16 @@ int main(int argc, char **argv) {
   dds_entity_t t_log = dds_create_topic(dp, &rcl_interfaces_msg_dds__Log__desc, "rt/rosout", NULL, NULL);
   dds_entity_t t_diag =
       dds_create_topic(dp, &diagnostic_msgs_msg_dds__DiagnosticArray__desc, "rt/diagnostics", NULL, NULL);
-  dds_entity_t t_task = dds_create_topic(dp, &std_msgs_msg_dds__String__desc, "rt/sight/task", NULL, NULL);
+  char task_topic[512];
+  snprintf(task_topic, sizeof task_topic, "rt%s", argc == 6 ? argv[5] : "/sight/task");
+  dds_entity_t t_task = dds_create_topic(dp, &std_msgs_msg_dds__String__desc, task_topic, NULL, NULL);
   dds_entity_t t_ev =
       dds_create_topic(dp, &rcl_interfaces_msg_dds__ParameterEvent__desc, "rt/parameter_events", NULL, NULL);
   check(t_ev, "topic rt/parameter_events");
   /* rclcpp's parameter event subscriptions: reliable, volatile (rmw_qos_profile_parameter_events). */
   dds_entity_t ev_r = dds_create_reader(dp, t_ev, rel, NULL);
   check(ev_r, "parameter event reader");
-  check(t_log, "topic rt/rosout"), check(t_diag, "topic rt/diagnostics"), check(t_task, "topic rt/sight/task");
+  check(t_log, "topic rt/rosout"), check(t_diag, "topic rt/diagnostics"), check(t_task, task_topic);
   dds_entity_t log_r = dds_create_reader(dp, t_log, rosout_qos, NULL);
   dds_entity_t diag_r = dds_create_reader(dp, t_diag, rel, NULL);
   dds_entity_t task_w = dds_create_writer(dp, t_task, rel, NULL);
@@ -225,17 +227,20 @@ int main(int argc, char **argv) {
   /* As rclpy's wait_for_service: both ends of every service matched. */
   double t0 = now_s();
   for (;;) {
-    int ok = matched(log_r, 0) && matched(diag_r, 0) && matched(task_w, 1) && matched(ev_r, 0);
+    int ok = matched(diag_r, 0) && matched(task_w, 1) && matched(ev_r, 0);
     for (int i = 0; i < 4; i++)
       ok = ok && matched(all[i]->w, 1) && matched(all[i]->r, 0);
     if (ok)
       break;
     if (now_s() - t0 > 60.0) {
-      fprintf(stderr, "no match with the node's services, /rosout or /diagnostics within 60 s\n");
+      fprintf(stderr, "no match with the node's services, /diagnostics or /parameter_events within 60 s\n");
       return 1;
     }
     dds_sleepfor(DDS_MSECS(50));
   }
+  /* /rosout may be off (--disable-rosout-logs): a few seconds more for its writer, no more. */
+  for (double t1 = now_s(); !matched(log_r, 0) && now_s() - t1 < 3.0;)
+    dds_sleepfor(DDS_MSECS(50));
 
   fprintf(out, "{\"list\":");
   {
