@@ -83,8 +83,8 @@ pub fn node_topics(r: &Resolved) -> (Vec<String>, Vec<String>) {
         reads.push(dds(super::clock::CLOCK_TOPIC));
     }
     // ros2-client's own: every context creates the rosout and parameter-events topics (the node
-    // writes both) and shares the graph; its Spinner serves the parameter services and reads
-    // /clock.
+    // writes both) and shares the graph; its Spinner serves the parameter services (and reads
+    // /clock under use_sim_time, granted above).
     writes.extend(["rt/parameter_events".into(), "rt/rosout".into()]);
     let (name, ns) = super::node::identity(r);
     let fqn = match ns.as_str() {
@@ -93,7 +93,6 @@ pub fn node_topics(r: &Resolved) -> (Vec<String>, Vec<String>) {
     };
     let (requests, replies) = super::node_params::service_topics(&fqn);
     reads.extend(requests);
-    reads.push("rt/clock".into());
     writes.extend(replies);
     for v in [&mut reads, &mut writes] {
         v.push("ros_discovery_info".into());

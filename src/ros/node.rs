@@ -397,8 +397,8 @@ pub fn run(
             )
         })
         .transpose()?;
-    // The Spinner answers the parameter services (and tracks /clock and discovery) until the
-    // node is dropped.
+    // The Spinner answers the parameter services (and tracks discovery, and /clock under
+    // use_sim_time) until the node is dropped.
     let spinner = node
         .spinner()
         .map_err(|e| anyhow!("cannot start the parameter services: {e:?}"))?;
