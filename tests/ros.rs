@@ -351,14 +351,56 @@ fn rosbags_decodes_every_message_the_rust_side_writes() {
     );
 }
 
+/// rclcpp's SensorDataQoS as rosbags_peer.py records it (and rosbags reads it back).
+fn sensor_data_qos() -> serde_json::Value {
+    let inf = serde_json::json!([9223372036u64, 854775807u64]);
+    serde_json::json!([{
+        "history": "keep_last", "depth": 5, "reliability": "best_effort",
+        "durability": "volatile", "deadline": inf, "lifespan": inf,
+        "liveliness": "automatic", "liveliness_lease_duration": inf,
+    }])
+}
+
+/// `rosbags_peer.py qos BAG`: the metadata version and each topic's offered QoS, as rosbags
+/// reads them.
+fn rosbags_qos(bag: &Path) -> serde_json::Value {
+    let out = run_peer("rosbags_peer.py", &["qos", bag.to_str().unwrap()]);
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
 #[test]
 fn reads_mcap_and_sqlite3_bags_written_by_rosbags() {
     let dir = scratch("rosbags-write");
-    for fmt in ["mcap", "sqlite3"] {
-        let bag = dir.join(fmt);
-        run_peer("rosbags_peer.py", &["write", bag.to_str().unwrap(), fmt]);
+    for (fmt, version) in [
+        ("mcap", "9"),
+        ("sqlite3", "9"),
+        ("mcap", "8"),
+        ("sqlite3", "8"),
+    ] {
+        let bag = dir.join(format!("{fmt}-v{version}"));
+        run_peer(
+            "rosbags_peer.py",
+            &["write", bag.to_str().unwrap(), fmt, version],
+        );
         let b = read(&bag).unwrap();
         assert_eq!(b.storage, fmt);
+        // The recorded offer is read in both layouts (a list in 9, a YAML string in 8).
+        let image_qos = &b.qos["/camera/image_raw"];
+        assert_eq!(image_qos.len(), 1, "{fmt} v{version}");
+        let q = &image_qos[0];
+        assert_eq!(
+            (
+                q.history,
+                q.depth,
+                q.reliability,
+                q.durability,
+                q.liveliness
+            ),
+            ("keep_last", 5, "best_effort", "volatile", "automatic"),
+            "{fmt} v{version}"
+        );
+        assert_eq!(q.deadline, sight::bag::qos::INFINITE);
+        assert!(!b.qos.contains_key("/sight/task"), "recorded without QoS");
         let topics: Vec<(&str, &str, usize)> = b
             .topics
             .iter()
@@ -388,6 +430,21 @@ fn reads_mcap_and_sqlite3_bags_written_by_rosbags() {
         assert_eq!(rgb.get_pixel(1, 1).0, [201, 101, 11], "{fmt}");
         assert_eq!(rgb.get_pixel(2, 0).0, [200, 102, 20], "{fmt}");
     }
+    // A replay copies the recording with its writers' offer, in metadata format 9, as rosbags
+    // reads it (the pipeline may refuse the 3 x 2 image; the copy is what is checked).
+    default_model();
+    let out = dir.join("replayed");
+    let o = sight(&[
+        "replay",
+        dir.join("sqlite3-v8").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let q = rosbags_qos(&out);
+    assert_eq!(q["version"], 9);
+    assert_eq!(q["topics"]["/camera/image_raw"], sensor_data_qos());
+    assert_eq!(q["topics"]["/sight/task"], serde_json::json!([]));
 }
 
 #[test]
@@ -872,6 +929,56 @@ fn demo_replays_the_recording_into_a_bag_rosbags_opens() {
         .unwrap();
     let out = run_peer("mcap_peer.py", &[mcap.to_str().unwrap()]);
     let m: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    // Metadata format 9 with the offer the node makes for its answers (reliable, transient
+    // local, keep last 1), as rosbags reads metadata.yaml and as rosbag2's MCAP plugin reads
+    // the channels and the file's own `rosbag2` record; the recording's copies keep its
+    // (unknown, empty) offer.
+    let inf = serde_json::json!([9223372036u64, 854775807u64]);
+    let answer = serde_json::json!([{
+        "history": "keep_last", "depth": 1, "reliability": "reliable",
+        "durability": "transient_local", "deadline": inf, "lifespan": inf,
+        "liveliness": "automatic", "liveliness_lease_duration": inf,
+    }]);
+    let q = rosbags_qos(&dir.join("bag"));
+    assert_eq!(q["version"], 9);
+    assert_eq!(q["topics"]["/sight/trajectories"], answer);
+    assert_eq!(q["topics"]["/sight/markers"], answer);
+    assert_eq!(q["topics"]["/camera/image_raw"], serde_json::json!([]));
+    let timed = |p: &serde_json::Value, k: &str| {
+        serde_json::json!([p[k]["sec"].clone(), p[k]["nsec"].clone()])
+    };
+    for t in ["/sight/trajectories", "/sight/markers"] {
+        let p = &m["qos"][t][0];
+        assert_eq!(
+            (
+                &p["history"],
+                &p["depth"],
+                &p["reliability"],
+                &p["durability"]
+            ),
+            (
+                &serde_json::json!("keep_last"),
+                &serde_json::json!(1),
+                &serde_json::json!("reliable"),
+                &serde_json::json!("transient_local")
+            ),
+            "{t}: {m}"
+        );
+        assert_eq!(timed(p, "deadline"), inf);
+        assert_eq!(timed(p, "liveliness_lease_duration"), inf);
+    }
+    let r = &m["rosbag2"];
+    assert_eq!(r["version"], 9, "{m}");
+    let listed = r["topics_with_message_count"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["topic_metadata"]["name"] == "/sight/trajectories")
+        .unwrap();
+    assert_eq!(
+        listed["topic_metadata"]["offered_qos_profiles"][0]["durability"],
+        "transient_local"
+    );
     assert_eq!(m["counts"]["/sight/trajectories"], images);
     assert_eq!(m["counts"]["/sight/markers"], images);
     assert_eq!(m["tasks"], serde_json::json!(tasks));

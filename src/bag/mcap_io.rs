@@ -1,6 +1,8 @@
 //! MCAP storage: writing bags with `ros2msg` schemas and a rosbag2 metadata.yaml (reading is
 //! `mcap_read`).
 
+use super::metadata::TopicOut;
+use super::qos::RecordedQos;
 use crate::ros::types::RosMessage;
 use anyhow::{Context, Result, anyhow, bail};
 use serde::Serialize;
@@ -21,6 +23,8 @@ pub struct BagWriter {
     channels: BTreeMap<String, (u16, String, usize)>,
     /// Schema texts given by the caller (a recovered bag keeps its own), by type.
     schemas: BTreeMap<String, (String, Vec<u8>)>,
+    /// The QoS each topic's writer offered, by topic (none given: not known, recorded empty).
+    qos: BTreeMap<String, Vec<RecordedQos>>,
     seq: u32,
     bounds: Option<(u64, u64)>,
 }
@@ -71,6 +75,7 @@ impl BagWriter {
             writer: Some(writer),
             channels: BTreeMap::new(),
             schemas: BTreeMap::new(),
+            qos: BTreeMap::new(),
             seq: 0,
             bounds: None,
         })
@@ -81,6 +86,16 @@ impl BagWriter {
     pub fn set_schema(&mut self, ty: &str, encoding: &str, data: &[u8]) {
         self.schemas
             .insert(ty.to_string(), (encoding.to_string(), data.to_vec()));
+    }
+
+    /// Records `profiles` as the QoS offered on `topic` (in its MCAP channel and metadata.yaml),
+    /// so `ros2 bag play` offers it again; before the topic's first message.
+    pub fn set_qos(&mut self, topic: &str, profiles: Vec<RecordedQos>) -> Result<()> {
+        if self.channels.contains_key(topic) {
+            bail!("the QoS of topic {topic} is set after its first message was written");
+        }
+        self.qos.insert(topic.to_string(), profiles);
+        Ok(())
     }
 
     /// The file for error messages: its final name and the temporary it is written as.
@@ -119,7 +134,13 @@ impl BagWriter {
             .io()
             .add_schema(ty, &encoding, &schema)
             .map_err(|e| chain(e, format!("cannot write {tmp} (schema {ty})")))?;
-        let meta = BTreeMap::from([("offered_qos_profiles".to_string(), String::new())]);
+        // As rosbag2's MCAP plugin: the offer as YAML text in the v9 layout, and the type hash
+        // (empty: sight does not compute RIHS01 hashes).
+        let qos = super::qos::to_yaml(self.qos.get(topic).map_or(&[][..], Vec::as_slice));
+        let meta = BTreeMap::from([
+            ("offered_qos_profiles".to_string(), qos),
+            ("topic_type_hash".to_string(), String::new()),
+        ]);
         let id = self
             .io()
             .add_channel(sid, topic, "cdr", &meta)
@@ -167,26 +188,34 @@ impl BagWriter {
     /// .mcap path. On failure nothing partial stays behind and the error names the file.
     pub fn finish(mut self) -> Result<PathBuf> {
         let tmp = self.tmp.clone();
-        let mut w = self.writer.take().expect("finish runs once");
-        let done = w.finish();
-        drop(w);
         let fail = |e: anyhow::Error| {
             let _ = std::fs::remove_file(&tmp);
             e
         };
-        done.map_err(|e| {
-            fail(chain(
-                e,
-                format!("cannot finish MCAP file {}", self.label()),
-            ))
-        })?;
-        let topics: Vec<(String, String, usize)> = self
+        let topics: Vec<TopicOut> = self
             .channels
             .iter()
-            .map(|(t, (_, ty, n))| (t.clone(), ty.clone(), *n))
+            .map(|(t, (_, ty, n))| TopicOut {
+                name: t.clone(),
+                ty: ty.clone(),
+                count: *n,
+                qos: self.qos.get(t).cloned().unwrap_or_default(),
+            })
             .collect();
         let (start, end) = self.bounds.unwrap_or((0, 0));
-        let meta = super::metadata::mcap_metadata(&self.file, &topics, start, end).map_err(fail)?;
+        let (meta, inner) =
+            super::metadata::mcap_metadata(&self.file, &topics, start, end).map_err(fail)?;
+        // As rosbag2's MCAP plugin (update_metadata): the bag's metadata inside the file too, so
+        // the .mcap alone still says its format version and the offered QoS.
+        let label = self.label();
+        let mut w = self.writer.take().expect("finish runs once");
+        let record = mcap::records::Metadata {
+            name: "rosbag2".to_string(),
+            metadata: BTreeMap::from([("serialized_metadata".to_string(), inner)]),
+        };
+        let done = w.write_metadata(&record).and_then(|_| w.finish());
+        drop(w);
+        done.map_err(|e| fail(chain(e, format!("cannot finish MCAP file {label}"))))?;
         let meta_path = self.dir.join("metadata.yaml");
         crate::util::write_atomic(&meta_path, meta.as_bytes())
             .map_err(|e| fail(anyhow!("cannot write {}: {e}", meta_path.display())))?;

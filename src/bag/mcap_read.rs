@@ -38,6 +38,8 @@ pub struct Scan {
     /// Messages known lost per topic, from the message indexes of damaged chunks (a truncated
     /// file loses its indexes too, so this can be an undercount; compare with metadata.yaml).
     pub lost: BTreeMap<String, usize>,
+    /// Each channel's `offered_qos_profiles` metadata (rosbag2's YAML text), by topic.
+    pub qos: BTreeMap<String, String>,
 }
 
 /// Reads every message of an .mcap file; any damage is an error naming the file and offset.
@@ -281,6 +283,9 @@ fn take(
                     c.topic,
                     c.message_encoding
                 );
+            }
+            if let Some(q) = c.metadata.get("offered_qos_profiles") {
+                out.qos.insert(c.topic.clone(), q.clone());
             }
             channels.insert(c.id, Channel { topic: c.topic, ty });
         }

@@ -1,5 +1,6 @@
 //! rosbag2's metadata.yaml: read (the fields replay needs) and written for MCAP bags.
 
+use super::qos::RecordedQos;
 use anyhow::{Context, Result, anyhow, bail};
 use serde::{Deserialize, Serialize};
 use std::io::Read;
@@ -42,6 +43,10 @@ pub struct TopicCountIn {
 pub struct TopicMetaIn {
     /// Topic name.
     pub name: String,
+    /// The writers' offered QoS as recorded (a list in format 9, a YAML string before); parsed
+    /// by [`super::qos::parse`].
+    #[serde(default)]
+    pub offered_qos_profiles: serde_yaml::Value,
 }
 
 #[derive(Deserialize)]
@@ -183,7 +188,7 @@ struct TopicMeta<'a> {
     name: &'a str,
     r#type: &'a str,
     serialization_format: &'static str,
-    offered_qos_profiles: &'static str,
+    offered_qos_profiles: &'a [RecordedQos],
     type_description_hash: &'static str,
 }
 
@@ -222,17 +227,35 @@ struct OutTop<'a> {
     rosbag2_bagfile_information: Info<'a>,
 }
 
-/// The metadata.yaml text (format version 8) of a one-file MCAP bag.
+/// A topic as metadata.yaml lists it: name, type, message count and the QoS its writer offered.
+pub struct TopicOut {
+    /// Topic name.
+    pub name: String,
+    /// Type, "pkg/msg/Name".
+    pub ty: String,
+    /// Messages on it.
+    pub count: usize,
+    /// The offered QoS profiles (empty: not known).
+    pub qos: Vec<RecordedQos>,
+}
+
+/// The metadata format version written: Jazzy's (rosbag2_storage's `BagMetadata::version`),
+/// the first with `offered_qos_profiles` as a list of profiles with the policies by name.
+pub const VERSION: u32 = 9;
+
+/// The metadata.yaml text (format version 9) of a one-file MCAP bag, and (second) the same
+/// `BagMetadata` without the `rosbag2_bagfile_information` key, which rosbag2's MCAP plugin also
+/// stores in the file as the `serialized_metadata` of its `rosbag2` metadata record.
 pub fn mcap_metadata(
     file: &str,
-    topics: &[(String, String, usize)],
+    topics: &[TopicOut],
     start: u64,
     end: u64,
-) -> Result<String> {
-    let count = topics.iter().map(|t| t.2).sum();
+) -> Result<(String, String)> {
+    let count = topics.iter().map(|t| t.count).sum();
     let duration = end.saturating_sub(start);
     let info = Info {
-        version: 8,
+        version: VERSION,
         storage_identifier: "mcap",
         duration: Nanos {
             nanoseconds: duration,
@@ -243,15 +266,15 @@ pub fn mcap_metadata(
         message_count: count,
         topics_with_message_count: topics
             .iter()
-            .map(|(name, ty, n)| TopicCount {
+            .map(|t| TopicCount {
                 topic_metadata: TopicMeta {
-                    name,
-                    r#type: ty,
+                    name: &t.name,
+                    r#type: &t.ty,
                     serialization_format: "cdr",
-                    offered_qos_profiles: "",
+                    offered_qos_profiles: &t.qos,
                     type_description_hash: "",
                 },
-                message_count: *n,
+                message_count: t.count,
             })
             .collect(),
         compression_format: "",
@@ -270,7 +293,11 @@ pub fn mcap_metadata(
         custom_data: Default::default(),
         ros_distro: "jazzy",
     };
-    Ok(serde_yaml::to_string(&OutTop {
-        rosbag2_bagfile_information: info,
-    })?)
+    let inner = serde_yaml::to_string(&info)?;
+    Ok((
+        serde_yaml::to_string(&OutTop {
+            rosbag2_bagfile_information: info,
+        })?,
+        inner,
+    ))
 }

@@ -6,6 +6,7 @@ pub mod demo;
 mod mcap_io;
 pub mod mcap_read;
 mod metadata;
+pub mod qos;
 pub mod recover;
 pub mod replay;
 mod sqlite;
@@ -15,6 +16,7 @@ pub use mcap_io::BagWriter;
 pub use metadata::Metadata;
 
 use anyhow::{Context, Result, bail};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// One recorded message: topic, type, receive time and CDR bytes (with the encapsulation header).
@@ -52,6 +54,9 @@ pub struct Bag {
     pub topics: Vec<TopicInfo>,
     /// All messages, by log time.
     pub messages: Vec<BagMessage>,
+    /// The QoS each topic's writers offered, as recorded (metadata.yaml, else the MCAP
+    /// channels); topics without a readable record are absent.
+    pub qos: BTreeMap<String, Vec<qos::RecordedQos>>,
 }
 
 fn storage_of(path: &Path) -> Result<&'static str> {
@@ -67,10 +72,31 @@ fn storage_of(path: &Path) -> Result<&'static str> {
 
 /// Reads a bag: a rosbag2 directory (with metadata.yaml), or one .mcap or .db3 file.
 pub fn read(path: &Path) -> Result<Bag> {
+    let mut recorded_qos: BTreeMap<String, Vec<qos::RecordedQos>> = BTreeMap::new();
+    // A QoS record that does not parse loses only the QoS (the messages are intact): warned.
+    let mut take_qos = |topic: &str, v: &serde_yaml::Value, from: &Path| {
+        if recorded_qos.contains_key(topic) {
+            return;
+        }
+        match qos::parse(v) {
+            Ok(p) if p.is_empty() => {}
+            Ok(p) => {
+                recorded_qos.insert(topic.to_string(), p);
+            }
+            Err(e) => tracing::warn!(
+                "{}: the offered_qos_profiles of topic {topic} are not read ({e}); recorded as unknown",
+                from.display()
+            ),
+        }
+    };
     let (files, storage): (Vec<PathBuf>, String) = if path.is_dir() {
         let meta_path = path.join("metadata.yaml");
         if meta_path.exists() {
             let meta = Metadata::read(&meta_path)?;
+            for t in &meta.topics_with_message_count {
+                let m = &t.topic_metadata;
+                take_qos(&m.name, &m.offered_qos_profiles, &meta_path);
+            }
             (meta.files(path)?, meta.storage_identifier)
         } else {
             let mut files: Vec<PathBuf> = std::fs::read_dir(path)
@@ -99,7 +125,13 @@ pub fn read(path: &Path) -> Result<Bag> {
             bail!("bag file {} does not exist", f.display());
         }
         let mut m = match storage.as_str() {
-            "mcap" => mcap_read::read(f)?,
+            "mcap" => {
+                let s = mcap_read::scan(f, false)?;
+                for (topic, q) in &s.qos {
+                    take_qos(topic, &serde_yaml::Value::String(q.clone()), f);
+                }
+                s.messages
+            }
             "sqlite3" => sqlite::read(f)?,
             other => bail!(
                 "{}: storage '{other}' is not supported (mcap or sqlite3)",
@@ -125,6 +157,7 @@ pub fn read(path: &Path) -> Result<Bag> {
         storage,
         topics,
         messages,
+        qos: recorded_qos,
     })
 }
 

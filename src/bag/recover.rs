@@ -62,8 +62,15 @@ pub fn recover(input: &Path, out: &Path) -> Result<Recovery> {
     let mut schemas = BTreeMap::new();
     let mut damage = Vec::new();
     let mut index_lost: BTreeMap<String, usize> = BTreeMap::new();
+    let mut offers = BTreeMap::new();
     for f in &files {
         let s = scan(f, true)?;
+        // The copy keeps each topic's recorded QoS offer (one that does not parse is left out).
+        for (t, q) in s.qos {
+            if let Ok(p) = super::qos::parse(&serde_yaml::Value::String(q)) {
+                offers.entry(t).or_insert(p);
+            }
+        }
         messages.extend(s.messages);
         for (ty, v) in s.schemas {
             schemas.entry(ty).or_insert(v);
@@ -77,6 +84,9 @@ pub fn recover(input: &Path, out: &Path) -> Result<Recovery> {
     let mut w = BagWriter::create(out)?;
     for (ty, (enc, data)) in &schemas {
         w.set_schema(ty, enc, data);
+    }
+    for (t, p) in offers {
+        w.set_qos(&t, p)?;
     }
     let mut kept: BTreeMap<String, usize> = BTreeMap::new();
     for m in &messages {

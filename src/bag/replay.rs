@@ -1,7 +1,9 @@
 //! `sight replay`: the node's pipeline over a bag's images, written into an output MCAP bag
 //! beside a copy of the input messages.
 
+use super::qos::RecordedQos;
 use super::{Bag, BagMessage, BagWriter, decode};
+use crate::ros::node::answer_qos;
 use crate::ros::pipeline::{Input, Output, Pipeline, wrist_from_detections};
 use crate::ros::types::*;
 use anyhow::{Result, bail};
@@ -181,6 +183,30 @@ pub fn replay(
             .topics
             .iter()
             .any(|t| t.name == crate::ros::clock::CLOCK_TOPIC);
+    // The offered QoS of every topic written: the input's as recorded (the copies keep it), and
+    // the node's own for what it answers, so `ros2 bag play` offers each as the node did (the
+    // answers latched, /tf as tf2_ros's broadcaster, /clock as rosbag2's player).
+    let mut offers = bag.qos.clone();
+    let ours = [
+        (trajectories_topic, answer_qos()),
+        (markers_topic, answer_qos()),
+        ("/tf", crate::ros::tf::tf_broadcaster_qos()),
+    ];
+    for (topic, q) in ours {
+        offers
+            .entry(topic.to_string())
+            .or_default()
+            .push(RecordedQos::from_profile(&q));
+    }
+    if clock {
+        offers
+            .entry(crate::ros::clock::CLOCK_TOPIC.to_string())
+            .or_default()
+            .push(RecordedQos::from_profile(&crate::ros::clock::clock_qos()));
+    }
+    for (topic, profiles) in offers {
+        w.set_qos(&topic, profiles)?;
+    }
     let mut last_clock = None;
     for m in &bag.messages {
         if clock && last_clock != Some(m.log_time) {

@@ -3,7 +3,12 @@
     rosbags_peer.py read BAG        print every message of BAG as JSON lines, deserialised with
                                     rosbags' own CDR code and types built from the .msg text
                                     (ROS 2 Jazzy standard types + msg/sight_msgs/msg/*.msg)
-    rosbags_peer.py write BAG FMT   write a small bag (FMT: mcap or sqlite3) with known messages
+    rosbags_peer.py write BAG FMT [VERSION]
+                                    write a small bag (FMT: mcap or sqlite3; metadata format
+                                    VERSION, 9 unless given) with known messages, the image topic
+                                    offered as sensor data (best effort, keep last 5)
+    rosbags_peer.py qos BAG         print {topic: [offered QoS profile, ...]} as rosbags reads
+                                    them from BAG's metadata, policies by rmw's lower-case names
 """
 import dataclasses
 import json
@@ -12,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+from ruamel.yaml import YAML
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -62,7 +69,31 @@ def read(path):
             print(json.dumps({"topic": conn.topic, "type": conn.msgtype, "time": stamp, "msg": plain(msg)}))
 
 
-def write(path, fmt):
+INFINITE = QosTime(9223372036, 854775807)
+SENSOR_DATA = Qos(QosHistory.KEEP_LAST, 5, QosReliability.BEST_EFFORT, QosDurability.VOLATILE,
+                  INFINITE, INFINITE, QosLiveliness.AUTOMATIC, INFINITE, False)
+
+
+def qos(path):
+    with Reader(path) as r:
+        out = {}
+        for c in r.connections:
+            out[c.topic] = [
+                {
+                    "history": q.history.name.lower(), "depth": q.depth,
+                    "reliability": q.reliability.name.lower(), "durability": q.durability.name.lower(),
+                    "deadline": list(q.deadline), "lifespan": list(q.lifespan),
+                    "liveliness": q.liveliness.name.lower(),
+                    "liveliness_lease_duration": list(q.liveliness_lease_duration),
+                }
+                for q in c.ext.offered_qos_profiles
+            ]
+    # rosbags refuses formats it does not know (above 9); the version is metadata.yaml's.
+    version = YAML(typ="safe").load((path / "metadata.yaml").read_text())["rosbag2_bagfile_information"]["version"]
+    print(json.dumps({"version": version, "topics": out}))
+
+
+def write(path, fmt, version=9):
     ts = get_typestore(Stores.ROS2_JAZZY)
     T = ts.types
     plugin = StoragePlugin.MCAP if fmt == "mcap" else StoragePlugin.SQLITE3
@@ -75,9 +106,10 @@ def write(path, fmt):
             data[y * 12 + x * 3: y * 12 + x * 3 + 3] = [10 * x + y, 100 + x, 200 + y]
     img = T["sensor_msgs/msg/Image"](header=header, height=2, width=3, encoding="bgr8", is_bigendian=0, step=12, data=data)
     task = T["std_msgs/msg/String"](data="pour kettle")
-    with Writer(path, version=9, storage_plugin=plugin) as w:
+    with Writer(path, version=version, storage_plugin=plugin) as w:
         c_task = w.add_connection("/sight/task", "std_msgs/msg/String", typestore=ts)
-        c_img = w.add_connection("/camera/image_raw", "sensor_msgs/msg/Image", typestore=ts)
+        c_img = w.add_connection("/camera/image_raw", "sensor_msgs/msg/Image", typestore=ts,
+                                 offered_qos_profiles=[SENSOR_DATA])
         w.write(c_task, 1_000, ts.serialize_cdr(task, "std_msgs/msg/String"))
         w.write(c_img, 2_000, ts.serialize_cdr(img, "sensor_msgs/msg/Image"))
         w.write(c_task, 3_000, ts.serialize_cdr(T["std_msgs/msg/String"](data="open laptop"), "std_msgs/msg/String"))
@@ -87,6 +119,8 @@ if __name__ == "__main__":
     if sys.argv[1] == "read":
         read(Path(sys.argv[2]))
     elif sys.argv[1] == "write":
-        write(Path(sys.argv[2]), sys.argv[3])
+        write(Path(sys.argv[2]), sys.argv[3], *[int(v) for v in sys.argv[4:5]])
+    elif sys.argv[1] == "qos":
+        qos(Path(sys.argv[2]))
     else:
         sys.exit(f"unknown command {sys.argv[1]}")
