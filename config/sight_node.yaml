@@ -26,7 +26,8 @@
     # camera/image_raw on /arm1/camera/image_raw), ~/x under the node's name, /x stays as it is;
     # -r FROM:=TO remaps after that.
     image_topic: camera/image_raw                       # sensor_msgs/Image: rgb8, bgr8, rgba8, bgra8, mono8 (sensor-data QoS)
-    compressed_image_topic: camera/image_raw/compressed # sensor_msgs/CompressedImage: jpeg, png; "" = not subscribed
+    image_transport: raw                                # raw | compressed: the one image topic subscribed, as image_transport
+    compressed_image_topic: ""                          # sensor_msgs/CompressedImage: jpeg, png; "" = <image_topic>/compressed
     task_topic: sight/task                              # std_msgs/String, e.g. "pour kettle" (reliable)
     detections_topic: hand_detections                   # vision_msgs/Detection2DArray; bbox centre = wrist pixel; "" = off
     detection_class: ""                                 # only detections whose best class id is this one ("" = any)

@@ -30,10 +30,13 @@ fn peak_rss(pid: u32) -> u64 {
     kb * 1024
 }
 
-/// The node under test, killed when dropped ([`common::Killed`]).
-fn start_node(domain: u32, log: &Path) -> common::Killed {
+/// A node under test, killed when dropped ([`common::Killed`]), with `extra` ROS arguments.
+fn start_node(domain: u32, log: &Path, extra: &[&str]) -> common::Killed {
     let model = root().join("models/default");
-    common::node_command(domain, &["-p", &format!("checkpoint:={}", model.display())])
+    let mut args = vec!["-p".to_string(), format!("checkpoint:={}", model.display())];
+    args.extend(extra.iter().map(|a| a.to_string()));
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    common::node_command(domain, &args)
         .stderr(std::fs::File::create(log).unwrap())
         .stdout(Stdio::null())
         .spawn()
@@ -107,8 +110,32 @@ fn node_survives_hostile_peers() {
     let dir = common::scratch("fuzz-node");
     write_images(&dir);
     let log = dir.join("node.log");
-    let mut node = start_node(domain, &log);
+    let mut node = start_node(domain, &log, &[]);
     let pid = node.child().id();
+    // One transport per node, as image_transport subscribers: a second node takes the
+    // compressed images (its answers and diagnostics on topics of its own), so the flood covers
+    // both decoders.
+    let log_c = dir.join("node_compressed.log");
+    let mut node_c = start_node(
+        domain,
+        &log_c,
+        &[
+            "-r",
+            "__node:=sight_compressed",
+            "-p",
+            "image_transport:=compressed",
+            "-p",
+            "trajectories_topic:=sight_compressed/trajectories",
+            "-p",
+            "markers_topic:=sight_compressed/markers",
+            "-p",
+            "joint_trajectory_topic:=sight_compressed/joint_trajectory",
+            "-p",
+            "paths_topic:=sight_compressed/paths",
+            "-p",
+            "diagnostics_topic:=/diagnostics_compressed",
+        ],
+    );
 
     let typed = peer("typed", domain, PER_TYPE, &dir);
     eprintln!("typed phase: {typed}");
@@ -118,12 +145,20 @@ fn node_survives_hostile_peers() {
     let check = peer("check", domain, 0, &dir);
     eprintln!("check: {check}");
     let hwm = peak_rss(pid);
+    let hwm_c = peak_rss(node_c.child().id());
     let alive = node.alive();
+    let alive_c = node_c.alive();
     drop(node);
+    drop(node_c);
     let mut text = String::new();
     std::fs::File::open(&log)
         .unwrap()
         .read_to_string(&mut text)
+        .unwrap();
+    let mut text_c = String::new();
+    std::fs::File::open(&log_c)
+        .unwrap()
+        .read_to_string(&mut text_c)
         .unwrap();
     eprintln!(
         "node peak RSS: {:.0} MB after the typed phase, {:.0} MB at the end; log {} lines",
@@ -133,6 +168,11 @@ fn node_survives_hostile_peers() {
     );
 
     assert!(alive, "the node died: {}", tail(&text));
+    assert!(
+        alive_c,
+        "the compressed-transport node died: {}",
+        tail(&text_c)
+    );
     for k in ["image", "compressed", "task", "detections", "wrist"] {
         assert!(
             typed["sent"][k].as_u64().unwrap() >= PER_TYPE as u64,
@@ -157,13 +197,38 @@ fn node_survives_hostile_peers() {
     // Every kind of refusal is counted in the diagnostics.
     let d = &check["diagnostics"];
     let n = |k: &str| d[k].as_u64().unwrap_or_else(|| panic!("no {k} in {d}"));
-    assert!(n("rejected_images") >= PER_TYPE as u64, "{d}");
+    let dc = &check["diagnostics_compressed"];
+    let nc = |k: &str| dc[k].as_u64().unwrap_or_else(|| panic!("no {k} in {dc}"));
+    // Each node refuses the images of its own transport; together, as many as one node did when
+    // it read both.
+    assert!(
+        n("rejected_images") + nc("rejected_images") >= PER_TYPE as u64,
+        "{d} {dc}"
+    );
+    assert!(nc("rejected_images") > 0, "{dc}");
+    assert!(
+        nc("answered") > 0,
+        "no valid compressed image answered: {dc}"
+    );
+    assert_eq!(nc("implausible_answers"), 0, "{dc}");
+    assert!(
+        !text_c.contains("panicked"),
+        "a panic in the compressed-transport node's log: {}",
+        tail(&text_c)
+    );
     // Over-long and empty tasks are a quarter of the typed ones at least (the rest are odd but valid).
     assert!(n("rejected_tasks") >= PER_TYPE as u64 / 4, "{d}");
     assert!(n("rejected_hints") >= PER_TYPE as u64 / 2, "{d}");
-    assert!(n("rejected_messages") >= 3 * PER_TYPE as u64, "{d}");
+    assert!(
+        n("rejected_messages") + nc("rejected_messages") >= 3 * PER_TYPE as u64,
+        "{d} {dc}"
+    );
     assert_eq!(n("implausible_answers"), 0, "{d}");
     assert!(hwm < MAX_HWM, "peak RSS {hwm} bytes");
+    assert!(
+        hwm_c < MAX_HWM,
+        "peak RSS {hwm_c} bytes (compressed-transport node)"
+    );
     assert!(
         !text.contains("panicked"),
         "a panic in the node's log: {}",

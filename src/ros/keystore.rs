@@ -46,9 +46,10 @@ pub fn node_topics(r: &Resolved) -> (Vec<String>, Vec<String>) {
         let t = r.topic(t);
         format!("rt{}{t}", if t.starts_with('/') { "" } else { "/" })
     };
+    // The one image topic image_transport's choice subscribes (already resolved).
+    let image = super::transport::image_source(r).topic().to_string();
     let inputs = [
-        &p.image_topic,
-        &p.compressed_image_topic,
+        &image,
         &p.task_topic,
         &p.detections_topic,
         &p.wrist_pose_topic,

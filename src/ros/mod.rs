@@ -23,6 +23,7 @@ pub mod planner;
 pub mod rosout;
 pub mod security;
 pub mod tf;
+pub mod transport;
 pub mod types;
 
 pub use logsafe::printable;

@@ -1,6 +1,6 @@
 //! `sight node`: the ROS 2 node (ros2-client over rustdds).
 //!
-//! Subscribes to camera images (raw and compressed, sensor-data QoS), the task text,
+//! Subscribes to camera images (one transport, raw or compressed, as image_transport; sensor-data QoS), the task text,
 //! optionally hand detections and the wrist pose, and `/tf` + `/tf_static` (tf2_ros's QoS, into a
 //! [`TfBuffer`]); publishes trajectories, markers and the planner's standard messages (reliable,
 //! transient local, depth 1), diagnostics, and on `/tf` the frame of each unanchored answer. A reader thread takes messages off DDS and keeps only the newest image
@@ -26,6 +26,7 @@ use super::params::Resolved;
 use super::pipeline::{Input, Pipeline};
 use super::security::{self, Plan};
 use super::tf::TfBuffer;
+use super::transport::ImageSource;
 use super::types::*;
 use anyhow::{Result, anyhow};
 use ros2_client::qos::{Durability, History, WhenFull};
@@ -406,14 +407,15 @@ pub fn run(
         .name("sight-spinner".into())
         .spawn(move || futures::executor::block_on(spinner.spin()))?;
     let opt = |t: &str| (!t.is_empty()).then(|| r.topic(t));
-    let image_sub = Some(subscribe::<Image>(
-        &mut node,
-        &r.topic(&p.image_topic),
-        sensor_qos(),
-    )?);
-    let compressed_sub = opt(&p.compressed_image_topic)
-        .map(|t| subscribe::<CompressedImage>(&mut node, &t, sensor_qos()))
-        .transpose()?;
+    // One transport, as an image_transport subscriber (super::transport).
+    let source = super::transport::image_source(r);
+    let (image_sub, compressed_sub) = match &source {
+        ImageSource::Raw(t) => (Some(subscribe::<Image>(&mut node, t, sensor_qos())?), None),
+        ImageSource::Compressed(t) => (
+            None,
+            Some(subscribe::<CompressedImage>(&mut node, t, sensor_qos())?),
+        ),
+    };
     let task_sub = Some(subscribe::<StringMsg>(
         &mut node,
         &r.topic(&p.task_topic),
@@ -454,14 +456,15 @@ pub fn run(
         reliable_qos(),
     )?);
     tracing::info!(
-        "{fqn} on domain {}{}{}: images on {}, task on {}, answers on {}{}",
+        "{fqn} on domain {}{}{}: images on {} ({}), task on {}, answers on {}{}",
         p.domain_id,
         if p.loopback_only { " (loopback)" } else { "" },
         match &plan {
             Plan::Plain => String::new(),
             Plan::Secure { enclave, .. } => format!(" with DDS Security (enclave {enclave})"),
         },
-        r.topic(&p.image_topic),
+        source.topic(),
+        p.image_transport,
         r.topic(&p.task_topic),
         r.topic(&p.trajectories_topic),
         if p.use_sim_time {
@@ -739,7 +742,7 @@ pub fn run(
         };
         drain(
             &image_sub,
-            &p.image_topic,
+            source.topic(),
             &mut unreadable,
             &mut unreadable_log,
             |m| {
@@ -749,7 +752,7 @@ pub fn run(
         );
         drain(
             &compressed_sub,
-            &p.compressed_image_topic,
+            source.topic(),
             &mut unreadable,
             &mut unreadable_log,
             |m| {

@@ -26,7 +26,11 @@ pub struct Params {
     /// node's namespace: `camera/image_raw` is `/arm1/camera/image_raw` under `__ns:=/arm1`),
     /// private (`~/x`: under the node's name) or absolute.
     pub image_topic: String,
-    /// Compressed camera images (sensor_msgs/CompressedImage); "" to not subscribe.
+    /// Which one image topic is subscribed, as image_transport's `image_transport` parameter:
+    /// `raw` (`image_topic`) or `compressed` (`compressed_image_topic`).
+    pub image_transport: String,
+    /// Compressed camera images (sensor_msgs/CompressedImage), read when `image_transport` is
+    /// `compressed`; "" = image_transport's name, `<image_topic>/compressed`.
     pub compressed_image_topic: String,
     /// Task text (std_msgs/String).
     pub task_topic: String,
@@ -111,7 +115,8 @@ impl Default for Params {
             checkpoint: "models/default".into(),
             database: "models/default/db".into(),
             image_topic: "camera/image_raw".into(),
-            compressed_image_topic: "camera/image_raw/compressed".into(),
+            image_transport: "raw".into(),
+            compressed_image_topic: String::new(),
             task_topic: "sight/task".into(),
             detections_topic: "hand_detections".into(),
             detection_class: String::new(),
@@ -372,6 +377,7 @@ pub fn check(p: &Params) -> Result<()> {
     if p.domain_id > 232 {
         bail!("domain_id {} is out of range (0-232)", p.domain_id);
     }
+    super::transport::check(p)?;
     if p.sampler != "ddim" && p.sampler != "ddpm" {
         bail!("sampler '{}' is not ddim or ddpm", p.sampler);
     }

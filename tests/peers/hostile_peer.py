@@ -7,7 +7,9 @@
 DIR holds valid.jpg and valid.png (96 x 96, written by the test); forged images are made from
 them. Every mode ends with a valid request (task, wrist pose and image in one frame) and prints
 one JSON object: what was sent, the answers received meanwhile, the checked final answer and the
-node's last diagnostics counters.
+node's last diagnostics counters. The test runs two nodes, as image_transport subscribers take
+one transport each: one reads the raw images (diagnostics on /diagnostics), the other the
+compressed ones (diagnostics on /diagnostics_compressed, printed as "diagnostics_compressed").
 """
 import json
 import math
@@ -48,14 +50,16 @@ for k, (topic, ros_name, typ, qos) in TOPICS.items():
     t = blobs.setdefault(k, rt.blob_type(ros_name)) if raw else typ
     writers[k] = DataWriter(dp, Topic(dp, topic, t), qos=qos)
 traj_r = DataReader(dp, Topic(dp, "rt/sight/trajectories", rt.HoiTrajectories), qos=rt.RELIABLE)
-diag_r = DataReader(dp, Topic(dp, "rt/diagnostics", rt.DiagnosticArray), qos=rt.RELIABLE)
+diag_topic = Topic(dp, "rt/diagnostics", rt.DiagnosticArray)
+diag_r = DataReader(dp, diag_topic, qos=rt.RELIABLE)
+diag_c = DataReader(dp, Topic(dp, "rt/diagnostics_compressed", rt.DiagnosticArray), qos=rt.RELIABLE)
 for k, w in writers.items():
     rt.wait_matched(w, f"the {k} writer")
 rt.wait_matched(traj_r, "the trajectory reader")
 time.sleep(0.5)
 
 answers = []  # (stamp, message)
-diag = {}
+diag, diag_compressed = {}, {}
 
 
 def poll():
@@ -65,6 +69,9 @@ def poll():
     for d in diag_r.take(50):
         if isinstance(d, rt.DiagnosticArray):
             diag.update(rt.counters(d))
+    for d in diag_c.take(50):
+        if isinstance(d, rt.DiagnosticArray):
+            diag_compressed.update(rt.counters(d))
 
 
 def header(sec, nsec=0, frame=FRAME):
@@ -246,6 +253,8 @@ if MODE in ("typed", "raw"):
         # Valid images keep arriving at about 5 Hz during the typed flood: they must be answered.
         if not raw and time.time() - last_valid > 0.2:
             writers["image"].write(valid_image(1900000000, valid_images_sent))
+            # And valid compressed ones for the node reading that transport.
+            writers["compressed"].write(rt.CompressedImage(header=header(1900000000, valid_images_sent), format="jpeg", data=list(VALID_JPEG)))
             valid_images_sent += 1
             last_valid = time.time()
         if i % 20 == 0:
@@ -275,6 +284,9 @@ if not raw:
         writers["wrist"].write(pose(0.05, 0.02, 0.45))
         time.sleep(0.2)
         writers["image"].write(valid_image(2000000000, k))
+        # The same image compressed, for the node reading that transport (it reports its
+        # counters with its answers).
+        writers["compressed"].write(rt.CompressedImage(header=header(2000000000, k), format="jpeg", data=list(VALID_JPEG)))
         t1 = time.time()
         while time.time() - t1 < 8 and result is None:
             poll()
@@ -300,7 +312,13 @@ def finite_answer(m):
     return len(vals) > 0 and all(math.isfinite(v) for v in vals)
 
 
-out = {"mode": MODE, "sent": sent, "flood_seconds": round(flood_seconds, 1), "valid_images_during_flood": valid_images_sent, "answers_during_flood": flood_answers, "answers_during_flood_any_image": flood_answers_any, "answers": len(answers), "diagnostics": diag}
+# Both nodes' counters (diagnostics come at 1 Hz; a reader of this process may match late).
+t_diag = time.time()
+while not raw and (not diag or not diag_compressed) and time.time() - t_diag < 10:
+    poll()
+    time.sleep(0.1)
+
+out = {"mode": MODE, "sent": sent, "flood_seconds": round(flood_seconds, 1), "valid_images_during_flood": valid_images_sent, "answers_during_flood": flood_answers, "answers_during_flood_any_image": flood_answers_any, "answers": len(answers), "diagnostics": diag, "diagnostics_compressed": diag_compressed}
 if result is not None:
     w0 = result.samples[0].hands[0].wrist[0].position
     out["final"] = {"task": result.task, "frame_id": result.header.frame_id, "anchor": result.info.anchor, "finite": finite_answer(result), "first_wrist": [w0.x, w0.y, w0.z], "frames": result.frames}
