@@ -87,8 +87,13 @@ fn about(name: &str) -> (&'static str, NumericRange, &'static str) {
             none,
             "",
         ),
+        "image_transport" => (
+            "the one image transport subscribed, as image_transport's parameter",
+            none,
+            "raw or compressed",
+        ),
         "compressed_image_topic" => (
-            "compressed camera images, sensor_msgs/CompressedImage; empty: not subscribed",
+            "compressed camera images, sensor_msgs/CompressedImage, read with image_transport compressed; empty: <image_topic>/compressed",
             none,
             "",
         ),
