@@ -704,22 +704,8 @@ fn node_answers_an_independent_dds_implementation_on_loopback() {
     .env("RUST_LOG", "warn")
     .spawn()
     .unwrap();
-    let mut node = common::Killed::new(node);
-    let out = std::process::Command::new(common::python())
-        .arg(root().join("tests/peers/dds_peer.py"))
-        .args([domain, "/test/task"])
-        .output()
-        .unwrap();
-    let alive = node.alive();
-    let node_out = node.finish();
-    let node_err = String::from_utf8_lossy(&node_out.stderr);
-    assert!(
-        out.status.success(),
-        "peer failed: {}\nnode: {node_err}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert!(alive, "the node exited during the test: {node_err}");
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let node = common::Killed::new(node);
+    let (v, _) = common::peer_against(node, "dds_peer.py", &[domain, "/test/task"]);
     let frames = v["frames"].as_u64().unwrap();
     assert_eq!(v["task"], "pour kettle");
     assert!(frames >= 2);
@@ -806,22 +792,12 @@ fn node_refuses_unknown_tasks_and_keeps_answering_the_known_one() {
     .env("RUST_LOG", "warn")
     .spawn()
     .unwrap();
-    let mut node = common::Killed::new(node);
-    let out = std::process::Command::new(common::python())
-        .arg(root().join("tests/peers/task_peer.py"))
-        .args([domain, "please pour the kettle", "a b c d e f"])
-        .output()
-        .unwrap();
-    let alive = node.alive();
-    let node_out = node.finish();
-    let node_err = String::from_utf8_lossy(&node_out.stderr);
-    assert!(
-        out.status.success(),
-        "peer failed: {}\nnode: {node_err}",
-        String::from_utf8_lossy(&out.stderr)
+    let node = common::Killed::new(node);
+    let (v, node_err) = common::peer_against(
+        node,
+        "task_peer.py",
+        &[domain, "please pour the kettle", "a b c d e f"],
     );
-    assert!(alive, "the node exited during the test: {node_err}");
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     // A paraphrase is answered as the known task it matched, and says so.
     let first = &v["first"];
     assert_eq!(first["task"], "please pour the kettle", "{v}");

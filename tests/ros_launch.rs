@@ -486,21 +486,8 @@ fn use_sim_time_measures_hint_ages_on_clock() {
     .iter()
     .map(|s| s.to_string())
     .collect();
-    let mut node = start_node(&args, &[], false);
-    let out = Command::new(python())
-        .current_dir(root().join("tests/peers"))
-        .args(["clock_peer.py", "165"])
-        .output()
-        .unwrap();
-    let alive = node.alive();
-    let node_err = String::from_utf8_lossy(&node.finish().stderr).into_owned();
-    assert!(
-        out.status.success(),
-        "peer: {}\nnode: {node_err}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert!(alive, "{node_err}");
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let node = start_node(&args, &[], false);
+    let (v, node_err) = common::peer_against(node, "clock_peer.py", &["165"]);
     assert!(node_err.contains("time from /clock"), "{node_err}");
     // A pose 0 s old on /clock anchors the answer; 4 s old on /clock (0.4 s on the wall) is
     // stale; 0 s on /clock but 1.5 s on the wall is fresh: ages are /clock's.

@@ -49,21 +49,8 @@ fn node_publishes_its_frame_on_tf_transforms_wrist_poses_and_keeps_the_last_answ
     let node = common::node_command(domain, &["-p", "steps:=3", "-p", "target_frame:=base_link"])
         .spawn()
         .unwrap();
-    let mut node = common::Killed::new(node);
-    let out = std::process::Command::new(common::python())
-        .arg(root().join("tests/peers/tf_peer.py"))
-        .arg(domain)
-        .output()
-        .unwrap();
-    let alive = node.alive();
-    let node_err = String::from_utf8_lossy(&node.finish().stderr).into_owned();
-    assert!(
-        out.status.success(),
-        "peer failed: {}\nnode: {node_err}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert!(alive, "the node exited during the test: {node_err}");
-    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let node = common::Killed::new(node);
+    let (v, node_err) = common::peer_against(node, "tf_peer.py", &[domain]);
     let got = &v["got"];
     let (s1, s2) = ("1700000001", "1700000003");
 

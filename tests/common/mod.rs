@@ -116,6 +116,31 @@ pub fn python() -> PathBuf {
     venv
 }
 
+/// Runs the peer `script` of tests/peers against the running `node`, then stops the node: the
+/// peer's JSON report and the node's stderr. Fails the test, showing both sides, if the peer
+/// failed or the node exited while the peer ran.
+pub fn peer_against(mut node: Killed, script: &str, args: &[&str]) -> (serde_json::Value, String) {
+    let out = Command::new(python())
+        .arg(
+            PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+                .join("tests/peers")
+                .join(script),
+        )
+        .args(args)
+        .output()
+        .expect("run the peer");
+    let alive = node.alive();
+    let node_err = String::from_utf8_lossy(&node.finish().stderr).into_owned();
+    assert!(
+        out.status.success(),
+        "peer {script} failed: {}\nnode: {node_err}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(alive, "the node exited during the test: {node_err}");
+    let report = serde_json::from_slice(&out.stdout).expect("the peer's report is JSON");
+    (report, node_err)
+}
+
 /// Runs a peer script from tests/peers with the test Python, panicking with its stderr on failure.
 pub fn run_peer(script: &str, args: &[&str]) -> Output {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
