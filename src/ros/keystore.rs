@@ -74,10 +74,7 @@ pub fn node_topics(r: &Resolved) -> (Vec<String>, Vec<String>) {
     }
     if !p.paths_topic.is_empty() {
         for body in super::planner::BODIES {
-            writes.push(dds(&format!(
-                "{}/{body}",
-                p.paths_topic.trim_end_matches('/')
-            )));
+            writes.push(dds(&super::planner::path_topic(&p.paths_topic, body)));
         }
     }
     if p.use_sim_time {

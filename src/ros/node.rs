@@ -321,7 +321,7 @@ impl PlannerPublishers {
         let mut paths = Vec::new();
         if !p.paths_topic.is_empty() {
             for body in super::planner::BODIES {
-                let topic = r.topic(&format!("{}/{body}", p.paths_topic.trim_end_matches('/')));
+                let topic = r.topic(&super::planner::path_topic(&p.paths_topic, body));
                 paths.push((body, advertise(node, &topic, answer_qos())?));
             }
         }

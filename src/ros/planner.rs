@@ -18,6 +18,11 @@ pub const OBJECT_MOVING: &str = "object_moving";
 /// Every body a Path may be published for, in joint-name order.
 pub const BODIES: [&str; 4] = [RIGHT_WRIST, LEFT_WRIST, OBJECT_BASE, OBJECT_MOVING];
 
+/// The topic of `body`'s Path under the `paths_topic` prefix (before namespacing).
+pub fn path_topic(prefix: &str, body: &str) -> String {
+    format!("{}/{body}", prefix.trim_end_matches('/'))
+}
+
 /// The tracked bodies of the first sample of `t`: (joint name, pose per frame), right wrist,
 /// left wrist, object base, object moving part, each present only when the sample has it.
 pub fn bodies(t: &HoiTrajectories) -> Vec<(&'static str, &[Pose])> {
